@@ -1,1 +1,53 @@
+"""recal.digit: the simplified Agility Digit V3, its simulator and the reference blind WBC.
 
+- One spec (:mod:`.spec`) emitted as URDF for Pinocchio and MJCF for MuJoCo (:mod:`.model`).
+- The 37-point query layout and held objects (:mod:`.queries`, :mod:`.held_objects`).
+- The interface types of a control step (:mod:`.types`), the ``BlindWBC`` protocol and the
+  servoed stand-in WBC (:mod:`.wbc`), hand IK (:mod:`.ik`), the simulator (:mod:`.simulator`)
+  and egocentric depth sensing (:mod:`.sensors`).
+"""
+
+from .held_objects import HeldBox, HeldObjects
+from .ik import HandIK, IKConfig
+from .kinematics import DigitKinematics, joint_limits, standing_configuration
+from .model import load_mujoco, load_pinocchio, mjcf, urdf
+from .queries import QUERY_NAMES, query_points
+from .simulator import DigitSimulator, Scene, SimConfig, StepResult
+from .spec import ACTUATED_JOINTS, ARM_JOINT_NAMES, SPEC, STANDING_HEIGHT
+from .types import Command, Contact, Observation, Obstacle, PrivilegedScene, WBCCommand
+from .wbc import BlindWBC, RobotState, ServoWBC, ServoWBCConfig, WBCAction
+
+__all__ = [
+    "ACTUATED_JOINTS",
+    "ARM_JOINT_NAMES",
+    "BlindWBC",
+    "Command",
+    "Contact",
+    "DigitKinematics",
+    "DigitSimulator",
+    "HandIK",
+    "HeldBox",
+    "HeldObjects",
+    "IKConfig",
+    "Observation",
+    "Obstacle",
+    "PrivilegedScene",
+    "QUERY_NAMES",
+    "RobotState",
+    "SPEC",
+    "STANDING_HEIGHT",
+    "Scene",
+    "ServoWBC",
+    "ServoWBCConfig",
+    "SimConfig",
+    "StepResult",
+    "WBCAction",
+    "WBCCommand",
+    "joint_limits",
+    "load_mujoco",
+    "load_pinocchio",
+    "mjcf",
+    "query_points",
+    "standing_configuration",
+    "urdf",
+]

@@ -17,11 +17,11 @@ from .types import Command, WBCCommand
 
 @dataclass(frozen=True)
 class IKConfig:
-    """damping: Levenberg-Marquardt damping [m^2]; posture_weight: pull toward the posture;
+    """damping: Levenberg-Marquardt damping [m^2]; posture_gain: null-space pull toward the posture;
     tolerance [m]; max_iterations per call; max_step [rad] per iteration."""
 
     damping: float = 1e-4
-    posture_weight: float = 1e-3
+    posture_gain: float = 0.1
     tolerance: float = 5e-4
     max_iterations: int = 12
     max_step: float = 0.3
@@ -56,8 +56,10 @@ class HandIK:
                 j = jac[k]
                 arm = slice(12 + 4 * k, 16 + 4 * k)
                 posture_err = self.posture[4 * k : 4 * k + 4] - q[arm]
-                h = j.T @ j + (c.damping + c.posture_weight) * np.eye(4)
-                step = np.linalg.solve(h, j.T @ err[k] + c.posture_weight * posture_err)
+                # Damped pseudo-inverse for the hand, posture pull in its null space, so the
+                # posture never biases the hand position.
+                j_pinv = j.T @ np.linalg.inv(j @ j.T + c.damping * np.eye(3))
+                step = j_pinv @ err[k] + (np.eye(4) - j_pinv @ j) @ (c.posture_gain * posture_err)
                 q[arm] = np.clip(q[arm] + np.clip(step, -c.max_step, c.max_step),
                                  self.lower[4 * k : 4 * k + 4], self.upper[4 * k : 4 * k + 4])
         self.q = q
