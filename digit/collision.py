@@ -67,3 +67,18 @@ def primitive_obstacles(obstacles: tuple[Obstacle, ...] | list[Obstacle]) -> Pri
     shapes = [coal_shape(o) for o in obstacles]
     placements = [pin.SE3(o.rotation, o.position) for o in obstacles]
     return PrimitiveObstacles(shapes, placements, [o.name for o in obstacles])
+
+
+class WorldObstacles:
+    """Scene obstacles converted to Coal once, re-expressed in the base frame each step."""
+
+    def __init__(self, obstacles: tuple[Obstacle, ...] | list[Obstacle]):
+        self.source = tuple(obstacles)
+        self.world = primitive_obstacles(self.source)
+
+    def in_base(self, base_pose: np.ndarray) -> PrimitiveObstacles:
+        """The obstacles seen from the pelvis at (x, y, z, yaw)."""
+        x, y, z, yaw = base_pose
+        c, s = np.cos(yaw), np.sin(yaw)
+        r_bw = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        return self.world.transformed(r_bw, -r_bw @ np.array([x, y, z]))

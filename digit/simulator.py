@@ -278,4 +278,4 @@ class DigitSimulator:
         """Exact scene information for teachers."""
         contacts = contacts or self.contacts()
         return PrivilegedScene(tuple(self.scene.obstacles), self.data.qpos[self.base_qpos].copy(),
-                               self.held.array(), contacts.collisions)
+                               self.held.array(), contacts.collisions, self.data.qvel[self.base_qvel].copy())

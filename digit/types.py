@@ -181,20 +181,30 @@ class Contact:
 class PrivilegedScene:
     """What only a teacher may read: exact obstacles, the base pose, held objects, contacts.
 
-    base_pose: (x, y, z, yaw) of the pelvis in the world; obstacles in the world frame
-    (``obstacles_in_base`` expresses them in the base frame).
+    base_pose: (x, y, z, yaw) of the pelvis in the world; base_vel: its velocity (vx, vy, vz,
+    yaw rate) in the world; obstacles in the world frame (``obstacles_in_base`` expresses them
+    in the base frame).
     """
 
     obstacles: tuple[Obstacle, ...]
     base_pose: np.ndarray
     held_objects: np.ndarray
     contacts: tuple[Contact, ...] = ()
+    base_vel: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
     def __post_init__(self):
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
         object.__setattr__(self, "base_pose", _array("base_pose", self.base_pose, (4,)))
+        object.__setattr__(self, "base_vel", _array("base_vel", self.base_vel, (4,)))
         object.__setattr__(self, "held_objects", _array("held_objects", self.held_objects, (3, HELD_OBJECT_DIM)))
         object.__setattr__(self, "contacts", tuple(self.contacts))
+
+    def base_velocity_in_base(self) -> np.ndarray:
+        """(v_x, v_y, omega) of the pelvis in the base frame."""
+        yaw = self.base_pose[3]
+        c, s = np.cos(yaw), np.sin(yaw)
+        vx, vy = self.base_vel[:2]
+        return np.array([c * vx + s * vy, -s * vx + c * vy, self.base_vel[3]])
 
     def obstacles_in_base(self) -> tuple[Obstacle, ...]:
         """The obstacles expressed in the base frame."""

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from recal.digit import DigitKinematics, DigitSimulator, SimConfig
-from recal.digit.collision import primitive_obstacles, protected_geometry
+from recal.digit.collision import WorldObstacles, protected_geometry
 from recal.safety.distances import compute_distances
 
 from .episodes import LOCOMOTION_TASKS, TASKS, make_episode
@@ -33,15 +33,12 @@ class ClearanceMonitor:
     def __init__(self, sim: DigitSimulator):
         self.sim = sim
         self.geometry = protected_geometry(sim.held, model_and_geometry=(sim.kin.model, sim.kin.geometry))
-        self.world = primitive_obstacles(sim.scene.obstacles)
+        self.world = WorldObstacles(sim.scene.obstacles)
 
     def __call__(self) -> float:
-        if not len(self.world):
+        if not self.world.source:
             return MONITOR_RANGE
-        x, y, z, yaw = self.sim.data.qpos[self.sim.base_qpos]
-        c, s = np.cos(yaw), np.sin(yaw)
-        r_bw = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-        obstacles = self.world.transformed(r_bw, -r_bw @ np.array([x, y, z]))
+        obstacles = self.world.in_base(self.sim.data.qpos[self.sim.base_qpos])
         self.geometry.update(self.sim.kin.to_pinocchio(self.sim.joint_positions()), jacobians=False)
         pairs = compute_distances(self.geometry, obstacles, None, MONITOR_RANGE)
         return float(min(MONITOR_RANGE, pairs.distance.min())) if len(pairs) else MONITOR_RANGE

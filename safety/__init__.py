@@ -1,1 +1,46 @@
+"""recal.safety: control-barrier-function QP safety filters for any Pinocchio robot.
 
+One control step: :class:`ProtectedGeometry` (the robot's convex primitives at q) ->
+:func:`compute_distances` against :class:`PrimitiveObstacles` / :class:`PointCloudObstacles`
+(base frame) -> :func:`barrier_rows` (discrete-time CBF rows, linear in the decision) -> a QP
+(:func:`solve_qp`, DAQP by default) in :class:`BaseVelocityFilter` (planar base velocity) or
+:class:`EndEffectorFilter` (differential IK of the hands) -> a :class:`FilterResult`.
+:func:`check_barrier_trajectory` verifies a recorded trajectory in your own tests.
+"""
+
+from .barriers import BarrierRows, barrier_gradient, barrier_rows, base_velocity_map, discrete_gamma, lag_margin
+from .base_filter import BaseFilterConfig, BaseVelocityFilter
+from .distances import CLOUD, PairDistances, compute_distances
+from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
+from .geometry import ProtectedGeometry
+from .obstacles import PointCloudObstacles, PrimitiveObstacles
+from .qp import QPSolution, solve_qp
+from .result import EndEffectorResult, FilterResult
+from .verification import BarrierReport, barrier_history, check_barrier_trajectory, worst_violation
+
+__all__ = [
+    "BarrierReport",
+    "BarrierRows",
+    "BaseFilterConfig",
+    "BaseVelocityFilter",
+    "CLOUD",
+    "EndEffectorFilter",
+    "EndEffectorFilterConfig",
+    "EndEffectorResult",
+    "FilterResult",
+    "PairDistances",
+    "PointCloudObstacles",
+    "PrimitiveObstacles",
+    "ProtectedGeometry",
+    "QPSolution",
+    "barrier_gradient",
+    "barrier_history",
+    "barrier_rows",
+    "base_velocity_map",
+    "check_barrier_trajectory",
+    "compute_distances",
+    "discrete_gamma",
+    "lag_margin",
+    "solve_qp",
+    "worst_violation",
+]

@@ -1,0 +1,251 @@
+"""CBF-QP safety filter on the planar base velocity command (v_x, v_y, omega).
+
+    minimise   1/2 (u - u_nom)^T W (u - u_nom)
+    subject to barrier rows (one per protected primitive vertex vs obstacle in range),
+               -v_max <= u <= v_max,   |u - u_prev| <= a_max dt   (when u_prev is given)
+
+u = (v_x, v_y, omega) in the base frame [m/s, m/s, rad/s], held constant over the control
+period dt [s]. The base moves by the SE(2) exponential of (v, omega) dt; a base-frame point p
+moves by ``dt (v + omega z x p)`` plus a remainder bounded by
+
+    E(p) = |p_xy| phi(theta) + |v|_max dt phi(theta) / theta,   phi(t) = e^t - 1 - t,
+    theta = omega_max dt,
+
+(from the series of e^{i theta} and (e^{i theta} - 1)/(i theta)), which the rows carry, so the
+discrete barrier condition holds for the exact motion, not only to first order.
+
+Priorities when rows conflict: barrier rows > acceleration limits > nothing else; if the rows
+cannot be met even with the full velocity box (penetrating, boxed in), the filter returns the
+safest command: the one that minimises a uniform slack t on every row (moving along the
+barrier gradients, away from the obstacles), and among those the slowest (brake), with
+``feasible=False``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .barriers import barrier_rows, base_velocity_map, discrete_gamma, lag_margin
+from .distances import CLOUD, PairDistances, compute_distances
+from .geometry import ProtectedGeometry
+from .obstacles import PointCloudObstacles, PrimitiveObstacles
+from .qp import solve_qp
+from .result import FilterResult
+
+
+@dataclass(frozen=True)
+class BaseFilterConfig:
+    """Parameters of :class:`BaseVelocityFilter` (SI units)."""
+
+    dt: float = 0.02  # control period [s]
+    alpha: float = 5.0  # barrier decay rate [1/s]: gamma = 1 - exp(-alpha dt)
+    d_min: float = 0.05  # clearance to keep [m]
+    detection_range: float = 0.5  # pairs farther than this are ignored [m]
+    v_max: tuple[float, float, float] = (1.0, 0.5, 1.0)  # |v_x|, |v_y| [m/s], |omega| [rad/s]
+    a_max: tuple[float, float, float] | None = (2.0, 2.0, 4.0)  # [m/s^2, m/s^2, rad/s^2]
+    weights: tuple[float, float, float] = (1.0, 1.0, 0.3)  # W diagonal: a turn costs less
+    # Velocity tracking lag of the controller underneath [s] (first-order time constant); 0 for
+    # exact kinematics. 0.15 to 0.4 s for a legged WBC (see barriers.lag_margin).
+    tracking_lag: float = 0.0
+    cluster_size: float | None = 0.03  # point-cloud reduction, see distances
+    max_points_per_geometry: int | None = 32
+    solver: str = "daqp"
+
+    @property
+    def gamma(self) -> float:
+        return discrete_gamma(self.alpha, self.dt)
+
+
+def _phi(t: float) -> float:
+    return float(np.expm1(t) - t)
+
+
+def _as_obstacle_lists(obstacles):
+    prims, clouds = [], []
+    if obstacles is None:
+        return None, None
+    items = obstacles if isinstance(obstacles, (list, tuple)) else [obstacles]
+    for o in items:
+        if isinstance(o, PrimitiveObstacles):
+            prims.append(o)
+        elif isinstance(o, PointCloudObstacles):
+            clouds.append(o)
+        else:
+            raise ValueError(
+                f"obstacles: expected PrimitiveObstacles / PointCloudObstacles, got {type(o).__name__}"
+            )
+    if len(prims) > 1 or len(clouds) > 1:
+        raise ValueError("obstacles: pass at most one PrimitiveObstacles and one PointCloudObstacles")
+    return (prims[0] if prims else None), (clouds[0] if clouds else None)
+
+
+def _vector(value, name: str, n: int) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or infinite values")
+    return a
+
+
+class BaseVelocityFilter:
+    """Minimal change to a planar base command that keeps every protected primitive clear.
+
+    Args:
+        geometry: the protected primitives (held boxes included).
+        config: :class:`BaseFilterConfig`.
+    """
+
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None) -> None:
+        self.geometry = geometry
+        self.config = config or BaseFilterConfig()
+
+    # ------------------------------------------------------------------ pieces
+    def distances(self, q: np.ndarray, obstacles) -> tuple[PairDistances, PrimitiveObstacles | None, PointCloudObstacles | None]:
+        prims, cloud = _as_obstacle_lists(obstacles)
+        self.geometry.update(q, jacobians=False)
+        c = self.config
+        pairs = compute_distances(
+            self.geometry, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry
+        )
+        return pairs, prims, cloud
+
+    def rows(self, pairs: PairDistances, current_velocity: np.ndarray):
+        """Barrier rows ``G u <= h`` for the pairs (see module docstring)."""
+        c = self.config
+        dt = c.dt
+        point_map = base_velocity_map(dt)
+        vmax = np.asarray(c.v_max, float)
+        theta = vmax[2] * dt
+        v_b = float(np.hypot(vmax[0], vmax[1]))
+        phi = _phi(theta)
+        phi_lin = phi / theta if theta > 0 else 0.0
+
+        def second_order(p):
+            return np.hypot(p[:, 0], p[:, 1]) * phi + v_b * dt * phi_lin
+
+        def max_disp(p):
+            return dt * (v_b + vmax[2] * np.hypot(p[:, 0], p[:, 1])) + second_order(p)
+
+        margin = 0.0
+        if c.tracking_lag > 0.0 and len(pairs):
+            A = point_map(pairs.geometry, pairs.core_point)
+            vel = np.einsum("pij,j->pi", A, current_velocity) / dt
+            margin = lag_margin(-np.einsum("pi,pi->p", pairs.normal, vel), c.tracking_lag)
+        return barrier_rows(
+            self.geometry, pairs, point_map, c.gamma, c.d_min, margin, second_order, max_disp
+        )
+
+    # ------------------------------------------------------------------ main
+    def filter(
+        self,
+        q: np.ndarray,
+        nominal,
+        obstacles=None,
+        previous_command=None,
+        current_velocity=None,
+    ) -> FilterResult:
+        """Filter one base command.
+
+        Args:
+            q: configuration of the geometry's model (nq,).
+            nominal: (v_x, v_y, omega) command to filter [m/s, m/s, rad/s].
+            obstacles: PrimitiveObstacles, PointCloudObstacles, or a list of one of each, in
+                the base frame.
+            previous_command: last filtered command, for the acceleration limits.
+            current_velocity: executed base velocity (for the lag margin; default previous).
+        """
+        t0 = time.perf_counter()
+        c = self.config
+        u_nom = _vector(nominal, "nominal", 3)
+        u_prev = None if previous_command is None else _vector(previous_command, "previous_command", 3)
+        v_cur = u_prev if current_velocity is None else _vector(current_velocity, "current_velocity", 3)
+        if v_cur is None:
+            v_cur = np.zeros(3)
+        pairs, prims, cloud = self.distances(q, obstacles)
+        t_dist = time.perf_counter()
+        rows = self.rows(pairs, v_cur)
+
+        vmax = np.asarray(c.v_max, float)
+        lb, ub = -vmax, vmax.copy()
+        if u_prev is not None and c.a_max is not None:
+            step = np.asarray(c.a_max, float) * c.dt
+            lb_a, ub_a = np.maximum(lb, u_prev - step), np.minimum(ub, u_prev + step)
+            # a previous command outside the box: accelerate back toward the box
+            lb_a, ub_a = np.minimum(lb_a, ub), np.maximum(ub_a, lb)
+            lb_a, ub_a = np.minimum(lb_a, ub_a), np.maximum(lb_a, ub_a)
+        else:
+            lb_a, ub_a = lb, ub
+        W = np.diag(np.asarray(c.weights, float))
+        qp_ms = 0.0
+        feasible, slack = True, 0.0
+        u_clip = np.clip(u_nom, lb_a, ub_a)
+        if rows.inactive or np.all(rows.G @ u_clip <= rows.h):
+            u = u_clip  # minimal intervention: nothing binds, the nominal passes (clipped)
+        else:
+            sol = solve_qp(W, -W @ u_nom, rows.G, rows.h, lb_a, ub_a, c.solver)
+            qp_ms += sol.solve_ms
+            if not sol.success and (lb_a is not lb):
+                sol = solve_qp(W, -W @ u_nom, rows.G, rows.h, lb, ub, c.solver)
+                qp_ms += sol.solve_ms
+            if sol.success:
+                u = sol.x
+            else:
+                feasible = False
+                u, slack, ms = self._safest(rows, W, lb, ub)
+                qp_ms += ms
+        u = np.where(np.isfinite(u), u, 0.0)
+        return FilterResult(
+            command=u,
+            feasible=feasible,
+            active_pairs=_active_pairs(self.geometry, pairs, rows, u, prims, cloud, slack),
+            min_barrier=float(np.min(pairs.distance) - c.d_min) if len(pairs) else float("inf"),
+            slack=float(slack),
+            n_ignored_points=pairs.n_ignored_points,
+            distance_ms=(t_dist - t0) * 1e3,
+            qp_ms=qp_ms,
+            total_ms=(time.perf_counter() - t0) * 1e3,
+            n_rows=len(rows.h),
+        )
+
+    def _safest(self, rows, W, lb, ub):
+        """min 1/2 eps u^T W u + 1/2 rho t^2 s.t. G u - t <= h, lb <= u <= ub, t >= 0."""
+        return safest_command(rows, W, lb, ub, self.config.solver)
+
+
+def safest_command(rows, W, lb, ub, solver="daqp"):
+    """Uniformly relaxed rows: the smallest slack t, then the smallest weighted command.
+
+    Returns (x, t, qp_ms); x is zero (full brake / no motion) if even this QP fails.
+    """
+    n = W.shape[0]
+    eps, rho = 1e-4, 1e4  # slack first: t is in metres, the command term only breaks ties
+    H = np.zeros((n + 1, n + 1))
+    H[:n, :n] = eps * W
+    H[n, n] = rho
+    A = np.hstack([rows.G, -np.ones((len(rows.h), 1))])
+    lbx = np.append(lb, 0.0)
+    ubx = np.append(ub, 1e3)
+    sol = solve_qp(H, np.zeros(n + 1), A, rows.h, lbx, ubx, solver)
+    if not sol.success:
+        return np.zeros(n), float(np.max(-rows.h, initial=0.0)), sol.solve_ms
+    return sol.x[:n], float(sol.x[n]), sol.solve_ms
+
+
+def _active_pairs(geometry, pairs, rows, x, prims, cloud, slack, tol=1e-7):
+    if rows.inactive:
+        return []
+    active = rows.G @ x >= rows.h + slack - tol * (1.0 + np.abs(rows.h))
+    out = []
+    seen = set()
+    for p in np.unique(rows.pair[active]).tolist():
+        o = int(pairs.obstacle[p])
+        name = f"{cloud.name}[{int(pairs.point_index[p])}]" if o == CLOUD else prims.names[o]
+        key = (geometry.names[int(pairs.geometry[p])], name)
+        if key not in seen:
+            seen.add(key)
+            out.append(key)
+    return out

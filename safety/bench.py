@@ -1,0 +1,278 @@
+"""Benchmark of the safety filters (``recal bench safety --json`` prints :func:`run_benchmark`).
+
+Measured on whatever machine runs it (single-threaded numpy is assumed; set
+``OMP_NUM_THREADS=1`` for the one-core figures). Fields:
+
+* ``base_filter_ms_p50/p99``: base filter, humanoid collision set with a held box, a fresh
+  4096-point cloud in range every call (front wall, side wall, table top);
+* ``ee_filter_ms_p50/p99``: end-effector filter, both arms and the height, same cloud;
+* ``*_distance_ms_p50`` / ``*_qp_ms_p50``: the distance and QP parts of those calls;
+* ``ee_filter_primitives_ms_p50`` vs ``mink_ms_p50``: one identical 3-link arm problem with
+  three primitive obstacles (our filter; mink 1.3.0 ``solve_ik`` with a FrameTask, a
+  PostureTask, configuration and velocity limits and its CollisionAvoidanceLimit, DAQP);
+* ``braking_min_margin_m`` / ``mink_braking_min_margin_m``: a sphere commanded at 1 m/s toward
+  a wall at dt = 20 ms; smallest distance above d_min reached (negative: crossed).
+
+mink and MuJoCo are benchmark-only dependencies, imported lazily; without mink the mink
+fields are None.
+"""
+
+from __future__ import annotations
+
+import time
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from .base_filter import BaseFilterConfig, BaseVelocityFilter
+from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
+from .geometry import ProtectedGeometry
+from .obstacles import PointCloudObstacles, PrimitiveObstacles
+from .toy_models import neutral_arms, planar_arm, single_primitive, toy_humanoid, toy_humanoid_arm_joints
+
+BRAKING_DT = 0.02
+D_MIN = 0.05
+
+
+def _percentiles(values) -> tuple[float, float]:
+    a = np.asarray(values, float)
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def bench_cloud(rng: np.random.Generator, n: int = 4096) -> np.ndarray:
+    """4096 points around a standing humanoid: front wall, side wall, table top (base frame)."""
+    k1, k2 = n // 2, n // 4
+    k3 = n - k1 - k2
+    front = np.column_stack([np.full(k1, 0.62), rng.uniform(-0.7, 0.7, k1), rng.uniform(-0.9, 0.9, k1)])
+    side = np.column_stack([rng.uniform(-0.4, 0.6, k2), np.full(k2, 0.5), rng.uniform(-0.9, 0.9, k2)])
+    table = np.column_stack([rng.uniform(0.25, 0.62, k3), rng.uniform(-0.5, 0.5, k3), np.full(k3, -0.12)])
+    pts = np.vstack([front, side, table])
+    return pts + rng.normal(0.0, 0.003, pts.shape)  # depth noise
+
+
+def _attach_bimanual_box(geo: ProtectedGeometry, model: pin.Model, q: np.ndarray, frame: str) -> None:
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    left = data.oMf[model.getFrameId("left_hand")].translation
+    right = data.oMf[model.getFrameId("right_hand")].translation
+    box_world = pin.SE3(np.eye(3), 0.5 * (left + right) + np.array([0.05, 0.0, 0.0]))
+    placement = data.oMf[model.getFrameId(frame)].inverse() * box_world
+    half_y = max(0.5 * abs(left[1] - right[1]) - 0.06, 0.05)
+    geo.attach_box("held_box", frame, (0.12, half_y, 0.1), placement)
+
+
+def _time_calls(fn, n: int) -> dict:
+    total, dist, qp = [], [], []
+    for k in range(n):
+        t0 = time.perf_counter()
+        res = fn(k)
+        total.append((time.perf_counter() - t0) * 1e3)
+        dist.append(res.distance_ms)
+        qp.append(res.qp_ms)
+    p50, p99 = _percentiles(total)
+    return {"p50": p50, "p99": p99, "distance_p50": _percentiles(dist)[0], "qp_p50": _percentiles(qp)[0],
+            "rows_last": res.n_rows}
+
+
+def braking_min_margin(dt: float = BRAKING_DT, seconds: float = 2.5) -> float:
+    """Our base filter: sphere (r 0.1) at 1 m/s toward a wall 1 m ahead; min(d - d_min) [m]."""
+    model, gmodel = single_primitive("sphere", (0.1,))
+    flt = BaseVelocityFilter(ProtectedGeometry(model, gmodel), BaseFilterConfig(dt=dt, d_min=D_MIN, a_max=None))
+    x, face, worst = 0.0, 1.0, np.inf
+    for _ in range(int(round(seconds / dt))):
+        wall = PrimitiveObstacles([coal.Box(0.2, 4.0, 4.0)], [np.array([face - x + 0.1, 0.0, 0.0])])
+        x += flt.filter(np.zeros(0), [1.0, 0.0, 0.0], wall).command[0] * dt
+        worst = min(worst, face - x - 0.1 - D_MIN)
+    return float(worst)
+
+
+# ---------------------------------------------------------------------------- mink side
+_ARM_OBSTACLES = (
+    ("box", (0.45, 0.30, 0.5), (0.05, 0.10, 0.20)),
+    ("sphere", (0.30, -0.38, 0.5), (0.08,)),
+    ("box", (0.70, -0.05, 0.5), (0.03, 0.25, 0.20)),
+)
+_ARM_TARGETS = np.array([[0.55, 0.45, 0.5], [0.62, -0.2, 0.5], [0.2, -0.6, 0.5], [0.5, 0.1, 0.5]])
+
+
+def _arm_mjcf() -> str:
+    link = 0.25
+    geoms = "".join(
+        f'<geom name="obs{k}" type="{kind}" pos="{p[0]} {p[1]} {p[2]}" size="{" ".join(map(str, s))}"/>'
+        for k, (kind, p, s) in enumerate(_ARM_OBSTACLES)
+    )
+    # the arm hangs under a fixed body: mink drops pairs of direct children of the world body
+    return f"""<mujoco><compiler angle="radian"/><option timestep="0.002"/><worldbody>{geoms}
+<body name="mount"><geom name="mount" type="sphere" size="0.01" contype="0" conaffinity="0"/>
+<body name="l1" pos="0 0 0.5"><joint name="joint1" type="hinge" axis="0 0 1" range="-2.5 2.5" limited="true"/>
+<geom name="link1" type="capsule" fromto="0 0 0 {link} 0 0" size="0.04"/>
+<body name="l2" pos="{link} 0 0"><joint name="joint2" type="hinge" axis="0 0 1" range="-2.5 2.5" limited="true"/>
+<geom name="link2" type="capsule" fromto="0 0 0 {link} 0 0" size="0.04"/>
+<body name="l3" pos="{link} 0 0"><joint name="joint3" type="hinge" axis="0 0 1" range="-2.5 2.5" limited="true"/>
+<geom name="link3" type="capsule" fromto="0 0 0 {link} 0 0" size="0.04"/>
+<geom name="hand" type="sphere" pos="{link} 0 0" size="0.052"/><site name="hand" pos="{link} 0 0"/>
+</body></body></body></body></worldbody></mujoco>"""
+
+
+def _arm_obstacles() -> PrimitiveObstacles:
+    shapes, places = [], []
+    for kind, p, s in _ARM_OBSTACLES:
+        shapes.append(coal.Box(*(2 * np.asarray(s))) if kind == "box" else coal.Sphere(s[0]))
+        places.append(np.asarray(p, float))
+    return PrimitiveObstacles(shapes, places, [f"obs{k}" for k in range(len(shapes))])
+
+
+def arm_problem_ours(steps: int, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3) -> list[float]:
+    model, gmodel = planar_arm(3, link_length=0.25, radius=0.04)
+    geo = ProtectedGeometry(model, gmodel)
+    cfg = EndEffectorFilterConfig(dt=dt, d_min=d_min, detection_range=detection, posture_weight=1e-3)
+    flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], use_height=False, config=cfg)
+    obstacles = _arm_obstacles()
+    q = np.array([0.3, 0.4, 0.4])
+    times = []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        res = flt.filter(q, None, _ARM_TARGETS[(k // 50) % len(_ARM_TARGETS)][None, :], obstacles)
+        times.append((time.perf_counter() - t0) * 1e3)
+        q = res.arm_joint_targets
+    return times
+
+
+def arm_problem_mink(steps: int, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3) -> list[float]:
+    import mink
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(_arm_mjcf())
+    cfg = mink.Configuration(model, np.array([0.3, 0.4, 0.4]))
+    hand = mink.FrameTask("hand", "site", position_cost=1.0, orientation_cost=0.0)
+    posture = mink.PostureTask(model, cost=1e-3)
+    posture.set_target_from_configuration(cfg)
+    limits = [
+        mink.ConfigurationLimit(model),
+        mink.VelocityLimit(model, {"joint1": 2.0, "joint2": 2.0, "joint3": 2.0}),
+        mink.CollisionAvoidanceLimit(
+            model,
+            [(["link1", "link2", "link3", "hand"], ["obs0", "obs1", "obs2"])],
+            minimum_distance_from_collisions=d_min,
+            collision_detection_distance=detection,
+        ),
+    ]
+    times = []
+    for k in range(steps):
+        target = _ARM_TARGETS[(k // 50) % len(_ARM_TARGETS)]
+        t0 = time.perf_counter()
+        hand.set_target(mink.SE3.from_translation(target))
+        vel = mink.solve_ik(cfg, [hand, posture], dt, "daqp", damping=1e-4, limits=limits)
+        times.append((time.perf_counter() - t0) * 1e3)
+        cfg.integrate_inplace(vel, dt)
+    return times
+
+
+def mink_braking_min_margin(dt: float = BRAKING_DT, seconds: float = 2.5) -> float:
+    """mink 1.3.0: a sphere on a slide joint, FrameTask asking for 1 m/s, CollisionAvoidanceLimit."""
+    import mink
+    import mujoco
+
+    xml = f"""<mujoco><compiler angle="radian"/><worldbody>
+<geom name="wall" type="box" pos="1.1 0 0" size="0.1 2 2"/>
+<body name="mount"><geom name="mount" type="sphere" size="0.01" contype="0" conaffinity="0"/>
+<body name="ball"><joint name="x" type="slide" axis="1 0 0"/><geom name="ball" type="sphere" size="0.1"/>
+<site name="ball" pos="0 0 0"/></body></body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    cfg = mink.Configuration(model, np.zeros(1))
+    task = mink.FrameTask("ball", "site", position_cost=1.0, orientation_cost=0.0)
+    limit = mink.CollisionAvoidanceLimit(
+        model, [(["ball"], ["wall"])], minimum_distance_from_collisions=D_MIN, collision_detection_distance=0.5
+    )
+    worst = np.inf
+    for _ in range(int(round(seconds / dt))):
+        x = float(cfg.q[0])
+        task.set_target(mink.SE3.from_translation(np.array([x + 1.0 * dt, 0.0, 0.0])))
+        vel = mink.solve_ik(cfg, [task], dt, "daqp", damping=1e-12, limits=[limit])
+        cfg.integrate_inplace(vel, dt)
+        worst = min(worst, 1.0 - float(cfg.q[0]) - 0.1 - D_MIN)
+    return float(worst)
+
+
+# ---------------------------------------------------------------------------- entry point
+def run_benchmark(
+    robot: tuple[pin.Model, pin.GeometryModel] | None = None,
+    *,
+    arm_joint_names: list[str] | None = None,
+    hand_frames: tuple[str, str] = ("left_hand", "right_hand"),
+    height_joint: str | None = "base_height",
+    held_box_frame: str | None = "left_hand",
+    q: np.ndarray | None = None,
+    iterations: int = 400,
+    seed: int = 0,
+) -> dict:
+    """Time the filters; returns a JSON-ready dict (see module docstring for the fields).
+
+    ``robot``: (model, geometry model) of the collision set (default: the toy humanoid of
+    :mod:`recal.safety.toy_models`); with a robot, pass its ``arm_joint_names``, hand frames,
+    height joint (or None) and a configuration ``q``.
+    """
+    rng = np.random.default_rng(seed)
+    if robot is None:
+        model, gmodel = toy_humanoid(height_joint=True)
+        arm_joint_names = toy_humanoid_arm_joints()
+        robot_name = "toy_humanoid"
+        q = neutral_arms(model) if q is None else q
+    else:
+        model, gmodel = robot
+        if arm_joint_names is None:
+            raise ValueError("arm_joint_names: required with a robot")
+        robot_name = model.name or "robot"
+        q = pin.neutral(model) if q is None else np.asarray(q, float)
+    geo = ProtectedGeometry(model, gmodel)
+    if held_box_frame is not None:
+        _attach_bimanual_box(geo, model, q, held_box_frame)
+    clouds = [PointCloudObstacles(bench_cloud(rng)) for _ in range(8)]
+    out: dict = {"robot": robot_name, "n_geometries": geo.size, "n_points": 4096, "iterations": iterations}
+
+    base = BaseVelocityFilter(geo, BaseFilterConfig(dt=0.02, detection_range=0.5))
+    prev = np.zeros(3)
+
+    def base_call(k):
+        nonlocal prev
+        cloud = PointCloudObstacles(clouds[k % len(clouds)].valid_points)  # fresh: no cached cells
+        res = base.filter(q, [0.8, 0.2 * np.sin(k), 0.5 * np.cos(k)], cloud, prev)
+        prev = res.command
+        return res
+
+    b = _time_calls(base_call, iterations)
+    out.update(base_filter_ms_p50=b["p50"], base_filter_ms_p99=b["p99"],
+               base_filter_distance_ms_p50=b["distance_p50"], base_filter_qp_ms_p50=b["qp_p50"],
+               base_filter_rows=b["rows_last"])
+
+    ee = EndEffectorFilter(geo, arm_joint_names, list(hand_frames), height_joint,
+                           EndEffectorFilterConfig(dt=0.02, detection_range=0.4))
+    targets = np.array([[0.7, 0.25, 0.1], [0.7, -0.25, 0.1]])
+
+    def ee_call(k):
+        cloud = PointCloudObstacles(clouds[k % len(clouds)].valid_points)
+        return ee.filter(q, None, targets + 0.05 * np.sin(k), cloud)
+
+    e = _time_calls(ee_call, iterations)
+    out.update(ee_filter_ms_p50=e["p50"], ee_filter_ms_p99=e["p99"],
+               ee_filter_distance_ms_p50=e["distance_p50"], ee_filter_qp_ms_p50=e["qp_p50"],
+               ee_filter_rows=e["rows_last"])
+
+    ours = arm_problem_ours(iterations)
+    out["ee_filter_primitives_ms_p50"] = _percentiles(ours[10:])[0]
+    out["braking_min_margin_m"] = braking_min_margin()
+    try:
+        theirs = arm_problem_mink(iterations)
+        out["mink_ms_p50"] = _percentiles(theirs[10:])[0]
+        out["mink_braking_min_margin_m"] = mink_braking_min_margin()
+    except ImportError:
+        out["mink_ms_p50"] = None
+        out["mink_braking_min_margin_m"] = None
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import json
+
+    print(json.dumps(run_benchmark()))

@@ -1,0 +1,130 @@
+"""Obstacles in the robot base frame: exact primitives (privileged) or a perceived point cloud.
+
+Both kinds are plain containers; distances to them are computed in
+:mod:`recal.safety.distances`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+
+def _as_transform(placement) -> coal.Transform3s:
+    if isinstance(placement, coal.Transform3s):
+        return coal.Transform3s(placement)
+    if isinstance(placement, pin.SE3):
+        return coal.Transform3s(placement.rotation, placement.translation)
+    m = np.asarray(placement, dtype=float)
+    if m.shape == (3,):
+        return coal.Transform3s(np.eye(3), m)
+    if m.shape != (4, 4):
+        raise ValueError("placements: each entry must be pin.SE3, a 4 x 4 matrix or a (3,) position")
+    return coal.Transform3s(m[:3, :3], m[:3, 3])
+
+
+class PrimitiveObstacles:
+    """Convex Coal shapes with base-frame placements.
+
+    Args:
+        shapes: coal shapes (Box, Sphere, Capsule, Cylinder, Ellipsoid, Convex, Halfspace...).
+        placements: one pose per shape (``pin.SE3``, 4 x 4 matrix or a (3,) position).
+        names: optional names (default ``obstacle_<k>``).
+    """
+
+    def __init__(self, shapes, placements, names: list[str] | None = None) -> None:
+        shapes = list(shapes)
+        placements = list(placements)
+        if len(placements) != len(shapes):
+            raise ValueError(
+                f"placements: expected {len(shapes)} placements (one per shape), got {len(placements)}"
+            )
+        if names is None:
+            names = [f"obstacle_{k}" for k in range(len(shapes))]
+        names = list(names)
+        if len(names) != len(shapes):
+            raise ValueError(f"names: expected {len(shapes)} names, got {len(names)}")
+        self.shapes = shapes
+        self.names = names
+        self.transforms = [_as_transform(p) for p in placements]
+        self.positions = np.array([tf.getTranslation() for tf in self.transforms]).reshape(-1, 3)
+        radii = []
+        for s in shapes:
+            if isinstance(s, coal.Halfspace) or isinstance(s, coal.Plane):
+                radii.append(np.inf)
+                continue
+            s.computeLocalAABB()
+            radii.append(float(s.aabb_radius) + float(np.linalg.norm(s.aabb_center)))
+        self.bounding_radii = np.array(radii, dtype=float)
+
+    def __len__(self) -> int:
+        return len(self.shapes)
+
+    def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "PrimitiveObstacles":
+        """The same obstacles seen from another frame: ``x' = R x + t`` applied to each pose."""
+        T = coal.Transform3s(np.asarray(rotation, float), np.asarray(translation, float))
+        return PrimitiveObstacles(
+            self.shapes, [T * tf for tf in self.transforms], self.names
+        )
+
+
+@dataclass(frozen=True)
+class PointCloudObstacles:
+    """A point cloud (N, 3) in the base frame with a validity mask (N,).
+
+    Rows that are masked out or contain NaN/inf are dropped at construction; ``n_ignored``
+    counts the non-finite rows among the valid ones (what a filter reports as ignored points).
+    ``ValueError`` names ``points`` or ``mask`` on a wrong shape.
+    """
+
+    points: np.ndarray
+    mask: np.ndarray | None = None
+    name: str = "cloud"
+    n_ignored: int = field(init=False)
+    valid_points: np.ndarray = field(init=False, repr=False)
+    points32h: np.ndarray = field(init=False, repr=False)
+    _cells: dict = field(init=False, repr=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
+        if not np.issubdtype(pts.dtype, np.number):
+            raise ValueError(f"points: expected a numeric array, got dtype {pts.dtype}")
+        if self.mask is None:
+            mask = np.ones(len(pts), dtype=bool)
+        else:
+            mask = np.asarray(self.mask)
+            if mask.shape != (len(pts),):
+                raise ValueError(f"mask: expected shape ({len(pts)},), got {mask.shape}")
+            mask = mask.astype(bool)
+        pts = pts.astype(np.float64, copy=False)
+        finite = np.all(np.isfinite(pts), axis=1)
+        keep = mask & finite
+        object.__setattr__(self, "n_ignored", int(np.count_nonzero(mask & ~finite)))
+        object.__setattr__(self, "valid_points", np.ascontiguousarray(pts[keep]))
+        ph = np.ones((4, len(self.valid_points)), dtype=np.float32)
+        ph[:3] = self.valid_points.T
+        object.__setattr__(self, "points32h", ph)
+        object.__setattr__(self, "_cells", {})
+
+    def cells(self, cell_size: float) -> np.ndarray:
+        """Integer id (N,) of the cubic cell of side ``cell_size`` [m] holding each valid point
+        (computed once per cloud and size)."""
+        if cell_size not in self._cells:
+            c = np.floor(self.valid_points / cell_size).astype(np.int64)
+            c -= c.min(axis=0) if len(c) else 0
+            span = c.max(axis=0) + 1 if len(c) else np.ones(3, dtype=np.int64)
+            self._cells[cell_size] = c[:, 0] + span[0] * (c[:, 1] + span[1] * c[:, 2])
+        return self._cells[cell_size]
+
+    def __len__(self) -> int:
+        return len(self.valid_points)
+
+    def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "PointCloudObstacles":
+        """The same valid points seen from another frame: ``x' = R x + t``."""
+        p = self.valid_points @ np.asarray(rotation, float).T + np.asarray(translation, float)
+        return PointCloudObstacles(p, None, self.name)

@@ -1,0 +1,126 @@
+"""``LocomotionTeacher``: the analytic locomotion teacher on privileged obstacle geometry.
+
+Each control step:
+
+1. Arms (unless frozen): each hand target is pushed away from nearby obstacles (by
+   ``push_gain * (push_distance - d)`` along the obstacle normal), then the end-effector
+   filter turns the pushed targets into arm joint targets that keep every arm link, hand and
+   held box clear of the obstacles (base held still, height fixed).
+2. Base: the base-velocity filter changes the commanded (v_x, v_y, omega) as little as
+   possible so that every protected primitive (the whole body, with the arms at their new
+   targets, and held boxes enlarged by ``held_inflation``) keeps its barrier, with a margin
+   for the WBC's velocity lag.
+
+Frozen arms (frozen-arm locomotion, carrying) keep the arms where they are: only the base
+is filtered.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.collision import ALL_GEOMETRY, WorldObstacles, attach_held, protected_geometry
+from recal.digit.ik import HandIK
+from recal.digit.kinematics import DigitKinematics, standing_configuration
+from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig
+
+
+@dataclass(frozen=True)
+class LocomotionTeacherConfig:
+    """base / arms: filter configs; push_distance [m] and push_gain for the hand targets;
+    held_inflation [m]: growth of a held box's protected volume."""
+
+    base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
+        dt=0.02, alpha=4.0, d_min=0.06, detection_range=0.6, v_max=(1.2, 0.5, 1.2),
+        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 0.5), tracking_lag=0.25))
+    arms: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
+        dt=0.02, alpha=5.0, d_min=0.05, detection_range=0.4))
+    push_distance: float = 0.30
+    push_gain: float = 0.8
+    held_inflation: float = 0.03
+
+
+class LocomotionTeacher:
+    """The privileged locomotion teacher as a ``CommandAdapter``."""
+
+    name = "teacher"
+
+    def __init__(self, kin: DigitKinematics | None = None, frozen_arms: bool = False,
+                 config: LocomotionTeacherConfig = LocomotionTeacherConfig()):
+        self.kin = kin or DigitKinematics()
+        self.config = config
+        self.frozen_arms = frozen_arms
+        self.ik = HandIK(self.kin)
+        self._held_key: bytes | None = None
+        self._world: WorldObstacles | None = None
+        self.previous = np.zeros(3)
+        self.arms = standing_configuration()[12:]
+
+    def _build(self, held: np.ndarray) -> None:
+        pair = (self.kin.model, self.kin.geometry)
+        self.base_geometry = protected_geometry(None, ALL_GEOMETRY, pair)
+        attach_held(self.base_geometry, held, self.config.held_inflation)
+        self.base_filter = BaseVelocityFilter(self.base_geometry, self.config.base)
+        arm_geometry = protected_geometry(held, ALL_GEOMETRY, pair)
+        self.arm_filter = EndEffectorFilter(arm_geometry, list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
+                                            config=self.config.arms, use_height=False,
+                                            posture=standing_configuration()[12:])
+        self._held_key = held.tobytes()
+
+    def reset(self, observation: Observation) -> None:
+        self._build(observation.held_objects)
+        self.ik.reset(observation.joint_pos)
+        self.previous = np.zeros(3)
+        self.arms = observation.joint_pos[12:].copy()
+        self._world = None
+
+    def _pushed_targets(self, q_pin: np.ndarray, targets: np.ndarray, obstacles) -> np.ndarray:
+        """Hand targets moved away from obstacles nearer than ``push_distance``."""
+        c = self.config
+        geo = self.arm_filter.geometry
+        geo.update(q_pin, jacobians=False)
+        from recal.safety import compute_distances
+
+        pairs = compute_distances(geo, obstacles, None, c.push_distance,
+                                  geometry_mask=np.isin(np.arange(geo.size), [geo.index("left_hand"), geo.index("right_hand")]))
+        out = targets.copy()
+        for k, name in enumerate(("left_hand", "right_hand")):
+            sel = pairs.geometry == geo.index(name)
+            for d, n in zip(pairs.distance[sel], pairs.normal[sel]):
+                out[k] += c.push_gain * max(0.0, c.push_distance - d) * n
+        return out
+
+    def adapt(self, observation: Observation, command: Command,
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
+        if privileged is None:
+            raise ValueError("privileged: the teacher needs the privileged scene")
+        if privileged.held_objects.tobytes() != self._held_key:
+            self._build(privileged.held_objects)
+        if self._world is None or self._world.source != privileged.obstacles:
+            self._world = WorldObstacles(privileged.obstacles)
+        obstacles = self._world.in_base(privileged.base_pose)
+        q = observation.joint_pos.copy()
+        info: dict = {}
+        if self.frozen_arms or command.frozen:
+            arms = self.arms
+        else:
+            nominal = self.ik.solve(np.stack([command.hand_left, command.hand_right]))
+            q_nom = q.copy()
+            q_nom[12:] = nominal
+            targets = self._pushed_targets(self.kin.to_pinocchio(q), np.stack([command.hand_left, command.hand_right]), obstacles)
+            arm = self.arm_filter.filter(self.kin.to_pinocchio(q), None, targets, obstacles)
+            arms = arm.arm_joint_targets
+            info["arm_result"] = arm
+        self.arms = np.asarray(arms, dtype=float).copy()
+        q_next = q.copy()
+        q_next[12:] = self.arms
+        nominal_base = np.array([command.v[0], command.v[1], command.omega])
+        base = self.base_filter.filter(self.kin.to_pinocchio(q_next), nominal_base, obstacles,
+                                       previous_command=self.previous,
+                                       current_velocity=privileged.base_velocity_in_base())
+        self.previous = base.command.copy()
+        info["base_result"] = base
+        return WBCCommand(base.command[:2], base.command[2], command.eta, self.arms), info

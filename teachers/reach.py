@@ -1,0 +1,74 @@
+"""``AnalyticReachTeacher``: the end-effector filter with height on privileged furniture geometry.
+
+The base stays put (v = 0, omega = 0); each step the filter moves the arm joints and the
+pelvis height toward the upstream hand targets as far as the barrier rows of every arm link,
+hand and held box against the furniture allow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.collision import ALL_GEOMETRY, WorldObstacles, attach_held, protected_geometry
+from recal.digit.kinematics import DigitKinematics, standing_configuration
+from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
+
+
+@dataclass(frozen=True)
+class ReachTeacherConfig:
+    """filter: the end-effector filter's config (height range = the WBC's); held_inflation [m]."""
+
+    filter: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
+        dt=0.02, alpha=5.0, d_min=0.03, detection_range=0.35, hand_weight=1.0, posture_weight=2e-3,
+        height_weight=0.05, height_velocity=0.2, height_range=(0.82, 1.04)))
+    held_inflation: float = 0.01
+
+
+class AnalyticReachTeacher:
+    """The analytic reach teacher as a ``CommandAdapter``."""
+
+    name = "teacher"
+
+    def __init__(self, kin: DigitKinematics | None = None, config: ReachTeacherConfig = ReachTeacherConfig()):
+        self.kin = kin or DigitKinematics()
+        self.config = config
+        self._held_key: bytes | None = None
+        self._world: WorldObstacles | None = None
+        self.height = 1.0
+
+    def _build(self, held: np.ndarray) -> None:
+        geometry = protected_geometry(None, ALL_GEOMETRY, (self.kin.model, self.kin.geometry))
+        attach_held(geometry, held, self.config.held_inflation)
+        self.filter = EndEffectorFilter(geometry, list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
+                                        config=self.config.filter, use_height=True,
+                                        posture=standing_configuration()[12:])
+        self._held_key = held.tobytes()
+
+    def reset(self, observation: Observation) -> None:
+        self._build(observation.held_objects)
+        self._world = None
+        self.height = None
+
+    def adapt(self, observation: Observation, command: Command,
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
+        if privileged is None:
+            raise ValueError("privileged: the teacher needs the privileged scene")
+        if privileged.held_objects.tobytes() != self._held_key:
+            self._build(privileged.held_objects)
+        if self._world is None or self._world.source != privileged.obstacles:
+            self._world = WorldObstacles(privileged.obstacles)
+        if self.height is None:
+            self.height = float(privileged.base_pose[2])
+        # Obstacles seen from the pelvis as it is now; the filter's virtual height moves the
+        # protected parts by dz relative to them.
+        pose = privileged.base_pose.copy()
+        obstacles = self._world.in_base(pose)
+        measured = float(pose[2])
+        result = self.filter.filter(self.kin.to_pinocchio(observation.joint_pos), command.eta,
+                                    np.stack([command.hand_left, command.hand_right]), obstacles,
+                                    current_height=measured)
+        self.height = float(result.height_target)
+        return WBCCommand((0.0, 0.0), 0.0, self.height, result.arm_joint_targets), {"result": result}

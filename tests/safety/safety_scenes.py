@@ -1,0 +1,68 @@
+"""Shared helpers for the safety tests: exact planar kinematics and small scenes."""
+
+from __future__ import annotations
+
+import coal
+import numpy as np
+
+
+from recal.safety import PrimitiveObstacles
+
+
+def se2_step(pose: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """Exact SE(2) integration of a constant body twist u = (v_x, v_y, omega) over dt."""
+    x, y, yaw = pose
+    th = u[2] * dt
+    if abs(th) > 1e-12:
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th
+    else:
+        a, b = 1.0 - th * th / 6.0, th / 2.0
+    dxb = dt * (a * u[0] - b * u[1])
+    dyb = dt * (b * u[0] + a * u[1])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([x + c * dxb - s * dyb, y + s * dxb + c * dyb, yaw + th])
+
+
+def world_to_base(obstacles, pose):
+    """Obstacles given in the world, seen from a base at pose (x, y, yaw)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    t = np.array([pose[0], pose[1], 0.0])
+    return obstacles.transformed(R.T, -R.T @ t)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def random_shape(rng: np.random.Generator, kind: str | None = None):
+    kind = kind or rng.choice(["box", "sphere", "capsule"])
+    if kind == "box":
+        return coal.Box(*rng.uniform(0.05, 0.5, 3))
+    if kind == "sphere":
+        return coal.Sphere(rng.uniform(0.03, 0.25))
+    return coal.Capsule(rng.uniform(0.03, 0.15), rng.uniform(0.05, 0.5))
+
+
+def random_obstacles(rng, n, centre_radius=(0.4, 1.2), z=(-0.2, 0.2)):
+    shapes, placements = [], []
+    for _ in range(n):
+        r = rng.uniform(*centre_radius)
+        a = rng.uniform(-np.pi, np.pi)
+        T = np.eye(4)
+        T[:3, :3] = random_rotation(rng)
+        T[:3, 3] = [r * np.cos(a), r * np.sin(a), rng.uniform(*z)]
+        shapes.append(random_shape(rng))
+        placements.append(T)
+    return PrimitiveObstacles(shapes, placements)
+
+

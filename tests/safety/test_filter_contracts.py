@@ -1,0 +1,200 @@
+"""Braking, minimal intervention, infeasibility, input validation and solver agreement."""
+
+from __future__ import annotations
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from recal.safety import (
+    BaseFilterConfig,
+    BaseVelocityFilter,
+    EndEffectorFilter,
+    EndEffectorFilterConfig,
+    PointCloudObstacles,
+    PrimitiveObstacles,
+    ProtectedGeometry,
+    check_barrier_trajectory,
+)
+from recal.safety.toy_models import neutral_arms, planar_arm, single_primitive, toy_humanoid, toy_humanoid_arm_joints
+
+from safety_scenes import random_obstacles, se2_step, world_to_base
+
+PERIODS = [0.002, 0.01, 0.02, 0.05]
+
+
+def _wall(x_face: float):
+    """A wall whose face is the plane x = x_face (base frame)."""
+    return PrimitiveObstacles([coal.Box(0.2, 4.0, 4.0)], [np.array([x_face + 0.1, 0.0, 0.0])], ["wall"])
+
+
+@pytest.mark.parametrize("dt", PERIODS)
+def test_braking_toward_a_wall_is_smooth_and_never_crosses_d_min(dt):
+    model, gmodel = single_primitive("sphere", (0.1,))
+    geo = ProtectedGeometry(model, gmodel)
+    cfg = BaseFilterConfig(dt=dt, v_max=(1.0, 1.0, 1.0), a_max=None, d_min=0.05)
+    flt = BaseVelocityFilter(geo, cfg)
+    x, face = 0.0, 1.0
+    hs, vs = [], []
+    for _ in range(int(round(2.5 / dt))):
+        res = flt.filter(np.zeros(0), [1.0, 0.0, 0.0], _wall(face - x))
+        x += res.command[0] * dt
+        hs.append(face - x - 0.1 - cfg.d_min)
+        vs.append(res.command[0])
+    hs, vs = np.array(hs), np.array(vs)
+    assert hs.min() >= 0.0  # never crosses d_min
+    assert np.all(np.diff(vs) <= 1e-12)  # slows monotonically, no bang-bang
+    assert np.all(np.diff(hs) <= 1e-12)
+    # it brakes before the margin: once within 5 cm of it, the speed is well below 1 m/s ...
+    assert vs[np.argmax(hs < 0.05)] < 0.5
+    # ... and it does approach it (no freezing far away): within 1 cm at the end
+    assert hs[-1] < 0.01
+
+
+def test_minimal_intervention_without_obstacles_in_range():
+    model, gmodel = toy_humanoid()
+    geo = ProtectedGeometry(model, gmodel)
+    flt = BaseVelocityFilter(geo, BaseFilterConfig(detection_range=0.5))
+    q = neutral_arms(model)
+    far = PrimitiveObstacles([coal.Box(0.5, 0.5, 0.5)], [np.array([5.0, 0.0, 0.0])])
+    cloud = PointCloudObstacles(np.random.default_rng(0).uniform(4.0, 6.0, (500, 3)))
+    nominal = np.array([0.7, -0.2, 0.4])
+    for obstacles in (None, far, cloud, [far, cloud]):
+        res = flt.filter(q, nominal, obstacles, previous_command=nominal)
+        assert np.array_equal(res.command, nominal)
+        assert res.feasible and res.active_pairs == [] and res.min_barrier == np.inf
+    # end-effector filter: the step with far obstacles is exactly the step without any
+    ee = EndEffectorFilter(geo, toy_humanoid_arm_joints(), ["left_hand", "right_hand"], "base_height")
+    targets = np.array([[0.5, 0.3, 0.2], [0.5, -0.3, 0.1]])
+    free = ee.filter(q, -0.05, targets, None)
+    far_res = ee.filter(q, -0.05, targets, [far, cloud])
+    assert np.array_equal(free.command, far_res.command)
+    assert np.array_equal(free.arm_joint_targets, far_res.arm_joint_targets)
+
+
+def test_obstacles_that_do_not_bind_leave_the_command_unchanged():
+    model, gmodel = single_primitive("sphere", (0.1,))
+    geo = ProtectedGeometry(model, gmodel)
+    flt = BaseVelocityFilter(geo, BaseFilterConfig(detection_range=1.0))
+    nominal = np.array([-0.5, 0.1, 0.2])  # moving away from a wall 0.3 m ahead
+    res = flt.filter(np.zeros(0), nominal, _wall(0.45))
+    assert np.array_equal(res.command, nominal)
+
+
+def test_penetrating_or_boxed_in_gives_infeasible_finite_command():
+    model, gmodel = single_primitive("box", (0.6, 0.6, 0.4))
+    geo = ProtectedGeometry(model, gmodel)
+    flt = BaseVelocityFilter(geo, BaseFilterConfig(dt=0.02, a_max=None))
+    # boxed in: walls 1 cm from both faces, closer than d_min, and the filter must push out of both
+    walls = PrimitiveObstacles(
+        [coal.Box(0.2, 4, 4), coal.Box(0.2, 4, 4)], [np.array([0.41, 0, 0]), np.array([-0.41, 0, 0])], ["front", "back"]
+    )
+    res = flt.filter(np.zeros(0), [1.0, 0.0, 0.0], walls)
+    assert not res.feasible and np.all(np.isfinite(res.command)) and res.slack > 0
+    assert abs(res.command[0]) < 1e-6  # brakes: no motion into either wall
+    # penetrating a box deeply from the front: backs off (negative x), finite
+    deep = PrimitiveObstacles([coal.Box(0.4, 4, 4)], [np.array([0.35, 0, 0])], ["block"])
+    res = BaseVelocityFilter(geo, BaseFilterConfig(dt=0.02, v_max=(0.05, 0.05, 0.1), a_max=None)).filter(
+        np.zeros(0), [1.0, 0, 0], deep
+    )
+    assert not res.feasible and np.all(np.isfinite(res.command))
+    assert res.command[0] < 0.0 and res.min_barrier < 0
+    # the end-effector filter in a penetrating configuration
+    model, gmodel = planar_arm(3)
+    geo = ProtectedGeometry(model, gmodel)
+    ee = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], use_height=False)
+    q = np.zeros(3)
+    inside = PrimitiveObstacles([coal.Sphere(0.3)], [np.array([0.4, 0.0, 0.5])])
+    res = ee.filter(q, None, np.array([[0.75, 0.0, 0.5]]), inside)
+    assert np.all(np.isfinite(res.command)) and np.all(np.isfinite(res.arm_joint_targets))
+    assert res.min_barrier < 0
+
+
+def test_non_finite_points_are_ignored_and_counted():
+    model, gmodel = single_primitive("sphere", (0.1,))
+    geo = ProtectedGeometry(model, gmodel)
+    flt = BaseVelocityFilter(geo, BaseFilterConfig(detection_range=1.0))
+    pts = np.random.default_rng(1).uniform([0.3, -0.5, -0.5], [0.8, 0.5, 0.5], (200, 3))
+    pts[[3, 17, 50]] = np.nan
+    pts[99, 1] = np.inf
+    mask = np.ones(200, dtype=bool)
+    mask[150:] = False  # masked rows are not "ignored", just invalid
+    pts[160] = np.nan
+    res = flt.filter(np.zeros(0), [1.0, 0, 0], PointCloudObstacles(pts, mask))
+    assert res.n_ignored_points == 4
+    assert np.all(np.isfinite(res.command))
+
+
+def test_wrong_shapes_raise_value_error_naming_the_argument():
+    model, gmodel = single_primitive("sphere", (0.1,))
+    geo = ProtectedGeometry(model, gmodel)
+    flt = BaseVelocityFilter(geo)
+    with pytest.raises(ValueError, match="points"):
+        PointCloudObstacles(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="mask"):
+        PointCloudObstacles(np.zeros((10, 3)), np.ones(9, dtype=bool))
+    with pytest.raises(ValueError, match="nominal"):
+        flt.filter(np.zeros(0), [1.0, 0.0], None)
+    with pytest.raises(ValueError, match="nominal"):
+        flt.filter(np.zeros(0), [np.nan, 0.0, 0.0], None)
+    with pytest.raises(ValueError, match="q"):
+        flt.filter(np.zeros(2), [0.0, 0.0, 0.0], None)
+    arm_model, arm_g = planar_arm(2)
+    ee = EndEffectorFilter(ProtectedGeometry(arm_model, arm_g), ["joint1", "joint2"], ["hand"])
+    with pytest.raises(ValueError, match="hand_targets"):
+        ee.filter(np.zeros(2), None, np.zeros(3), None)
+    with pytest.raises(ValueError, match="arm_joint_names"):
+        EndEffectorFilter(ProtectedGeometry(arm_model, arm_g), ["nope"], ["hand"])
+    gm = pin.GeometryModel()
+    gm.addGeometryObject(pin.GeometryObject("cyl", 0, pin.SE3.Identity(), coal.Cylinder(0.1, 0.2)))
+    with pytest.raises(ValueError, match="cyl"):
+        ProtectedGeometry(pin.Model(), gm)
+
+
+def test_daqp_and_quadprog_agree():
+    rng = np.random.default_rng(3)
+    model, gmodel = toy_humanoid()
+    geo_d, geo_q = ProtectedGeometry(model, gmodel), ProtectedGeometry(model, gmodel)
+    q = neutral_arms(model)
+    n_binding = 0
+    for trial in range(30):
+        obstacles = random_obstacles(rng, 3, centre_radius=(0.35, 0.7), z=(-0.5, 0.5))
+        cloud = PointCloudObstacles(rng.uniform([0.3, -0.6, -0.8], [0.9, 0.6, 0.8], (300, 3)))
+        nominal = rng.uniform(-1, 1, 3)
+        a = BaseVelocityFilter(geo_d, BaseFilterConfig(solver="daqp")).filter(q, nominal, [obstacles, cloud])
+        b = BaseVelocityFilter(geo_q, BaseFilterConfig(solver="quadprog")).filter(q, nominal, [obstacles, cloud])
+        assert a.feasible == b.feasible
+        np.testing.assert_allclose(a.command, b.command, atol=1e-6)
+        n_binding += bool(a.active_pairs)
+        targets = rng.uniform([0.2, -0.5, -0.2], [0.7, 0.5, 0.4], (2, 3))
+        cfg = dict(solver="daqp", backtracking_steps=0)
+        ea = EndEffectorFilter(geo_d, toy_humanoid_arm_joints(), ["left_hand", "right_hand"], "base_height",
+                               EndEffectorFilterConfig(**cfg)).filter(q, -0.1, targets, [obstacles, cloud])
+        cfg["solver"] = "quadprog"
+        eb = EndEffectorFilter(geo_q, toy_humanoid_arm_joints(), ["left_hand", "right_hand"], "base_height",
+                               EndEffectorFilterConfig(**cfg)).filter(q, -0.1, targets, [obstacles, cloud])
+        assert ea.feasible == eb.feasible
+        np.testing.assert_allclose(ea.command, eb.command, atol=1e-6)
+    assert n_binding >= 5  # the comparison covered binding barrier rows
+
+
+def test_verification_reports_the_worst_violation():
+    model, gmodel = single_primitive("sphere", (0.1,))
+    geo = ProtectedGeometry(model, gmodel)
+    wall = _wall(1.0)
+    # a trajectory that drives through the wall unfiltered: reported with its step
+    poses = [np.array([x, 0.0, 0.0]) for x in np.linspace(0.0, 0.95, 20)]
+    rep = check_barrier_trajectory(geo, [np.zeros(0)] * 20, wall, gamma=0.1, d_min=0.05, base_poses=poses)
+    assert not rep.ok() and rep.min_barrier < 0 and rep.min_barrier_pair == ("sphere", "wall")
+    assert rep.min_barrier_step == 19 and rep.worst_invariance_violation > 0
+    # the filtered one satisfies both conditions
+    cfg = BaseFilterConfig(dt=0.02, a_max=None)
+    flt = BaseVelocityFilter(geo, cfg)
+    pose, poses = np.zeros(3), []
+    for _ in range(150):
+        poses.append(pose)
+        res = flt.filter(np.zeros(0), [1.0, 0.3, 0.5], world_to_base(wall, pose))
+        pose = se2_step(pose, res.command, cfg.dt)
+    rep = check_barrier_trajectory(geo, [np.zeros(0)] * 150, wall, cfg.gamma, cfg.d_min, base_poses=poses)
+    assert rep.ok(), rep
