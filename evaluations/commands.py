@@ -18,9 +18,10 @@ from recal.digit import Command
 from .locomotion_scenes import resample
 
 STANDING_HEIGHT = 1.0
-#: Nominal hand targets in the base frame (arms relaxed, hands forward of the hips).
-NOMINAL_LEFT = np.array([0.22, 0.30, 0.02])
-NOMINAL_RIGHT = np.array([0.22, -0.30, 0.02])
+#: Nominal hand targets in the base frame (hands forward of the hips; the elbows then stand
+#: out to about 0.39 m from the centre line, Digit's natural arm posture).
+NOMINAL_LEFT = np.array([0.28, 0.22, 0.0])
+NOMINAL_RIGHT = np.array([0.28, -0.22, 0.0])
 #: Hand targets for a bimanually carried box (the box sits between them).
 CARRY_LEFT = np.array([0.34, 0.21, 0.12])
 CARRY_RIGHT = np.array([0.34, -0.21, 0.12])
@@ -41,7 +42,7 @@ class PathFollower:
 
     path: np.ndarray
     speed: float = 0.6
-    lookahead: float = 0.5
+    lookahead: float = 0.8
     heading_gain: float = 2.0
     max_turn: float = 1.0
     stop_distance: float = 0.4

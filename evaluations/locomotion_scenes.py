@@ -26,7 +26,7 @@ LEVELS = ("easy", "medium", "hard")
 #: Clearance from the path centreline to an obstacle's nearest surface [m], (mean, spread) per
 #: level. The robot is 0.24 m wide at the torso and about 0.68 m across the arms in its
 #: nominal pose: Easy clears the arms most of the time, Hard only the torso.
-CLEARANCE = {"easy": (0.58, 0.07), "medium": (0.45, 0.06), "hard": (0.30, 0.05)}
+CLEARANCE = {"easy": (0.66, 0.06), "medium": (0.50, 0.06), "hard": (0.34, 0.05)}
 
 
 @dataclass(frozen=True)
@@ -36,12 +36,16 @@ class Footprint:
     circles: tuple[tuple[float, float, float], ...]
 
 
-#: Footprints for the feasibility check: arms in the nominal pose, and with a carried box.
+#: Footprints for the feasibility check, measured on the collision primitives: the arms'
+#: half-width in the nominal pose (0.39 m; adaptive arms can tuck), the widest frozen pose
+#: (0.43 m), and the carrying pose with the box in front (0.43 m; box front at x = 0.48 m).
 FOOTPRINTS = {
-    "adaptive-arm": Footprint(((0.0, 0.0, 0.36),)),
-    "frozen-arm": Footprint(((0.0, 0.0, 0.36),)),
-    "carrying": Footprint(((0.0, 0.0, 0.36), (0.32, 0.0, 0.26))),
+    "adaptive-arm": Footprint(((0.0, 0.0, 0.40),)),
+    "frozen-arm": Footprint(((0.0, 0.0, 0.43),)),
+    "carrying": Footprint(((0.0, 0.0, 0.43), (0.30, 0.0, 0.25))),
 }
+#: Clearance the feasible track keeps from every obstacle [m] (the teacher's d_min).
+FEASIBILITY_MARGIN = 0.06
 
 
 @dataclass(frozen=True)
@@ -132,8 +136,8 @@ def _place(kind: str, name: str, anchor: np.ndarray, tangent: np.ndarray, side: 
         return [box("shelf", rng.uniform(0.2, 0.4), rng.uniform(0.15, 0.25), rng.uniform(1.6, 2.0))]
     if kind == "doorway":  # a wall across the path with an opening; both jambs at the clearance
         offset = side * rng.uniform(0.0, 0.08)
-        # The opening is a narrow passage, not a wall: at least 0.76 m, about the arm span.
-        half_gap = max(clearance + 0.15, 0.38)
+        # A narrow passage, not a wall: at least 1.0 m, a little wider than the arm span.
+        half_gap = max(clearance + 0.2, 0.50)
         wall = []
         for s, label in ((1.0, "left"), (-1.0, "right")):
             n = np.array([-tangent[1], tangent[0]])
@@ -149,7 +153,7 @@ KINDS = ("crate", "pillar", "bar", "table", "shelf", "doorway")
 
 
 def _feasible_offsets(points: np.ndarray, tangents: np.ndarray, obstacles: list[Obstacle], footprint: Footprint,
-                      margin: float = 0.03, max_offset: float = 1.0, step: float = 0.04) -> np.ndarray | None:
+                      margin: float = FEASIBILITY_MARGIN, max_offset: float = 1.0, step: float = 0.04) -> np.ndarray | None:
     """Smooth lateral offsets (one per path sample) keeping the footprint ``margin`` clear of
     every obstacle, by dynamic programming; None if there is none.
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from recal.digit.simulator import REGIONS, StepResult
 
-SAFE_CLEARANCE = 0.05  # [m]
+SAFE_CLEARANCE = 0.10  # [m]: "near contact" is within 10 cm
 #: Regions of the paper's force figure (hands count with arms, feet with legs).
 FORCE_REGIONS = {"torso": "torso", "hips": "hips", "arms": "arms", "hands": "arms", "legs": "legs",
                  "feet": "legs", "held_object": "held_object"}

@@ -34,12 +34,17 @@ class LocomotionTeacherConfig:
     held_inflation [m]: growth of a held box's protected volume."""
 
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
-        dt=0.02, alpha=4.0, d_min=0.06, detection_range=0.6, v_max=(1.2, 0.5, 1.2),
-        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 0.5), tracking_lag=0.25))
+        dt=0.02, alpha=8.0, d_min=0.06, detection_range=0.6, v_max=(1.2, 0.5, 0.8),
+        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 2.0), tracking_lag=0.25))
     arms: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
         dt=0.02, alpha=5.0, d_min=0.05, detection_range=0.4))
     push_distance: float = 0.30
     push_gain: float = 0.8
+    base_push_distance: float = 0.25
+    base_push_gain: float = 0.8
+    base_push_max: float = 0.4
+    base_turn_gain: float = 3.0
+    base_turn_max: float = 0.6
     held_inflation: float = 0.03
 
 
@@ -93,6 +98,50 @@ class LocomotionTeacher:
                 out[k] += c.push_gain * max(0.0, c.push_distance - d) * n
         return out
 
+    def _base_push(self, q_pin: np.ndarray, obstacles) -> np.ndarray:
+        """A base velocity (v_x, v_y [m/s], omega [rad/s]) away from obstacles nearer than
+        ``base_push_distance``.
+
+        Added to the nominal command before the barrier filter: a one-step CBF-QP stops in
+        front of an obstacle it could slide around (the minimal change to a command pointing
+        at it is to brake); this repulsive term turns such stalls into sliding. The filter
+        still guarantees the barriers; the push only shapes the nominal command. The turn-rate
+        part turns the body so that the near points move away (it squares the shoulders up
+        in a doorway instead of wedging them).
+        """
+        c = self.config
+        geo = self.base_geometry
+        geo.update(q_pin, jacobians=False)
+        from recal.safety import compute_distances
+
+        pairs = compute_distances(geo, obstacles, None, c.base_push_distance)
+        if not len(pairs):
+            return np.zeros(3)
+        push = np.zeros(2)
+        turn = 0.0
+        # The nearest pair to each obstacle: one push per obstacle, however many robot
+        # primitives are near it.
+        order = np.lexsort((pairs.distance, pairs.obstacle))
+        first = np.r_[True, pairs.obstacle[order][1:] != pairs.obstacle[order][:-1]]
+        for i in order[first]:
+            weight = max(0.0, c.base_push_distance - pairs.distance[i]) / c.base_push_distance
+            n = pairs.normal[i, :2]
+            # Head-on, the normal alone only brakes: add the tangent that leads away from the
+            # obstacle's centre, weighted by how frontal the contact is.
+            tangent = np.array([-n[1], n[0]])
+            offset = pairs.robot_point[i, :2] - obstacles.positions[pairs.obstacle[i], :2]
+            if tangent @ offset < 0:
+                tangent = -tangent
+            push += weight * (n + abs(n[0]) * tangent)
+            r = pairs.robot_point[i, :2]
+            turn += weight * (n[1] * r[0] - n[0] * r[1])  # n . (z x r): how turning moves r along n
+        push *= c.base_push_gain
+        norm = float(np.linalg.norm(push))
+        if norm > c.base_push_max:
+            push *= c.base_push_max / norm
+        turn = float(np.clip(c.base_turn_gain * turn, -c.base_turn_max, c.base_turn_max))
+        return np.array([push[0], push[1], turn])
+
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
         if privileged is None:
@@ -118,6 +167,7 @@ class LocomotionTeacher:
         q_next = q.copy()
         q_next[12:] = self.arms
         nominal_base = np.array([command.v[0], command.v[1], command.omega])
+        nominal_base += self._base_push(self.kin.to_pinocchio(q_next), obstacles)
         base = self.base_filter.filter(self.kin.to_pinocchio(q_next), nominal_base, obstacles,
                                        previous_command=self.previous,
                                        current_velocity=privileged.base_velocity_in_base())
