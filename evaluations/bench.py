@@ -53,3 +53,41 @@ def bench_sim(control_steps: int = 2000, sense_calls: int = 500, seed: int = 0) 
         "sense_ms_p99": _percentile_ms(sense, 99),
         "points_per_cloud": int(sim.config.sensors.n_points),
     }
+
+
+def bench_eval(episodes: int = 3, seed: int = 0) -> dict:
+    """Episodes and control steps per wall-clock second of the runner (one process), for the
+    blind and the teacher methods, over one episode of every task at the Hard level."""
+    from recal.digit import DigitKinematics
+    from recal.evaluations.episodes import TASKS
+    from recal.evaluations.runner import run_episode
+
+    kin = DigitKinematics()
+    out = {}
+    total_wall, total_episodes = 0.0, 0
+    for method in ("blind", "teacher"):
+        steps, wall, n = 0, 0.0, 0
+        for task in TASKS:
+            for k in range(episodes):
+                t0 = time.perf_counter()
+                r = run_episode(task, "hard", seed * 10000 + k, method, kin)
+                wall += time.perf_counter() - t0
+                steps += r["steps"]
+                n += 1
+        out[f"{method}_episodes_per_s"] = n / wall
+        out[f"{method}_control_steps_per_s"] = steps / wall
+        total_wall += wall
+        total_episodes += n
+    out["episodes_per_s"] = total_episodes / total_wall
+    return out
+
+
+def bench_safety() -> dict:
+    """The safety benchmark (``recal.safety.bench``) on the Digit collision set."""
+    from recal.digit import ARM_JOINT_NAMES, DigitKinematics, load_pinocchio, standing_configuration
+    from recal.safety.bench import run_benchmark
+
+    kin = DigitKinematics()
+    return run_benchmark(robot=load_pinocchio(), arm_joint_names=list(ARM_JOINT_NAMES),
+                         hand_frames=["left_hand", "right_hand"], height_joint=None, held_box_frame="left_hand",
+                         q=kin.to_pinocchio(standing_configuration()))

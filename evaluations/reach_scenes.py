@@ -50,9 +50,9 @@ def _furniture(rng: np.random.Generator, gap: float) -> tuple[list[Obstacle], di
     width = rng.uniform(0.7, 1.2)
     y0 = rng.uniform(-0.1, 0.1)
     back = front + depth
-    # Target compartment: its lower board top between 1.05 and 1.35 m (hands reach it
+    # Target compartment: its lower board top between 0.88 and 1.18 m (hands reach it
     # standing or with a small height change).
-    target_lo = rng.uniform(1.05, 1.35)
+    target_lo = rng.uniform(0.88, 1.18)
     target_hi = target_lo + gap
     boards = [target_lo - BOARD, target_hi]
     z = target_lo - BOARD

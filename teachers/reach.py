@@ -23,7 +23,7 @@ class ReachTeacherConfig:
 
     filter: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
         dt=0.02, alpha=5.0, d_min=0.03, detection_range=0.35, hand_weight=1.0, posture_weight=2e-3,
-        height_weight=0.05, height_velocity=0.2, height_range=(0.82, 1.04)))
+        height_weight=1.0, height_velocity=0.2, height_range=(0.82, 1.04)))
     held_inflation: float = 0.01
 
 

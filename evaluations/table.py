@@ -1,0 +1,64 @@
+"""The results table, laid out like Table I of the paper: rows level x method, columns
+task x {CF, Dev}. Cells give the mean over episodes; Dev is the mean of the per-episode
+Dev over episodes that had any safe step."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+
+from .episodes import TASKS
+from .locomotion_scenes import LEVELS
+
+TASK_TITLES = {"adaptive-arm": "Adaptive-arm loco.", "frozen-arm": "Frozen-arm loco.", "carrying": "Object carrying",
+               "reach": "Stationary reach", "reach-held": "Reach w/ held obj."}
+
+
+def cell_statistics(records: list[dict]) -> dict:
+    """(task, level, method) -> {cf, dev, n, cf_std_err} over the records."""
+    groups = defaultdict(list)
+    for r in records:
+        groups[(r["task"], r["level"], r["method"])].append(r)
+    out = {}
+    for key, rs in groups.items():
+        cf = np.array([r["cf"] for r in rs], dtype=float)
+        devs = [r["dev"] for r in rs if r["dev"] is not None]
+        out[key] = {
+            "cf": float(cf.mean()),
+            "cf_se": float(cf.std(ddof=1) / np.sqrt(len(cf))) if len(cf) > 1 else 0.0,
+            "dev": float(np.mean(devs)) if devs else None,
+            "n": len(rs),
+        }
+    return out
+
+
+def format_table(records: list[dict], command: str | None = None) -> str:
+    stats = cell_statistics(records)
+    tasks = [t for t in TASKS if any(k[0] == t for k in stats)]
+    levels = [l for l in LEVELS if any(k[1] == l for k in stats)]
+    methods = list(dict.fromkeys(r["method"] for r in records))
+    lines = []
+    if command:
+        lines.append(f"`{command}`")
+        lines.append("")
+    header = "| Level | Method | " + " | ".join(f"{TASK_TITLES[t]} CF | Dev" for t in tasks) + " |"
+    lines.append(header)
+    lines.append("|" + "---|" * (2 + 2 * len(tasks)))
+    for level in levels:
+        for method in methods:
+            cells = []
+            for t in tasks:
+                s = stats.get((t, level, method))
+                if s is None:
+                    cells += ["-", "-"]
+                    continue
+                cells.append(f"{s['cf']:.2f}")
+                cells.append("-" if s["dev"] is None else f"{s['dev']:.3f}")
+            lines.append(f"| {level.capitalize()} | {method} | " + " | ".join(cells) + " |")
+    n = sorted({s["n"] for s in stats.values()})
+    lines.append("")
+    lines.append(f"Episodes per cell: {', '.join(map(str, n))}. CF: collision-free success; Dev: planar velocity "
+                 "error [m/s] (locomotion) or hand-to-target distance [m] (reach), over safe steps only "
+                 "(no contact, clearance above 0.10 m). WBC: the servoed stand-in (`ServoWBC`).")
+    return "\n".join(lines) + "\n"

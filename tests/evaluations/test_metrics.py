@@ -1,0 +1,52 @@
+"""Episode metrics: CF, Dev on safe steps only, forces by region."""
+
+import numpy as np
+
+from recal.digit import Contact
+from recal.digit.simulator import StepResult
+from recal.evaluations.metrics import SAFE_CLEARANCE, EpisodeMetrics
+from recal.evaluations.table import cell_statistics, format_table
+
+
+def _contact(region, force):
+    return Contact(region, "g", "o", force, np.zeros(3))
+
+
+def test_cf_is_lost_by_one_unintended_contact_and_kept_by_foot_contacts():
+    m = EpisodeMetrics(0.02)
+    feet = StepResult((), (_contact("feet", 100.0),))
+    for _ in range(10):
+        m.add(feet, 0.5, 0.1)
+    assert m.record()["cf"] == 1
+    m.add(StepResult((_contact("arms", 30.0),), ()), 0.0, 0.1)
+    assert m.record()["cf"] == 0
+
+
+def test_dev_counts_only_safe_steps():
+    m = EpisodeMetrics(0.02)
+    m.add(StepResult((), ()), 1.0, 0.2)  # safe
+    m.add(StepResult((), ()), SAFE_CLEARANCE / 2, 5.0)  # near contact: ignored
+    m.add(StepResult((_contact("torso", 50.0),), ()), 0.0, 7.0)  # in contact: ignored
+    r = m.record()
+    assert r["dev"] == 0.2
+    assert r["safe_fraction"] == 1 / 3
+
+
+def test_forces_are_grouped_by_region_and_averaged_over_contact_steps():
+    m = EpisodeMetrics(0.02)
+    m.add(StepResult((_contact("hands", 10.0), _contact("arms", 20.0)), ()), 0.0, 0.0)
+    m.add(StepResult((_contact("arms", 50.0),), ()), 0.0, 0.0)
+    r = m.record()
+    assert r["force_mean_by_region"]["arms"] == (30.0 + 50.0) / 2
+    assert r["force_peak_by_region"]["arms"] == 50.0
+    assert r["time_in_contact_s_by_region"]["arms"] == 2 * 0.02
+
+
+def test_table_has_a_row_per_level_and_method():
+    records = [{"task": "reach", "level": lvl, "method": m, "seed": s, "cf": s % 2, "dev": 0.01 * s}
+               for lvl in ("easy", "hard") for m in ("blind", "teacher") for s in range(4)]
+    stats = cell_statistics(records)
+    assert stats[("reach", "easy", "blind")]["cf"] == 0.5
+    table = format_table(records, "recal eval ...")
+    rows = [line for line in table.splitlines() if line.startswith("| Easy") or line.startswith("| Hard")]
+    assert len(rows) == 4
