@@ -42,7 +42,7 @@ class PathFollower:
 
     path: np.ndarray
     speed: float = 0.6
-    lookahead: float = 0.8
+    lookahead: float = 1.0
     heading_gain: float = 2.0
     max_turn: float = 1.0
     stop_distance: float = 0.4

@@ -26,7 +26,7 @@ LEVELS = ("easy", "medium", "hard")
 #: Clearance from the path centreline to an obstacle's nearest surface [m], (mean, spread) per
 #: level. The robot is 0.24 m wide at the torso and about 0.68 m across the arms in its
 #: nominal pose: Easy clears the arms most of the time, Hard only the torso.
-CLEARANCE = {"easy": (0.66, 0.06), "medium": (0.50, 0.06), "hard": (0.34, 0.05)}
+CLEARANCE = {"easy": (0.63, 0.07), "medium": (0.53, 0.05), "hard": (0.37, 0.05)}
 
 
 @dataclass(frozen=True)
@@ -195,7 +195,7 @@ def _feasible_offsets(points: np.ndarray, tangents: np.ndarray, obstacles: list[
 
 
 def generate_locomotion_scene(level: str, seed: int, task: str = "adaptive-arm",
-                              spacing: float = 1.1, max_tries: int = 50) -> LocomotionScene:
+                              spacing: float = 1.3, max_tries: int = 50) -> LocomotionScene:
     """A feasible locomotion scene for ``level`` and ``seed`` (deterministic)."""
     if level not in CLEARANCE:
         raise ValueError(f"level: expected one of {LEVELS}, got {level!r}")

@@ -6,7 +6,9 @@ Definitions (also in the README):
   end, else 0. Unintended = any MuJoCo contact between a robot part or held object and the
   environment, except the feet on the floor (intended).
 - **Dev** (tracking deviation), averaged over *safe* control steps only: no contact at that
-  step and the smallest robot/held-object to obstacle distance above ``SAFE_CLEARANCE``.
+  step and the smallest robot/held-object to obstacle distance above ``SAFE_CLEARANCE``
+  (5 cm in locomotion; 2 cm in reach, where the task itself brings the arm within
+  centimetres of the shelf boards).
   Locomotion: the planar base velocity error |v - v_cmd| [m/s] between the measured base
   velocity and the upstream command, in the base frame. Reach: the mean hand-to-target
   distance [m] over both hands, to the upstream targets. None if no step was safe.
@@ -23,7 +25,7 @@ import numpy as np
 
 from recal.digit.simulator import REGIONS, StepResult
 
-SAFE_CLEARANCE = 0.10  # [m]: "near contact" is within 10 cm
+SAFE_CLEARANCE = {"locomotion": 0.05, "reach": 0.02}  # [m]: closer is "near contact"
 #: Regions of the paper's force figure (hands count with arms, feet with legs).
 FORCE_REGIONS = {"torso": "torso", "hips": "hips", "arms": "arms", "hands": "arms", "legs": "legs",
                  "feet": "legs", "held_object": "held_object"}
@@ -34,6 +36,7 @@ class EpisodeMetrics:
     """Accumulates one episode's metrics step by step."""
 
     control_dt: float
+    safe_clearance: float = SAFE_CLEARANCE["locomotion"]
     collided: bool = False
     steps: int = 0
     dev_sum: float = 0.0
@@ -57,7 +60,7 @@ class EpisodeMetrics:
                 self.force_sum[region] += force
                 self.force_peak[region] = max(self.force_peak[region], force)
                 self.region_steps[region] += 1
-        elif min_distance > SAFE_CLEARANCE:
+        elif min_distance > self.safe_clearance:
             self.dev_sum += deviation
             self.dev_steps += 1
 

@@ -22,7 +22,7 @@ from recal.safety.distances import compute_distances
 from .episodes import LOCOMOTION_TASKS, TASKS, make_episode
 from .locomotion_scenes import LEVELS
 from .methods import make_adapter
-from .metrics import EpisodeMetrics, locomotion_deviation, reach_deviation
+from .metrics import SAFE_CLEARANCE, EpisodeMetrics, locomotion_deviation, reach_deviation
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
 
@@ -52,7 +52,7 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     sim.reset(episode.start_pose, episode.start_q)
     adapter = make_adapter(method, task, kin)
     monitor = ClearanceMonitor(sim)
-    metrics = EpisodeMetrics(sim.config.control_dt)
+    metrics = EpisodeMetrics(sim.config.control_dt, SAFE_CLEARANCE[episode.kind])
     obs = sim.observation()
     adapter.reset(obs)
     result = sim.contacts()

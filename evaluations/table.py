@@ -60,5 +60,5 @@ def format_table(records: list[dict], command: str | None = None) -> str:
     lines.append("")
     lines.append(f"Episodes per cell: {', '.join(map(str, n))}. CF: collision-free success; Dev: planar velocity "
                  "error [m/s] (locomotion) or hand-to-target distance [m] (reach), over safe steps only "
-                 "(no contact, clearance above 0.10 m). WBC: the servoed stand-in (`ServoWBC`).")
+                 "(no contact, clearance above 0.05 m in locomotion, 0.02 m in reach). WBC: the servoed stand-in (`ServoWBC`).")
     return "\n".join(lines) + "\n"

@@ -40,12 +40,13 @@ class LocomotionTeacherConfig:
         dt=0.02, alpha=5.0, d_min=0.05, detection_range=0.4))
     push_distance: float = 0.30
     push_gain: float = 0.8
-    base_push_distance: float = 0.25
-    base_push_gain: float = 0.8
+    base_push_distance: float = 0.20
+    base_push_gain: float = 0.6
     base_push_max: float = 0.4
     base_turn_gain: float = 3.0
     base_turn_max: float = 0.6
     held_inflation: float = 0.03
+    resync: float = 0.35  # [rad]
 
 
 class LocomotionTeacher:
@@ -156,11 +157,13 @@ class LocomotionTeacher:
         if self.frozen_arms or command.frozen:
             arms = self.arms
         else:
-            nominal = self.ik.solve(np.stack([command.hand_left, command.hand_right]))
-            q_nom = q.copy()
-            q_nom[12:] = nominal
             targets = self._pushed_targets(self.kin.to_pinocchio(q), np.stack([command.hand_left, command.hand_right]), obstacles)
-            arm = self.arm_filter.filter(self.kin.to_pinocchio(q), None, targets, obstacles)
+            # Integrate the arm plan (see AnalyticReachTeacher); re-plan from the measured
+            # arm if it lags far behind.
+            plan = q.copy()
+            if np.max(np.abs(self.arms - q[12:])) < self.config.resync:
+                plan[12:] = self.arms
+            arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, obstacles)
             arms = arm.arm_joint_targets
             info["arm_result"] = arm
         self.arms = np.asarray(arms, dtype=float).copy()

@@ -19,12 +19,14 @@ from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
 
 @dataclass(frozen=True)
 class ReachTeacherConfig:
-    """filter: the end-effector filter's config (height range = the WBC's); held_inflation [m]."""
+    """filter: the end-effector filter's config (height range = the WBC's); held_inflation [m];
+    resync [rad]."""
 
     filter: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
         dt=0.02, alpha=5.0, d_min=0.03, detection_range=0.35, hand_weight=1.0, posture_weight=2e-3,
         height_weight=1.0, height_velocity=0.2, height_range=(0.82, 1.04)))
     held_inflation: float = 0.01
+    resync: float = 0.35  # [rad]: re-plan from the measured arm when it lags the plan by more
 
 
 class AnalyticReachTeacher:
@@ -51,6 +53,7 @@ class AnalyticReachTeacher:
         self._build(observation.held_objects)
         self._world = None
         self.height = None
+        self.plan = observation.joint_pos.copy()
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
@@ -62,13 +65,19 @@ class AnalyticReachTeacher:
             self._world = WorldObstacles(privileged.obstacles)
         if self.height is None:
             self.height = float(privileged.base_pose[2])
-        # Obstacles seen from the pelvis as it is now; the filter's virtual height moves the
-        # protected parts by dz relative to them.
+        # The filter integrates its own plan (arm joints and height), as a differential-IK
+        # controller on a position-servoed robot does: each target is one safe step from the
+        # last one, and the servo follows the plan. Obstacles are expressed in the base frame at
+        # the planned height (the base stands still in x, y, yaw).
+        self.plan[:12] = observation.joint_pos[:12]
+        if np.max(np.abs(self.plan[12:] - observation.joint_pos[12:])) > self.config.resync:
+            self.plan[12:] = observation.joint_pos[12:]  # the arm was held back: plan from where it is
         pose = privileged.base_pose.copy()
+        pose[2] = self.height
         obstacles = self._world.in_base(pose)
-        measured = float(pose[2])
-        result = self.filter.filter(self.kin.to_pinocchio(observation.joint_pos), command.eta,
+        result = self.filter.filter(self.kin.to_pinocchio(self.plan), command.eta,
                                     np.stack([command.hand_left, command.hand_right]), obstacles,
-                                    current_height=measured)
+                                    current_height=self.height)
         self.height = float(result.height_target)
+        self.plan[12:] = result.arm_joint_targets
         return WBCCommand((0.0, 0.0), 0.0, self.height, result.arm_joint_targets), {"result": result}

@@ -25,7 +25,7 @@ def test_cf_is_lost_by_one_unintended_contact_and_kept_by_foot_contacts():
 def test_dev_counts_only_safe_steps():
     m = EpisodeMetrics(0.02)
     m.add(StepResult((), ()), 1.0, 0.2)  # safe
-    m.add(StepResult((), ()), SAFE_CLEARANCE / 2, 5.0)  # near contact: ignored
+    m.add(StepResult((), ()), SAFE_CLEARANCE["locomotion"] / 2, 5.0)  # near contact: ignored
     m.add(StepResult((_contact("torso", 50.0),), ()), 0.0, 7.0)  # in contact: ignored
     r = m.record()
     assert r["dev"] == 0.2
