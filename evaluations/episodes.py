@@ -53,6 +53,7 @@ class Episode:
     command: Callable[[float, np.ndarray], Command]  # (t, base_pose) -> Command
     done: Callable[[], bool]
     kind: str  # "locomotion" or "reach"
+    progress: Callable[[], float] = lambda: 1.0  # fraction of the reference path covered
 
 
 def _arms_at(kin: DigitKinematics, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -96,7 +97,7 @@ def make_episode(task: str, level: str, seed: int, kin: DigitKinematics | None =
         duration = min(30.0, follower.length / follower.speed + 4.0)
         return Episode(task, level, seed, loco.scene, held, start, q0, duration,
                        lambda t, pose: locomotion_command(follower, hands, pose, t, frozen),
-                       lambda: follower.done, "locomotion")
+                       lambda: follower.done, "locomotion", lambda: follower.progress / follower.length)
     reach = generate_reach_scene(level, seed, held_object=(task == "reach-held"), kin=kin)
     start_targets = np.stack([NOMINAL_LEFT, NOMINAL_RIGHT])
     trajectory = ReachTrajectory(start_targets, reach.goals, delay=0.5, duration=float(rng.uniform(2.0, 3.0)))

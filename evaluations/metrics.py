@@ -12,6 +12,8 @@ Definitions (also in the README):
   Locomotion: the planar base velocity error |v - v_cmd| [m/s] between the measured base
   velocity and the upstream command, in the base frame. Reach: the mean hand-to-target
   distance [m] over both hands, to the upstream targets. None if no step was safe.
+- **Progress** (locomotion): the fraction of the reference path covered when the episode
+  ends (1.0 = reached the end); a filter that stalls in front of an obstacle scores low.
 - **Contact force by region**: the summed contact force [N] of each body region, averaged over
   the steps in which that region touches something; also its peak and the time in contact.
 """

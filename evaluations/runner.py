@@ -76,6 +76,7 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
             break
     record = {"task": task, "level": level, "method": method, "seed": seed}
     record.update(metrics.record())
+    record["progress"] = float(episode.progress()) if episode.kind == "locomotion" else None
     record["wall_s"] = time.perf_counter() - t0
     return record
 

@@ -1,0 +1,75 @@
+"""The analytic teachers avoid what the blind pipeline hits, and change nothing in free space."""
+
+import numpy as np
+import pytest
+
+from recal.digit import Command, DigitKinematics, DigitSimulator, Scene
+from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
+from recal.evaluations.runner import run_episode
+from recal.teachers.blind import Blind
+from recal.teachers.locomotion import LocomotionTeacher
+from recal.teachers.reach import AnalyticReachTeacher
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return DigitKinematics()
+
+
+def _walk(sim, adapter, command, steps):
+    obs = sim.observation()
+    adapter.reset(obs)
+    result = sim.contacts()
+    collided = False
+    for _ in range(steps):
+        wbc, _ = adapter.adapt(obs, command, sim.privileged(result))
+        result = sim.step(wbc)
+        obs = sim.observation()
+        collided |= bool(result.collisions)
+    return collided
+
+
+def _wall_sim():
+    scene = Scene()
+    scene.add_wall("wall", (2.0, -1.5), (2.0, 1.5), height=2.0, thickness=0.2)
+    return DigitSimulator(scene)
+
+
+def test_locomotion_teacher_stops_before_a_wall_the_blind_pipeline_walks_into(kin):
+    command = Command((0.8, 0.0), 0.0, 1.0, NOMINAL_RIGHT, NOMINAL_LEFT, frozen=True)
+    assert _walk(_wall_sim(), Blind(kin), command, 200)
+    sim = _wall_sim()
+    assert not _walk(sim, LocomotionTeacher(kin, frozen_arms=True), command, 250)
+    front = 0.106 + 0.0  # torso front in the base frame; the hands reach further
+    assert sim.state().base_pose[0] + front < 1.9
+    assert abs(sim.state().base_vel[0]) < 0.05  # it stopped, it did not bounce
+
+
+def test_locomotion_teacher_passes_the_command_through_in_free_space(kin):
+    sim = DigitSimulator(Scene())
+    teacher = LocomotionTeacher(kin, frozen_arms=True)
+    obs = sim.observation()
+    teacher.reset(obs)
+    command = Command((0.5, 0.1), 0.2, 1.0, NOMINAL_RIGHT, NOMINAL_LEFT, frozen=True)
+    for _ in range(30):
+        wbc, info = teacher.adapt(obs, command, sim.privileged())
+        sim.step(wbc)
+        obs = sim.observation()
+    np.testing.assert_array_equal(wbc.v, command.v)
+    assert wbc.omega == command.omega
+
+
+def test_locomotion_teacher_avoids_what_blind_hits_on_hard_scenes(kin):
+    blind = [run_episode("frozen-arm", "hard", s, "blind", kin) for s in range(3)]
+    teacher = [run_episode("frozen-arm", "hard", s, "teacher", kin) for s in range(3)]
+    assert sum(r["cf"] for r in blind) < 3
+    assert all(r["cf"] == 1 for r in teacher)
+
+
+def test_reach_teacher_is_collision_free_where_blind_reaching_collides(kin):
+    seeds = [s for s in range(12) if not run_episode("reach-held", "hard", s, "blind", kin)["cf"]][:2]
+    assert seeds, "expected some hard reach-held scenes where blind reaching collides"
+    for s in seeds:
+        r = run_episode("reach-held", "hard", s, "teacher", kin)
+        assert r["cf"] == 1
+        assert r["dev"] is not None and r["dev"] < 0.2
