@@ -22,10 +22,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
-from recal.digit.collision import ALL_GEOMETRY, WorldObstacles, attach_held, protected_geometry
+from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
 from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig
+
+from .privileged import PrivilegedCache
 
 
 @dataclass(frozen=True)
@@ -60,8 +62,7 @@ class LocomotionTeacher:
         self.config = config
         self.frozen_arms = frozen_arms
         self.ik = HandIK(self.kin)
-        self._held_key: bytes | None = None
-        self._world: WorldObstacles | None = None
+        self.cache = PrivilegedCache()
         self.previous = np.zeros(3)
         self.arms = standing_configuration()[12:]
 
@@ -74,14 +75,13 @@ class LocomotionTeacher:
         self.arm_filter = EndEffectorFilter(arm_geometry, list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
                                             config=self.config.arms, use_height=False,
                                             posture=standing_configuration()[12:])
-        self._held_key = held.tobytes()
+        self.cache.reset(held)
 
     def reset(self, observation: Observation) -> None:
         self._build(observation.held_objects)
         self.ik.reset(observation.joint_pos)
         self.previous = np.zeros(3)
         self.arms = observation.joint_pos[12:].copy()
-        self._world = None
 
     def _pushed_targets(self, q_pin: np.ndarray, targets: np.ndarray, obstacles) -> np.ndarray:
         """Hand targets moved away from obstacles nearer than ``push_distance``."""
@@ -145,13 +145,10 @@ class LocomotionTeacher:
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
-        if privileged is None:
-            raise ValueError("privileged: the teacher needs the privileged scene")
-        if privileged.held_objects.tobytes() != self._held_key:
+        if self.cache.check(privileged):
             self._build(privileged.held_objects)
-        if self._world is None or self._world.source != privileged.obstacles:
-            self._world = WorldObstacles(privileged.obstacles)
-        obstacles = self._world.in_base(privileged.base_pose)
+        world = self.cache.world(privileged)
+        obstacles = world.in_base(privileged.base_pose)
         q = observation.joint_pos.copy()
         info: dict = {}
         if self.frozen_arms or command.frozen:

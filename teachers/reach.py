@@ -12,9 +12,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
-from recal.digit.collision import ALL_GEOMETRY, WorldObstacles, attach_held, protected_geometry
+from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
+
+from .privileged import PrivilegedCache
 
 
 @dataclass(frozen=True)
@@ -37,8 +39,7 @@ class AnalyticReachTeacher:
     def __init__(self, kin: DigitKinematics | None = None, config: ReachTeacherConfig = ReachTeacherConfig()):
         self.kin = kin or DigitKinematics()
         self.config = config
-        self._held_key: bytes | None = None
-        self._world: WorldObstacles | None = None
+        self.cache = PrivilegedCache()
         self.height = 1.0
 
     def _build(self, held: np.ndarray) -> None:
@@ -47,22 +48,18 @@ class AnalyticReachTeacher:
         self.filter = EndEffectorFilter(geometry, list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
                                         config=self.config.filter, use_height=True,
                                         posture=standing_configuration()[12:])
-        self._held_key = held.tobytes()
+        self.cache.reset(held)
 
     def reset(self, observation: Observation) -> None:
         self._build(observation.held_objects)
-        self._world = None
         self.height = None
         self.plan = observation.joint_pos.copy()
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
-        if privileged is None:
-            raise ValueError("privileged: the teacher needs the privileged scene")
-        if privileged.held_objects.tobytes() != self._held_key:
+        if self.cache.check(privileged):
             self._build(privileged.held_objects)
-        if self._world is None or self._world.source != privileged.obstacles:
-            self._world = WorldObstacles(privileged.obstacles)
+        world = self.cache.world(privileged)
         if self.height is None:
             self.height = float(privileged.base_pose[2])
         # The filter integrates its own plan (arm joints and height), as a differential-IK
@@ -74,7 +71,7 @@ class AnalyticReachTeacher:
             self.plan[12:] = observation.joint_pos[12:]  # the arm was held back: plan from where it is
         pose = privileged.base_pose.copy()
         pose[2] = self.height
-        obstacles = self._world.in_base(pose)
+        obstacles = world.in_base(pose)
         result = self.filter.filter(self.kin.to_pinocchio(self.plan), command.eta,
                                     np.stack([command.hand_left, command.hand_right]), obstacles,
                                     current_height=self.height)
