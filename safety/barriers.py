@@ -24,7 +24,19 @@ second-order remainder ``|e| <= E``, the condition holds if, for every vertex k,
     n^T A(v_k) x >= -gamma h - sigma_k + E          (one row per vertex)
 
 so a flat face or a capsule lying along a wall is handled (its far vertices get rows), and a
-row whose right side is below ``-max_displacement`` can never bind and is dropped. For a
+row whose right side is at least ``max_displacement`` can never bind and is dropped.
+
+A point cloud is one obstacle per primitive: its barrier is ``H = min_x h_x``, the minimum
+over the points. The condition ``H_next >= (1 - gamma) H`` holds if *every* point x keeps
+``h_next(x) >= (1 - gamma) H`` (not ``(1 - gamma) h_x``: a point farther than the nearest one
+may close in faster, down to the level the nearest one may reach). So each cloud row reads
+
+    n^T A(v_k) x >= -(sigma_k + h_x - tau - (1 - gamma) H) + E
+
+with tau the pair's cluster offset (see :mod:`recal.safety.distances`: the row then covers
+every point of its cluster). For a single obstacle (H = h_x, tau = 0) this is the row above.
+Only points with ``h_x - (1 - gamma) H < max_displacement`` give rows, which is why a filter
+can ask :func:`recal.safety.distances.compute_distances` for a thin ``band`` of points. For a
 unique witness on a vertex (sigma = 0) the row is the usual first-order CBF row
 ``grad_x h . x >= -gamma h``; :func:`barrier_gradient` gives that gradient.
 
@@ -111,47 +123,75 @@ def barrier_gradient(pairs: PairDistances, point_map: PointMap) -> np.ndarray:
 def barrier_rows(
     geometry: ProtectedGeometry,
     pairs: PairDistances,
-    point_map: PointMap,
+    point_map: PointMap | None,
     gamma: float,
     d_min: float,
     margin: np.ndarray | float = 0.0,
     second_order: Callable[[np.ndarray], np.ndarray] | None = None,
-    max_displacement: Callable[[np.ndarray], np.ndarray] | float = np.inf,
+    max_displacement: Callable[[np.ndarray], np.ndarray] | np.ndarray | float = np.inf,
+    *,
+    vertex_maps: np.ndarray | None = None,
 ) -> BarrierRows:
-    """Vertex rows ``-n^T A(v_k) x <= gamma h + sigma_k - E`` for every pair (see module doc).
+    """Vertex rows ``-n^T A(v_k) x <= sigma_k + h - tau - (1 - gamma) H - E`` (see module doc).
 
     Args:
         geometry: updated protected geometry (vertices at the current configuration).
-        pairs: distances with witnesses and normals.
+        pairs: distances with witnesses, normals and cluster offsets.
         point_map: displacement Jacobian of a base-frame point w.r.t. x.
         gamma: discrete decay in (0, 1].
         d_min: clearance [m]; margin: extra margin per pair [m] (scalar or (P,)).
         second_order: bound E(points) [m] on the displacement remainder of the linear map.
-        max_displacement: bound on |displacement| of a point over the step [m] (scalar or
-            callable of points), used only to drop rows that can never bind.
+        max_displacement: bound on |displacement| of a point over the step [m] (scalar,
+            callable of points, or (G, 8) per core vertex), used only to drop rows that can
+            never bind.
+        vertex_maps: optional precomputed A of every core vertex (G, 8, 3, nx), used instead
+            of ``point_map``.
     """
-    nx = point_map(np.zeros(1, dtype=np.int64), np.zeros((1, 3))).shape[2]
+    if vertex_maps is not None:
+        nx = vertex_maps.shape[3]
+    else:
+        nx = point_map(np.zeros(1, dtype=np.int64), np.zeros((1, 3))).shape[2]
     if len(pairs) == 0:
         return BarrierRows(np.zeros((0, nx)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
     g = pairs.geometry
     V = geometry.vertices[g]  # (P, 8, 3)
     valid = geometry.vertex_mask[g]
     n = pairs.normal
-    sigma = np.einsum("pkj,pj->pk", V - pairs.core_point[:, None, :], n)
+    sigma = ((V - pairs.core_point[:, None, :]) @ n[:, :, None])[:, :, 0]
     sigma = np.maximum(sigma, 0.0)  # >= 0 in exact arithmetic
     h = pairs.distance - d_min - np.broadcast_to(margin, pairs.distance.shape)
-    rhs = gamma * h[:, None] + sigma  # (P, 8), before the remainder
+    level = reference_barrier(pairs, h)
+    rhs = (h - pairs.offsets - (1.0 - gamma) * level)[:, None] + sigma  # (P, 8), before E
     pi, ki = np.nonzero(valid)
     pts = V[pi, ki]
     rhs = rhs[pi, ki]
     if second_order is not None:
         rhs = rhs - second_order(pts)
-    smax = max_displacement(pts) if callable(max_displacement) else max_displacement
+    if callable(max_displacement):
+        smax = max_displacement(pts)
+    elif np.ndim(max_displacement) == 2:
+        smax = max_displacement[g[pi], ki]
+    else:
+        smax = max_displacement
     keep = rhs < smax  # otherwise -n^T A x <= |A x| <= smax <= rhs always
-    pi, pts, rhs = pi[keep], pts[keep], rhs[keep]
-    A = point_map(g[pi], pts)
-    G = -np.einsum("mi,mij->mj", n[pi], A)
+    pi, ki, pts, rhs = pi[keep], ki[keep], pts[keep], rhs[keep]
+    A = vertex_maps[g[pi], ki] if vertex_maps is not None else point_map(g[pi], pts)
+    G = -(n[pi][:, None, :] @ A)[:, 0, :]
     return BarrierRows(G, rhs, pi, pts)
+
+
+def reference_barrier(pairs: PairDistances, h: np.ndarray) -> np.ndarray:
+    """H per pair: the minimum of ``h`` over the pairs of the same (primitive, obstacle), the
+    cloud counting as one obstacle; for a primitive obstacle simply its own h."""
+    if len(h) == 0:
+        return h
+    width = int(pairs.obstacle.max()) + 2
+    key = pairs.geometry * width + (pairs.obstacle + 1)
+    if not np.any(pairs.obstacle == -1):
+        return h
+    low = np.full(int(key.max()) + 1, np.inf)
+    np.minimum.at(low, key, h)
+    return np.where(pairs.obstacle == -1, low[key], h)
 
 
 def barrier_values(pairs: PairDistances, d_min: float) -> np.ndarray:

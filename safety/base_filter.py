@@ -50,8 +50,11 @@ class BaseFilterConfig:
     # Velocity tracking lag of the controller underneath [s] (first-order time constant); 0 for
     # exact kinematics. 0.15 to 0.4 s for a legged WBC (see barriers.lag_margin).
     tracking_lag: float = 0.0
-    cluster_size: float | None = 0.03  # point-cloud reduction, see distances
-    max_points_per_geometry: int | None = 32
+    # point-cloud reduction (rigorous, see distances): one row set per (primitive, cell of this
+    # side [m]) cluster; None keeps every point in the relevance band. 0.1 m cut the rows 3x on
+    # the Digit benchmark (a wall 10 cm away) and the filter time by a third
+    cluster_size: float | None = 0.1
+    max_points_per_geometry: int | None = None  # cap on clusters per primitive (merges the rest)
     solver: str = "daqp"
 
     @property
@@ -104,39 +107,58 @@ class BaseVelocityFilter:
         self.config = config or BaseFilterConfig()
 
     # ------------------------------------------------------------------ pieces
+    def _motion_bounds(self):
+        """(phi, phi / theta, |v|_max, omega_max) of the SE(2) remainder bound E."""
+        c = self.config
+        vmax = np.asarray(c.v_max, float)
+        theta = vmax[2] * c.dt
+        phi = _phi(theta)
+        return phi, (phi / theta if theta > 0 else 0.0), float(np.hypot(vmax[0], vmax[1])), float(vmax[2])
+
+    def _second_order(self, p: np.ndarray) -> np.ndarray:
+        """E(p) [m]: remainder of the linear point displacement over one step."""
+        phi, phi_lin, v_b, _ = self._motion_bounds()
+        return np.hypot(p[..., 0], p[..., 1]) * phi + v_b * self.config.dt * phi_lin
+
+    def _max_displacement(self, p: np.ndarray) -> np.ndarray:
+        """Bound [m] on |linear displacement| + E of a point over one step, for any command."""
+        _, _, v_b, w_max = self._motion_bounds()
+        return self.config.dt * (v_b + w_max * np.hypot(p[..., 0], p[..., 1])) + self._second_order(p)
+
+    def relevance_band(self) -> np.ndarray:
+        """Per primitive [m]: cloud points farther than this beyond its nearest point can
+        never bind a row (see barriers: the row's right side then exceeds any displacement)."""
+        c = self.config
+        V = self.geometry.vertices
+        reach = self._max_displacement(V) + self._second_order(V)  # (G, 8)
+        if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
+            _, _, v_b, w_max = self._motion_bounds()
+            reach = reach + c.tracking_lag * (v_b + w_max * np.hypot(V[..., 0], V[..., 1]))
+        reach = np.where(self.geometry.vertex_mask, reach, 0.0)
+        return reach.max(axis=1) + 1e-6
+
     def distances(self, q: np.ndarray, obstacles) -> tuple[PairDistances, PrimitiveObstacles | None, PointCloudObstacles | None]:
         prims, cloud = _as_obstacle_lists(obstacles)
         self.geometry.update(q, jacobians=False)
         c = self.config
+        band = self.relevance_band() if cloud is not None else None
         pairs = compute_distances(
-            self.geometry, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry
+            self.geometry, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry,
+            band=band,
         )
         return pairs, prims, cloud
 
     def rows(self, pairs: PairDistances, current_velocity: np.ndarray):
         """Barrier rows ``G u <= h`` for the pairs (see module docstring)."""
         c = self.config
-        dt = c.dt
-        point_map = base_velocity_map(dt)
-        vmax = np.asarray(c.v_max, float)
-        theta = vmax[2] * dt
-        v_b = float(np.hypot(vmax[0], vmax[1]))
-        phi = _phi(theta)
-        phi_lin = phi / theta if theta > 0 else 0.0
-
-        def second_order(p):
-            return np.hypot(p[:, 0], p[:, 1]) * phi + v_b * dt * phi_lin
-
-        def max_disp(p):
-            return dt * (v_b + vmax[2] * np.hypot(p[:, 0], p[:, 1])) + second_order(p)
-
+        point_map = base_velocity_map(c.dt)
         margin = 0.0
         if c.tracking_lag > 0.0 and len(pairs):
             A = point_map(pairs.geometry, pairs.core_point)
-            vel = np.einsum("pij,j->pi", A, current_velocity) / dt
+            vel = np.einsum("pij,j->pi", A, current_velocity) / c.dt
             margin = lag_margin(-np.einsum("pi,pi->p", pairs.normal, vel), c.tracking_lag)
         return barrier_rows(
-            self.geometry, pairs, point_map, c.gamma, c.d_min, margin, second_order, max_disp
+            self.geometry, pairs, point_map, c.gamma, c.d_min, margin, self._second_order, self._max_displacement
         )
 
     # ------------------------------------------------------------------ main

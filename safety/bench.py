@@ -40,13 +40,30 @@ def _percentiles(values) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def bench_cloud(rng: np.random.Generator, n: int = 4096) -> np.ndarray:
-    """4096 points around a standing humanoid: front wall, side wall, table top (base frame)."""
+def bench_cloud(rng: np.random.Generator, n: int = 4096, geometry: ProtectedGeometry | None = None,
+                clearance: float = 0.1) -> np.ndarray:
+    """4096 points around a standing humanoid: front wall, side wall, table top (base frame).
+
+    With ``geometry`` (updated at the benchmark pose), the surfaces are placed ``clearance``
+    [m] beyond the robot's extent (front of its parts, its left side, under its hands and held
+    box), so every primitive near them is in range but none penetrates; otherwise at fixed
+    places for a full-size humanoid.
+    """
+    front_x, side_y, table_z, table_x0 = 0.62, 0.5, -0.12, 0.25
+    if geometry is not None:
+        V = geometry.vertices[geometry.vertex_mask]
+        r = np.repeat(geometry.radii, geometry.vertex_mask.sum(axis=1))
+        front_x = float(np.max(V[:, 0] + r)) + clearance
+        side_y = float(np.max(V[:, 1] + r)) + clearance
+        arm = V[:, 0] > np.percentile(V[:, 0], 60)  # the forward-most parts: hands, forearms, box
+        table_z = float(np.min(V[arm, 2] - r[arm])) - clearance
+        below = V[:, 2] - r < table_z  # legs: keep the table clear of them
+        table_x0 = float(np.max(V[below, 0] + r[below])) + clearance if np.any(below) else 0.0
     k1, k2 = n // 2, n // 4
     k3 = n - k1 - k2
-    front = np.column_stack([np.full(k1, 0.62), rng.uniform(-0.7, 0.7, k1), rng.uniform(-0.9, 0.9, k1)])
-    side = np.column_stack([rng.uniform(-0.4, 0.6, k2), np.full(k2, 0.5), rng.uniform(-0.9, 0.9, k2)])
-    table = np.column_stack([rng.uniform(0.25, 0.62, k3), rng.uniform(-0.5, 0.5, k3), np.full(k3, -0.12)])
+    front = np.column_stack([np.full(k1, front_x), rng.uniform(-0.7, 0.7, k1), rng.uniform(-0.9, 0.9, k1)])
+    side = np.column_stack([rng.uniform(-0.4, front_x, k2), np.full(k2, side_y), rng.uniform(-0.9, 0.9, k2)])
+    table = np.column_stack([rng.uniform(table_x0, front_x, k3), rng.uniform(-0.5, side_y, k3), np.full(k3, table_z)])
     pts = np.vstack([front, side, table])
     return pts + rng.normal(0.0, 0.003, pts.shape)  # depth noise
 
@@ -93,6 +110,8 @@ _ARM_OBSTACLES = (
     ("sphere", (0.30, -0.38, 0.5), (0.08,)),
     ("box", (0.70, -0.05, 0.5), (0.03, 0.25, 0.20)),
 )
+# collision-free start (9.6 cm from the nearest obstacle): both filters start from a safe state
+_ARM_START = np.array([-1.25, -0.5, 1.25])
 _ARM_TARGETS = np.array([[0.55, 0.45, 0.5], [0.62, -0.2, 0.5], [0.2, -0.6, 0.5], [0.5, 0.1, 0.5]])
 
 
@@ -129,7 +148,7 @@ def arm_problem_ours(steps: int, dt: float = 0.02, d_min: float = 0.02, detectio
     cfg = EndEffectorFilterConfig(dt=dt, d_min=d_min, detection_range=detection, posture_weight=1e-3)
     flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], use_height=False, config=cfg)
     obstacles = _arm_obstacles()
-    q = np.array([0.3, 0.4, 0.4])
+    q = _ARM_START.copy()
     times = []
     for k in range(steps):
         t0 = time.perf_counter()
@@ -144,7 +163,7 @@ def arm_problem_mink(steps: int, dt: float = 0.02, d_min: float = 0.02, detectio
     import mujoco
 
     model = mujoco.MjModel.from_xml_string(_arm_mjcf())
-    cfg = mink.Configuration(model, np.array([0.3, 0.4, 0.4]))
+    cfg = mink.Configuration(model, _ARM_START.copy())
     hand = mink.FrameTask("hand", "site", position_cost=1.0, orientation_cost=0.0)
     posture = mink.PostureTask(model, cost=1e-3)
     posture.set_target_from_configuration(cfg)
@@ -228,7 +247,8 @@ def run_benchmark(
     geo = ProtectedGeometry(model, gmodel)
     if held_box_frame is not None:
         _attach_bimanual_box(geo, model, q, held_box_frame)
-    clouds = [PointCloudObstacles(bench_cloud(rng)) for _ in range(8)]
+    geo.update(q, jacobians=False)
+    clouds = [PointCloudObstacles(bench_cloud(rng, geometry=geo)) for _ in range(8)]
     out: dict = {"robot": robot_name, "n_geometries": geo.size, "n_points": 4096, "iterations": iterations}
 
     base = BaseVelocityFilter(geo, BaseFilterConfig(dt=0.02, detection_range=0.5))

@@ -7,22 +7,48 @@ For every pair (robot primitive i, obstacle j) closer than ``detection_range``:
 * ``normal`` n: unit vector from the obstacle to the robot, ``p - o = d n``; moving the
   robot part by a small displacement e changes d by ``n^T e`` to first order,
 * ``core_point`` c = p + r n: the witness on the primitive's core (centre / segment / box
-  surface), used by the barrier rows.
+  surface), used by the barrier rows,
+* ``offset`` tau >= 0 [m]: 0 for a single obstacle; for a cluster of cloud points see below.
 
 Primitives go through Coal (``coal.distance``, signed on penetration; Coal's normal points
 from object 1 to object 2 and the robot part is object 1, so ``n = -normal``). Point clouds
 use exact float64 point-to-primitive maths in each primitive's local frame: the core point is
 the clamp of the local point to ``[-H, H]`` with H = 0 (sphere), (0, 0, half_length)
-(capsule) or the box half-extents, and points inside a box get the nearest face. Candidates
-are culled by a float32 bounding-sphere test (inflated, so it never drops a point within
-range); no octree is used (Coal's octree distances are conservative by up to res*sqrt(3) and
-return swapped witnesses, see stack_notes).
+(capsule) or the box half-extents, and points inside a box get the nearest face. No octree is
+used (Coal's octree distances are conservative by up to res*sqrt(3) and return swapped
+witnesses, see stack_notes).
 
-To keep the QP small, cloud pairs are then reduced: per (primitive, cubic cell of side
-``cluster_size``) only the nearest point is kept, and per primitive only the
-``max_points_per_geometry`` nearest cells. The per-primitive minimum distance is always kept,
-so the minimum reported over the cloud is exact, never an overestimate. Set
-``cluster_size=None, max_points_per_geometry=None`` to keep every point in range.
+Candidate points are found by a float32 pass over every (primitive, point) pair: local
+coordinates ``R^T (x - c)`` from one matmul on homogeneous points, clamped and squared in
+place on preallocated buffers. It keeps every point whose float32 core distance is within
+1e-4 m (far above float32 rounding at these magnitudes) of the limit, so no point in range is
+ever lost; kept points are recomputed in float64, and the per-primitive minimum is exact.
+
+``band`` (optional, [m], scalar or per primitive): keep only the cloud points within ``band``
+of that primitive's nearest point. A filter passes a bound on how far any vertex can move in
+one step: a point farther than that from the nearest one cannot bind a barrier row relative to
+the cloud's minimum (see :mod:`recal.safety.barriers`), so dropping it is exact.
+
+Cluster reduction (``cluster_size`` not None), rigorous. Points are grouped per primitive by
+cubic cells of side ``cluster_size``. One pair is kept per cluster: its nearest point p*
+(exact distance d*, normal n*, core witness c*), with ``offset``
+``tau = max_{x in cluster} n*^T (x - p*)`` (>= 0). Every point x of the cluster satisfies
+``n*^T x <= n*^T p* + tau``, so for any rigid motion T of the primitive (core vertices v_k,
+radius r) the supporting-plane bound gives
+
+    d_T(x) >= min_k n*^T (T v_k - x) - r >= min_k n*^T (T v_k - c*) + d* - tau,
+
+which is exactly what a row built from (p*, n*, c*) with d* - tau asserts (see
+:mod:`recal.safety.barriers`): the row covers the whole cluster. For a convex patch of points
+(a flat wall cut by a cell) tau is 0 up to noise and sampling, since the nearest point of a
+convex set has the whole set behind its tangent plane; the cell diameter bounds it always.
+Two refinements keep the clusters from being conservative where it matters: every point
+within float32 rounding of a primitive's minimum is evaluated exactly and kept on its own
+(tau 0), so the minimum is exact; and a cluster whose bound would fall below the
+primitive's minimum (``d* - tau < min d``) is split into its points (tau 0), so no cluster row
+is ever tighter than the nearest point's. ``max_points_per_geometry`` K: at most K clusters
+per primitive, the farther ones merged into one (same bound, larger tau).
+``cluster_size=None`` keeps every point in range (offset 0).
 """
 
 from __future__ import annotations
@@ -38,6 +64,9 @@ from .obstacles import PointCloudObstacles, PrimitiveObstacles
 #: obstacle index used for point-cloud pairs (the point index is in ``point_index``)
 CLOUD = -1
 
+#: float32 slack on the cull [m]: rounding of |R^T (x - c)| is below 1e-6 m for |x| < 10 m
+_CULL_SLACK = 1e-4
+
 
 @dataclass(frozen=True)
 class PairDistances:
@@ -52,9 +81,15 @@ class PairDistances:
     normal: np.ndarray  # (P, 3), obstacle -> robot
     core_point: np.ndarray  # (P, 3)
     n_ignored_points: int = 0
+    offset: np.ndarray | None = None  # (P,) cluster offset tau [m] (None: all 0)
 
     def __len__(self) -> int:
         return len(self.distance)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """tau per pair [m] (zeros when no cluster reduction was applied)."""
+        return np.zeros(len(self.distance)) if self.offset is None else self.offset
 
     def pair_names(self, geometry: ProtectedGeometry, obstacles: PrimitiveObstacles | None, cloud_name="cloud"):
         out = []
@@ -73,22 +108,6 @@ class PairDistances:
         return out
 
 
-def _empty(n_ignored: int = 0) -> PairDistances:
-    z3 = np.zeros((0, 3))
-    zi = np.zeros(0, dtype=np.int64)
-    return PairDistances(zi, zi, zi, np.zeros(0), z3, z3, z3, z3, n_ignored)
-
-
-def _concat(parts: list[PairDistances], n_ignored: int) -> PairDistances:
-    parts = [p for p in parts if len(p)]
-    if not parts:
-        return _empty(n_ignored)
-    if len(parts) == 1:
-        p = parts[0]
-        return PairDistances(*[getattr(p, f) for f in _FIELDS], n_ignored)
-    return PairDistances(*[np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS], n_ignored)
-
-
 _FIELDS = (
     "geometry",
     "obstacle",
@@ -101,6 +120,28 @@ _FIELDS = (
 )
 
 
+def _empty(n_ignored: int = 0) -> PairDistances:
+    z3 = np.zeros((0, 3))
+    zi = np.zeros(0, dtype=np.int64)
+    return PairDistances(zi, zi, zi, np.zeros(0), z3, z3, z3, z3, n_ignored)
+
+
+def _concat(parts: list[PairDistances], n_ignored: int) -> PairDistances:
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return _empty(n_ignored)
+    if len(parts) == 1:
+        p = parts[0]
+        return PairDistances(*[getattr(p, f) for f in _FIELDS], n_ignored, p.offset)
+    offset = None
+    if any(p.offset is not None for p in parts):
+        offset = np.concatenate([p.offsets for p in parts])
+    return PairDistances(*[np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS], n_ignored, offset)
+
+
+_REQUEST = coal.DistanceRequest()  # default request: signed distance, no tolerance to tune
+
+
 def primitive_distances(
     geometry: ProtectedGeometry,
     obstacles: PrimitiveObstacles,
@@ -110,41 +151,47 @@ def primitive_distances(
     """Coal distances between every protected primitive and every obstacle primitive in range."""
     if obstacles is None or len(obstacles) == 0:
         return _empty()
-    centre_gap = np.linalg.norm(
-        geometry.positions[:, None, :] - obstacles.positions[None, :, :], axis=2
-    )
+    gap = geometry.positions[:, None, :] - obstacles.positions[None, :, :]
+    centre_gap = np.sqrt(np.einsum("goi,goi->go", gap, gap))
     lower = centre_gap - geometry.bounding_radii[:, None] - obstacles.bounding_radii[None, :]
     near = lower <= detection_range
     if geometry_mask is not None:
         near &= geometry_mask[:, None]
     gi, oi = np.nonzero(near)
-    req = coal.DistanceRequest()
-    rows = []
+    if len(gi) == 0:
+        return _empty()
+    shapes, tfs = geometry.shapes, geometry.transforms
+    oshapes, otfs = obstacles.shapes, obstacles.transforms
+    res = coal.DistanceResult()
+    g_l, o_l, d_l, buf = [], [], [], []
     for g, o in zip(gi.tolist(), oi.tolist()):
-        res = coal.DistanceResult()
-        d = coal.distance(
-            geometry.shapes[g], geometry.transforms[g], obstacles.shapes[o], obstacles.transforms[o], req, res
-        )
+        res.clear()
+        d = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
         if d > detection_range:
             continue
-        rows.append((g, o, d, res.getNearestPoint1(), res.getNearestPoint2(), res.normal))
-    if not rows:
+        g_l.append(g)
+        o_l.append(o)
+        d_l.append(d)
+        # copies: the getters may return views of the result, which the next pair reuses
+        buf.append(np.array(res.getNearestPoint1()))
+        buf.append(np.array(res.getNearestPoint2()))
+        buf.append(np.array(res.normal))
+    if not g_l:
         return _empty()
-    g = np.array([r[0] for r in rows], dtype=np.int64)
-    o = np.array([r[1] for r in rows], dtype=np.int64)
-    d = np.array([r[2] for r in rows], dtype=float)
-    p1 = np.array([r[3] for r in rows], dtype=float)
-    p2 = np.array([r[4] for r in rows], dtype=float)
-    n = -np.array([r[5] for r in rows], dtype=float)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    g = np.array(g_l, dtype=np.int64)
+    o = np.array(o_l, dtype=np.int64)
+    d = np.array(d_l, dtype=float)
+    w = np.array(buf, dtype=float).reshape(-1, 3, 3)
+    p1, p2, n = w[:, 0], w[:, 1], -w[:, 2]
+    norm = np.sqrt(np.einsum("pi,pi->p", n, n))
     # Coal's normal is unit; recompute from witnesses if it is degenerate
-    bad = norm[:, 0] < 0.5
+    bad = norm < 0.5
     if np.any(bad):
         diff = p1[bad] - p2[bad]
         dn = np.linalg.norm(diff, axis=1, keepdims=True)
         n[bad] = np.where(dn > 1e-12, diff / np.maximum(dn, 1e-12) * np.sign(d[bad])[:, None], [1.0, 0, 0])
-        norm = np.linalg.norm(n, axis=1, keepdims=True)
-    n = n / norm
+        norm = np.linalg.norm(n, axis=1)
+    n = n / norm[:, None]
     core = p1 + geometry.radii[g][:, None] * n
     return PairDistances(g, o, np.full(len(g), -1, dtype=np.int64), d, p1, p2, n, core)
 
@@ -165,16 +212,18 @@ def point_primitive_distances(
     c = geometry.positions[geometry_index]
     H = half_extents[geometry_index]
     r = geometry.radii[geometry_index]
-    xl = np.einsum("pji,pj->pi", R, points - c)  # R^T (x - c)
+    xl = ((points - c)[:, None, :] @ R)[:, 0, :]  # R^T (x - c)
     ql = np.clip(xl, -H, H)
     diff_l = ql - xl
     dist = np.sqrt(np.einsum("pi,pi->p", diff_l, diff_l))
     outside = dist > 1e-12
-    n_l = np.empty_like(diff_l)
-    n_l[outside] = diff_l[outside] / dist[outside, None]
     d = dist - r
-    inside = ~outside
-    if np.any(inside):
+    if np.all(outside):
+        n_l = diff_l / dist[:, None]
+    else:
+        n_l = np.empty_like(diff_l)
+        n_l[outside] = diff_l[outside] / dist[outside, None]
+        inside = ~outside
         xi, hi = xl[inside], H[inside]
         is_box = geometry.kinds[geometry_index[inside]] == BOX
         depth = hi - np.abs(xi)
@@ -191,136 +240,165 @@ def point_primitive_distances(
         n_l[inside] = nl
         ql[inside] = qi
         d[inside] = np.where(is_box, -depth[rows, k], -r[inside])
-    n = np.einsum("pij,pj->pi", R, n_l)
-    core = c + np.einsum("pij,pj->pi", R, ql)
+    Rt = R.transpose(0, 2, 1)
+    n = (n_l[:, None, :] @ Rt)[:, 0, :]
+    core = c + (ql[:, None, :] @ Rt)[:, 0, :]
     robot = core - r[:, None] * n
     return d, robot, n, core
 
 
-def _cull_float32(geometry, cloud, detection_range, geometry_mask):
-    """Float32 squared core distances of every (primitive, point) pair, and the pairs in range.
+def _candidates_float32(geometry, cloud, detection_range, geometry_mask, band):
+    """(primitive, point) pairs whose float32 core distance is within the limit.
 
-    ``|max(|R^T (x - c)| - H, 0)|^2`` is the exact squared point-to-core distance up to float32
-    rounding (about 1e-7 m^2 here); a 1 mm slack on the range keeps the cull conservative, and
-    kept pairs are recomputed in float64. Returns (flat indices into (G, N), d2 at those).
+    Limit per primitive: ``range + r``, and with ``band`` also ``min core distance + band``.
+    Returns (geometry index (M,), point index (M,), float32 squared core distance (M,),
+    float32 squared nearest core distance per primitive (G,), inf where not computed).
     """
-    ph = cloud.points32h  # (4, N): homogeneous, float32
-    g = geometry.size
-    R = geometry.rotations
-    # row (axis a, primitive k): x -> (R_k^T (x - c_k))_a ; rows grouped by axis
-    M = np.empty((3, g, 4))
-    M[:, :, :3] = R.transpose(2, 0, 1)  # M[a, k, :3] = R_k[:, a]
-    M[:, :, 3] = -np.einsum("kja,kj->ak", R, geometry.positions)
-    xl = M.reshape(3 * g, 4).astype(np.float32) @ ph
-    np.abs(xl, out=xl)
-    xl -= geometry._half_extents32_by_axis
-    np.maximum(xl, np.float32(0.0), out=xl)
-    xl *= xl
-    d2 = xl[:g]
-    d2 += xl[g : 2 * g]
-    d2 += xl[2 * g :]
-    reach = (detection_range + geometry.radii + 1e-3).astype(np.float32)
-    limit = reach * reach
+    order = geometry.cull_order
     if geometry_mask is not None:
-        limit = np.where(geometry_mask, limit, np.float32(-1.0))
-    flat = np.flatnonzero(d2 <= limit[:, None])
-    return flat, d2.reshape(-1)[flat]
-
-
-def _first_per_group(key: np.ndarray, value: np.ndarray, tol: float) -> np.ndarray:
-    """Indices whose value is within ``tol`` of the smallest value of their key group."""
-    # one float64 sort key: values are squared distances below 4 m^2 (range-limited)
-    order = np.argsort(key * 4.0 + np.minimum(value, 3.999), kind="stable")
-    ks, vs = key[order], value[order]
-    start = np.ones(len(ks), dtype=bool)
-    start[1:] = ks[1:] != ks[:-1]
-    group_min = vs[np.maximum.accumulate(np.where(start, np.arange(len(ks)), 0))]
-    return order[vs <= group_min + tol]
+        order = order[geometry_mask[order]]
+    m, n = len(order), len(cloud)
+    if m == 0 or n == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return z, z, np.zeros(0, dtype=np.float32), np.full(geometry.size, np.inf, dtype=np.float32)
+    kinds = geometry.kinds[order]
+    n_box = int(np.count_nonzero(kinds == BOX))
+    n_clamp_z = n_box + int(np.count_nonzero(kinds == CAPSULE))
+    R = geometry.rotations[order]
+    c = geometry.positions[order]
+    # row (axis a, primitive k): x -> (R_k^T (x - c_k))_a, rows grouped by axis
+    M = np.empty((3, m, 4))
+    M[:, :, :3] = R.transpose(2, 0, 1)
+    M[:, :, 3] = -np.einsum("kja,kj->ak", R, c)
+    M32 = M.reshape(3 * m, 4).astype(np.float32)
+    H32 = geometry.local_half_extents[order].T.astype(np.float32)  # (3, m)
+    xl = geometry.scratch("cull_local", (3 * m, n), np.float32)
+    np.matmul(M32, cloud.points32h, out=xl)
+    # clamp excess max(|x_a| - H_a, 0) only where H_a > 0 (boxes: all axes, capsules: z)
+    for a, cnt in ((0, n_box), (1, n_box), (2, n_clamp_z)):
+        if cnt:
+            s = xl[a * m : a * m + cnt]
+            np.abs(s, out=s)
+            np.subtract(s, H32[a, :cnt, None], out=s)
+            np.maximum(s, np.float32(0.0), out=s)
+    np.multiply(xl, xl, out=xl)
+    d2 = geometry.scratch("cull_d2", (m, n), np.float32)
+    np.add(xl[:m], xl[m : 2 * m], out=d2)
+    np.add(d2, xl[2 * m :], out=d2)
+    limit = detection_range + geometry.radii[order]
+    if band is not None:
+        nearest = np.sqrt(d2.min(axis=1).astype(float))
+        limit = np.minimum(limit, nearest + np.broadcast_to(band, (geometry.size,))[order])
+    limit = limit + _CULL_SLACK
+    keep = geometry.scratch("cull_keep", (m, n), np.bool_)
+    np.less_equal(d2, (limit * limit).astype(np.float32)[:, None], out=keep)
+    flat = np.flatnonzero(keep)
+    ri, pi = np.divmod(flat, n)
+    nearest2 = np.full(geometry.size, np.inf, dtype=np.float32)
+    nearest2[order] = d2.min(axis=1)
+    return order[ri], pi, d2.reshape(-1)[flat], nearest2
 
 
 def cloud_distances(
     geometry: ProtectedGeometry,
     cloud: PointCloudObstacles,
     detection_range: float,
-    cluster_size: float | None = 0.03,
-    max_points_per_geometry: int | None = 32,
+    cluster_size: float | None = None,
+    max_points_per_geometry: int | None = None,
     geometry_mask: np.ndarray | None = None,
+    band: np.ndarray | float | None = None,
 ) -> PairDistances:
-    """Exact distances from each protected primitive to the cloud points in range (reduced).
+    """Exact distances from each protected primitive to the cloud points in range.
 
-    Reduction (optional): per (primitive, cell of side ``cluster_size``) the nearest point,
-    then per primitive the ``max_points_per_geometry`` nearest cells. Selection runs on float32
-    squared distances with a 1e-6 m^2 tie allowance (near-ties are all kept and resolved in
-    float64), so the per-primitive minimum is the exact one.
+    With ``cluster_size``, one pair per (primitive, cell) cluster with its offset tau (see the
+    module docstring; rigorous), plus every point tied with the primitive's exact minimum;
+    ``max_points_per_geometry`` caps the clusters per primitive by merging the farthest.
+    ``band`` keeps only points within ``band`` [m] of each primitive's nearest point. The
+    per-primitive minimum distance is always exact.
     """
     pts = cloud.valid_points
-    n = len(pts)
-    if n == 0:
+    if len(pts) == 0:
         return _empty(cloud.n_ignored)
-    flat, d2 = _cull_float32(geometry, cloud, detection_range, geometry_mask)
-    if len(flat) == 0:
+    gi, pi, d2f, nearest2 = _candidates_float32(geometry, cloud, detection_range, geometry_mask, band)
+    if len(gi) == 0:
         return _empty(cloud.n_ignored)
-    gi, pi = np.divmod(flat, n)
-    tol2 = 1e-6
-    if cluster_size:
-        cells = cloud.cells(cluster_size)
-        key = gi * (int(cells.max()) + 1) + cells[pi]
-        sel = _first_per_group(key, d2, tol2)
-        gi, pi, d2 = gi[sel], pi[sel], d2[sel]
-    if max_points_per_geometry:
-        order = np.argsort(gi * 4.0 + np.minimum(d2, 3.999))
-        gs, vs = gi[order], d2[order]
-        start = np.ones(len(gs), dtype=bool)
-        start[1:] = gs[1:] != gs[:-1]
-        first = np.maximum.accumulate(np.where(start, np.arange(len(gs)), 0))
-        last = np.append(np.flatnonzero(start)[1:], len(gs)) - 1
-        # the K-th smallest value of each primitive's group, then every near-tie of it (points
-        # inside a box all read 0 in this form; their float64 depths differ)
-        kth = np.minimum(first + max_points_per_geometry - 1, last[np.cumsum(start) - 1])
-        sel = order[vs <= vs[kth] + tol2]
-        gi, pi = gi[sel], pi[sel]
     x = pts[pi]
-    d, robot, normal, core = point_primitive_distances(geometry, gi, x)
-    keep = d <= detection_range
-    if cluster_size:
-        # resolve float32 near-ties exactly: one point per (primitive, cell)
-        key = gi * (int(cells.max()) + 1) + cells[pi]
-        keep &= _unique_min_mask(key, d)
-    if max_points_per_geometry:
-        keep &= _rank_mask(gi, np.where(keep, d, np.inf)) < max_points_per_geometry
-    sel = np.flatnonzero(keep)
+    if cluster_size is None:
+        d, robot, normal, core = point_primitive_distances(geometry, gi, x)
+        keep = d <= detection_range
+        sel = np.flatnonzero(keep)
+        return PairDistances(gi[sel], np.full(len(sel), CLOUD, dtype=np.int64), pi[sel], d[sel], robot[sel],
+                             x[sel], normal[sel], core[sel], cloud.n_ignored)
+    # clusters: (primitive, cubic cell); representative = float32-nearest member
+    cell = np.floor(x * (1.0 / cluster_size)).astype(np.int64) + (1 << 20)
+    key = ((gi * (1 << 21) + cell[:, 0]) * (1 << 21) + cell[:, 1]) * (1 << 21) + cell[:, 2]
+    inv, rep = _group_nearest(key, d2f)
+    if max_points_per_geometry is not None:
+        inv, rep = _cap_groups(inv, rep, gi, d2f, int(max_points_per_geometry))
+    # near-ties of the float32 minimum are evaluated exactly: the minimum per primitive is exact
+    tie_r = np.sqrt(nearest2[gi].astype(float)) + 2.0 * _CULL_SLACK
+    ties = np.flatnonzero(d2f <= tie_r * tie_r)
+    ev = np.union1d(rep, ties)
+    d_ev, robot_ev, n_ev, core_ev = point_primitive_distances(geometry, gi[ev], x[ev])
+    slot = np.full(len(gi), -1, dtype=np.int64)
+    slot[ev] = np.arange(len(ev))
+    # tau of each cluster with its representative's exact normal
+    rs = slot[rep]
+    members_rep = rs[inv]
+    proj = np.einsum("pi,pi->p", n_ev[members_rep], x - x[ev[members_rep]])
+    tau = np.zeros(len(rep))
+    np.maximum.at(tau, inv, proj)
+    low = np.full(geometry.size, np.inf)
+    np.minimum.at(low, gi[ev], d_ev)
+    # a cluster whose bound would undercut the primitive's minimum (d* - tau < min d) is
+    # split into its points (tau 0): the clusters never tighten the nearest point's row
+    split = d_ev[rs] - tau < low[gi[rep]]
+    out_idx = [ev]
+    out_tau = [np.zeros(len(ev))]
+    is_rep = np.zeros(len(ev), dtype=bool)
+    is_rep[rs] = True
+    out_tau[0][rs] = np.where(split, 0.0, tau)
+    extra = np.zeros(0, dtype=np.int64)
+    if np.any(split):
+        extra = np.setdiff1d(np.flatnonzero(split[inv]), ev, assume_unique=False)
+    parts = [(gi[ev], pi[ev], d_ev, robot_ev, x[ev], n_ev, core_ev, out_tau[0])]
+    if len(extra):
+        d_x, robot_x, n_x, core_x = point_primitive_distances(geometry, gi[extra], x[extra])
+        parts.append((gi[extra], pi[extra], d_x, robot_x, x[extra], n_x, core_x, np.zeros(len(extra))))
+    cols = [np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts)]
+    g_o, p_o, d_o, robot_o, x_o, n_o, core_o, tau_o = cols
+    keep = np.flatnonzero(d_o - tau_o <= detection_range)
     return PairDistances(
-        gi[sel],
-        np.full(len(sel), CLOUD, dtype=np.int64),
-        pi[sel],
-        d[sel],
-        robot[sel],
-        x[sel],
-        normal[sel],
-        core[sel],
-        cloud.n_ignored,
+        g_o[keep], np.full(len(keep), CLOUD, dtype=np.int64), p_o[keep], d_o[keep], robot_o[keep], x_o[keep],
+        n_o[keep], core_o[keep], cloud.n_ignored, tau_o[keep],
     )
 
 
-def _unique_min_mask(key: np.ndarray, value: np.ndarray) -> np.ndarray:
-    order = np.lexsort((value, key))
-    ks = key[order]
-    first = np.ones(len(ks), dtype=bool)
-    first[1:] = ks[1:] != ks[:-1]
-    mask = np.zeros(len(key), dtype=bool)
-    mask[order[first]] = True
-    return mask
+def _group_nearest(key: np.ndarray, value: np.ndarray):
+    """(inverse (M,) group of each member, rep (K,) index of each group's smallest value)."""
+    _, inv = np.unique(key, return_inverse=True)
+    k = int(inv.max()) + 1
+    low = np.full(k, np.inf, dtype=value.dtype)
+    np.minimum.at(low, inv, value)
+    is_min = np.flatnonzero(value <= low[inv])
+    rep = np.full(k, -1, dtype=np.int64)
+    np.maximum.at(rep, inv[is_min], is_min)  # one representative per group, deterministic
+    return inv, rep
 
 
-def _rank_mask(group: np.ndarray, value: np.ndarray) -> np.ndarray:
-    order = np.lexsort((value, group))
-    gs = group[order]
+def _cap_groups(inv, rep, gi, value, cap: int):
+    """Keep the cap - 1 nearest groups of each primitive, merge the rest into one group."""
+    g_of = gi[rep]
+    order = np.lexsort((value[rep], g_of))
+    gs = g_of[order]
     start = np.ones(len(gs), dtype=bool)
     start[1:] = gs[1:] != gs[:-1]
-    rank_sorted = np.arange(len(gs)) - np.maximum.accumulate(np.where(start, np.arange(len(gs)), 0))
-    rank = np.empty(len(group), dtype=np.int64)
-    rank[order] = rank_sorted
-    return rank
+    rank = np.arange(len(gs)) - np.maximum.accumulate(np.where(start, np.arange(len(gs)), 0))
+    merged = np.zeros(len(rep), dtype=bool)
+    merged[order] = rank >= max(cap - 1, 0)
+    if not np.any(merged):
+        return inv, rep
+    return _group_nearest(np.where(merged[inv], -1 - gi, inv), value)
 
 
 def compute_distances(
@@ -328,13 +406,15 @@ def compute_distances(
     primitives: PrimitiveObstacles | None = None,
     cloud: PointCloudObstacles | None = None,
     detection_range: float = 0.4,
-    cluster_size: float | None = 0.03,
-    max_points_per_geometry: int | None = 32,
+    cluster_size: float | None = None,
+    max_points_per_geometry: int | None = None,
     geometry_mask: np.ndarray | None = None,
+    band: np.ndarray | float | None = None,
 ) -> PairDistances:
     """All pairs in range, primitives first, then cloud points (call ``geometry.update`` first).
 
-    ``geometry_mask`` (G,) bool restricts the robot primitives considered.
+    ``geometry_mask`` (G,) bool restricts the robot primitives considered; ``cluster_size``,
+    ``max_points_per_geometry`` and ``band`` act on the cloud (see :func:`cloud_distances`).
     """
     parts = []
     n_ignored = 0
@@ -343,7 +423,7 @@ def compute_distances(
     if cloud is not None:
         parts.append(
             cloud_distances(
-                geometry, cloud, detection_range, cluster_size, max_points_per_geometry, geometry_mask
+                geometry, cloud, detection_range, cluster_size, max_points_per_geometry, geometry_mask, band
             )
         )
         n_ignored = cloud.n_ignored

@@ -10,10 +10,18 @@ subject to joint position limits (q_min - q <= dq <= q_max - q), velocity limits
 (|dq| <= v_max dt, |dz| <= v_z dt) and one barrier row per protected vertex vs obstacle
 (see :mod:`recal.safety.barriers`; x is a displacement, so the rows carry no 1/dt).
 
-The rows are first order in dq (forward kinematics bends). A short exact check closes that
-gap: the candidate configuration is evaluated with exact distances on every pair in rows, and
-the step is halved until every pair meets ``h_next >= (1 - gamma) h`` (dq = 0 always does from
-h >= 0), so the discrete barrier condition holds for the exact kinematics.
+The rows are first order in dq (forward kinematics bends). Two checks close that gap, so the
+discrete barrier condition holds for the exact kinematics:
+
+* a bound on the remainder: for revolute arm joints a core vertex p moves by
+  ``J_p dq + e`` with ``|e| <= R/2 (sum_i |dq_i|)^2`` (each second derivative
+  ``d^2 p / dq_i dq_j`` is a double cross product with unit axes, at most the lever arm R, the
+  chain length from the first arm joint to p); the virtual height or a prismatic height joint
+  upstream of the arm adds nothing. If every row holds with that much slack (and the rows
+  dropped as unbinding were dropped with it included), the step is exact as it is;
+* otherwise the supporting-plane bound of every pair is evaluated at the candidate's exact
+  forward kinematics (Coal for primitive pairs that fail it), and the step is halved until
+  every pair meets ``h_next >= (1 - gamma) H`` (dq = 0 always does from h >= 0).
 
 Height: with ``height_joint`` (a prismatic-z joint of the model), dz is that joint's
 displacement and moves exactly its descendants; without it, dz lifts every protected part by
@@ -26,12 +34,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import coal
 import numpy as np
 import pinocchio as pin
 
-from .barriers import barrier_rows, discrete_gamma
+from .barriers import barrier_rows, discrete_gamma, reference_barrier
 from .base_filter import _active_pairs, _as_obstacle_lists, safest_command
-from .distances import CLOUD, PairDistances, compute_distances, point_primitive_distances, primitive_distances
+from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry
 from .qp import solve_qp
 from .result import EndEffectorResult
@@ -53,8 +62,11 @@ class EndEffectorFilterConfig:
     height_velocity: float = 0.3  # |dz/dt| limit [m/s]
     height_range: tuple[float, float] = (-np.inf, np.inf)  # for a virtual height [m]
     backtracking_steps: int = 4  # halvings of the step before giving up (dq = 0)
-    cluster_size: float | None = 0.03
-    max_points_per_geometry: int | None = 32
+    # point-cloud reduction (rigorous, see distances): a row set per (primitive, cell of this
+    # side [m]) cluster. The hands may move ~0.2 m per step at Digit's joint speed limits, so
+    # thousands of points are relevant; clusters cut the rows about 6x. None: one per point
+    cluster_size: float | None = 0.1
+    max_points_per_geometry: int | None = None
     solver: str = "daqp"
 
     @property
@@ -122,25 +134,68 @@ class EndEffectorFilter:
             raise ValueError(f"posture: expected shape ({self.n_arm},), got {self.posture.shape}")
         self._protected_names = protected_names
         self.data = model.createData()
+        # joints moved by an arm joint (the joint or one of its ancestors is an arm joint)
+        self._moved_joints = set()
+        for j in range(model.njoints):
+            k = j
+            while k > 0:
+                if k in self.arm_joint_ids:
+                    self._moved_joints.add(j)
+                    break
+                k = model.parents[k]
+        # decision columns in the velocity space: arm joints, then the height joint if any
+        self._columns = np.array(list(self.arm_v) + ([self.height_v] if (self.use_height and self.height_v is not None) else []),
+                                 dtype=np.int64)
+        # the remainder bound R/2 (sum |dq|)^2 needs revolute arm joints and a height that is
+        # a pure translation upstream of them (virtual, or a prismatic joint no arm joint moves)
+        revolute = all("Prismatic" not in model.joints[j].shortname() and not model.joints[j].shortname().startswith("JointModelP")
+                       for j in self.arm_joint_ids)
+        height_ok = True
+        if self.height_q is not None and self.use_height:
+            hj = model.getJointId(height_joint)
+            name = model.joints[hj].shortname()
+            height_ok = (name.startswith("JointModelP") or "Prismatic" in name) and hj not in self._moved_joints
+        self._remainder_bound_valid = revolute and height_ok
+        self._mask_key, self._mask = None, None
 
     def _protected_mask(self) -> np.ndarray:
         g = self.geometry
+        key = tuple(g.names)
+        if self._mask_key == key:
+            return self._mask
         if self._protected_names is not None:
             mask = np.zeros(g.size, dtype=bool)
             for n in self._protected_names:
                 mask[g.index(n)] = True
-            return mask | g.held
-        # moved by an arm joint: the joint or one of its ancestors is an arm joint
-        parents = self.model.parents
-        moved = set()
-        for j in range(self.model.njoints):
-            k = j
-            while k > 0:
-                if k in self.arm_joint_ids:
-                    moved.add(j)
-                    break
-                k = parents[k]
-        return np.array([int(pj) in moved for pj in g.parent_joints]) | g.held
+            mask |= g.held
+        else:
+            mask = np.array([int(pj) in self._moved_joints for pj in g.parent_joints], dtype=bool) | g.held
+        self._mask_key, self._mask = key, mask
+        self._geometry_constants(mask)
+        return mask
+
+    def _geometry_constants(self, mask: np.ndarray) -> None:
+        """Per primitive: arm columns that move it (G, n_arm) and its lever bound R [m]."""
+        model, g = self.model, self.geometry
+        arm_set = {int(j): k for k, j in enumerate(self.arm_joint_ids)}
+        moves = np.zeros((g.size, self.n_arm), dtype=bool)
+        lever = np.zeros(g.size)
+        for i in range(g.size):
+            # chain from the primitive's joint to the root; lever = length from the first arm joint
+            chain, j = [], int(g.parent_joints[i])
+            while j > 0:
+                chain.append(j)
+                j = model.parents[j]
+            local = g._place_t[i] + g.local_vertices[i] @ g._place_R[i].T
+            length = float(np.max(np.linalg.norm(local[g.vertex_mask[i]], axis=1)))
+            best = 0.0
+            for j in chain:  # walking rootward: segment lengths accumulate
+                if j in arm_set:
+                    moves[i, arm_set[j]] = True
+                    best = length
+                length += float(np.linalg.norm(model.jointPlacements[j].translation))
+            lever[i] = best
+        self._moves, self._lever = moves, lever
 
     # ------------------------------------------------------------------ maths
     def point_map(self):
@@ -149,7 +204,7 @@ class EndEffectorFilter:
         arm_v, hv, use_h = self.arm_v, self.height_v, self.use_height
 
         def point_map(g: np.ndarray, p: np.ndarray) -> np.ndarray:
-            if len(p) == 1 and not hasattr(geo, "joint_jacobians"):
+            if len(p) == 1 and getattr(geo, "_J_world", None) is None:
                 return np.zeros((1, 3, self.nx))
             J = geo.point_jacobians(g, p)
             A = np.zeros((len(p), 3, self.nx))
@@ -162,6 +217,20 @@ class EndEffectorFilter:
             return A
 
         return point_map
+
+    def _vertex_maps(self, idx: np.ndarray) -> np.ndarray:
+        """A of every core vertex of the primitives ``idx``: (G, 8, 3, nx), zero elsewhere."""
+        geo = self.geometry
+        A = np.zeros((geo.size, 8, 3, self.nx))
+        if len(idx) == 0:
+            return A
+        pts = geo.vertices[idx].reshape(-1, 3)
+        cols = self._columns
+        J = geo.point_jacobians(np.repeat(idx, 8), pts, cols)  # (8k, 3, len(cols))
+        A[idx, :, :, : J.shape[2]] = J.reshape(len(idx), 8, 3, J.shape[2])
+        if self.use_height and self.height_v is None:
+            A[idx, :, 2, self.n_arm] = 1.0
+        return A
 
     def _bounds(self, q: np.ndarray, z: float):
         c, m = self.config, self.model
@@ -183,33 +252,51 @@ class EndEffectorFilter:
         lb = np.minimum(lb, ub)
         return lb, ub
 
+    def _remainder(self, x_abs: np.ndarray) -> np.ndarray:
+        """E per primitive [m]: ``R/2 (sum of |dq_i| over the arm joints moving it)^2``."""
+        s = self._moves @ x_abs[: self.n_arm]
+        return 0.5 * self._lever * s * s
+
+    def _hand_jacobians(self):
+        """(positions (H, 3), Jacobians (H, 3, nx)) of the hand frames at the geometry's state."""
+        m, geo = self.model, self.geometry
+        d = geo.data
+        Jw = geo.world_jacobian()
+        pos = np.empty((len(self.hand_frames), 3))
+        Jx = np.zeros((len(self.hand_frames), 3, self.nx))
+        for k, f in enumerate(self.hand_frames):
+            pos[k] = pin.updateFramePlacement(m, d, f).translation
+            sup, fast = geo.joint_support(int(m.frames[f].parentJoint))
+            if fast:
+                Jc = Jw[:, self._columns] * sup[self._columns]
+                px, py, pz = pos[k]
+                lin = np.array([Jc[0] - (py * Jc[5] - pz * Jc[4]), Jc[1] - (pz * Jc[3] - px * Jc[5]),
+                                Jc[2] - (px * Jc[4] - py * Jc[3])])
+            else:
+                lin = np.reshape(pin.getFrameJacobian(m, d, f, pin.LOCAL_WORLD_ALIGNED), (6, -1))[:3, self._columns]
+            Jx[k, :, : lin.shape[1]] = lin
+        return pos, Jx
+
     def _cost(self, q, z, hand_targets, z_nom):
         c = self.config
-        m, d = self.model, self.data
-        pin.computeJointJacobians(m, d, q)
-        pin.updateFramePlacements(m, d)
-        H = c.damping * np.eye(self.nx)
-        g = np.zeros(self.nx)
-        for f, target in zip(self.hand_frames, hand_targets):
-            J = pin.getFrameJacobian(m, d, f, pin.LOCAL_WORLD_ALIGNED)[:3]
-            Jx = np.zeros((3, self.nx))
-            Jx[:, : self.n_arm] = J[:, self.arm_v]
-            if self.use_height and self.height_v is not None:
-                Jx[:, self.n_arm] = J[:, self.height_v]
-            e = d.oMf[f].translation - target
-            H += c.hand_weight * Jx.T @ Jx
-            g += c.hand_weight * Jx.T @ e
-        qa = q[self.arm_q]
-        H[: self.n_arm, : self.n_arm] += c.posture_weight * np.eye(self.n_arm)
-        g[: self.n_arm] += c.posture_weight * (qa - self.posture)
+        pos, Jx = self._hand_jacobians()
+        e = pos - hand_targets
+        Jf = Jx.reshape(-1, self.nx)
+        H = c.damping * np.eye(self.nx) + c.hand_weight * (Jf.T @ Jf)
+        g = c.hand_weight * (Jf.T @ e.reshape(-1))
+        n = self.n_arm
+        H[np.arange(n), np.arange(n)] += c.posture_weight
+        g[:n] += c.posture_weight * (q[self.arm_q] - self.posture)
         if self.use_height:
-            H[self.n_arm, self.n_arm] += c.height_weight
-            g[self.n_arm] += c.height_weight * (z - z_nom)
+            H[n, n] += c.height_weight
+            g[n] += c.height_weight * (z - z_nom)
         return H, g
 
-    def _hand_positions(self, q, dz_virtual):
-        pin.framesForwardKinematics(self.model, self.data, q)
-        out = np.array([self.data.oMf[f].translation for f in self.hand_frames]).reshape(-1, 3)
+    def _hand_positions(self, q, dz_virtual=0.0):
+        m, d = self.model, self.data
+        pin.forwardKinematics(m, d, q)
+        out = np.array([pin.updateFramePlacement(m, d, f).translation for f in self.hand_frames]).reshape(-1, 3)
+        out[:, 2] += dz_virtual
         return out
 
     # ------------------------------------------------------------------ main
@@ -237,14 +324,14 @@ class EndEffectorFilter:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.model.nq,):
             raise ValueError(f"q: expected shape ({self.model.nq},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             raise ValueError("q: contains NaN or infinite values")
         targets = np.asarray(hand_targets, dtype=float)
         if targets.shape != (len(self.hand_frames), 3):
             raise ValueError(
                 f"hand_targets: expected shape ({len(self.hand_frames)}, 3), got {targets.shape}"
             )
-        if not np.all(np.isfinite(targets)):
+        if not np.isfinite(targets).all():
             raise ValueError("hand_targets: contains NaN or infinite values")
         z = float(q[self.height_q]) if self.height_q is not None else float(current_height)
         if height is not None and not np.isfinite(height):
@@ -255,13 +342,24 @@ class EndEffectorFilter:
 
         geo = self.geometry
         geo.update(q, jacobians=True)
+        lb, ub = self._bounds(q, z)
+        umax = np.maximum(np.abs(lb), np.abs(ub))
+        idx = np.flatnonzero(mask)
+        have_obstacles = (prims is not None and len(prims) > 0) or (cloud is not None and len(cloud) > 0)
+        A = self._vertex_maps(idx) if have_obstacles else None
+        e_max = self._remainder(umax)
+        if A is not None:
+            # |A(v) x| + E <= sum_i |A_i(v)| umax_i + E_max for every x in the box
+            smax = np.sqrt(np.einsum("gkij,gkij->gkj", A, A)) @ umax + e_max[:, None]
+            band = smax.max(axis=1) + 1e-6
+        else:
+            smax, band = np.inf, None
         pairs = compute_distances(
-            geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, mask
+            geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, mask, band
         )
         t_dist = time.perf_counter()
-        lb, ub = self._bounds(q, z)
-        smax = float(np.sum(np.maximum(np.abs(lb), np.abs(ub)))) * 1.5  # lever arms < 1.5 m
-        rows = barrier_rows(geo, pairs, self.point_map(), c.gamma, c.d_min, 0.0, None, smax)
+        rows = barrier_rows(geo, pairs, None if A is not None else self.point_map(), c.gamma, c.d_min, 0.0, None,
+                            smax, vertex_maps=A)
         H, g = self._cost(q, z, targets, z_nom)
 
         sol = solve_qp(H, g, rows.G, rows.h, lb, ub, c.solver)
@@ -274,16 +372,15 @@ class EndEffectorFilter:
             qp_ms += ms
         x = np.where(np.isfinite(x), x, 0.0)
         t_check = time.perf_counter()
-        if len(pairs):
-            x = self._exact_step(q, x, pairs, prims, cloud, mask)
+        if len(pairs) and not self._linear_step_is_exact(x, rows, pairs):
+            x = self._exact_step(q, x, pairs, prims)
         check_ms = (time.perf_counter() - t_check) * 1e3
         q_next = q.copy()
         q_next[self.arm_q] += x[: self.n_arm]
         dz = x[self.n_arm] if self.use_height else 0.0
         if self.height_q is not None:
             q_next[self.height_q] += dz
-        hands = self._hand_positions(q_next, dz)
-        geo.update(q, jacobians=True)  # leave the geometry at the input configuration
+        hands = self._hand_positions(q_next)
         return EndEffectorResult(
             command=x,
             feasible=bool(feasible),
@@ -300,26 +397,32 @@ class EndEffectorFilter:
             hand_positions=hands,
         )
 
-    def _pair_distances_at(self, q_next, dz_virtual, pairs: PairDistances, prims, cloud) -> np.ndarray:
-        """Exact distances of the same (primitive, obstacle / point) pairs at a candidate."""
+    def _linear_step_is_exact(self, x: np.ndarray, rows, pairs: PairDistances) -> bool:
+        """True when every row holds with slack >= the remainder bound E of the step."""
+        if not self._remainder_bound_valid:
+            return False
+        if rows.inactive:
+            return True  # every row was dropped with E_max included
+        e = self._remainder(np.abs(x))
+        slack = rows.h - rows.G @ x
+        return bool(np.all(slack >= e[pairs.geometry[rows.pair]] + 1e-12))
+
+    def _lower_bounds_at(self, q_next, dz_virtual, pairs: PairDistances, prims) -> np.ndarray:
+        """Lower bound on the exact h_next + d_min of every pair (supporting planes at the exact
+        forward kinematics; Coal's exact distance where that is larger for a primitive pair)."""
         geo = self.geometry
-        geo.update(q_next, jacobians=False, z_offset=dz_virtual)
-        d = np.empty(len(pairs))
-        is_pt = pairs.obstacle == CLOUD
-        if np.any(is_pt):
-            d[is_pt] = point_primitive_distances(geo, pairs.geometry[is_pt], pairs.obstacle_point[is_pt])[0]
-        import coal
+        R, t, V = geo.poses_at(q_next, self.data, dz_virtual)
+        g = pairs.geometry
+        Vg = V[g]
+        plane = np.einsum("pkj,pj->pk", Vg - pairs.core_point[:, None, :], pairs.normal)
+        plane = np.where(geo.vertex_mask[g], plane, np.inf).min(axis=1)
+        return pairs.distance - pairs.offsets + plane, R, t
 
-        req = coal.DistanceRequest()
-        for k in np.flatnonzero(~is_pt).tolist():
-            gi, oi = int(pairs.geometry[k]), int(pairs.obstacle[k])
-            d[k] = coal.distance(geo.shapes[gi], geo.transforms[gi], prims.shapes[oi], prims.transforms[oi], req, coal.DistanceResult())
-        return d
-
-    def _exact_step(self, q, x, pairs, prims, cloud, mask) -> np.ndarray:
+    def _exact_step(self, q, x, pairs, prims) -> np.ndarray:
         c = self.config
         h = pairs.distance - c.d_min
-        need = (1.0 - c.gamma) * h
+        need = (1.0 - c.gamma) * reference_barrier(pairs, h)
+        is_prim = np.flatnonzero(pairs.obstacle != CLOUD)
         for _ in range(c.backtracking_steps + 1):
             if not np.any(x):
                 return x
@@ -331,9 +434,15 @@ class EndEffectorFilter:
                 dz_virtual = 0.0
             else:
                 dz_virtual = dz
-            h_next = self._pair_distances_at(q_next, dz_virtual, pairs, prims, cloud) - c.d_min
-            # pairs already violating may only improve
-            ok = (h_next >= need - 1e-9) | (h_next >= h)
+            lower, R, t = self._lower_bounds_at(q_next, dz_virtual, pairs, prims)
+            h_next = lower - c.d_min
+            ok = (h_next >= need - 1e-12) | (h_next >= h - pairs.offsets)
+            for k in is_prim[~ok[is_prim]].tolist():  # the plane bound failed: exact distance
+                gi, oi = int(pairs.geometry[k]), int(pairs.obstacle[k])
+                tf = coal.Transform3s(R[gi], t[gi])
+                d = coal.distance(self.geometry.shapes[gi], tf, prims.shapes[oi], prims.transforms[oi],
+                                  coal.DistanceRequest(), coal.DistanceResult())
+                ok[k] = (d - c.d_min >= need[k] - 1e-12) or (d - c.d_min >= h[k])
             if np.all(ok):
                 return x
             x = 0.5 * x

@@ -200,6 +200,13 @@ class ProtectedGeometry:
         self.joints_used = np.unique(self.parent_joints)
         self._joint_slot = {int(j): k for k, j in enumerate(self.joints_used)}
         self.geometry_joint_slot = np.array([self._joint_slot[int(j)] for j in self.parent_joints])
+        self._joints_list = [int(j) for j in self.joints_used]
+        # the cloud cull clamps boxes on 3 axes, capsules on z only, spheres on none: ordering
+        # the primitives box, capsule, sphere makes the clamped rows contiguous slices
+        self.cull_order = np.argsort(np.array([(BOX, CAPSULE, SPHERE).index(k) for k in self.kinds]), kind="stable")
+        self._scratch: dict = {}
+        self._support, self._fast_jacobian, self._jcols = _jacobian_supports(self.model, self.data, self.joints_used)
+        self._origin_R = self._origin_t = None
         if self._q is not None:
             self.update(self._q)
 
@@ -231,47 +238,197 @@ class ProtectedGeometry:
             pin.computeJointJacobians(model, data, q)
         else:
             pin.forwardKinematics(model, data, q)
-        joint_R = np.empty((len(self.joints_used), 3, 3))
-        joint_t = np.empty((len(self.joints_used), 3))
-        for k, j in enumerate(self.joints_used):
-            m = data.oMi[int(j)]
-            joint_R[k] = m.rotation
-            joint_t[k] = m.translation
+        self._has_jacobians = bool(jacobians)
+        self._joint_jacobians = None
+        self._J_world = _velocity_jacobian(data.J, model.nv, self._jcols) if (jacobians and model.nv > 0) else None
+        R, t, V = self._poses(data, z_offset)
+        self.rotations, self.positions, self.vertices = R, t, V
+        self._transforms_stale = True  # set on first use: clouds alone never need them
+
+    def _joint_poses(self, data, z_offset: float):
+        oMi = data.oMi
+        joint_R = np.array([oMi[j].rotation for j in self._joints_list])
+        joint_t = np.array([oMi[j].translation for j in self._joints_list])
         joint_t[:, 2] += z_offset
+        return joint_R, joint_t
+
+    def _poses(self, data, z_offset: float):
+        joint_R, joint_t = self._joint_poses(data, z_offset)
         self.joint_origins = joint_t
-        if jacobians:
-            jac = np.zeros((len(self.joints_used), 6, model.nv))
-            for k, j in enumerate(self.joints_used):
-                if j == 0 or model.nv == 0:
-                    continue  # the root (base) frame does not move with q
-                jac[k] = pin.getJointJacobian(model, data, int(j), pin.LOCAL_WORLD_ALIGNED)
-            self.joint_jacobians = jac
         slot = self.geometry_joint_slot
         jr, jt = joint_R[slot], joint_t[slot]
-        self.rotations = jr @ self._place_R
-        self.positions = jt + np.einsum("gij,gj->gi", jr, self._place_t)
-        self.vertices = self.positions[:, None, :] + np.einsum(
-            "gij,gkj->gki", self.rotations, self.local_vertices
-        )
-        for tf, R, t in zip(self._transforms, self.rotations, self.positions):
-            tf.setRotation(R)
-            tf.setTranslation(t)
+        R = jr @ self._place_R
+        t = jt + (jr @ self._place_t[:, :, None])[:, :, 0]
+        V = t[:, None, :] + self.local_vertices @ R.transpose(0, 2, 1)
+        return R, t, V
+
+    def poses_at(self, q: np.ndarray, data, z_offset: float = 0.0):
+        """(rotations (G,3,3), positions (G,3), core vertices (G,8,3)) at another
+        configuration, computed in ``data`` (a ``model.createData()`` of the caller), leaving
+        this object's state untouched."""
+        pin.forwardKinematics(self.model, data, q)
+        oMi = data.oMi
+        joint_R = np.array([oMi[j].rotation for j in self._joints_list])
+        joint_t = np.array([oMi[j].translation for j in self._joints_list])
+        joint_t[:, 2] += z_offset
+        slot = self.geometry_joint_slot
+        jr, jt = joint_R[slot], joint_t[slot]
+        R = jr @ self._place_R
+        t = jt + (jr @ self._place_t[:, :, None])[:, :, 0]
+        return R, t, t[:, None, :] + self.local_vertices @ R.transpose(0, 2, 1)
+
+    def vertices_at(self, q: np.ndarray, data, z_offset: float = 0.0) -> np.ndarray:
+        """Core vertices (G, 8, 3) at another configuration (see :meth:`poses_at`)."""
+        return self.poses_at(q, data, z_offset)[2]
+
+    def joint_support(self, joint: int) -> tuple[np.ndarray, bool]:
+        """(velocity columns (nv,) bool that move ``joint``, whether the fast ``data.J`` path
+        is exact for it)."""
+        cache = self.__dict__.setdefault("_support_cache", {})
+        if joint not in cache:
+            if joint in self._joint_slot:
+                k = self._joint_slot[joint]
+                cache[joint] = (self._support[k], bool(self._fast_jacobian[k]))
+            else:
+                sup, ok, _ = _jacobian_supports(self.model, self.model.createData(), np.array([joint]))
+                cache[joint] = (sup[0], bool(ok[0]))
+        return cache[joint]
+
+    def world_jacobian(self) -> np.ndarray:
+        """(6, nv) world-frame Jacobian columns of the last ``update(q, jacobians=True)``."""
+        if self._J_world is None:
+            raise AttributeError("world_jacobian: call update(q, jacobians=True) first")
+        return self._J_world
+
+    @property
+    def joint_jacobians(self) -> np.ndarray:
+        """(J, 6, nv) world-aligned Jacobians of the parent joints at their origins."""
+        if not getattr(self, "_has_jacobians", False):
+            raise AttributeError("joint_jacobians: call update(q, jacobians=True) first")
+        if self._joint_jacobians is None:
+            model, data = self.model, self.data
+            jac = np.zeros((len(self.joints_used), 6, model.nv))
+            for k, j in enumerate(self._joints_list):
+                if j == 0 or model.nv == 0:
+                    continue  # the root (base) frame does not move with q
+                jac[k] = np.reshape(pin.getJointJacobian(model, data, j, pin.LOCAL_WORLD_ALIGNED), (6, -1))
+            self._joint_jacobians = jac
+        return self._joint_jacobians
+
+    def scratch(self, name: str, shape: tuple, dtype) -> np.ndarray:
+        """A reusable work array (the cloud cull allocates ~1 MB per call otherwise)."""
+        key = (name, shape, np.dtype(dtype).str)
+        buf = self._scratch.get(key)
+        if buf is None:
+            if len(self._scratch) > 32:
+                self._scratch.clear()
+            buf = self._scratch[key] = np.empty(shape, dtype)
+        return buf
 
     @property
     def transforms(self) -> list:
         """coal.Transform3s of each primitive at the last :meth:`update` (base frame)."""
+        if getattr(self, "_transforms_stale", False):
+            for tf, Rg, tg in zip(self._transforms, self.rotations, self.positions):
+                tf.setRotation(Rg)
+                tf.setTranslation(tg)
+            self._transforms_stale = False
         return self._transforms
 
-    def point_jacobians(self, geometry_index: np.ndarray, points: np.ndarray) -> np.ndarray:
+    def point_jacobians(self, geometry_index: np.ndarray, points: np.ndarray, columns=None) -> np.ndarray:
         """Linear Jacobians (P, 3, nv) of base-frame points rigidly attached to primitives.
 
-        ``J_p = J_v - [p - o_j]_x J_w`` with (J_v, J_w) the parent joint's world-aligned
-        Jacobian at its origin o_j.
+        ``J_p = J_v - p x J_w`` with (J_v, J_w) the world-frame Jacobian columns of the parent
+        joint's supporting joints (Pinocchio's ``data.J``, linear part at the base origin).
+        ``columns`` (optional) selects velocity columns (the result is then (P, 3, len)).
         """
         slot = self.geometry_joint_slot[geometry_index]
-        jac = self.joint_jacobians[slot]
-        r = points - self.joint_origins[slot]
-        jv, jw = jac[:, :3, :], jac[:, 3:, :]
-        # [r]_x J_w, row by row: (r x w_col)
-        cross = np.cross(r[:, :, None], jw, axis=1)
-        return jv - cross
+        return self.joint_point_jacobians(slot, points, columns)
+
+    def joint_point_jacobians(self, slot: np.ndarray, points: np.ndarray, columns=None) -> np.ndarray:
+        """As :meth:`point_jacobians`, for points attached to joint slots (index into
+        ``joints_used``)."""
+        slot = np.asarray(slot)
+        nv = self.model.nv
+        cols = np.arange(nv) if columns is None else np.asarray(columns)
+        if self._J_world is None or not getattr(self, "_has_jacobians", False):
+            raise AttributeError("point_jacobians: call update(q, jacobians=True) first")
+        Jw = self._J_world[:, cols]  # (6, c) world frame
+        sup = self._support[slot][:, cols]  # (P, c)
+        p = points
+        wx, wy, wz = Jw[3], Jw[4], Jw[5]
+        px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        v = np.empty((len(p), 3, len(cols)))
+        # J_v - p x J_w, component by component (np.cross costs ~20 us of axis juggling)
+        v[:, 0] = Jw[0] - (py * wz - pz * wy)
+        v[:, 1] = Jw[1] - (pz * wx - px * wz)
+        v[:, 2] = Jw[2] - (px * wy - py * wx)
+        v *= sup[:, None, :]
+        slow = ~self._fast_jacobian[slot]
+        if np.any(slow):  # joints whose Jacobian data.J does not give by masking (mimic joints)
+            jac = self.joint_jacobians
+            for i in np.flatnonzero(slow).tolist():
+                jj = jac[slot[i]][:, cols]
+                r = p[i] - self.joint_origins[slot[i]]
+                v[i] = jj[:3] - np.cross(r[:, None], jj[3:], axis=0)
+        return v
+
+
+def _jacobian_supports(model: pin.Model, data, joints_used):
+    """Velocity columns moving each used joint, and whether masking ``data.J`` with them gives
+    that joint's Jacobian exactly (checked once at a random configuration; chains through mimic
+    joints take the slow per-joint path).
+
+    Returns (support (J, nv) bool, fast (J,) bool, (ext_cols, v_cols)): ``data.J`` has one
+    column per joint velocity (mimic joints included); its column ext_cols[i] is velocity v_cols[i].
+    """
+    nv = model.nv
+    support = np.zeros((len(joints_used), nv), dtype=bool)
+    ok = np.ones(len(joints_used), dtype=bool)
+    ext_cols, v_cols = [], []
+    for a in range(1, model.njoints):
+        jm = model.joints[a]
+        if jm.nv > 0 and "Mimic" not in jm.shortname():
+            ext_cols += list(range(jm.idx_vExtended, jm.idx_vExtended + jm.nv))
+            v_cols += list(range(jm.idx_v, jm.idx_v + jm.nv))
+    cols = (np.array(ext_cols, dtype=np.int64), np.array(v_cols, dtype=np.int64))
+    if nv == 0:
+        return support, ok, cols
+    for k, j in enumerate(joints_used):
+        a = int(j)
+        while a > 0:
+            jm = model.joints[a]
+            if "Mimic" in jm.shortname():
+                ok[k] = False
+            elif jm.nv > 0:
+                support[k, jm.idx_v : jm.idx_v + jm.nv] = True
+            a = model.parents[a]
+    rng_q = pin.neutral(model)
+    try:
+        lo = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -1.0)
+        hi = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, 1.0)
+        rng_q = pin.randomConfiguration(model, np.maximum(lo, -3.0), np.minimum(hi, 3.0))
+    except Exception:  # pragma: no cover - models without usable limits
+        pass
+    pin.computeJointJacobians(model, data, rng_q)
+    J = _velocity_jacobian(data.J, nv, cols)
+    for k, j in enumerate(joints_used):
+        if int(j) == 0 or not ok[k]:
+            continue
+        ref = np.reshape(pin.getJointJacobian(model, data, int(j), pin.LOCAL_WORLD_ALIGNED), (6, -1))
+        o = data.oMi[int(j)].translation
+        Jm = J * support[k]
+        lin = Jm[:3] - np.cross(o[:, None], Jm[3:], axis=0)
+        ok[k] = np.allclose(lin, ref[:3], atol=1e-9) and np.allclose(Jm[3:], ref[3:], atol=1e-9)
+    return support, ok, cols
+
+
+def _velocity_jacobian(J_ext: np.ndarray, nv: int, cols) -> np.ndarray:
+    """World-frame joint-space Jacobian (6, nv) from ``data.J`` (6, nv_extended), without the
+    mimic joints' columns (only used for chains that contain none)."""
+    J_ext = np.asarray(J_ext).reshape(6, -1)  # Pinocchio returns a 1-dof Jacobian as 1-D
+    if J_ext.shape[1] == nv and len(cols[0]) == nv:
+        return J_ext
+    out = np.zeros((6, nv))
+    out[:, cols[1]] = J_ext[:, cols[0]]
+    return out

@@ -7,6 +7,7 @@ Both kinds are plain containers; distances to them are computed in
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import coal
 import numpy as np
@@ -85,7 +86,6 @@ class PointCloudObstacles:
     name: str = "cloud"
     n_ignored: int = field(init=False)
     valid_points: np.ndarray = field(init=False, repr=False)
-    points32h: np.ndarray = field(init=False, repr=False)
     _cells: dict = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -102,14 +102,24 @@ class PointCloudObstacles:
                 raise ValueError(f"mask: expected shape ({len(pts)},), got {mask.shape}")
             mask = mask.astype(bool)
         pts = pts.astype(np.float64, copy=False)
-        finite = np.all(np.isfinite(pts), axis=1)
+        if np.isfinite(pts).all():  # the common case; the per-row test below is 20x slower
+            finite = np.ones(len(pts), dtype=bool)
+        else:
+            finite = np.isfinite(pts).all(axis=1)
         keep = mask & finite
-        object.__setattr__(self, "n_ignored", int(np.count_nonzero(mask & ~finite)))
-        object.__setattr__(self, "valid_points", np.ascontiguousarray(pts[keep]))
+        n_ignored = int(len(pts) - np.count_nonzero(finite)) if self.mask is None else int(np.count_nonzero(mask & ~finite))
+        object.__setattr__(self, "n_ignored", n_ignored)
+        # a private copy: the filters must not see later edits of the caller's array
+        valid = pts.copy() if n_ignored == 0 and self.mask is None else pts[keep]
+        object.__setattr__(self, "valid_points", np.ascontiguousarray(valid))
+        object.__setattr__(self, "_cells", {})
+
+    @cached_property
+    def points32h(self) -> np.ndarray:
+        """(4, N) float32 homogeneous valid points (rows x, y, z, 1), for the distance cull."""
         ph = np.ones((4, len(self.valid_points)), dtype=np.float32)
         ph[:3] = self.valid_points.T
-        object.__setattr__(self, "points32h", ph)
-        object.__setattr__(self, "_cells", {})
+        return ph
 
     def cells(self, cell_size: float) -> np.ndarray:
         """Integer id (N,) of the cubic cell of side ``cell_size`` [m] holding each valid point

@@ -1,0 +1,220 @@
+"""Point clouds: the filters keep every point beyond d_min in closed loop, and brake smoothly.
+
+Forward invariance is checked with exact distances to *every* point of the cloud (no band, no
+clusters), so a row reduction that dropped or under-covered a point would show up here.
+"""
+
+from __future__ import annotations
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from recal.safety import (
+    BaseFilterConfig,
+    BaseVelocityFilter,
+    EndEffectorFilter,
+    EndEffectorFilterConfig,
+    PointCloudObstacles,
+    PrimitiveObstacles,
+    ProtectedGeometry,
+    compute_distances,
+)
+from recal.safety.toy_models import planar_arm, single_primitive
+
+from safety_scenes import random_rotation, se2_step
+
+PERIODS = [0.002, 0.01, 0.02, 0.05]
+SETTINGS = settings(max_examples=1000, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+
+
+def _cloud_min_h(geo, q, points, d_min, mask=None, z_offset=0.0):
+    geo.update(q, jacobians=False, z_offset=z_offset)
+    pairs = compute_distances(geo, None, PointCloudObstacles(points), 10.0, None, None, mask)
+    return np.inf if len(pairs) == 0 else float(pairs.distance.min() - d_min)
+
+
+def _surface_points(rng, n, centre, normal, extent, noise):
+    """n noisy points on a square patch of side 2*extent through centre, facing normal."""
+    normal = normal / np.linalg.norm(normal)
+    a = np.cross(normal, [0.0, 0.0, 1.0] if abs(normal[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    uv = rng.uniform(-extent, extent, (n, 2))
+    return centre + uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0.0, noise, (n, 3))
+
+
+def _cloud_scene(rng, around: np.ndarray, reach: float):
+    """Walls (noisy planar patches) and clutter (a few loose points) around a point."""
+    parts = []
+    for _ in range(int(rng.integers(1, 3))):
+        direction = rng.normal(size=3)
+        direction[2] *= 0.3
+        direction /= np.linalg.norm(direction)
+        centre = around + direction * rng.uniform(0.3, reach)
+        parts.append(_surface_points(rng, int(rng.integers(40, 150)), centre, -direction, rng.uniform(0.1, 0.5),
+                                     rng.choice([0.0, 0.003])))
+    parts.append(around + rng.uniform(-reach, reach, (int(rng.integers(0, 20)), 3)))
+    return np.vstack(parts)
+
+
+def _to_base(points_world, pose):
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (points_world - np.array([pose[0], pose[1], 0.0])) @ R
+
+
+@pytest.mark.parametrize("cluster_size", [None, 0.1])
+def test_base_filter_keeps_every_point_beyond_d_min(cluster_size):
+    dt, steps = 0.02, 12
+    cfg = BaseFilterConfig(dt=dt, v_max=(1.0, 1.0, 1.0), detection_range=0.5, cluster_size=cluster_size)
+
+    @SETTINGS
+    @given(st.integers(0, 2**32 - 1))
+    def run(seed):
+        rng = np.random.default_rng(seed)
+        kind = str(rng.choice(["sphere", "capsule", "box"]))
+        size = {"sphere": (rng.uniform(0.05, 0.3),), "capsule": (rng.uniform(0.04, 0.15), rng.uniform(0.1, 0.8)),
+                "box": tuple(rng.uniform(0.1, 0.6, 3))}[kind]
+        model, gmodel = single_primitive(kind, size)
+        gmodel.geometryObjects[0].placement = pin.SE3(random_rotation(rng), np.append(rng.uniform(-0.2, 0.2, 2), 0.0))
+        geo = ProtectedGeometry(model, gmodel)
+        cloud = _cloud_scene(rng, np.zeros(3), 0.9)
+        q = np.zeros(0)
+        pose = np.zeros(3)
+        h = _cloud_min_h(geo, q, cloud, cfg.d_min)
+        if not h >= 0.0:
+            return  # not a safe start
+        heading = rng.uniform(-np.pi, np.pi)
+        nominal = np.array([np.cos(heading), np.sin(heading), rng.uniform(-1.0, 1.0)])
+        flt = BaseVelocityFilter(geo, cfg)
+        prev = None
+        for _ in range(steps):
+            res = flt.filter(q, nominal, PointCloudObstacles(_to_base(cloud, pose)), prev)
+            assert np.all(np.isfinite(res.command))
+            pose = se2_step(pose, res.command, dt)
+            prev = res.command
+            h_next = _cloud_min_h(geo, q, _to_base(cloud, pose), cfg.d_min)
+            assert h_next >= -1e-9, (seed, h_next)
+            # the discrete barrier condition on the cloud's minimum (the nearest points may
+            # change between steps; their minimum still decays at most geometrically)
+            assert h_next >= (1.0 - cfg.gamma) * min(h, cfg.detection_range - cfg.d_min - 0.1) - 1e-9, (seed, h, h_next)
+            h = h_next
+
+    run()
+
+
+def test_end_effector_filter_keeps_every_point_beyond_d_min():
+    dt, steps = 0.02, 8
+
+    @SETTINGS
+    @given(st.integers(0, 2**32 - 1))
+    def run(seed):
+        rng = np.random.default_rng(seed)
+        model, gmodel = planar_arm(3, link_length=0.25, radius=0.04, spatial=bool(rng.integers(2)))
+        geo = ProtectedGeometry(model, gmodel)
+        cfg = EndEffectorFilterConfig(dt=dt, posture_weight=0.0, detection_range=0.4,
+                                      cluster_size=[None, 0.1][int(rng.integers(2))])
+        flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], config=cfg, use_height=True,
+                                protected_names=geo.names)
+        cloud = _cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
+        for _ in range(10):
+            q = rng.uniform(-2.0, 2.0, model.nq)
+            if _cloud_min_h(geo, q, cloud, cfg.d_min) >= 0.0:
+                break
+        else:
+            return  # no safe start found
+        target = cloud[int(rng.integers(len(cloud)))][None, :]  # reach into the cloud
+        z = 0.0
+        for _ in range(steps):
+            res = flt.filter(q, z + rng.uniform(-0.1, 0.1), target, PointCloudObstacles(cloud - [0.0, 0.0, z]),
+                             current_height=z)
+            q = q.copy()
+            q[:] = res.arm_joint_targets
+            z = res.height_target
+            h = _cloud_min_h(geo, q, cloud - [0.0, 0.0, z], cfg.d_min)
+            assert h >= -1e-9, (seed, h)
+
+    run()
+
+
+def _slider_hand():
+    """A sphere hand (r 0.05) on a prismatic x joint, 1 m/s limit: a hand driven along x."""
+    model = pin.Model()
+    j = model.addJoint(0, pin.JointModelPX(), pin.SE3.Identity(), "slide")
+    model.lowerPositionLimit[0], model.upperPositionLimit[0], model.velocityLimit[0] = -5.0, 5.0, 1.0
+    model.appendBodyToJoint(j, pin.Inertia.FromSphere(1.0, 0.05), pin.SE3.Identity())
+    model.addFrame(pin.Frame("hand", j, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    gmodel = pin.GeometryModel()
+    gmodel.addGeometryObject(pin.GeometryObject("hand", j, pin.SE3.Identity(), coal.Sphere(0.05)))
+    return model, gmodel
+
+
+@pytest.mark.parametrize("obstacle", ["box", "cloud"])
+@pytest.mark.parametrize("dt", PERIODS)
+def test_end_effector_braking_toward_a_wall_never_crosses_d_min(dt, obstacle):
+    model, gmodel = _slider_hand()
+    geo = ProtectedGeometry(model, gmodel)
+    cfg = EndEffectorFilterConfig(dt=dt, d_min=0.03, detection_range=0.4, posture_weight=0.0, damping=1e-9)
+    flt = EndEffectorFilter(geo, ["slide"], ["hand"], config=cfg, use_height=False)
+    face = 1.0
+    if obstacle == "box":
+        wall = PrimitiveObstacles([coal.Box(0.2, 4.0, 4.0)], [np.array([face + 0.1, 0.0, 0.0])])
+    else:
+        yz = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 41)), -1).reshape(-1, 2)
+        wall = PointCloudObstacles(np.column_stack([np.full(len(yz), face), yz]))
+    q = np.zeros(1)
+    hs, vs = [], []
+    for _ in range(int(round(2.5 / dt))):
+        res = flt.filter(q, None, np.array([[q[0] + 1.0, 0.0, 0.0]]), wall)  # pulled at 1 m/s
+        vs.append(res.command[0] / dt)
+        q = res.arm_joint_targets.copy()
+        hs.append(face - q[0] - 0.05 - cfg.d_min)
+    hs, vs = np.array(hs), np.array(vs)
+    assert hs.min() >= -1e-12  # never crosses d_min
+    assert np.all(np.diff(vs) <= 1e-9)  # slows monotonically, no bang-bang
+    assert vs[np.argmax(hs < 0.05)] < 0.5  # brakes before the margin
+    assert hs[-1] < 0.01  # and does approach it
+
+
+def test_cloud_clusters_cover_every_point():
+    """Each cluster's pair, shifted by its offset, lower-bounds every point it stands for,
+    under random rigid motions (the supporting-plane bound of the module docstring)."""
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        kind = ["sphere", "capsule", "box"][trial % 3]
+        size = {"sphere": (0.15,), "capsule": (0.08, 0.5), "box": (0.3, 0.2, 0.4)}[kind]
+        model, gmodel = single_primitive(kind, size)
+        gmodel.geometryObjects[0].placement = pin.SE3(random_rotation(rng), np.zeros(3))
+        geo = ProtectedGeometry(model, gmodel)
+        geo.update(np.zeros(0))
+        cloud = PointCloudObstacles(_cloud_scene(rng, np.zeros(3), 0.7))
+        exact = compute_distances(geo, None, cloud, 0.6, None, None)
+        clustered = compute_distances(geo, None, cloud, 0.6, 0.1, None)
+        if len(exact) == 0:
+            continue
+        assert clustered.distance.min() == exact.distance.min()  # the minimum stays exact
+        # a random small rigid motion of the primitive: every point keeps the bound
+        R = random_rotation(rng) if rng.uniform() < 0.5 else np.eye(3)
+        angle_scale = 0.05
+        R = np.eye(3) + angle_scale * (R - np.eye(3))
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt
+        t = rng.normal(0, 0.03, 3)
+        V = geo.vertices[0][geo.vertex_mask[0]] @ R.T + t
+        bound = np.min((V[None] - clustered.core_point[:, None, :]) @ clustered.normal[:, :, None], axis=1)[:, 0]
+        bound += clustered.distance - clustered.offsets
+        # every point is covered by a pair of its own cell (the cluster's, or its own if split)
+        cell = np.floor(cloud.valid_points * (1.0 / 0.1)).astype(np.int64)
+        pair_cell = cell[clustered.point_index]
+        in_range = exact.point_index
+        moved = PointCloudObstacles((cloud.valid_points[in_range] - t) @ R)  # seen from the moved primitive
+        d_moved = compute_distances(geo, None, moved, 10.0, None, None)
+        for j, dj in zip(d_moved.point_index, d_moved.distance):
+            x_cell = cell[in_range[j]]
+            own = np.all(pair_cell == x_cell, axis=1)
+            assert np.any(own), (trial, j)
+            assert dj >= bound[own].min() - 1e-9, (trial, j, dj, bound[own].min())
