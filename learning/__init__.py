@@ -1,1 +1,52 @@
+"""recal.learning: the RECAL student, its PointNet and Voxel baselines, and distillation.
 
+- Features and the running normaliser (:mod:`.features`).
+- Geometry encoders, one per module (:mod:`.recal_encoder`, :mod:`.pointnet_encoder`,
+  :mod:`.voxel_encoder`) behind one recurrent policy (:mod:`.policy`).
+- Sharded episode data and 64-step chunks (:mod:`.dataset`), the distillation runner
+  (:mod:`.distill`), DAgger collection (:mod:`.dagger`) and the deployable ``StudentAdapter`` (:mod:`.student`).
+
+Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandAdapter``.
+"""
+
+from .dagger import DAggerCollector, hold_arms_blind
+from .dataset import ChunkDataset, ShardWriter, load_manifest, manifest_hash, merge_manifests
+from .distill import DistillConfig, DistillationTrainer, cosine_lr, label_weight, load_checkpoint
+from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
+                       observation_arrays, step_features)
+from .pointnet_encoder import PointNetEncoder
+from .policy import ENCODERS, RecurrentPolicy, make_encoder
+from .recal_encoder import RecalEncoder
+from .student import CommandLimits, StudentAdapter, benchmark_inference, synthetic_observation
+from .voxel_encoder import VoxelEncoder
+
+__all__ = [
+    "ChunkDataset",
+    "DAggerCollector",
+    "CommandLimits",
+    "DistillConfig",
+    "DistillationTrainer",
+    "ENCODERS",
+    "PointNetEncoder",
+    "RecalEncoder",
+    "RecurrentPolicy",
+    "RunningNormalizer",
+    "ShardWriter",
+    "StudentAdapter",
+    "VoxelEncoder",
+    "batch_observations",
+    "benchmark_inference",
+    "collate_features",
+    "command_vector",
+    "cosine_lr",
+    "label_weight",
+    "hold_arms_blind",
+    "load_checkpoint",
+    "load_manifest",
+    "make_encoder",
+    "manifest_hash",
+    "merge_manifests",
+    "observation_arrays",
+    "step_features",
+    "synthetic_observation",
+]

@@ -1,0 +1,74 @@
+"""DAgger-style collection: the student acts, the teacher labels, a ShardWriter records.
+
+Simulator-agnostic: the caller runs the episode loop and calls ``step`` once per control step
+with what the simulator gave it. Each step
+
+    label  = teacher.adapt(observation, command, privileged)      the teacher's c^tea
+    blind  = blind_fn(observation, command)                        the IK-only command
+    weight = label_weight(blind, label)                            emphasis on corrections
+    act    = teacher's c^tea with probability beta, else the student's c^
+
+so the data covers the states the student itself visits (beta = 1: plain behaviour cloning
+of the teacher; anneal beta toward 0 over collection rounds). Both adapters are reset at
+``begin_episode``; the student never receives the privileged scene.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from recal.digit.adapters import CommandAdapter
+from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
+
+from .dataset import ShardWriter
+from .distill import label_weight
+from .features import ARM_SLICE
+
+
+def hold_arms_blind(observation: Observation, command: Command) -> WBCCommand:
+    """A blind command without IK: the commanded base motion and the current arm joints.
+    Pass an IK-based ``blind_fn`` (e.g. ``lambda o, c: HandIK()(c, o.joint_pos[12:20])``) for
+    the true blind pipeline."""
+    return WBCCommand(command.v, command.omega, command.eta, observation.joint_pos[ARM_SLICE])
+
+
+class DAggerCollector:
+    """teacher, student: ``CommandAdapter``s (student None = teacher-only collection);
+    beta: probability that the teacher's command is executed; rng: for that coin."""
+
+    def __init__(self, teacher: CommandAdapter, writer: ShardWriter, student: CommandAdapter | None = None,
+                 beta: float = 0.0, blind_fn: Callable[[Observation, Command], WBCCommand] = hold_arms_blind,
+                 rng: np.random.Generator | None = None):
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
+        self.teacher, self.student, self.writer = teacher, student, writer
+        self.beta = 1.0 if student is None else float(beta)
+        self.blind_fn = blind_fn
+        self.rng = rng or np.random.default_rng(0)
+
+    def begin_episode(self, observation: Observation, episode_id, task: str = "", level: str = "", seed: int = 0) -> bool:
+        """Reset both adapters and start recording; False (and nothing recorded) if the
+        writer already has this episode, so a restarted collection skips it."""
+        if self.writer.is_done(episode_id):
+            return False
+        self.teacher.reset(observation)
+        if self.student is not None:
+            self.student.reset(observation)
+        self.writer.begin_episode(episode_id, task, level, seed)
+        return True
+
+    def step(self, observation: Observation, command: Command, privileged: PrivilegedScene) -> WBCCommand:
+        """Label and record this step; return the command to execute."""
+        label, _ = self.teacher.adapt(observation, command, privileged)
+        blind = self.blind_fn(observation, command).as_vector()
+        self.writer.add(observation, command, label.as_vector(), label_weight(blind, label.as_vector()), blind)
+        if self.student is None or self.rng.random() < self.beta:
+            if self.student is not None:
+                self.student.adapt(observation, command, None)   # keep its recurrent state in step
+            return label
+        return self.student.adapt(observation, command, None)[0]
+
+    def end_episode(self) -> None:
+        self.writer.end_episode()

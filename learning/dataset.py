@@ -1,0 +1,305 @@
+"""Distillation data on disk: per-writer shards of whole episodes, manifests, and 64-step chunks.
+
+Layout of a data folder::
+
+    shard-<writer>-<k:05d>.pt     torch.save dict of stacked per-step tensors (see STEP_KEYS)
+    manifest-<writer>.json        what one writer has finished: its shards and their episodes
+    manifest.json                 ``merge_manifests``: all writers together
+
+One ``ShardWriter`` per process, each with its own ``writer_id``: writers never touch each
+other's files, so collection runs in parallel without locks. Files are written to a temporary
+name and renamed, so a crash leaves either the old or the new file, never half of one. An
+episode counts as done once its shard is in the writer's manifest; a restarted writer with the
+same id skips done episodes (``is_done``) and continues its shard numbering. Episodes still
+buffered when a process dies are simply collected again.
+
+``ChunkDataset`` cuts every episode into consecutive ``chunk_len``-step chunks (the last one
+zero-padded, ``mask`` False on padding) for truncated BPTT. Shards are opened with
+``torch.load(mmap=True)`` and kept in a small LRU, so memory stays bounded by the OS page
+cache, not by the data set.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from recal.digit.types import Command, Observation
+
+from .features import WBC_DIM, observation_arrays
+
+FORMAT = "recal-distill-shards"
+FORMAT_VERSION = 1
+#: Per-step tensors of a shard (besides the feature dict): teacher label c^tea (12), the
+#: per-component loss weight (12), the blind (IK-only) command (12, NaN when not given), and
+#: the shard-local episode index of the step.
+LABEL_KEYS = ("label", "weight", "blind")
+
+
+def _atomic_write_bytes(path: str, write) -> None:
+    tmp = f"{path}.tmp.{os.getpid()}"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _write_json(path: str, data: dict) -> None:
+    def write(tmp):
+        with open(tmp, "w") as fh:
+            json.dump(data, fh, indent=1, sort_keys=True)
+    _atomic_write_bytes(path, write)
+
+
+@dataclass
+class _Episode:
+    episode_id: str
+    task: str
+    level: str
+    seed: int
+    teacher: str
+    steps: list[dict[str, np.ndarray]]
+
+
+class ShardWriter:
+    """Append labelled steps episode by episode; write shards of at most ``shard_episodes``
+    episodes or ``max_shard_steps`` steps (whichever fills first).
+
+    out_dir: the data folder; writer_id: unique per process and stable across restarts (it
+    names this writer's files); teacher: default teacher name for episodes; version: a data
+    version string recorded in the manifest.
+    """
+
+    def __init__(self, out_dir: str, chunk_len: int = 64, shard_episodes: int = 32, max_shard_steps: int = 8192,
+                 writer_id: str = "w0", teacher: str = "", version: str = "1"):
+        if not writer_id or any(c in writer_id for c in "/\\ "):
+            raise ValueError(f"writer_id: must be a non-empty name without '/', '\\' or spaces, got {writer_id!r}")
+        if chunk_len < 1 or shard_episodes < 1 or max_shard_steps < 1:
+            raise ValueError("chunk_len, shard_episodes, max_shard_steps: must be positive")
+        os.makedirs(out_dir, exist_ok=True)
+        self.out_dir, self.writer_id = out_dir, writer_id
+        self.chunk_len, self.shard_episodes, self.max_shard_steps = chunk_len, shard_episodes, max_shard_steps
+        self.teacher, self.version = teacher, version
+        self.manifest_path = os.path.join(out_dir, f"manifest-{writer_id}.json")
+        if os.path.exists(self.manifest_path):
+            with open(self.manifest_path) as fh:
+                self.manifest = json.load(fh)
+        else:
+            self.manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "writer": writer_id,
+                             "chunk_len": chunk_len, "teacher": teacher, "version": version,
+                             "n_points": None, "shards": [], "episodes": []}
+        self._done = {e["id"] for e in self.manifest["episodes"]}
+        self._pending: list[_Episode] = []
+        self._current: _Episode | None = None
+
+    # -- progress ---------------------------------------------------------------------------
+    @property
+    def done_episodes(self) -> set[str]:
+        """Ids of episodes that are on disk (in this writer's manifest)."""
+        return set(self._done)
+
+    def is_done(self, episode_id) -> bool:
+        return str(episode_id) in self._done
+
+    # -- writing ----------------------------------------------------------------------------
+    def begin_episode(self, episode_id, task: str = "", level: str = "", seed: int = 0, teacher: str | None = None) -> None:
+        if self._current is not None:
+            raise RuntimeError("begin_episode: the previous episode was not ended (call end_episode)")
+        eid = str(episode_id)
+        if eid in self._done or any(e.episode_id == eid for e in self._pending):
+            raise ValueError(f"episode_id: {eid!r} is already written")
+        self._current = _Episode(eid, str(task), str(level), int(seed), self.teacher if teacher is None else teacher, [])
+
+    def add(self, observation: Observation, command: Command, label, weight=1.0, blind=None) -> None:
+        """One step: the student's observation and command, the teacher's WBC command vector
+        ``label`` (12,), a loss weight (scalar or (12,)) and optionally the blind command (12,)."""
+        if self._current is None:
+            raise RuntimeError("add: no episode begun (call begin_episode)")
+        rec = observation_arrays(observation, command)
+        label = np.asarray(label, dtype=np.float32)
+        if label.shape != (WBC_DIM,) or not np.all(np.isfinite(label)):
+            raise ValueError(f"label: expected a finite ({WBC_DIM},) vector, got shape {label.shape}")
+        weight = np.broadcast_to(np.asarray(weight, dtype=np.float32), (WBC_DIM,)).copy()
+        if not np.all(np.isfinite(weight)) or np.any(weight < 0):
+            raise ValueError("weight: must be finite and non-negative")
+        blind = np.full(WBC_DIM, np.nan, np.float32) if blind is None else np.asarray(blind, dtype=np.float32)
+        if blind.shape != (WBC_DIM,):
+            raise ValueError(f"blind: expected shape ({WBC_DIM},), got {blind.shape}")
+        n = self.manifest["n_points"]
+        if n is None:
+            self.manifest["n_points"] = rec["points"].shape[0]
+        elif rec["points"].shape[0] != n:
+            raise ValueError(f"points: this data set has N = {n} points per step, got {rec['points'].shape[0]}")
+        rec.update(label=label, weight=weight, blind=blind)
+        self._current.steps.append(rec)
+
+    def end_episode(self) -> None:
+        """Finish the episode; write a shard when the buffer is full."""
+        if self._current is None:
+            raise RuntimeError("end_episode: no episode begun")
+        ep, self._current = self._current, None
+        if not ep.steps:
+            return
+        self._pending.append(ep)
+        steps = sum(len(e.steps) for e in self._pending)
+        if len(self._pending) >= self.shard_episodes or steps >= self.max_shard_steps:
+            self.flush()
+
+    def discard_episode(self) -> None:
+        """Drop the episode in progress (e.g. it failed)."""
+        self._current = None
+
+    def flush(self) -> None:
+        """Write the buffered episodes as one shard and record them in the manifest."""
+        if not self._pending:
+            return
+        k = len(self.manifest["shards"])
+        name = f"shard-{self.writer_id}-{k:05d}.pt"
+        while os.path.exists(os.path.join(self.out_dir, name)):   # an orphan from a crash: skip its name
+            k += 1
+            name = f"shard-{self.writer_id}-{k:05d}.pt"
+        steps = [s for e in self._pending for s in e.steps]
+        data = {key: torch.from_numpy(np.stack([s[key] for s in steps])) for key in steps[0]}
+        data["episode"] = torch.cat([torch.full((len(e.steps),), i, dtype=torch.int32) for i, e in enumerate(self._pending)])
+        _atomic_write_bytes(os.path.join(self.out_dir, name), lambda tmp: torch.save(data, tmp))
+        start = 0
+        for e in self._pending:
+            self.manifest["episodes"].append({"id": e.episode_id, "task": e.task, "level": e.level, "seed": e.seed,
+                                              "teacher": e.teacher, "shard": name, "start": start,
+                                              "length": len(e.steps)})
+            self._done.add(e.episode_id)
+            start += len(e.steps)
+        self.manifest["shards"].append({"file": name, "episodes": len(self._pending), "steps": len(steps)})
+        _write_json(self.manifest_path, self.manifest)
+        self._pending = []
+
+    def close(self) -> dict:
+        """Flush what is buffered (an unfinished episode is dropped) and return the manifest."""
+        self._current = None
+        self.flush()
+        _write_json(self.manifest_path, self.manifest)
+        return self.manifest
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def load_manifest(data_dir: str) -> dict:
+    """All writers' manifests of a folder merged into one (not written; see ``merge_manifests``)."""
+    paths = sorted(glob.glob(os.path.join(data_dir, "manifest-*.json")))
+    if not paths:
+        raise FileNotFoundError(f"data_dir: no manifest-*.json in {data_dir!r}")
+    merged: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "writers": [], "shards": [],
+                              "episodes": []}
+    seen: dict[str, str] = {}
+    for path in paths:
+        with open(path) as fh:
+            m = json.load(fh)
+        if m.get("format") != FORMAT:
+            raise ValueError(f"{path}: not a {FORMAT} manifest")
+        for key in ("chunk_len", "n_points"):
+            if m.get(key) is not None:
+                if merged.get(key) not in (None, m[key]):
+                    raise ValueError(f"{key}: writers disagree ({merged[key]} vs {m[key]} in {path})")
+                merged[key] = m[key]
+        merged["writers"].append({"writer": m["writer"], "teacher": m["teacher"], "version": m["version"]})
+        merged["shards"].extend(m["shards"])
+        for e in m["episodes"]:
+            if e["id"] in seen:
+                raise ValueError(f"episode {e['id']!r}: written by two writers ({seen[e['id']]}, {m['writer']})")
+            seen[e["id"]] = m["writer"]
+            merged["episodes"].append(e)
+    merged["teachers"] = sorted({e["teacher"] for e in merged["episodes"]})
+    merged["seeds"] = sorted({e["seed"] for e in merged["episodes"]})
+    merged["counts"] = {"shards": len(merged["shards"]), "episodes": len(merged["episodes"]),
+                        "steps": sum(s["steps"] for s in merged["shards"])}
+    return merged
+
+
+def merge_manifests(data_dir: str) -> dict:
+    """Merge every writer's manifest and write the result to ``data_dir/manifest.json``."""
+    merged = load_manifest(data_dir)
+    _write_json(os.path.join(data_dir, "manifest.json"), merged)
+    return merged
+
+
+def manifest_hash(manifest: dict | str) -> str:
+    """sha256 (hex, 16 chars) of a manifest's canonical JSON: which data a checkpoint saw.
+    Accepts a manifest dict or a data folder."""
+    if isinstance(manifest, str):
+        manifest = load_manifest(manifest)
+    blob = json.dumps(manifest, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+class ChunkDataset(Dataset):
+    """Fixed-length chunks of episodes: item k is a dict of (chunk_len, ...) tensors.
+
+    Keys: the feature dict, ``label`` (T, 12), ``weight`` (T, 12), ``blind`` (T, 12), ``mask``
+    (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
+    ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh).
+    max_open_shards bounds how many memory-mapped shards stay open.
+    """
+
+    def __init__(self, data_dir: str, chunk_len: int = 64, max_open_shards: int = 8):
+        self.data_dir, self.chunk_len, self.max_open_shards = data_dir, int(chunk_len), int(max_open_shards)
+        self.manifest = load_manifest(data_dir)
+        self.episodes = self.manifest["episodes"]
+        # (episode index, chunk position, first step in shard, steps in chunk)
+        self.index: list[tuple[int, int, int, int]] = []
+        self.episode_chunks: list[list[int]] = []
+        for ei, e in enumerate(self.episodes):
+            chunks = []
+            for c, s in enumerate(range(0, e["length"], self.chunk_len)):
+                chunks.append(len(self.index))
+                self.index.append((ei, c, e["start"] + s, min(self.chunk_len, e["length"] - s)))
+            self.episode_chunks.append(chunks)
+        self._open: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
+
+    def manifest_hash(self) -> str:
+        return manifest_hash(self.manifest)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _shard(self, name: str) -> dict[str, torch.Tensor]:
+        if name in self._open:
+            self._open.move_to_end(name)
+            return self._open[name]
+        data = torch.load(os.path.join(self.data_dir, name), mmap=True, weights_only=True)
+        self._open[name] = data
+        while len(self._open) > self.max_open_shards:
+            self._open.popitem(last=False)
+        return data
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        ei, c, start, n = self.index[k]
+        shard = self._shard(self.episodes[ei]["shard"])
+        t = self.chunk_len
+        out = {}
+        for key, x in shard.items():
+            if key == "episode":
+                continue
+            piece = x[start : start + n]
+            if n < t:
+                pad = torch.zeros((t - n, *piece.shape[1:]), dtype=piece.dtype)
+                piece = torch.cat([piece, pad])
+            else:
+                piece = piece.clone()
+            out[key] = piece
+        mask = torch.zeros(t, dtype=torch.bool)
+        mask[:n] = True
+        out["mask"] = mask
+        out["episode"] = torch.tensor(ei)
+        out["chunk"] = torch.tensor(c)
+        return out

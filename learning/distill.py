@@ -1,0 +1,262 @@
+"""Distillation: a recurrent student regresses the teacher's WBC command over 64-step chunks.
+
+    L = sum_{t,k} w_tk m_t Huber_beta(c^_tk, c^tea_tk) / (12 sum_t m_t),    beta = 0.1
+
+Huber_beta is PyTorch's ``smooth_l1_loss`` (0.5 x^2 / beta below beta, |x| - beta / 2
+above): quadratic for errors under 0.1 (m/s, rad/s, m, rad), linear beyond, so rare large
+corrections do not dominate the gradient. m_t masks padding; w_tk are the per-component
+weights the writer stored (``label_weight``): larger where the teacher deflects the base or
+moves a hand away from the blind command, the rare events that matter (paper, Student
+Distillation).
+
+Truncated BPTT with carried state: the batch is ``batch_size`` lanes, each walking through
+one episode's chunks in order. The LSTM state is carried (detached) from one chunk to the
+next of the same episode and zeroed when a lane starts a new episode. The learning rate
+follows a cosine from ``lr`` to ``lr_min`` over ``total_iterations`` (then stays at lr_min);
+it is a function of the iteration alone, so a resumed run continues the same schedule.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from .dataset import ChunkDataset
+from .features import FEATURE_KEYS, flat_vector
+from .policy import RecurrentPolicy
+
+CHECKPOINT_FORMAT = "recal-student"
+
+
+def label_weight(blind_vector, teacher_vector, gain: float = 4.0, base_scale: float = 0.1,
+                 height_scale: float = 0.02, arm_scale: float = 0.1) -> np.ndarray:
+    """Per-component loss weights (12,) from how far the teacher moved off the blind command.
+
+    Components are grouped: base (v_x, v_y, omega), height (eta), left arm (u_1..4), right arm
+    (u_5..8). A group's weight is 1 + gain * min(|teacher_g - blind_g| / scale_g, 1), so an
+    unchanged command weighs 1 and a full correction weighs 1 + gain. Scales: 0.1 m/s (rad/s)
+    of base deflection, 2 cm of height, 0.1 rad (norm over the arm's 4 joints) of arm motion:
+    about the smallest corrections a teacher makes on purpose rather than by noise.
+    """
+    blind = np.asarray(blind_vector, dtype=np.float64)
+    teacher = np.asarray(teacher_vector, dtype=np.float64)
+    if blind.shape != (12,) or teacher.shape != (12,):
+        raise ValueError(f"blind_vector, teacher_vector: expected (12,), got {blind.shape}, {teacher.shape}")
+    d = teacher - blind
+    w = np.ones(12, dtype=np.float32)
+    for sl, scale in ((slice(0, 3), base_scale), (slice(3, 4), height_scale), (slice(4, 8), arm_scale),
+                      (slice(8, 12), arm_scale)):
+        w[sl] = 1.0 + gain * min(float(np.linalg.norm(d[sl])) / scale, 1.0)
+    return w
+
+
+def cosine_lr(iteration: int, total: int, lr: float, lr_min: float) -> float:
+    """lr_min + (lr - lr_min) (1 + cos(pi min(i / total, 1))) / 2."""
+    x = min(iteration / max(total, 1), 1.0)
+    return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * x))
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """batch_size: lanes per iteration; total_iterations: length of the cosine schedule;
+    grad_clip: max gradient norm; normalizer_chunks: chunks used to fit the normaliser before
+    the first step; log_every / checkpoint_every in iterations (0 = never)."""
+
+    batch_size: int = 16
+    chunk_len: int = 64
+    lr: float = 1e-4
+    lr_min: float = 1e-5
+    total_iterations: int = 20000
+    weight_decay: float = 1e-4
+    huber_beta: float = 0.1
+    grad_clip: float = 1.0
+    normalizer_chunks: int = 256
+    log_every: int = 10
+    checkpoint_every: int = 1000
+    seed: int = 0
+    progress: bool = True
+    device: str = "cpu"
+
+
+class _CsvLog:
+    def __init__(self, path: str):
+        self.path = path
+        self.fields: list[str] | None = None
+
+    def write(self, row: dict) -> None:
+        new = not os.path.exists(self.path)
+        if self.fields is None:
+            self.fields = list(row)
+        with open(self.path, "a", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+class DistillationTrainer:
+    """Runner in the rsl_rl manner: owns the optimiser, the lanes, logs and checkpoints.
+
+    policy: the student; dataset: a ``ChunkDataset``; log_dir: where metrics.csv (and
+    TensorBoard events, if ``tensorboard`` is installed) and checkpoints go (None: nowhere).
+    """
+
+    def __init__(self, policy: RecurrentPolicy, dataset: ChunkDataset, config: DistillConfig = DistillConfig(),
+                 log_dir: str | None = None):
+        if len(dataset) == 0:
+            raise ValueError("dataset: empty")
+        self.policy = policy.to(config.device)
+        self.dataset, self.config, self.log_dir = dataset, config, log_dir
+        self.optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.iteration = 0
+        self.data_hash = dataset.manifest_hash()
+        self._rng = np.random.default_rng(config.seed)
+        self._queue: list[int] = []
+        self._lanes: list[list[int]] = [[] for _ in range(config.batch_size)]
+        self._hidden = None
+        self._csv = self._tb = None
+        if log_dir is not None:
+            os.makedirs(log_dir, exist_ok=True)
+            self._csv = _CsvLog(os.path.join(log_dir, "metrics.csv"))
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self._tb = SummaryWriter(log_dir)
+            except ImportError:  # tensorboard is optional; the CSV log is always written
+                self._tb = None
+
+    # -- data -------------------------------------------------------------------------------
+    def _next_episode(self) -> int:
+        if not self._queue:
+            self._queue = list(self._rng.permutation(len(self.dataset.episode_chunks)))
+        return int(self._queue.pop())
+
+    def _next_batch(self) -> dict[str, torch.Tensor]:
+        items = []
+        for lane in self._lanes:
+            if not lane:
+                lane.extend(self.dataset.episode_chunks[self._next_episode()])
+            items.append(self.dataset[lane.pop(0)])
+        return {k: torch.stack([it[k] for it in items]).to(self.config.device) for k in items[0]}
+
+    @torch.no_grad()
+    def fit_normalizer(self) -> None:
+        """Fit the policy's normaliser on up to ``normalizer_chunks`` random chunks."""
+        n = min(self.config.normalizer_chunks, len(self.dataset))
+        for k in self._rng.choice(len(self.dataset), size=n, replace=False):
+            item = self.dataset[int(k)]
+            self.policy.normalizer.update(flat_vector(item), item["mask"])
+
+    # -- training ---------------------------------------------------------------------------
+    def loss(self, batch: dict[str, torch.Tensor], hidden=None):
+        """(weighted Huber loss, new hidden) of one batch of chunks."""
+        feats = {k: batch[k] for k in FEATURE_KEYS}
+        pred, hidden = self.policy(feats, hidden, reset=batch["chunk"] == 0)
+        mask = batch["mask"].to(pred.dtype).unsqueeze(-1)
+        per = F.smooth_l1_loss(pred, batch["label"], reduction="none", beta=self.config.huber_beta)
+        loss = (per * batch["weight"] * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1.0)
+        return loss, hidden
+
+    def learn(self, num_iterations: int) -> dict[str, float]:
+        """Run ``num_iterations`` more gradient steps; returns the last logged metrics."""
+        c = self.config
+        if self.policy.normalizer.count.item() == 0:
+            self.fit_normalizer()
+        self.policy.train()
+        metrics: dict[str, float] = {}
+        start = self.iteration
+        bar = tqdm(range(start, start + num_iterations), disable=not c.progress, desc="distill")
+        for it in bar:
+            t0 = time.perf_counter()
+            lr = cosine_lr(it, c.total_iterations, c.lr, c.lr_min)
+            for g in self.optimizer.param_groups:
+                g["lr"] = lr
+            batch = self._next_batch()
+            loss, hidden = self.loss(batch, self._hidden)
+            self._hidden = tuple(h.detach() for h in hidden)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), c.grad_clip)
+            self.optimizer.step()
+            self.iteration = it + 1
+            metrics = {"iteration": self.iteration, "loss": loss.item(), "lr": lr, "grad_norm": float(grad_norm),
+                       "steps": int(batch["mask"].sum()), "seconds": time.perf_counter() - t0}
+            if c.progress:
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+            if c.log_every and self.iteration % c.log_every == 0:
+                self._log(metrics)
+            if self.log_dir and c.checkpoint_every and self.iteration % c.checkpoint_every == 0:
+                self.save(os.path.join(self.log_dir, f"model_{self.iteration}.pt"))
+        if self._tb is not None:
+            self._tb.flush()
+        return metrics
+
+    def _log(self, metrics: dict) -> None:
+        if self._csv is not None:
+            self._csv.write(metrics)
+        if self._tb is not None:
+            for k in ("loss", "lr", "grad_norm"):
+                self._tb.add_scalar(f"distill/{k}", metrics[k], metrics["iteration"])
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": self.policy.state_dict(),
+            "policy_spec": self.policy.spec(),
+            "optimizer": self.optimizer.state_dict(),
+            "iteration": self.iteration,
+            "config": asdict(self.config),
+            "normalizer": self.policy.normalizer.state_dict(),
+            "data_manifest_hash": self.data_hash,
+        }
+
+    def save(self, path: str) -> str:
+        """Write a plain ``torch.save`` dict (atomically) and return the path."""
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        tmp = f"{path}.tmp.{os.getpid()}"
+        torch.save(self.checkpoint(), tmp)
+        os.replace(tmp, path)
+        return path
+
+    def load(self, path: str, strict_data: bool = False) -> None:
+        """Restore model, normaliser, optimiser and iteration from a checkpoint.
+
+        The lanes restart at fresh episodes. strict_data: refuse a checkpoint trained on
+        other data (its manifest hash differs); otherwise the difference is allowed (e.g.
+        DAgger data grew) and recorded in ``self.resumed_from_hash``.
+        """
+        ckpt = load_checkpoint(path, self.config.device)
+        if strict_data and ckpt["data_manifest_hash"] != self.data_hash:
+            raise ValueError(f"data_manifest_hash: checkpoint {ckpt['data_manifest_hash']} != data {self.data_hash}")
+        self.policy.load_state_dict(ckpt["model"])
+        self.policy.normalizer.load_state_dict(ckpt["normalizer"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.iteration = int(ckpt["iteration"])
+        self.resumed_from_hash = ckpt["data_manifest_hash"]
+        self._hidden = None
+        self._lanes = [[] for _ in range(self.config.batch_size)]
+
+    @classmethod
+    def resume(cls, path: str, dataset: ChunkDataset, log_dir: str | None = None, **overrides) -> "DistillationTrainer":
+        """A trainer rebuilt from a checkpoint (its policy spec and config, ``overrides`` applied)."""
+        ckpt = load_checkpoint(path)
+        config = DistillConfig(**{**ckpt["config"], **overrides})
+        trainer = cls(RecurrentPolicy.from_spec(ckpt["policy_spec"]), dataset, config, log_dir)
+        trainer.load(path)
+        return trainer
+
+
+def load_checkpoint(path: str, map_location: str = "cpu") -> dict:
+    """A student checkpoint dict, checked for its format."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    return ckpt

@@ -1,0 +1,163 @@
+"""The recurrent student: geometry encoder + proprioception + held objects + command -> c^_t.
+
+    x_t   = [E(P_t, Q_t), norm([s_t, c_t, b_t])]            encoder features and the flat vector
+    y_t   = LSTM_2x256(W_p x_t)                             linear projection to 256 first
+    c^_t  = base_t + W_h y_t                                (12,) = (v_x, v_y, omega, eta, u_1..u_8)
+
+``base_t`` (``residual=True``, the default) is the blind-equivalent part of the command: the
+commanded (v, omega, eta) and the *current* arm joints. In free space the teacher passes the
+base command through, so the head only has to learn the corrections; for the arms, "hold
+where they are" is the natural zero, and the offset to the IK solution of the hand targets is
+learned (the student reads the targets, not an IK solver). The head starts near zero, so an
+untrained student behaves like the blind base command. ``residual=False`` predicts c^_t
+directly.
+
+The three encoders share this wrapper; only ``encoder`` changes (paper, Baselines).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .features import FLAT_DIM, WBC_DIM, RunningNormalizer, blind_equivalent, flat_vector
+from .pointnet_encoder import PointNetEncoder
+from .recal_encoder import RecalEncoder
+from .voxel_encoder import VoxelEncoder
+
+ENCODERS: dict[str, type[nn.Module]] = {
+    RecalEncoder.name: RecalEncoder,
+    PointNetEncoder.name: PointNetEncoder,
+    VoxelEncoder.name: VoxelEncoder,
+}
+
+Hidden = tuple[torch.Tensor, torch.Tensor]
+
+
+def make_encoder(name: str, **kwargs) -> nn.Module:
+    """An encoder by name: "recal", "pointnet" or "voxel"."""
+    if name not in ENCODERS:
+        raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {name!r}")
+    return ENCODERS[name](**kwargs)
+
+
+class RecurrentPolicy(nn.Module):
+    """Feature dict (B, T, ...) -> WBC command vectors (B, T, 12), with an LSTM state per lane.
+
+    encoder: an encoder module (with ``name``, ``config``, ``out_dim``) or its name;
+    proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM.
+    """
+
+    def __init__(self, encoder: nn.Module | str = "recal", proj_dim: int = 256, hidden_size: int = 256,
+                 num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None):
+        super().__init__()
+        if isinstance(encoder, str):
+            encoder = make_encoder(encoder, **(encoder_kwargs or {}))
+        self.encoder = encoder
+        self.normalizer = RunningNormalizer(FLAT_DIM)
+        self.proj = nn.Linear(encoder.out_dim + FLAT_DIM, proj_dim)
+        self.lstm = nn.LSTM(proj_dim, hidden_size, num_layers=num_layers, batch_first=True)
+        self.head = nn.Linear(hidden_size, WBC_DIM)
+        self.residual = bool(residual)
+        self.hidden_size, self.num_layers = hidden_size, num_layers
+        self._spec = dict(encoder=encoder.name, encoder_kwargs=dict(encoder.config), proj_dim=proj_dim,
+                          hidden_size=hidden_size, num_layers=num_layers, residual=self.residual)
+        # Small head: an untrained residual student starts at the blind-equivalent command.
+        nn.init.normal_(self.head.weight, std=0.01)
+        nn.init.zeros_(self.head.bias)
+
+    def spec(self) -> dict[str, Any]:
+        """Everything ``from_spec`` needs to rebuild the architecture (stored in checkpoints)."""
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self._spec.items()}
+
+    @classmethod
+    def from_spec(cls, spec: dict[str, Any]) -> "RecurrentPolicy":
+        spec = dict(spec)
+        return cls(spec.pop("encoder"), encoder_kwargs=spec.pop("encoder_kwargs", None), **spec)
+
+    def initial_hidden(self, batch_size: int, device=None) -> Hidden:
+        shape = (self.num_layers, batch_size, self.hidden_size)
+        return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
+
+    def _encode(self, batch: dict[str, torch.Tensor], return_attention: bool):
+        """Projected inputs (B, T, proj_dim) of the LSTM, and the attention or None."""
+        b, t = batch["proprio"].shape[:2]
+
+        def flat(key):
+            x = batch[key]
+            return x.reshape(b * t, *x.shape[2:])
+
+        args = (flat("points"), flat("points_mask"), flat("queries"), flat("query_mask"))
+        attention = None
+        if return_attention:
+            if not isinstance(self.encoder, RecalEncoder):
+                raise ValueError(f"return_attention: only the recal encoder has attention, not {self.encoder.name!r}")
+            feat, attention = self.encoder(*args, return_attention=True)
+            attention = attention.reshape(b, t, *attention.shape[1:])
+        else:
+            feat = self.encoder(*args)
+        x = torch.cat([feat.reshape(b, t, -1), self.normalizer(flat_vector(batch))], dim=-1)
+        return self.proj(x), attention
+
+    def _output(self, y: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        out = self.head(y)
+        return out + blind_equivalent(batch) if self.residual else out
+
+    def forward(self, batch: dict[str, torch.Tensor], hidden: Hidden | None = None,
+                reset: torch.Tensor | None = None, return_attention: bool = False):
+        """Run over sequences: every tensor in ``batch`` is (B, T, ...).
+
+        hidden: (h, c), each (num_layers, B, hidden_size), or None for zeros; reset (B,) bool
+        zeroes the state of lanes that start a new episode. Returns (c^ (B, T, 12), hidden),
+        and the RECAL attention (B, T, heads, 37, N + 1) third with ``return_attention``.
+        """
+        b = batch["proprio"].shape[0]
+        if hidden is None:
+            hidden = self.initial_hidden(b, batch["proprio"].device)
+        elif reset is not None:
+            keep = (~reset.bool()).to(hidden[0].dtype).view(1, b, 1)
+            hidden = (hidden[0] * keep, hidden[1] * keep)
+        x, attention = self._encode(batch, return_attention)
+        y, hidden = self.lstm(x, hidden)
+        out = self._output(y, batch)
+        if return_attention:
+            return out, hidden, attention
+        return out, hidden
+
+    def _lstm_step(self, x: torch.Tensor, hidden: Hidden) -> tuple[torch.Tensor, Hidden]:
+        """One time step of ``self.lstm`` written out with F.linear (same weights, same maths).
+
+        At batch 1 on CPU the fused oneDNN LSTM costs about 0.35 ms per layer in call
+        overhead; four small matrix-vector products are several times cheaper.
+        """
+        h0, c0 = hidden
+        hs, cs = [], []
+        for layer in range(self.num_layers):
+            gates = (F.linear(x, getattr(self.lstm, f"weight_ih_l{layer}"), getattr(self.lstm, f"bias_ih_l{layer}"))
+                     + F.linear(h0[layer], getattr(self.lstm, f"weight_hh_l{layer}"), getattr(self.lstm, f"bias_hh_l{layer}")))
+            i, f, g, o = gates.chunk(4, dim=-1)   # PyTorch's gate order
+            c = torch.sigmoid(f) * c0[layer] + torch.sigmoid(i) * torch.tanh(g)
+            x = torch.sigmoid(o) * torch.tanh(c)
+            hs.append(x)
+            cs.append(c)
+        return x, (torch.stack(hs), torch.stack(cs))
+
+    def step(self, features: dict[str, torch.Tensor], hidden: Hidden | None = None,
+             return_attention: bool = False):
+        """One control step for (B, ...) features (batch 1 at deployment): (c^ (B, 12), hidden[, attention]).
+
+        Equal (to float rounding) to ``forward`` over a sequence of length 1.
+        """
+        b = features["proprio"].shape[0]
+        if hidden is None:
+            hidden = self.initial_hidden(b, features["proprio"].device)
+        seq = {k: v.unsqueeze(1) for k, v in features.items()}
+        x, attention = self._encode(seq, return_attention)
+        y, hidden = self._lstm_step(x[:, 0], hidden)
+        out = self._output(y, features)
+        if return_attention:
+            return out, hidden, attention[:, 0]
+        return out, hidden

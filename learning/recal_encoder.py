@@ -1,0 +1,118 @@
+"""The RECAL geometry encoder: robot and held-object queries cross-attend to the point cloud.
+
+    e_j = MLP_p(p_j)                      shared over the N environment points
+    q_i = MLP_q(x_i) + E_i                the 37 query points plus a learned identity E_i
+    a_i = softmax_j( <W_q q_i, W_k e_j> / sqrt(d_h) )   over the valid points and one sink
+    z_i = q_i + W_o sum_j a_ij W_v e_j,   z_i += FFN(z_i)          (per head, concatenated)
+    out = MLP_c( [z_1 W_c, ..., z_37 W_c, query_mask] )            a flat vector
+
+The sink is a learned key/value pair that is always valid: a query with nothing relevant
+nearby can put its attention there, so the weights over real points may sum to less than 1,
+and a query still gets a finite feature when every point is masked. Masked points get zero
+weight (and are zeroed before the MLP, so garbage in masked rows cannot leak); masked queries
+are zeroed on input and output.
+
+The attention runs through ``F.linear`` + ``F.scaled_dot_product_attention``: on a 2-core
+CPU that is about 2.2x faster than ``nn.MultiheadAttention`` (stack notes). The weights are
+computed explicitly only when asked for (``return_attention=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from recal.digit.types import N_QUERIES
+
+
+def mlp(sizes: list[int], activate_last: bool = False) -> nn.Sequential:
+    """Linear layers with ELU between them (and after the last when ``activate_last``)."""
+    layers: list[nn.Module] = []
+    for k in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[k], sizes[k + 1]))
+        if k < len(sizes) - 2 or activate_last:
+            layers.append(nn.ELU())
+    return nn.Sequential(*layers)
+
+
+class RecalEncoder(nn.Module):
+    """(points (B, N, 3), points_mask (B, N), queries (B, 37, 3), query_mask (B, 37)) -> (B, out_dim).
+
+    d_model: width of point and query embeddings; heads: attention heads (d_model divisible);
+    query_dim: per-query width after compression; out_dim: the flat output.
+    """
+
+    name = "recal"
+
+    def __init__(self, d_model: int = 64, heads: int = 4, query_dim: int = 16, out_dim: int = 128,
+                 n_queries: int = N_QUERIES):
+        super().__init__()
+        if d_model % heads:
+            raise ValueError(f"d_model: {d_model} is not divisible by heads={heads}")
+        self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries)
+        self.d_model, self.heads, self.n_queries, self.out_dim = d_model, heads, n_queries, out_dim
+        self.point_mlp = mlp([3, d_model, d_model])
+        self.query_mlp = mlp([3, d_model, d_model])
+        self.query_identity = nn.Parameter(torch.randn(n_queries, d_model) * 0.1)
+        # One fused projection for K and V of the points; Q from the queries.
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.kv_proj = nn.Linear(d_model, 2 * d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.sink = nn.Parameter(torch.randn(1, d_model) * 0.1)
+        self.ffn = mlp([d_model, 2 * d_model, d_model])
+        self.norm = nn.LayerNorm(d_model)
+        self.compress_query = nn.Linear(d_model, query_dim)
+        self.compress = mlp([n_queries * (query_dim + 1), 256, out_dim], activate_last=True)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, _ = x.shape
+        return x.view(b, n, self.heads, self.d_model // self.heads).transpose(1, 2)
+
+    def forward(self, points: torch.Tensor, points_mask: torch.Tensor, queries: torch.Tensor,
+                query_mask: torch.Tensor, return_attention: bool = False):
+        """The flat features (B, out_dim); with ``return_attention`` also (B, heads, 37, N + 1)
+        attention weights, the last column being the sink."""
+        b, n, _ = points.shape
+        pmask = points_mask.bool()
+        qmask = query_mask.bool()
+        points = torch.where(pmask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype))
+        queries = torch.where(qmask.unsqueeze(-1), queries, torch.zeros((), dtype=queries.dtype))
+
+        e = self.point_mlp(points)                                        # (B, N, d)
+        q = self.query_mlp(queries) + self.query_identity                 # (B, M, d)
+        k, v = F.linear(e, self.kv_proj.weight, self.kv_proj.bias).chunk(2, dim=-1)
+        sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).chunk(2, dim=-1)
+        k = torch.cat([k, sink_k.expand(b, 1, -1)], dim=1)                # (B, N+1, d)
+        v = torch.cat([v, sink_v.expand(b, 1, -1)], dim=1)
+        qh = self._heads(F.linear(q, self.q_proj.weight, self.q_proj.bias))
+        kh, vh = self._heads(k), self._heads(v)
+        valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
+        attn_mask = valid[:, None, None, :]                               # (B, 1, 1, N+1)
+
+        weights = None
+        if return_attention:
+            scores = qh @ kh.transpose(-2, -1) / math.sqrt(qh.shape[-1])
+            scores = scores.masked_fill(~attn_mask, float("-inf"))
+            weights = scores.softmax(dim=-1)                               # (B, H, M, N+1)
+            ctx = weights @ vh
+        else:
+            ctx = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
+        ctx = ctx.transpose(1, 2).reshape(b, self.n_queries, self.d_model)
+        z = q + F.linear(ctx, self.out_proj.weight, self.out_proj.bias)
+        z = z + self.ffn(self.norm(z))
+        z = self.compress_query(z) * qmask.unsqueeze(-1)                  # masked queries -> 0
+        flat = torch.cat([z, qmask.unsqueeze(-1).to(z.dtype)], dim=-1).reshape(b, -1)
+        out = self.compress(flat)
+        if return_attention:
+            return out, weights
+        return out
+
+    @torch.no_grad()
+    def attention(self, points, points_mask, queries, query_mask) -> torch.Tensor:
+        """Head-averaged attention (B, 37, N + 1): per query over the points, sink last.
+        Rows of masked queries are zero."""
+        _, w = self.forward(points, points_mask, queries, query_mask, return_attention=True)
+        return w.mean(dim=1) * query_mask.bool().unsqueeze(-1)

@@ -1,0 +1,161 @@
+"""The deployable student: a ``CommandAdapter`` that runs a distilled ``RecurrentPolicy``.
+
+It reads the ``Observation`` and the upstream ``Command`` only; ``privileged`` is ignored by
+construction (a student must not see the scene). The LSTM state lives in the adapter:
+``reset`` clears it, so adapters can be swapped between two control steps.
+
+Every output is made safe before it leaves: finite and clipped to the blind WBC's command
+ranges and the arm joint limits. If the network returns a non-finite value, the adapter
+returns the documented safe result instead - zero planar velocity and turn rate, the current
+height (the last height this adapter commanded since ``reset``; the Observation carries no
+pelvis height, so before any finite output the commanded eta, clipped), and the current arm
+joints - sets ``info["fallback"] = True`` and clears the recurrent state (a NaN state would
+poison every later step).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from recal.digit.kinematics import joint_limits
+from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.wbc import ServoWBCConfig
+
+from .distill import load_checkpoint
+from .features import ARM_SLICE, step_features
+from .policy import RecurrentPolicy
+from .recal_encoder import RecalEncoder
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    """Box the student's output is clipped to (defaults: the reference WBC's command ranges
+    and Digit's arm joint limits). Velocities [m/s], turn rate [rad/s], height [m], joints [rad]."""
+
+    v_min: tuple[float, float] = (-ServoWBCConfig.max_backward, -ServoWBCConfig.max_lateral)
+    v_max: tuple[float, float] = (ServoWBCConfig.max_forward, ServoWBCConfig.max_lateral)
+    omega_max: float = ServoWBCConfig.max_turn
+    eta_min: float = ServoWBCConfig.min_height
+    eta_max: float = ServoWBCConfig.max_height
+    u_min: tuple[float, ...] = tuple(joint_limits()[0][12:])
+    u_max: tuple[float, ...] = tuple(joint_limits()[1][12:])
+
+    def clip(self, x: np.ndarray) -> np.ndarray:
+        lo = np.array([*self.v_min, -self.omega_max, self.eta_min, *self.u_min])
+        hi = np.array([*self.v_max, self.omega_max, self.eta_max, *self.u_max])
+        return np.clip(x, lo, hi)
+
+
+class StudentAdapter:
+    """``CommandAdapter`` around a ``RecurrentPolicy``.
+
+    return_attention: put the RECAL attention into ``info`` (``attention`` (37, N) head-averaged
+    weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
+    softmax instead of the fused kernel.
+    """
+
+    def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
+                 return_attention: bool = True):
+        self.policy = policy.eval()
+        self.limits = limits
+        self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
+        self.hidden = None
+        self.last_eta: float | None = None
+
+    @classmethod
+    def load(cls, path: str, **kwargs) -> "StudentAdapter":
+        """An adapter from a ``DistillationTrainer`` checkpoint."""
+        ckpt = load_checkpoint(path)
+        policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
+        policy.load_state_dict(ckpt["model"])
+        adapter = cls(policy, **kwargs)
+        adapter.checkpoint_info = {"iteration": ckpt["iteration"], "data_manifest_hash": ckpt["data_manifest_hash"]}
+        return adapter
+
+    def reset(self, observation: Observation | None = None) -> None:
+        self.hidden = None
+        self.last_eta = None
+
+    def safe_command(self, observation: Observation, command: Command) -> WBCCommand:
+        """The fallback: stop, hold the current height, hold the arms where they are."""
+        eta = command.eta if self.last_eta is None else self.last_eta
+        x = np.concatenate([[0.0, 0.0, 0.0, eta], observation.joint_pos[ARM_SLICE]])
+        return WBCCommand.from_vector(self.limits.clip(x))
+
+    def adapt(self, observation: Observation, command: Command,
+              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
+        del privileged  # a student must not read the privileged scene
+        features = step_features(observation, command)
+        info: dict[str, Any] = {"fallback": False}
+        with torch.inference_mode():
+            if self.return_attention:
+                out, hidden, attn = self.policy.step(features, self.hidden, return_attention=True)
+                w = attn[0].mean(dim=0).numpy()                      # (37, N + 1)
+                w = w * observation.query_mask[:, None]
+                info["attention"], info["sink"] = w[:, :-1], w[:, -1]
+            else:
+                out, hidden = self.policy.step(features, self.hidden)
+        raw = out[0].double().numpy()
+        info["raw"] = raw
+        if not np.all(np.isfinite(raw)) or not all(torch.isfinite(h).all() for h in hidden):
+            info["fallback"] = True
+            self.hidden = None
+            return self.safe_command(observation, command), info
+        self.hidden = hidden
+        x = self.limits.clip(raw)
+        self.last_eta = float(x[3])
+        return WBCCommand.from_vector(x), info
+
+
+def synthetic_observation(n_points: int = 1024, rng: np.random.Generator | None = None,
+                          valid_fraction: float = 0.9) -> Observation:
+    """A plausible random Observation (points around the robot, body queries active) for
+    benchmarks and tests."""
+    rng = rng or np.random.default_rng(0)
+    points = rng.uniform([-1.0, -1.0, -1.0], [2.0, 1.0, 1.0], size=(n_points, 3)).astype(np.float32)
+    mask = rng.random(n_points) < valid_fraction
+    points[~mask] = 0.0
+    queries = np.zeros((37, 3))
+    queries[:13] = rng.uniform([-0.2, -0.4, -1.0], [0.4, 0.4, 0.6], size=(13, 3))
+    qmask = np.zeros(37, dtype=bool)
+    qmask[:13] = True
+    quat = np.array([1.0, 0.0, 0.0, 0.0])
+    return Observation(rng.normal(0, 0.3, 20), rng.normal(0, 0.1, 20), rng.normal(0, 0.05, 3), quat,
+                       points, mask, np.zeros((3, HELD_OBJECT_DIM)), queries, qmask)
+
+
+def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 200, warmup: int = 20,
+                        return_attention: bool = False, threads: int | None = 1) -> dict[str, Any]:
+    """p50 / p99 / mean [ms] of one batch-1 ``StudentAdapter.adapt`` on CPU (features, network,
+    clipping) for an untrained policy with ``encoder``. threads: torch intra-op threads for the
+    measurement (restored after; default 1, the deployment setting: batch-1 ops are too small
+    to split, and a descheduled second OpenMP thread stalls every op); None keeps the current one."""
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        adapter = StudentAdapter(RecurrentPolicy(encoder), return_attention=return_attention)
+        rng = np.random.default_rng(0)
+        obs = synthetic_observation(n_points, rng)
+        cmd = Command((0.5, 0.0), 0.0, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
+        adapter.reset(obs)
+        for _ in range(warmup):
+            adapter.adapt(obs, cmd)
+        times = np.empty(iterations)
+        for k in range(iterations):
+            t0 = time.perf_counter()
+            adapter.adapt(obs, cmd)
+            times[k] = time.perf_counter() - t0
+        ms = times * 1e3
+        return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
+                "threads": torch.get_num_threads(), "return_attention": return_attention,
+                "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+                "mean_ms": float(ms.mean())}
+    finally:
+        torch.set_num_threads(previous)

@@ -1,0 +1,71 @@
+"""DAgger collection: the teacher labels every step, the student acts, data lands in shards."""
+
+import numpy as np
+
+from recal.digit import WBCCommand
+from recal.learning import ChunkDataset, DAggerCollector, ShardWriter, StudentAdapter, RecurrentPolicy, synthetic_observation
+
+
+class BrakingTeacher:
+    """Halves the commanded forward speed; reads the privileged scene it is given."""
+
+    def __init__(self):
+        self.resets = 0
+        self.seen_privileged = []
+
+    def reset(self, observation):
+        self.resets += 1
+
+    def adapt(self, observation, command, privileged):
+        self.seen_privileged.append(privileged)
+        return WBCCommand(command.v * 0.5, command.omega, command.eta, observation.joint_pos[12:20]), {}
+
+
+class SpyStudent:
+    def __init__(self):
+        self.privileged = []
+
+    def reset(self, observation):
+        pass
+
+    def adapt(self, observation, command, privileged):
+        self.privileged.append(privileged)
+        return WBCCommand(command.v, command.omega, command.eta, observation.joint_pos[12:20]), {}
+
+
+def test_student_acts_teacher_labels_and_weights_mark_the_correction(tmp_path, make_command):
+    teacher, student = BrakingTeacher(), SpyStudent()
+    writer = ShardWriter(str(tmp_path))
+    dagger = DAggerCollector(teacher, writer, student, beta=0.0)
+    obs = synthetic_observation(16)
+    assert dagger.begin_episode(obs, "ep0", task="locomotion", level="hard", seed=3)
+    cmd = make_command(vx=0.8)
+    for _ in range(5):
+        act = dagger.step(obs, cmd, privileged="scene")
+        np.testing.assert_allclose(act.v, cmd.v)                      # beta 0: the student's command
+    dagger.end_episode()
+    writer.close()
+    assert teacher.resets == 1 and teacher.seen_privileged == ["scene"] * 5
+    assert student.privileged == [None] * 5
+    item = ChunkDataset(str(tmp_path))[0]
+    np.testing.assert_allclose(item["label"][:5, 0].numpy(), 0.4, rtol=1e-6)
+    assert (item["weight"][:5, :3] == 5.0).all() and (item["weight"][:5, 3:] == 1.0).all()
+    assert not dagger.begin_episode(obs, "ep0")                           # done: skipped on restart
+
+
+def test_teacher_only_collection_executes_the_label(tmp_path, make_command):
+    dagger = DAggerCollector(BrakingTeacher(), ShardWriter(str(tmp_path)))
+    obs = synthetic_observation(16)
+    dagger.begin_episode(obs, 1)
+    act = dagger.step(obs, make_command(vx=0.8), privileged=None)
+    np.testing.assert_allclose(act.v[0], 0.4)
+
+
+def test_a_real_student_adapter_can_be_the_actor(tmp_path, make_command):
+    student = StudentAdapter(RecurrentPolicy("voxel", proj_dim=32, hidden_size=32, encoder_kwargs=dict(channels=(8, 8, 8))))
+    dagger = DAggerCollector(BrakingTeacher(), ShardWriter(str(tmp_path)), student, beta=0.5,
+                             rng=np.random.default_rng(1))
+    obs = synthetic_observation(16)
+    dagger.begin_episode(obs, 1)
+    for _ in range(4):
+        assert np.all(np.isfinite(dagger.step(obs, make_command(), privileged=None).as_vector()))

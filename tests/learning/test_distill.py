@@ -1,0 +1,107 @@
+"""Distillation on synthetic data: the loss falls, checkpoints round-trip, resuming continues."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from recal.digit import Command
+from recal.learning import (ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, ShardWriter,
+                            StudentAdapter, cosine_lr, synthetic_observation)
+from recal.learning.features import FEATURE_KEYS
+
+N_POINTS = 24
+
+
+def synthetic_label(obs, cmd) -> np.ndarray:
+    """A teacher that brakes and lifts the right elbow as the right hand nears a point."""
+    pts = obs.points[obs.points_mask]
+    d = np.min(np.linalg.norm(pts - obs.queries[8], axis=1)) if len(pts) else 10.0
+    near = 1.0 - np.tanh(3.0 * d)
+    label = np.concatenate([cmd.v, [cmd.omega, cmd.eta], obs.joint_pos[12:20]])
+    label[0] *= 1.0 - near
+    label[4 + 7] += 0.5 * near
+    return label
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("distill")
+    rng = np.random.default_rng(0)
+    with ShardWriter(str(root), shard_episodes=4, teacher="synthetic") as w:
+        for ep in range(12):
+            w.begin_episode(ep, task="locomotion", level="easy", seed=ep)
+            for _ in range(int(rng.integers(40, 100))):
+                obs = synthetic_observation(N_POINTS, rng)
+                cmd = Command((rng.uniform(0, 1), 0.0), rng.uniform(-0.3, 0.3), 1.0, (0.3, -0.2, 0), (0.3, 0.2, 0))
+                w.add(obs, cmd, synthetic_label(obs, cmd))
+            w.end_episode()
+    return str(root)
+
+
+def small_policy():
+    return RecurrentPolicy("recal", proj_dim=64, hidden_size=64, encoder_kwargs=dict(d_model=32, heads=4, out_dim=64))
+
+
+CONFIG = DistillConfig(batch_size=8, lr=3e-3, lr_min=3e-4, total_iterations=150, normalizer_chunks=32,
+                       log_every=5, checkpoint_every=0, progress=False)
+
+
+def eval_loss(trainer, data):
+    batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
+    with torch.no_grad():
+        return float(trainer.loss(batch)[0])
+
+
+def test_distillation_fits_a_geometry_dependent_teacher_and_round_trips(data_dir, tmp_path):
+    data = ChunkDataset(data_dir)
+    trainer = DistillationTrainer(small_policy(), data, CONFIG, log_dir=str(tmp_path / "run"))
+    trainer.fit_normalizer()
+    before = eval_loss(trainer, data)
+    trainer.learn(150)
+    after = eval_loss(trainer, data)
+    assert after < 0.25 * before, (before, after)
+
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert len(rows) == 30 and int(rows[-1]["iteration"]) == 150
+
+    path = trainer.save(str(tmp_path / "student.pt"))
+    ckpt = torch.load(path, weights_only=True)
+    assert {"model", "optimizer", "iteration", "config", "normalizer", "data_manifest_hash"} <= set(ckpt)
+    assert ckpt["data_manifest_hash"] == data.manifest_hash() and ckpt["iteration"] == 150
+
+    adapter = StudentAdapter.load(path)
+    chunk = data[0]
+    feats = {k: chunk[k][None] for k in FEATURE_KEYS}
+    trainer.policy.eval()
+    with torch.no_grad():
+        expected, _ = trainer.policy(feats)
+        got, _ = adapter.policy(feats)
+    torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
+def test_resume_continues_the_iteration_count_and_the_schedule(data_dir, tmp_path):
+    data = ChunkDataset(data_dir)
+    trainer = DistillationTrainer(small_policy(), data, CONFIG)
+    trainer.learn(4)
+    path = trainer.save(str(tmp_path / "ckpt.pt"))
+    resumed = DistillationTrainer.resume(path, data)
+    assert resumed.iteration == 4
+    torch.testing.assert_close(resumed.policy.normalizer.mean, trainer.policy.normalizer.mean)
+    metrics = resumed.learn(3)
+    assert resumed.iteration == 7 and metrics["iteration"] == 7
+    assert metrics["lr"] == pytest.approx(cosine_lr(6, 150, 3e-3, 3e-4))
+    with pytest.raises(ValueError, match="data_manifest_hash"):
+        other = DistillationTrainer(small_policy(), data, CONFIG)
+        other.data_hash = "0" * 16
+        other.load(path, strict_data=True)
+
+
+def test_cosine_schedule_runs_from_lr_to_lr_min():
+    assert cosine_lr(0, 100, 1e-4, 1e-5) == pytest.approx(1e-4)
+    assert cosine_lr(50, 100, 1e-4, 1e-5) == pytest.approx(5.5e-5)
+    assert cosine_lr(100, 100, 1e-4, 1e-5) == pytest.approx(1e-5)
+    assert cosine_lr(500, 100, 1e-4, 1e-5) == pytest.approx(1e-5)
+    assert math.isclose(DistillConfig().huber_beta, 0.1) and DistillConfig().chunk_len == 64

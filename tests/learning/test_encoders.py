@@ -1,0 +1,120 @@
+"""The geometry encoders: shapes, masking, the attention sink, order invariance, voxelisation."""
+
+import pytest
+import torch
+
+from recal.learning import PointNetEncoder, RecalEncoder, VoxelEncoder, make_encoder
+
+ENCODER_NAMES = ("recal", "pointnet", "voxel")
+
+
+def _args(batch):
+    return batch["points"], batch["points_mask"], batch["queries"], batch["query_mask"]
+
+
+@pytest.mark.parametrize("name", ENCODER_NAMES)
+def test_every_encoder_gives_its_declared_width(name, make_batch):
+    enc = make_encoder(name)
+    out = enc(*_args(make_batch(b=3, n=50)))
+    assert out.shape == (3, enc.out_dim)
+    assert torch.isfinite(out).all()
+
+
+def test_unknown_encoder_name_is_rejected():
+    with pytest.raises(ValueError, match="encoder"):
+        make_encoder("transformer")
+
+
+def _garble_masked(batch, seed=1):
+    """Masked point rows (and masked query rows) replaced by large random values, then the
+    masked point rows shuffled among themselves."""
+    g = torch.Generator().manual_seed(seed)
+    out = dict(batch)
+    pts = batch["points"].clone()
+    pm = batch["points_mask"]
+    pts[~pm] = torch.randn(int((~pm).sum()), 3, generator=g) * 50
+    for b in range(pts.shape[0]):
+        idx = torch.nonzero(~pm[b]).flatten()
+        pts[b, idx] = pts[b, idx[torch.randperm(len(idx), generator=g)]]
+    out["points"] = pts
+    q = batch["queries"].clone()
+    qm = batch["query_mask"]
+    q[~qm] = torch.randn(int((~qm).sum()), 3, generator=g) * 50
+    out["queries"] = q
+    return out
+
+
+@pytest.mark.parametrize("name", ENCODER_NAMES)
+def test_masked_points_and_queries_do_not_change_the_output(name, make_batch):
+    enc = make_encoder(name).eval()
+    batch = make_batch(b=2, n=60, valid=0.5)
+    torch.testing.assert_close(enc(*_args(_garble_masked(batch))), enc(*_args(batch)), rtol=0, atol=1e-6)
+
+
+def test_recal_output_depends_on_valid_points_and_active_queries(make_batch):
+    """The masking test above is only meaningful if the inputs do matter."""
+    enc = RecalEncoder().eval()
+    batch = make_batch(b=1, n=60)
+    base = enc(*_args(batch))
+    moved = dict(batch, points=batch["points"] + 0.3 * batch["points_mask"].unsqueeze(-1))
+    assert not torch.allclose(enc(*_args(moved)), base, atol=1e-5)
+    qmask = batch["query_mask"].clone()
+    qmask[0, 21:29] = False
+    assert not torch.allclose(enc(*_args(dict(batch, query_mask=qmask))), base, atol=1e-5)
+
+
+def test_the_sink_lets_a_query_attend_to_nothing(make_batch):
+    enc = RecalEncoder().eval()
+    batch = make_batch(b=2, n=30)
+    w = enc.attention(*_args(batch))                   # (B, 37, N + 1)
+    active = batch["query_mask"]
+    over_points = w[..., :-1].sum(-1)
+    assert (over_points[active] < 1.0).all() and (w[..., -1][active] > 0).all()
+    torch.testing.assert_close(w.sum(-1)[active], torch.ones(int(active.sum())))
+    assert (w[..., :-1] * (~batch["points_mask"]).unsqueeze(1) == 0).all()      # masked points get nothing
+
+    none = dict(batch, points_mask=torch.zeros_like(batch["points_mask"]))
+    out, weights = enc(*_args(none), return_attention=True)
+    assert torch.isfinite(out).all()
+    assert (weights[..., :-1] == 0).all()
+    torch.testing.assert_close(weights[..., -1], torch.ones_like(weights[..., -1]))
+
+
+def test_explicit_attention_path_matches_the_fused_kernel(make_batch):
+    enc = RecalEncoder().eval()
+    batch = make_batch(b=2, n=45)
+    fused = enc(*_args(batch))
+    explicit, _ = enc(*_args(batch), return_attention=True)
+    torch.testing.assert_close(explicit, fused, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("cls", (RecalEncoder, PointNetEncoder, VoxelEncoder))
+def test_point_order_does_not_matter(cls, make_batch):
+    enc = cls().eval()
+    batch = make_batch(b=2, n=64)
+    perm = torch.randperm(64)
+    shuffled = dict(batch, points=batch["points"][:, perm], points_mask=batch["points_mask"][:, perm])
+    torch.testing.assert_close(enc(*_args(shuffled)), enc(*_args(batch)), rtol=1e-5, atol=1e-5)
+
+
+def test_voxel_grid_marks_the_cell_of_a_known_point_only():
+    enc = VoxelEncoder()
+    assert enc.shape == (32, 32, 40)
+    res = 0.05
+    ix, iy, iz = 5, 20, 33
+    centre = torch.tensor([-0.8 + res * (ix + 0.5), -0.8 + res * (iy + 0.5), -1.0 + res * (iz + 0.5)])
+    points = torch.stack([centre, torch.tensor([0.1, 0.1, 0.1]), torch.tensor([5.0, 0.0, 0.0])]).unsqueeze(0)
+    mask = torch.tensor([[True, False, True]])          # second masked, third outside the grid
+    occ = enc.voxelize(points, mask)
+    assert occ.shape == (1, 40, 32, 32)
+    assert occ[0, iz, ix, iy] == 1.0
+    assert occ.sum() == 1.0
+
+
+def test_voxel_grid_counts_distinct_cells_per_batch_item():
+    enc = VoxelEncoder()
+    points = torch.tensor([[[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.3, 0.0, 0.0]],
+                           [[0.01, 0.01, 0.01], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[True, True, True], [True, False, False]])
+    occ = enc.voxelize(points, mask)
+    assert occ[0].sum() == 2.0 and occ[1].sum() == 1.0

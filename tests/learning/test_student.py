@@ -1,0 +1,94 @@
+"""The StudentAdapter: a CommandAdapter that never returns NaN and never reads privileged data."""
+
+import numpy as np
+import pytest
+import torch
+
+from recal.digit import PrivilegedScene, WBCCommand
+from recal.digit.adapters import CommandAdapter
+from recal.learning import CommandLimits, RecurrentPolicy, StudentAdapter, benchmark_inference, synthetic_observation
+
+
+def small_adapter(encoder="recal", **kwargs):
+    enc = {"recal": dict(d_model=32, heads=4), "pointnet": dict(widths=(32, 64)), "voxel": dict(channels=(8, 8, 8))}
+    return StudentAdapter(RecurrentPolicy(encoder, proj_dim=64, hidden_size=64, encoder_kwargs=enc[encoder]), **kwargs)
+
+
+@pytest.mark.parametrize("encoder", ("recal", "pointnet", "voxel"))
+def test_student_is_a_command_adapter_returning_a_finite_wbc_command(encoder, make_command):
+    adapter = small_adapter(encoder)
+    assert isinstance(adapter, CommandAdapter)
+    obs = synthetic_observation(50)
+    adapter.reset(obs)
+    out, info = adapter.adapt(obs, make_command(), None)
+    assert isinstance(out, WBCCommand) and np.all(np.isfinite(out.as_vector()))
+    assert info["fallback"] is False
+
+
+def test_state_carries_across_adapt_calls_and_reset_clears_it(make_command):
+    adapter = small_adapter()
+    obs = synthetic_observation(50)
+    adapter.reset(obs)
+    first = adapter.adapt(obs, make_command())[1]["raw"]
+    second = adapter.adapt(obs, make_command())[1]["raw"]
+    assert not np.allclose(first, second, atol=1e-7)
+    adapter.reset(obs)
+    np.testing.assert_allclose(adapter.adapt(obs, make_command())[1]["raw"], first, rtol=1e-6, atol=1e-7)
+
+
+def test_nan_weights_give_the_documented_safe_command(make_command):
+    adapter = small_adapter()
+    with torch.no_grad():
+        adapter.policy.head.bias.fill_(float("nan"))
+    obs = synthetic_observation(50)
+    cmd = make_command(vx=0.8)
+    adapter.reset(obs)
+    out, info = adapter.adapt(obs, cmd)
+    assert info["fallback"] is True and adapter.hidden is None
+    np.testing.assert_array_equal(out.v, [0.0, 0.0])
+    assert out.omega == 0.0 and out.eta == pytest.approx(cmd.eta)
+    np.testing.assert_allclose(out.u, CommandLimits().clip(np.r_[0, 0, 0, 1, obs.joint_pos[12:20]])[4:])
+
+
+def test_nan_fallback_holds_the_last_commanded_height(make_command):
+    adapter = small_adapter()
+    obs = synthetic_observation(50)
+    good, _ = adapter.adapt(obs, make_command())
+    with torch.no_grad():
+        adapter.policy.head.weight.fill_(float("nan"))
+    out, info = adapter.adapt(obs, make_command())
+    assert info["fallback"] and out.eta == pytest.approx(good.eta)
+
+
+def test_outputs_are_clipped_to_the_wbc_ranges(make_command):
+    adapter = small_adapter()
+    with torch.no_grad():
+        adapter.policy.head.bias.copy_(torch.tensor([50.0, -50, 50, 50, 50, -50, 50, 50, 50, 50, -50, 50]))
+    out, _ = adapter.adapt(synthetic_observation(50), make_command())
+    lim = CommandLimits()
+    assert out.v[0] == lim.v_max[0] and out.v[1] == lim.v_min[1] and out.omega == lim.omega_max
+    assert out.eta == lim.eta_max and out.u[1] == lim.u_min[1] and out.u[0] == lim.u_max[0]
+
+
+def test_privileged_scene_is_ignored(make_command):
+    obs = synthetic_observation(50)
+    scene = PrivilegedScene((), np.zeros(4), np.zeros((3, 11)))
+    a, b = small_adapter(), small_adapter()
+    b.policy.load_state_dict(a.policy.state_dict())
+    np.testing.assert_array_equal(a.adapt(obs, make_command(), scene)[0].as_vector(),
+                                  b.adapt(obs, make_command(), None)[0].as_vector())
+
+
+def test_recal_student_reports_its_attention(make_command):
+    obs = synthetic_observation(50)
+    _, info = small_adapter().adapt(obs, make_command())
+    assert info["attention"].shape == (37, 50) and info["sink"].shape == (37,)
+    total = info["attention"].sum(1) + info["sink"]
+    np.testing.assert_allclose(total[obs.query_mask], 1.0, rtol=1e-5)
+    assert np.all(total[~obs.query_mask] == 0) and np.all(info["attention"][:, ~obs.points_mask] == 0)
+    assert "attention" not in small_adapter(return_attention=False).adapt(obs, make_command())[1]
+
+
+def test_benchmark_reports_percentiles():
+    r = benchmark_inference("voxel", n_points=64, iterations=5, warmup=1)
+    assert r["p99_ms"] >= r["p50_ms"] > 0 and r["n_points"] == 64 and r["threads"] == 1
