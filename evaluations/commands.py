@@ -22,6 +22,9 @@ STANDING_HEIGHT = 1.0
 #: out to about 0.39 m from the centre line, Digit's natural arm posture).
 NOMINAL_LEFT = np.array([0.28, 0.22, 0.0])
 NOMINAL_RIGHT = np.array([0.28, -0.22, 0.0])
+#: Where reaching starts: hands relaxed low in front of the hips.
+REACH_START_LEFT = np.array([0.25, 0.22, -0.12])
+REACH_START_RIGHT = np.array([0.25, -0.22, -0.12])
 #: Hand targets for a bimanually carried box (the box sits between them).
 CARRY_LEFT = np.array([0.34, 0.21, 0.12])
 CARRY_RIGHT = np.array([0.34, -0.21, 0.12])

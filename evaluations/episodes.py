@@ -21,6 +21,8 @@ from .commands import (
     CARRY_RIGHT,
     NOMINAL_LEFT,
     NOMINAL_RIGHT,
+    REACH_START_LEFT,
+    REACH_START_RIGHT,
     FixedHands,
     PathFollower,
     ReachTrajectory,
@@ -99,9 +101,9 @@ def make_episode(task: str, level: str, seed: int, kin: DigitKinematics | None =
                        lambda t, pose: locomotion_command(follower, hands, pose, t, frozen),
                        lambda: follower.done, "locomotion", lambda: follower.progress / follower.length)
     reach = generate_reach_scene(level, seed, held_object=(task == "reach-held"), kin=kin)
-    start_targets = np.stack([NOMINAL_LEFT, NOMINAL_RIGHT])
+    start_targets = np.stack([REACH_START_LEFT, REACH_START_RIGHT])
     trajectory = ReachTrajectory(start_targets, reach.goals, delay=0.5, duration=float(rng.uniform(2.0, 3.0)))
-    q0 = _arms_at(kin, NOMINAL_LEFT, NOMINAL_RIGHT)
+    q0 = _arms_at(kin, REACH_START_LEFT, REACH_START_RIGHT)
     duration = trajectory.delay + trajectory.duration + 1.5
     return Episode(task, level, seed, reach.scene, reach.held, np.array([0.0, 0.0, 1.0, 0.0]), q0, duration,
                    lambda t, pose: reach_command(trajectory, t), lambda: False, "reach")

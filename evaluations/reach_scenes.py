@@ -18,10 +18,13 @@ import pinocchio as pin
 
 from recal.digit import DigitKinematics, HandIK, HeldBox, HeldObjects, Obstacle, Scene, standing_configuration
 
-from .commands import NOMINAL_LEFT, NOMINAL_RIGHT
+from .commands import REACH_START_LEFT, REACH_START_RIGHT
 
 #: Target-compartment gap [m] (mean, spread) per level.
-GAP = {"easy": (0.50, 0.04), "medium": (0.36, 0.03), "hard": (0.27, 0.02)}
+GAP = {"easy": (0.50, 0.04), "medium": (0.34, 0.03), "hard": (0.23, 0.015)}
+#: How far past the front edge the goals lie [m] (min, max) per level: deeper goals need the
+#: forearm inside the compartment too.
+DEPTH = {"easy": (0.04, 0.12), "medium": (0.06, 0.16), "hard": (0.10, 0.20)}
 BOARD = 0.025  # board and panel thickness [m]
 PELVIS_HEIGHT = 1.0
 
@@ -144,7 +147,7 @@ def generate_reach_scene(level: str, seed: int, held_object: bool = False, max_t
         mode = rng.choice(["left", "right", "both"])
         reaching = (mode in ("left", "both"), mode in ("right", "both"))
         bays = target["bays"]
-        goals = np.stack([NOMINAL_LEFT, NOMINAL_RIGHT]).astype(float)
+        goals = np.stack([REACH_START_LEFT, REACH_START_RIGHT]).astype(float)
         for k, active in enumerate(reaching):
             if not active:
                 continue
@@ -158,7 +161,8 @@ def generate_reach_scene(level: str, seed: int, held_object: bool = False, max_t
             y = float(np.clip(y, -0.45, 0.45)) if side > 0 else float(np.clip(y, -0.45, 0.45))
             margin_z = 0.045 + extents[k][2]
             z = rng.uniform(target["lo"] + margin_z, max(target["lo"] + margin_z, target["hi"] - margin_z))
-            x = target["front"] + rng.uniform(0.04, min(0.16, target["back"] - target["front"] - 0.08))
+            lo_depth, hi_depth = DEPTH[level]
+            x = target["front"] + rng.uniform(lo_depth, min(hi_depth, target["back"] - target["front"] - 0.08))
             goals[k] = (x, y, z - PELVIS_HEIGHT)
         # Keep the scene only if a collision-free final pose reaches the goals.
         ik.reset()
@@ -174,7 +178,7 @@ def generate_reach_scene(level: str, seed: int, held_object: bool = False, max_t
         # The start pose must be clear of the furniture too.
         ik.reset()
         for _ in range(4):
-            u0 = ik.solve(np.stack([NOMINAL_LEFT, NOMINAL_RIGHT]))
+            u0 = ik.solve(np.stack([REACH_START_LEFT, REACH_START_RIGHT]))
         q0 = standing_configuration()
         q0[12:] = u0
         if arm_clearance(kin, q0, _coal_obstacles(obstacles), held) < 0.05:
