@@ -1,0 +1,28 @@
+"""The runner: the same seed gives the same table, and an interrupted run resumes."""
+
+import json
+
+from recal.evaluations.runner import run_eval
+from recal.evaluations.table import format_table
+
+
+def _strip(records):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in records]
+
+
+def test_same_seed_gives_the_same_results_and_table(tmp_path):
+    a = run_eval("blind,teacher", "frozen-arm,reach", "hard", 1, 3, 1, tmp_path / "a")
+    b = run_eval("blind,teacher", "frozen-arm,reach", "hard", 1, 3, 2, tmp_path / "b")
+    assert _strip(a) == _strip(b)
+    assert format_table(a) == format_table(b)
+
+
+def test_an_interrupted_run_resumes_without_repeating_episodes(tmp_path):
+    out = tmp_path / "run"
+    run_eval("blind", "reach", "easy", 1, 0, 1, out)
+    first = (out / "results.jsonl").read_text().splitlines()
+    records = run_eval("blind", "reach", "easy,hard", 1, 0, 1, out)
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert lines[: len(first)] == first and len(lines) == 2
+    assert [r["level"] for r in records] == ["easy", "hard"]
+    assert json.loads((out / "results.json").read_text())[0] == json.loads(first[0])
