@@ -7,7 +7,8 @@ import time
 import numpy as np
 
 from recal.digit import Command, DigitSimulator, HandIK
-from recal.evaluations.demo import NOMINAL_HANDS, demo_scene
+from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
+from recal.evaluations.locomotion_scenes import generate_locomotion_scene
 
 
 def _percentile_ms(samples: list[float], q: float) -> float:
@@ -16,14 +17,14 @@ def _percentile_ms(samples: list[float], q: float) -> float:
 
 def bench_sim(control_steps: int = 2000, sense_calls: int = 500, seed: int = 0) -> dict:
     """Simulated 50 Hz control steps per wall-clock second (servo WBC + physics, one process,
-    sensing excluded) in the demo scene, with and without the blind hand IK; and the time of
-    one egocentric sensing call (both cameras, point cloud out)."""
+    sensing excluded) in a Medium locomotion scene, with and without the blind hand IK; and the
+    time of one egocentric sensing call (both cameras, point cloud out)."""
     from recal.digit.sensors import SensorConfig
     from recal.digit.simulator import SimConfig
 
-    sim = DigitSimulator(demo_scene(), config=SimConfig(sensors=SensorConfig()), seed=seed)
+    sim = DigitSimulator(generate_locomotion_scene("medium", seed).scene, config=SimConfig(sensors=SensorConfig()), seed=seed)
     ik = HandIK(sim.kin)
-    command = Command((0.5, 0.0), 0.2, 1.0, NOMINAL_HANDS["right"], NOMINAL_HANDS["left"])
+    command = Command((0.5, 0.0), 0.2, 1.0, NOMINAL_RIGHT, NOMINAL_LEFT)
     wbc_command = ik(command)
     for _ in range(50):  # warm up (gait tables, caches)
         sim.step(wbc_command)
