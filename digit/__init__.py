@@ -5,8 +5,12 @@
 - The interface types of a control step (:mod:`.types`), the ``BlindWBC`` protocol and the
   servoed stand-in WBC (:mod:`.wbc`), hand IK (:mod:`.ik`), the simulator (:mod:`.simulator`)
   and egocentric depth sensing (:mod:`.sensors`).
+- The ``CommandAdapter`` protocol and ``CollisionAwareWBC`` (an adapter in front of a blind
+  WBC, swappable between steps) (:mod:`.adapters`); ``ShieldedAdapter``, any adapter behind the
+  base CBF filter on the perceived point cloud (:mod:`.shield`, import it from there).
 """
 
+from .adapters import CollisionAwareWBC, CommandAdapter
 from .held_objects import HeldBox, HeldObjects
 from .ik import HandIK, IKConfig
 from .kinematics import DigitKinematics, joint_limits, standing_configuration
@@ -21,7 +25,9 @@ __all__ = [
     "ACTUATED_JOINTS",
     "ARM_JOINT_NAMES",
     "BlindWBC",
+    "CollisionAwareWBC",
     "Command",
+    "CommandAdapter",
     "Contact",
     "DigitKinematics",
     "DigitSimulator",

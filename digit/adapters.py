@@ -4,6 +4,9 @@ An adapter turns the upstream ``Command`` into the ``WBCCommand`` the blind WBC 
 blind pipeline (IK only), a privileged teacher, or a learned student. Teachers read the
 ``PrivilegedScene``; students must not (they get None). Adapters keep their own recurrent
 state, so one can be swapped for another between two control steps.
+
+This module imports no teacher and no student: anything with ``reset`` and ``adapt`` is an
+adapter (``CommandAdapter`` is a structural protocol).
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 from typing import Any, Protocol, runtime_checkable
 
 from .types import Command, Observation, PrivilegedScene, WBCCommand
+from .wbc import BlindWBC, RobotState, WBCAction
 
 
 @runtime_checkable
@@ -21,3 +25,75 @@ class CommandAdapter(Protocol):
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict[str, Any]]: ...
+
+
+class CollisionAwareWBC:
+    """A ``CommandAdapter`` in front of a ``BlindWBC`` (DESIGN.md section 3).
+
+    ``step`` maps the upstream command to the corrected ``WBCCommand`` c^_t (the adapter's
+    work); ``act`` hands it to the blind WBC, which turns it into joint targets. The simulator
+    calls the WBC itself, so an episode runs as::
+
+        aware = CollisionAwareWBC(adapter, ServoWBC())
+        sim = DigitSimulator(scene, wbc=aware.wbc)
+        aware.reset(sim.observation())
+        for t ...:
+            sim.step(aware.step(sim.observation(), command, sim.privileged()))
+
+    Swapping: ``set_adapter(new)`` replaces the adapter between two control steps without
+    touching the episode (simulator, WBC state, time). The new adapter is reset with the
+    *current* observation, the one of the first step it acts on: the next ``step`` call
+    resets it, then adapts (pass ``observation`` to reset it at once instead). Its recurrent
+    state (an LSTM's, an IK warm start, a teacher's integrated arm plan) therefore starts
+    fresh; nothing carries over from the adapter it replaces. The old adapter is returned
+    and left as it was, so swapping back means resetting it again.
+
+    ``last_info`` keeps the info dict of the last ``step`` (with ``"adapter"``, the index of
+    the swap that produced it: 0 before any swap).
+    """
+
+    def __init__(self, adapter: CommandAdapter, wbc: BlindWBC):
+        for name, obj, proto in (("adapter", adapter, CommandAdapter), ("wbc", wbc, BlindWBC)):
+            if not isinstance(obj, proto):
+                raise TypeError(f"{name}: {type(obj).__name__} does not satisfy the {proto.__name__} protocol")
+        self.adapter = adapter
+        self.wbc = wbc
+        self.swaps = 0
+        self.last_info: dict[str, Any] = {}
+        self._needs_reset = True
+
+    @property
+    def control_dt(self) -> float:
+        return self.wbc.control_dt
+
+    def reset(self, observation: Observation, state: RobotState | None = None) -> None:
+        """Start an episode: reset the adapter (and the WBC, given the robot ``state``)."""
+        self.adapter.reset(observation)
+        self._needs_reset = False
+        if state is not None:
+            self.wbc.reset(state)
+
+    def set_adapter(self, adapter: CommandAdapter, observation: Observation | None = None) -> CommandAdapter:
+        """Swap in ``adapter`` from the next control step on; returns the previous one."""
+        if not isinstance(adapter, CommandAdapter):
+            raise TypeError(f"adapter: {type(adapter).__name__} does not satisfy the CommandAdapter protocol")
+        old, self.adapter = self.adapter, adapter
+        self.swaps += 1
+        self._needs_reset = observation is None
+        if observation is not None:
+            adapter.reset(observation)
+        return old
+
+    def step(self, observation: Observation, command: Command,
+             privileged: PrivilegedScene | None = None) -> WBCCommand:
+        """c^_t for this control step (the adapter's ``adapt``)."""
+        if self._needs_reset:
+            self.adapter.reset(observation)
+            self._needs_reset = False
+        out, info = self.adapter.adapt(observation, command, privileged)
+        self.last_info = dict(info, adapter=self.swaps)
+        return out
+
+    def act(self, state: RobotState, command: WBCCommand) -> WBCAction:
+        """The blind WBC's action for c^_t (what ``DigitSimulator.step`` does with ``wbc``)."""
+        return self.wbc.act(state, command)

@@ -1,10 +1,60 @@
-"""Method names of ``recal eval`` and the adapters behind them."""
+"""Method names of ``recal eval`` and the adapters behind them.
+
+- ``blind``: IK of the hand targets, no collision layer; ``teacher``: the task's privileged
+  teacher (locomotion or analytic reach).
+- ``recal``, ``pointnet``, ``voxel``: distilled students (``learning.StudentAdapter``) with
+  that encoder, loaded from ``<checkpoint dir>/<encoder>.pt``.
+- ``recal+shield``: the RECAL student behind ``digit.shield.ShieldedAdapter`` (the base
+  CBF filter on the perceived point cloud).
+
+Checkpoint dir: the environment variable ``RECAL_CHECKPOINT_DIR`` if set, else the
+``checkpoints/`` folder of the installed ``recal.learning`` package (where the shipped
+checkpoints live). An environment variable rather than a ``recal eval`` option because the
+evaluation's worker processes inherit it unchanged: e.g.
+``RECAL_CHECKPOINT_DIR=runs/ckpts recal eval --methods recal,pointnet ...``.
+
+Students see the egocentric point cloud, so ``needs_perception`` is True for them and the
+runner turns the depth sensors on (about 1 ms per step); blind and teacher runs keep them off.
+"""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from recal.digit import DigitKinematics
 
-METHODS = ("blind", "teacher")
+STUDENTS = {"recal": "recal", "pointnet": "pointnet", "voxel": "voxel", "recal+shield": "recal"}
+METHODS = ("blind", "teacher", "recal", "pointnet", "voxel", "recal+shield")
+CHECKPOINT_ENV = "RECAL_CHECKPOINT_DIR"
+
+
+def needs_perception(method: str) -> bool:
+    """Whether ``method`` reads the point cloud (the simulator must run the depth sensors)."""
+    return method in STUDENTS
+
+
+def checkpoint_dir() -> Path:
+    """``$RECAL_CHECKPOINT_DIR``, else the package's ``learning/checkpoints``."""
+    env = os.environ.get(CHECKPOINT_ENV)
+    if env:
+        return Path(env)
+    import recal.learning
+
+    return Path(recal.learning.__file__).resolve().parent / "checkpoints"
+
+
+def checkpoint_path(encoder: str) -> Path:
+    return checkpoint_dir() / f"{encoder}.pt"
+
+
+def check_available(method: str) -> None:
+    """Raise ValueError now (not in a worker, hours in) if ``method`` lacks its checkpoint."""
+    if method in STUDENTS:
+        path = checkpoint_path(STUDENTS[method])
+        if not path.is_file():
+            raise ValueError(f"method: {method!r} needs a student checkpoint at {path} (train one with "
+                             f"`recal distill --export`, or point {CHECKPOINT_ENV} at a folder with {path.name})")
 
 
 def make_adapter(method: str, task: str, kin: DigitKinematics):
@@ -23,4 +73,20 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         from recal.teachers.reach import AnalyticReachTeacher
 
         return AnalyticReachTeacher(kin)
+    if method in STUDENTS:
+        import torch
+
+        from recal.learning import StudentAdapter
+
+        check_available(method)
+        path = checkpoint_path(STUDENTS[method])
+        # Batch-1 inference is fastest on one thread, and the evaluation's workers are the
+        # parallelism: more intra-op threads only oversubscribe the cores.
+        torch.set_num_threads(1)
+        student = StudentAdapter.load(str(path), return_attention=False)
+        if method == "recal+shield":
+            from recal.digit.shield import ShieldedAdapter
+
+            return ShieldedAdapter(student, kin=kin)
+        return student
     raise ValueError(f"method: unknown {method!r} (expected one of {', '.join(METHODS)})")

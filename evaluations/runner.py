@@ -17,11 +17,12 @@ from tqdm import tqdm
 
 from recal.digit import DigitKinematics, DigitSimulator, SimConfig
 from recal.digit.collision import WorldObstacles, protected_geometry
+from recal.digit.sensors import SensorConfig
 from recal.safety.distances import compute_distances
 
 from .episodes import LOCOMOTION_TASKS, TASKS, make_episode
 from .locomotion_scenes import LEVELS
-from .methods import make_adapter
+from .methods import make_adapter, needs_perception
 from .metrics import SAFE_CLEARANCE, EpisodeMetrics, locomotion_deviation, reach_deviation
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
@@ -48,7 +49,9 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     """Play one episode and return its record (see ``metrics``)."""
     kin = kin or DigitKinematics()
     episode = make_episode(task, level, seed, kin)
-    sim = DigitSimulator(episode.scene, episode.held, config=SimConfig(), seed=seed)
+    # Depth sensing only for methods that read the cloud (students): about 1 ms per step.
+    config = SimConfig(sensors=SensorConfig()) if needs_perception(method) else SimConfig()
+    sim = DigitSimulator(episode.scene, episode.held, config=config, seed=seed)
     sim.reset(episode.start_pose, episode.start_q)
     adapter = make_adapter(method, task, kin)
     monitor = ClearanceMonitor(sim)
@@ -100,9 +103,11 @@ def _expand(names: str, allowed: tuple[str, ...], field: str) -> list[str]:
 
 def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path) -> list[dict]:
     """Run the grid, resuming from ``out/results.jsonl``; write results.json and table.md."""
-    from .methods import METHODS
+    from .methods import METHODS, check_available
 
     method_list = _expand(methods, METHODS, "methods")
+    for m in method_list:
+        check_available(m)
     task_list = _expand(tasks, TASKS, "tasks")
     level_list = _expand(levels, LEVELS, "levels")
     out = Path(out)

@@ -1,0 +1,186 @@
+"""``ShieldedAdapter``: any adapter's command passed through a CBF-QP filter on the *perceived* cloud.
+
+The runtime fallback of DESIGN.md section 1: a learned student proposes c^_t, and the analytic
+base-velocity filter changes (v_x, v_y, omega) as little as possible so that every protected
+Digit primitive (held boxes included) keeps its barrier against the egocentric point cloud.
+
+What the shield reads, per step, and only this:
+
+- ``observation.points`` / ``points_mask``: the perceived cloud P_t in the base frame, as
+  :class:`recal.safety.PointCloudObstacles` (masked and non-finite rows are dropped). Never
+  the privileged scene: the shield is deployable. (``privileged`` is passed on to the inner
+  adapter unread, so a teacher can be shielded too; a student ignores it.)
+- ``observation.joint_pos``: the robot configuration, with the arms placed at the inner
+  adapter's targets u (where the arms are going, as the locomotion teacher does).
+- ``observation.held_objects``: the held boxes, attached to the protected geometry
+  (``protected_geometry(held)``); the geometry is rebuilt when they change.
+
+The filter's ``feasible`` flag goes into ``info["feasible"]``: False means no base command
+met every barrier row (the robot is already too close, or boxed in) and the command is the
+safest one (brake, back off along the barrier gradients). This is the infeasibility signal
+the paper lists as missing; a caller can hand control back to a human or a teacher on it.
+
+Limits, honestly: the shield protects only against what the cameras see (the sensors'
+field of view is forward; what is beside or behind the robot is not in the cloud). The
+observation carries no base linear velocity, so the lag margin of the filter uses an
+estimate: the reference WBC's own tracking model (first-order lag ``tau``, acceleration
+limits) run on the commands the shield sent since ``reset``. Swapped in while the robot is
+moving, the estimate starts at rest.
+
+Arms (``ShieldConfig.arms``, off by default): the end-effector filter on the same cloud
+moves the inner adapter's arm targets (as hand targets by forward kinematics) one safe
+differential-IK step at a time. It turns the student's joint targets into a rate-limited IK
+plan, so it changes the arm command even in free space; the base filter alone is minimal
+intervention (free space: the command passes unchanged).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from recal.safety import (BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig,
+                          PointCloudObstacles)
+
+from .adapters import CommandAdapter
+from .collision import ALL_GEOMETRY, protected_geometry
+from .kinematics import DigitKinematics, standing_configuration
+from .spec import ARM_JOINT_NAMES
+from .types import Command, Observation, PrivilegedScene, WBCCommand
+from .wbc import ServoWBCConfig
+
+_WBC = ServoWBCConfig()
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """base: the base filter's config. Defaults follow the locomotion teacher's (8 /s decay,
+    6 cm clearance, 0.6 m range, a turn costs twice a velocity change) with two differences
+    that make it a shield rather than a planner: no acceleration limits (in free space the
+    command must pass unchanged; the lag margin, not the acceleration bound, is what keeps
+    the barrier under a lagging WBC) and the velocity box of the reference WBC's envelope.
+    arms: an end-effector filter config to also filter the arm targets (None: base only).
+    wbc: the tracking model used to estimate the executed base velocity (lag margin).
+    protected: the Digit primitives that get barrier rows (held boxes are always added).
+    """
+
+    base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
+        dt=0.02, alpha=8.0, d_min=0.06, detection_range=0.6,
+        v_max=(_WBC.max_forward, _WBC.max_lateral, _WBC.max_turn), a_max=None, weights=(1.0, 1.0, 2.0),
+        tracking_lag=_WBC.tau))
+    arms: EndEffectorFilterConfig | None = None
+    wbc: ServoWBCConfig = ServoWBCConfig()
+    protected: tuple[str, ...] = ALL_GEOMETRY
+    resync: float = 0.35  # [rad]: re-plan the arms from the measured joints when they lag more
+
+
+class ShieldedAdapter:
+    """``CommandAdapter`` = ``inner`` followed by the base filter (and optionally the arm
+    filter) on the perceived point cloud. See the module docstring.
+
+    info: ``inner`` (the inner adapter's info), ``proposed`` (its ``WBCCommand``), ``feasible``,
+    ``base_result`` (a ``FilterResult``; None when no point was perceived, and the command
+    passed unchanged), ``arm_result`` (with arms), ``n_ignored_points`` (non-finite rows
+    dropped), ``shield_ms`` (filter time this step).
+
+    Cost, measured (``ShieldedAdapter.shield`` on the 1024-point sensor cloud of a Hard
+    adaptive-arm / reach episode, 200 steps, one core of a busy 2-core machine): base filter
+    p50 0.65 / 1.7 ms; with the arm filter p50 1.1 / 2.6 ms. Fast enough for 50 Hz either way;
+    the arm filter stays opt-in because it is not minimal intervention (see module docstring).
+    """
+
+    name = "shield"
+
+    def __init__(self, inner: CommandAdapter, config: ShieldConfig = ShieldConfig(),
+                 kin: DigitKinematics | None = None):
+        if not isinstance(inner, CommandAdapter):
+            raise TypeError(f"inner: {type(inner).__name__} does not satisfy the CommandAdapter protocol")
+        self.inner, self.config = inner, config
+        self.kin = kin or DigitKinematics()
+        self._held_key: bytes | None = None
+        self.velocity = np.zeros(3)   # estimated executed (v_x, v_y, omega), base frame
+        self.arm_plan: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ geometry
+    def _build(self, held: np.ndarray) -> None:
+        pair = (self.kin.model, self.kin.geometry)
+        self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair), self.config.base)
+        self.arm_filter = None
+        if self.config.arms is not None:
+            self.arm_filter = EndEffectorFilter(protected_geometry(held, self.config.protected, pair),
+                                                list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
+                                                config=self.config.arms, use_height=False,
+                                                posture=standing_configuration()[12:])
+        self._held_key = np.asarray(held, dtype=float).tobytes()
+
+    def _ensure_geometry(self, held: np.ndarray) -> None:
+        if np.asarray(held, dtype=float).tobytes() != self._held_key:
+            self._build(held)
+
+    # ------------------------------------------------------------------ adapter
+    def reset(self, observation: Observation) -> None:
+        self.inner.reset(observation)
+        self._build(observation.held_objects)
+        self.velocity = np.zeros(3)
+        self.arm_plan = None
+
+    def _track(self, command: np.ndarray) -> None:
+        """Advance the executed-velocity estimate by one step of the WBC's tracking model."""
+        w, dt = self.config.wbc, self.config.base.dt
+        step = dt / w.tau * (command - self.velocity)
+        lim = np.array([w.accel, w.accel, w.yaw_accel]) * dt
+        self.velocity = self.velocity + np.clip(step, -lim, lim)
+
+    def shield(self, command: WBCCommand, joint_pos: np.ndarray, points: np.ndarray, points_mask: np.ndarray | None,
+               held_objects: np.ndarray) -> tuple[WBCCommand, dict[str, Any]]:
+        """Filter one ``WBCCommand`` against a cloud (N, 3) in the base frame (rows with
+        ``points_mask`` False or non-finite values are ignored)."""
+        t0 = time.perf_counter()
+        self._ensure_geometry(held_objects)
+        cloud = PointCloudObstacles(np.asarray(points, dtype=float), points_mask)
+        q = np.array(joint_pos, dtype=float)
+        info: dict[str, Any] = {}
+        u = command.u
+        if self.arm_filter is not None:
+            plan = q.copy()
+            if self.arm_plan is not None and np.max(np.abs(self.arm_plan - q[12:])) < self.config.resync:
+                plan[12:] = self.arm_plan
+            target_q = q.copy()
+            target_q[12:] = command.u
+            targets = self.kin.hand_positions(target_q)
+            arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, cloud)
+            u = np.asarray(arm.arm_joint_targets, dtype=float)
+            self.arm_plan = u.copy()
+            info["arm_result"] = arm
+        q[12:] = u
+        w = self.config.wbc
+        # The WBC clips to its envelope anyway; filtering the clipped command makes the
+        # barrier rows hold for what is executed.
+        nominal = np.array([np.clip(command.v[0], -w.max_backward, w.max_forward),
+                            np.clip(command.v[1], -w.max_lateral, w.max_lateral),
+                            np.clip(command.omega, -w.max_turn, w.max_turn)])
+        if len(cloud) == 0:  # nothing perceived: nothing to filter (minimal intervention)
+            base_cmd, base = command.v, None
+            omega = command.omega
+        else:
+            base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, cloud, current_velocity=self.velocity)
+            base_cmd, omega = base.command[:2], float(base.command[2])
+        self._track(np.array([*np.clip(base_cmd, [-w.max_backward, -w.max_lateral], [w.max_forward, w.max_lateral]),
+                              np.clip(omega, -w.max_turn, w.max_turn)]))
+        info["base_result"] = base
+        info["feasible"] = (base is None or base.feasible) and ("arm_result" not in info or info["arm_result"].feasible)
+        info["n_ignored_points"] = cloud.n_ignored
+        info["shield_ms"] = (time.perf_counter() - t0) * 1e3
+        return WBCCommand(base_cmd, omega, command.eta, u), info
+
+    def adapt(self, observation: Observation, command: Command,
+              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
+        proposed, inner_info = self.inner.adapt(observation, command, privileged)
+        out, info = self.shield(proposed, observation.joint_pos, observation.points, observation.points_mask,
+                                observation.held_objects)
+        info["inner"] = inner_info
+        info["proposed"] = proposed
+        return out, info

@@ -1,0 +1,237 @@
+"""``recal collect``: distillation data, DAgger-style, over tasks x levels x episodes.
+
+Each episode is played in the simulator with the egocentric depth sensors on
+(``SimConfig(sensors=SensorConfig())``). Every control step
+
+    label  = the task's teacher (``methods.make_adapter("teacher", task, kin)``) on the privileged scene
+    blind  = ``teachers.blind.Blind``: IK of the hand targets, what the blind pipeline would send
+    act    = the teacher's label (no student, or with probability beta) or the student's command
+
+and ``learning.DAggerCollector`` writes (observation, command, label, ``label_weight(blind,
+label)``, blind) through a ``learning.ShardWriter``: one writer per worker process, named
+``w<worker index>``, so workers never share a file.
+
+Seeds: episode k of a run with ``--seed S`` plays the scene of seed
+``TRAINING_SEED_OFFSET + S * 10000 + k``. ``recal eval`` plays ``S * 10000 + k``, so for any
+S below 1000 training scenes never repeat evaluation scenes. The rule is written into every
+writer's manifest (``seed_rule``) and into the merged ``manifest.json``.
+
+Resuming: an episode is done once a shard holding it is in a writer's manifest. A restarted
+``recal collect`` (any number of workers) reads every writer's manifest, skips the done
+episodes and hands the rest out again; episodes that were still buffered when a run stopped
+are collected again from scratch. Each invocation is appended to ``collect_runs.jsonl``; the
+merged ``manifest.json`` lists, under ``collection``, those that added episodes.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import multiprocessing as mp
+import os
+import queue
+import sys
+import time
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+#: Offset of training-episode seeds above every evaluation seed (``recal eval``: seed * 10000 + k).
+TRAINING_SEED_OFFSET = 10_000_000
+SEED_RULE = (f"episode seed = {TRAINING_SEED_OFFSET} + seed * 10000 + k for k = 0..episodes-1 "
+             "(recal eval plays seed * 10000 + k: disjoint for seed < 1000)")
+#: Shards: few episodes each, so a stopped run loses little (a locomotion episode is up to
+#: 1500 steps of about 14 kB with 1024 points).
+SHARD_EPISODES = 4
+MAX_SHARD_STEPS = 4096
+
+
+def training_seed(seed: int, k: int) -> int:
+    """Scene seed of training episode k of a run with ``seed`` (see ``SEED_RULE``)."""
+    if not 0 <= k < 10000:
+        raise ValueError(f"episodes: at most 10000 per task and level, got index {k}")
+    return TRAINING_SEED_OFFSET + int(seed) * 10000 + int(k)
+
+
+def episode_id(task: str, level: str, seed: int) -> str:
+    return f"{task}/{level}/{seed}"
+
+
+def done_episodes(out: Path) -> set[str]:
+    """Ids of the episodes any writer in ``out`` has on disk."""
+    done: set[str] = set()
+    for path in glob.glob(os.path.join(out, "manifest-*.json")):
+        with open(path) as fh:
+            done.update(e["id"] for e in json.load(fh)["episodes"])
+    return done
+
+
+def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sensors) -> int:
+    """Play one episode with ``collector`` (a ``DAggerCollector``); returns the steps recorded
+    (0 if it was already done)."""
+    from recal.digit import DigitSimulator, SimConfig
+
+    from .episodes import make_episode
+
+    episode = make_episode(task, level, seed, kin)
+    sim = DigitSimulator(episode.scene, episode.held, config=SimConfig(sensors=sensors), seed=seed)
+    sim.reset(episode.start_pose, episode.start_q)
+    obs = sim.observation()
+    if not collector.begin_episode(obs, episode_id(task, level, seed), task, level, seed):
+        return 0
+    blind.reset(obs)
+    result = sim.contacts()
+    steps = int(round(episode.duration / sim.config.control_dt))
+    k = 0
+    try:
+        for k in range(steps):
+            command = episode.command(k * sim.config.control_dt, sim.state().base_pose)
+            act = collector.step(obs, command, sim.privileged(result))
+            result = sim.step(act)
+            obs = sim.observation()
+            if episode.done():
+                break
+    except BaseException:
+        collector.writer.discard_episode()
+        raise
+    collector.end_episode()
+    return k + 1
+
+
+def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report) -> None:
+    """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
+    import torch
+
+    from recal.digit import DigitKinematics
+    from recal.digit.sensors import SensorConfig
+    from recal.learning import DAggerCollector, ShardWriter, StudentAdapter
+    from recal.teachers.blind import Blind
+
+    from .methods import make_adapter
+
+    torch.set_num_threads(1)  # batch-1 inference; workers are the parallelism
+    kin = DigitKinematics()
+    sensors = SensorConfig()
+    writer = ShardWriter(out, shard_episodes=SHARD_EPISODES, max_shard_steps=MAX_SHARD_STEPS,
+                         writer_id=f"w{index}", teacher="teacher")
+    writer.manifest["seed_rule"] = SEED_RULE
+    writer.manifest["sensors"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(sensors).items()
+                                  if k != "mounts"}
+    student_adapter = StudentAdapter.load(student, return_attention=False) if student else None
+    blind = Blind(kin)
+    try:
+        for task, level, seed in jobs:
+            teacher = make_adapter("teacher", task, kin)
+            writer.teacher = type(teacher).__name__
+            collector = DAggerCollector(teacher, writer, student_adapter, beta=beta,
+                                        blind_fn=lambda o, c: blind.adapt(o, c)[0],
+                                        rng=np.random.default_rng([seed, 17]))
+            try:
+                n = collect_episode(collector, blind, task, level, seed, kin, sensors)
+                report(("done", (task, level, seed), n))
+            except Exception:
+                report(("failed", (task, level, seed), traceback.format_exc()))
+    finally:
+        writer.close()
+    report(("exit", index, None))
+
+
+def _process_main(index, jobs, out, student, beta, q) -> None:
+    try:
+        _collect_jobs(index, jobs, out, student, beta, q.put)
+    except BaseException:
+        q.put(("exit", index, traceback.format_exc()))
+
+
+def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed: int = 0, workers: int = 1,
+                out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
+                progress: bool = True, argv: list[str] | None = None) -> dict:
+    """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
+    (also written to ``out/manifest.json`` with a ``collection`` record)."""
+    from recal.learning import load_manifest
+    from tqdm import tqdm
+
+    from .episodes import TASKS
+    from .locomotion_scenes import LEVELS
+    from .runner import _expand
+
+    task_list = _expand(tasks, TASKS, "tasks")
+    level_list = _expand(levels, LEVELS, "levels")
+    if episodes < 1 or workers < 1:
+        raise ValueError("episodes, workers: must be at least 1")
+    if student is not None and not os.path.isfile(student):
+        raise ValueError(f"student: no checkpoint at {student!r}")
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)]
+    done = done_episodes(out)
+    todo = [j for j in jobs if episode_id(*j) not in done]
+    workers = min(workers, max(len(todo), 1))
+    shares = [todo[i::workers] for i in range(workers)]
+    failures: list[tuple] = []
+    steps = 0
+    t0 = time.perf_counter()
+    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="collect", disable=not progress) as bar:
+        def report(msg):
+            nonlocal steps
+            kind, job, detail = msg
+            if kind == "done":
+                steps += detail
+                bar.update()
+            elif kind == "failed":
+                failures.append((job, detail))
+                bar.update()
+                print(f"collect: episode {episode_id(*job)} failed:\n{detail}", file=sys.stderr)
+
+        if todo and workers == 1:
+            _collect_jobs(0, shares[0], str(out), student, beta, report)
+        elif todo:
+            q = mp.get_context("fork").Queue()
+            procs = [mp.get_context("fork").Process(target=_process_main, args=(i, share, str(out), student, beta, q))
+                     for i, share in enumerate(shares)]
+            for p in procs:
+                p.start()
+            running = set(range(workers))
+            while running:
+                try:
+                    msg = q.get(timeout=5.0)
+                except queue.Empty:
+                    dead = {i for i in running if not procs[i].is_alive()}
+                    if dead and q.empty():
+                        for i in dead:
+                            failures.append((("worker", i), f"worker {i} exited with code {procs[i].exitcode}"))
+                        running -= dead
+                    continue
+                if msg[0] == "exit":
+                    running.discard(msg[1])
+                    if msg[2]:
+                        failures.append((("worker", msg[1]), msg[2]))
+                        print(f"collect: worker {msg[1]} crashed:\n{msg[2]}", file=sys.stderr)
+                else:
+                    report(msg)
+            for p in procs:
+                p.join()
+    manifest = load_manifest(str(out)) if glob.glob(str(out / "manifest-*.json")) else {"episodes": []}
+    record = {"command": "recal collect", "tasks": task_list, "levels": level_list, "episodes": episodes,
+              "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,
+              "acting": "student" if student else "teacher", "seed_rule": SEED_RULE,
+              "collected_episodes": len(todo) - len(failures), "collected_steps": steps,
+              "failed": [episode_id(*j) if j[0] != "worker" else f"worker {j[1]}" for j, _ in failures],
+              "wall_s": time.perf_counter() - t0,
+              "argv": list(argv) if argv is not None else None}
+    log = out / "collect_runs.jsonl"
+    with open(log, "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+    if manifest["episodes"]:
+        from recal.learning.dataset import _write_json
+
+        # Every invocation that added episodes: together, the commands that made this data.
+        runs = [r for r in map(json.loads, log.read_text().splitlines()) if r["collected_episodes"] > 0]
+        manifest = dict(manifest, seed_rule=SEED_RULE, collection=runs)
+        _write_json(str(out / "manifest.json"), manifest)
+    manifest["failed"] = record["failed"]
+    return manifest

@@ -1,0 +1,133 @@
+"""``recal distill``: train a student (RECAL, PointNet or Voxel encoder) on collected data.
+
+Builds ``RecurrentPolicy(encoder)``, ``ChunkDataset(data)`` and a ``DistillationTrainer``
+(``learning.distill``: weighted Huber loss, truncated BPTT over 64-step chunks, cosine
+learning rate), trains to ``iterations`` and writes into ``out``:
+
+    checkpoint.pt     the trainer's checkpoint (model, normaliser, optimiser, iteration): --resume continues it
+    distill.json      the command line, the data manifest hash and summary, the final loss
+    metrics.csv       per-iteration loss, learning rate, gradient norm (the trainer's log)
+
+``export``: also write a deployable copy without the optimiser state (a third of the size;
+``StudentAdapter.load`` reads it, a trainer cannot resume it) and, beside it, a json with the
+commands that produced it (collection and distillation) and the data summary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+
+def _data_summary(manifest: dict) -> dict:
+    by_task: dict[str, int] = {}
+    for e in manifest["episodes"]:
+        key = f"{e['task']}/{e['level']}"
+        by_task[key] = by_task.get(key, 0) + 1
+    return {"counts": manifest["counts"], "n_points": manifest.get("n_points"), "teachers": manifest["teachers"],
+            "episodes_by_task_level": by_task, "seed_min": min(manifest["seeds"]), "seed_max": max(manifest["seeds"])}
+
+
+def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) -> str:
+    """Write ``checkpoint`` without its optimiser state to ``path`` (and ``record`` as json beside it)."""
+    import torch
+
+    from recal.learning import load_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    ckpt.pop("optimizer", None)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp.{os.getpid()}"
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+    if record is not None:
+        Path(path).with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
+    return path
+
+
+def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, resume: bool = False,
+                batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
+                checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
+                argv: list[str] | None = None) -> dict:
+    """Train (or continue training) to ``iterations``; returns the distill.json record."""
+    import torch
+
+    from recal.learning import ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy
+    from recal.learning.policy import ENCODERS
+
+    if encoder not in ENCODERS:
+        raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {encoder!r}")
+    if iterations < 1:
+        raise ValueError(f"iterations: must be at least 1, got {iterations}")
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "checkpoint.pt"
+    dataset = ChunkDataset(data)
+    t0 = time.perf_counter()
+    if path.exists():
+        if not resume:
+            raise ValueError(f"out: {path} exists; pass --resume to continue it or choose another --out")
+        trainer = DistillationTrainer.resume(str(path), dataset, log_dir=str(out_dir), total_iterations=iterations,
+                                             progress=progress)
+        if trainer.policy.spec()["encoder"] != encoder:
+            raise ValueError(f"encoder: {path} holds a {trainer.policy.spec()['encoder']!r} student, not {encoder!r}")
+    else:
+        config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
+                               log_every=1, checkpoint_every=checkpoint_every, progress=progress)
+        trainer = DistillationTrainer(RecurrentPolicy(encoder), dataset, config, log_dir=str(out_dir))
+    start = trainer.iteration
+    metrics = trainer.learn(iterations - start) if iterations > start else {}
+    trainer.save(str(path))
+    losses = _logged_losses(out_dir / "metrics.csv")
+    tail = losses[-max(1, len(losses) // 10):]
+    command = "recal " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    record = {
+        "command": command,
+        "encoder": encoder,
+        "seed": seed,
+        "data": str(data),
+        "data_manifest_hash": dataset.manifest_hash(),
+        "data_summary": _data_summary(dataset.manifest),
+        "iterations": trainer.iteration,
+        "resumed_from_iteration": start if start else None,
+        "config": asdict(trainer.config),
+        "final_loss": metrics.get("loss", losses[-1] if losses else None),
+        "mean_loss_last_10pct": sum(tail) / len(tail) if tail else None,
+        "first_loss": losses[0] if losses else None,
+        "parameters": sum(p.numel() for p in trainer.policy.parameters()),
+        "wall_s_this_run": time.perf_counter() - t0,
+        "threads": threads,
+        "checkpoint": str(path),
+    }
+    (out_dir / "distill.json").write_text(json.dumps(record, indent=1) + "\n")
+    if export:
+        collection = _collection_runs(data)
+        commands = ["recal " + " ".join(shlex.quote(a) for a in r["argv"]) for r in collection if r.get("argv")]
+        commands.append(command)
+        export_checkpoint(str(path), export, {"commands": commands, "distill": record, "collection": collection,
+                                              "seed_rule": collection[0].get("seed_rule") if collection else None})
+        record["export"] = export
+    return record
+
+
+def _collection_runs(data: str) -> list[dict]:
+    """The ``recal collect`` runs that made the data (the merged manifest's ``collection``)."""
+    path = Path(data) / "manifest.json"
+    runs = json.loads(path.read_text()).get("collection") if path.exists() else None
+    return runs if isinstance(runs, list) else []
+
+
+def _logged_losses(path: Path) -> list[float]:
+    import csv
+
+    if not path.exists():
+        return []
+    with open(path) as fh:
+        return [float(row["loss"]) for row in csv.DictReader(fh)]

@@ -1,0 +1,120 @@
+"""ShieldedAdapter: a command into a perceived wall is slowed before it; no cloud, no change."""
+
+import numpy as np
+import pytest
+
+from recal.digit import Observation, WBCCommand, standing_configuration
+from recal.digit.shield import ShieldConfig, ShieldedAdapter
+from recal.digit.types import HELD_OBJECT_DIM
+from recal.safety import EndEffectorFilterConfig
+
+Q0 = standing_configuration()
+
+
+class Constant:
+    """An inner adapter that always proposes the same forward command."""
+
+    def __init__(self, vx=0.8, omega=0.0):
+        self.cmd = WBCCommand((vx, 0.0), omega, 1.0, Q0[12:])
+        self.resets = 0
+
+    def reset(self, observation):
+        self.resets += 1
+
+    def adapt(self, observation, command, privileged):
+        return self.cmd, {"inner": True}
+
+
+def wall(x, y=(-0.8, 0.8), z=(-0.9, 0.8), step=0.05):
+    """Points of a wall facing the robot at distance x [m] ahead (base frame)."""
+    ys, zs = np.arange(y[0], y[1] + 1e-9, step), np.arange(z[0], z[1] + 1e-9, step)
+    yy, zz = np.meshgrid(ys, zs)
+    return np.stack([np.full(yy.size, x), yy.ravel(), zz.ravel()], axis=1).astype(np.float32)
+
+
+def observation(points=None):
+    points = np.zeros((0, 3), np.float32) if points is None else points
+    return Observation(Q0, np.zeros(20), np.zeros(3), (1.0, 0.0, 0.0, 0.0), points, np.ones(len(points), bool),
+                       np.zeros((3, HELD_OBJECT_DIM)), np.zeros((37, 3)), np.zeros(37, bool))
+
+
+def test_command_into_a_wall_is_slowed_and_stops_before_it():
+    shield = ShieldedAdapter(Constant(vx=0.8))
+    cloud = wall(1.5)
+    shield.reset(observation(cloud))
+    travelled, speeds, barriers = 0.0, [], []
+    for _ in range(200):
+        obs = observation(cloud - np.float32([travelled, 0.0, 0.0]))
+        out, info = shield.adapt(obs, None, None)
+        assert info["feasible"] is True and info["inner"] == {"inner": True}
+        speeds.append(out.v[0])
+        if info["base_result"] is not None:
+            barriers.append(info["base_result"].min_barrier)
+        # The WBC's lagged velocity (the shield's own tracking model) moves the robot.
+        travelled += shield.velocity[0] * 0.02
+    assert speeds[0] == pytest.approx(0.8)                       # far away: unchanged
+    assert min(speeds) < 0.05 and speeds[-1] < 0.05              # braked to a stop
+    assert min(barriers) > -1e-3                                 # never closer than d_min
+    front = 1.5 - travelled
+    assert 0.1 < front < 0.5                                     # stopped before the wall, near it
+
+
+def test_no_points_passes_the_command_unchanged():
+    inner = Constant(vx=1.7, omega=0.3)   # even outside the WBC envelope: nothing perceived, nothing filtered
+    shield = ShieldedAdapter(inner)
+    obs = observation()
+    shield.reset(obs)
+    assert inner.resets == 1
+    out, info = shield.adapt(obs, None, None)
+    np.testing.assert_array_equal(out.as_vector(), inner.cmd.as_vector())
+    assert info["feasible"] is True and info["base_result"] is None
+
+
+def test_far_points_pass_the_command_unchanged():
+    shield = ShieldedAdapter(Constant(vx=0.5, omega=0.2))
+    obs = observation(wall(3.0))
+    shield.reset(obs)
+    out, info = shield.adapt(obs, None, None)
+    np.testing.assert_allclose(out.as_vector(), shield.inner.cmd.as_vector())
+    assert info["feasible"] is True
+
+
+def test_nan_points_are_ignored():
+    clean = wall(0.3)
+    bad = np.full((7, 3), np.nan, np.float32)
+    bad[0] = (0.2, 0.0, np.inf)
+    dirty = np.concatenate([clean, bad])
+    held = np.zeros((3, HELD_OBJECT_DIM))
+    a, b = ShieldedAdapter(Constant()), ShieldedAdapter(Constant())
+    a.reset(observation(clean))
+    b.reset(observation(clean))
+    cmd = a.inner.cmd
+    out_a, _ = a.shield(cmd, Q0, clean, None, held)
+    out_b, info_b = b.shield(cmd, Q0, dirty, None, held)
+    assert info_b["n_ignored_points"] == 7
+    np.testing.assert_allclose(out_a.as_vector(), out_b.as_vector(), atol=1e-9)
+    assert out_a.v[0] < cmd.v[0] - 0.1                           # the wall itself does slow it
+    masked = np.ones(len(dirty), bool)
+    masked[len(clean):] = False                                  # masked-out NaN rows: dropped, not counted
+    out_c, info_c = b.shield(cmd, Q0, dirty, masked, held)
+    assert info_c["n_ignored_points"] == 0 and np.isfinite(out_c.as_vector()).all()
+
+
+def test_boxed_in_is_reported_infeasible_with_a_finite_command():
+    shield = ShieldedAdapter(Constant(vx=0.5))
+    ring = np.concatenate([wall(0.12), wall(-0.2), wall(0.0, y=(0.3, 0.3)), wall(0.0, y=(-0.3, -0.3))])
+    ring = np.concatenate([ring, ring[:, [1, 0, 2]]])
+    obs = observation(ring.astype(np.float32))
+    shield.reset(obs)
+    out, info = shield.adapt(obs, None, None)
+    assert info["feasible"] is False
+    assert np.isfinite(out.as_vector()).all()
+
+
+def test_arm_filter_option_moves_the_arm_targets_and_stays_feasible():
+    shield = ShieldedAdapter(Constant(vx=0.0), ShieldConfig(arms=EndEffectorFilterConfig(dt=0.02)))
+    obs = observation(wall(2.0))
+    shield.reset(obs)
+    out, info = shield.adapt(obs, None, None)
+    assert "arm_result" in info and info["feasible"] is True
+    np.testing.assert_allclose(out.u, Q0[12:], atol=1e-3)         # targets = current arms: no motion

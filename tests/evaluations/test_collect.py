@@ -1,0 +1,112 @@
+"""recal collect / recal distill end to end on one short episode."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from recal.evaluations.cli import main
+from recal.evaluations.collect import TRAINING_SEED_OFFSET, run_collect, training_seed
+from recal.learning import ChunkDataset, StudentAdapter, load_manifest
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    manifest = run_collect("reach", "easy", 1, seed=3, workers=1, out=out, progress=False)
+    return out, manifest
+
+
+def test_training_seeds_never_meet_evaluation_seeds():
+    # recal eval: seed * 10000 + k, with seed < 1000 in practice; training starts above all of them.
+    assert training_seed(0, 0) == TRAINING_SEED_OFFSET
+    assert training_seed(999, 9999) < training_seed(1000, 0)
+    assert 999 * 10000 + 9999 < training_seed(0, 0)
+
+
+def test_one_episode_collect_writes_a_manifest_with_the_seed_rule(data):
+    out, manifest = data
+    assert manifest["counts"]["episodes"] == 1 and manifest["failed"] == []
+    (episode,) = manifest["episodes"]
+    assert episode["task"] == "reach" and episode["seed"] == training_seed(3, 0)
+    written = json.loads((out / "manifest.json").read_text())
+    assert "10000000" in written["seed_rule"] and written["collection"][0]["episodes"] == 1
+    writer = json.loads((out / "manifest-w0.json").read_text())
+    assert writer["seed_rule"] == written["seed_rule"] and writer["n_points"] == 1024
+    item = ChunkDataset(str(out))[0]
+    assert item["points_mask"].any()                            # the egocentric cloud is recorded
+    assert torch.isfinite(item["blind"][item["mask"]]).all()    # the blind (IK) label too
+
+
+def test_collect_resumes_without_duplicating(data):
+    out, _ = data
+    again = run_collect("reach", "easy", 1, seed=3, workers=2, out=out, progress=False)
+    assert again["counts"]["episodes"] == 1
+    assert len(load_manifest(str(out))["episodes"]) == 1
+    runs = [json.loads(l) for l in (out / "collect_runs.jsonl").read_text().splitlines()]
+    assert runs[-1]["collected_episodes"] == 0
+
+
+@pytest.fixture(scope="module")
+def distilled(data, tmp_path_factory):
+    out, _ = data
+    tmp = tmp_path_factory.mktemp("distill")
+    run, export = tmp / "run", tmp / "ckpts" / "recal.pt"
+    rc = main(["distill", "--encoder", "recal", "--data", str(out), "--out", str(run), "--iterations", "5",
+               "--batch-size", "2", "--export", str(export)])
+    assert rc == 0
+    return run, export
+
+
+def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled):
+    out, _ = data
+    run, export = distilled
+    record = json.loads((run / "distill.json").read_text())
+    assert record["iterations"] == 5 and np.isfinite(record["final_loss"])
+    assert record["data_manifest_hash"] == ChunkDataset(str(out)).manifest_hash()
+    assert "recal distill" in record["command"]
+    exported = json.loads(export.with_suffix(".json").read_text())
+    assert exported["commands"][0].startswith("recal ") and exported["commands"][-1] == record["command"]
+    assert export.stat().st_size < (run / "checkpoint.pt").stat().st_size   # no optimiser state
+    for path in (run / "checkpoint.pt", export):
+        student = StudentAdapter.load(str(path), return_attention=False)
+        assert student.checkpoint_info["iteration"] == 5
+    # --resume continues to a larger total; without it an existing run is refused.
+    assert main(["distill", "--data", str(out), "--out", str(run), "--iterations", "6", "--batch-size", "2",
+                 "--resume"]) == 0
+    assert json.loads((run / "distill.json").read_text())["iterations"] == 6
+    with pytest.raises(ValueError, match="--resume"):
+        main(["distill", "--data", str(out), "--out", str(run), "--iterations", "7"])
+
+
+def test_workers_write_their_own_shards_and_a_resume_with_other_workers_skips_done_episodes(tmp_path):
+    run_collect("reach", "easy", 2, seed=4, workers=2, out=tmp_path, progress=False)
+    manifest = load_manifest(str(tmp_path))
+    assert sorted(w["writer"] for w in manifest["writers"]) == ["w0", "w1"]
+    assert manifest["counts"]["episodes"] == 2
+    again = run_collect("reach", "easy", 3, seed=4, workers=1, out=tmp_path, progress=False)
+    assert again["counts"]["episodes"] == 3                      # one new episode, none repeated
+    assert sorted(e["seed"] for e in again["episodes"]) == [training_seed(4, k) for k in range(3)]
+
+
+def test_students_run_in_the_evaluation_with_the_point_cloud(distilled, monkeypatch):
+    from recal.evaluations import methods
+    from recal.evaluations.runner import run_episode
+
+    _, export = distilled
+    monkeypatch.setenv(methods.CHECKPOINT_ENV, str(export.parent))
+    assert methods.checkpoint_path("recal") == export
+    assert methods.needs_perception("recal+shield") and not methods.needs_perception("teacher")
+    record = run_episode("reach", "easy", 0, "recal+shield")
+    assert record["method"] == "recal+shield" and record["steps"] > 100
+    with pytest.raises(ValueError, match="RECAL_CHECKPOINT_DIR"):
+        methods.make_adapter("pointnet", "reach", None)
