@@ -20,7 +20,7 @@ def print_demo(report: dict) -> None:
     for method, r in report.items():
         dev = "-" if r["dev"] is None else f"{r['dev']:.3f} m/s"
         print(f"\n  {method:8s} collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "
-              f"min clearance: {r["min_distance"] + 0.0:.3f} m   time in contact: {r['time_in_contact_s']:.2f} s")
+              f"min clearance: {r['min_distance'] + 0.0:.3f} m   time in contact: {r['time_in_contact_s']:.2f} s")
         if r["force_mean_by_region"]:
             for region, force in sorted(r["force_mean_by_region"].items()):
                 print(f"    {region:12s} mean {force:7.1f} N   peak {r['force_peak_by_region'][region]:7.1f} N   "
