@@ -24,7 +24,8 @@ def _cmd_eval(args) -> int:
     from recal.evaluations.runner import run_eval
     from recal.evaluations.table import format_table
 
-    records = run_eval(args.methods, args.tasks, args.levels, args.episodes, args.seed, args.workers, Path(args.out))
+    records = run_eval(args.methods, args.tasks, args.levels, args.episodes, args.seed, args.workers, Path(args.out),
+                       wbc=args.wbc)
     table = format_table(records, "recal " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     (Path(args.out) / "table.md").write_text(table)
     print(table)
@@ -62,7 +63,11 @@ def _cmd_figures(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    if args.target == "sim":
+    if args.target == "sim" and args.wbc == "legged":
+        from recal.digit.legged_sim import bench_legged
+
+        result = bench_legged()
+    elif args.target == "sim":
         from recal.evaluations.bench import bench_sim
 
         result = bench_sim()
@@ -99,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--workers", type=int, default=2)
     ev.add_argument("--out", required=True)
+    ev.add_argument("--wbc", choices=["servo", "legged"], default="servo",
+                    help="the blind WBC: the servoed stand-in, or the learned legged policy "
+                         "(assets from $RECAL_LEGGED_ASSETS)")
     ev.set_defaults(func=_cmd_eval)
 
     col = sub.add_parser("collect", help="DAgger-style distillation data: teacher labels, teacher or student acts")
@@ -140,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks, printed as one JSON object")
     bench.add_argument("target", choices=["sim", "safety", "eval"])
     bench.add_argument("--json", action="store_true", help="compact single-line JSON")
+    bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
+                       help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -39,20 +39,40 @@ class ClearanceMonitor:
     def __call__(self) -> float:
         if not self.world.source:
             return MONITOR_RANGE
-        obstacles = self.world.in_base(self.sim.data.qpos[self.sim.base_qpos])
+        obstacles = self.world.in_base(self.sim.state().base_pose)
         self.geometry.update(self.sim.kin.to_pinocchio(self.sim.joint_positions()), jacobians=False)
         pairs = compute_distances(self.geometry, obstacles, None, MONITOR_RANGE)
         return float(min(MONITOR_RANGE, pairs.distance.min())) if len(pairs) else MONITOR_RANGE
 
 
-def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinematics | None = None) -> dict:
-    """Play one episode and return its record (see ``metrics``)."""
+WBCS = ("servo", "legged")
+
+
+def make_simulator(episode, method: str, seed: int, wbc: str = "servo"):
+    """The simulator for an episode: the servoed stand-in (``servo``) or the learned legged
+    WBC on the full Digit model (``legged``, assets from ``$RECAL_LEGGED_ASSETS``). Depth
+    sensing only for methods that read the cloud (students): about 1 ms per step."""
+    sensors = SensorConfig() if needs_perception(method) else None
+    if wbc == "servo":
+        sim = DigitSimulator(episode.scene, episode.held, config=SimConfig(sensors=sensors), seed=seed)
+        sim.reset(episode.start_pose, episode.start_q)
+        return sim
+    if wbc == "legged":
+        from recal.digit.legged_sim import LeggedSimConfig, LeggedSimulator
+
+        sim = LeggedSimulator(episode.scene, episode.held, config=LeggedSimConfig(sensors=sensors), seed=seed)
+        sim.reset(episode.start_pose)  # the closed-chain model starts from its own standing pose
+        return sim
+    raise ValueError(f"wbc: expected one of {WBCS}, got {wbc!r}")
+
+
+def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinematics | None = None,
+                wbc: str = "servo") -> dict:
+    """Play one episode and return its record (see ``metrics``). A fall (legged WBC) ends the
+    episode and counts as not collision-free."""
     kin = kin or DigitKinematics()
     episode = make_episode(task, level, seed, kin)
-    # Depth sensing only for methods that read the cloud (students): about 1 ms per step.
-    config = SimConfig(sensors=SensorConfig()) if needs_perception(method) else SimConfig()
-    sim = DigitSimulator(episode.scene, episode.held, config=config, seed=seed)
-    sim.reset(episode.start_pose, episode.start_q)
+    sim = make_simulator(episode, method, seed, wbc)
     adapter = make_adapter(method, task, kin)
     monitor = ClearanceMonitor(sim)
     metrics = EpisodeMetrics(sim.config.control_dt, SAFE_CLEARANCE[episode.kind])
@@ -60,6 +80,7 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     adapter.reset(obs)
     result = sim.contacts()
     steps = int(round(episode.duration / sim.config.control_dt))
+    fell = False
     t0 = time.perf_counter()
     for k in range(steps):
         t = k * sim.config.control_dt
@@ -75,10 +96,14 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
         else:
             dev = reach_deviation(obs.queries[[5, 8]], np.stack([command.hand_left, command.hand_right]))
         metrics.add(result, monitor(), dev)
-        if episode.done():
+        fell = bool(getattr(result, "fallen", False))
+        if fell:
+            metrics.collided = True
+        if episode.done() or fell:
             break
-    record = {"task": task, "level": level, "method": method, "seed": seed}
+    record = {"task": task, "level": level, "method": method, "seed": seed, "wbc": wbc}
     record.update(metrics.record())
+    record["fell"] = fell
     record["progress"] = float(episode.progress()) if episode.kind == "locomotion" else None
     record["wall_s"] = time.perf_counter() - t0
     return record
@@ -88,9 +113,13 @@ def _job_key(job) -> str:
     return "/".join(str(x) for x in job)
 
 
+def _record_key(r: dict) -> str:
+    return _job_key((r["task"], r["level"], r["method"], r["seed"], r.get("wbc", "servo")))
+
+
 def _worker(job):
-    task, level, method, seed = job
-    return run_episode(task, level, seed, method)
+    task, level, method, seed, wbc = job
+    return run_episode(task, level, seed, method, wbc=wbc)
 
 
 def _expand(names: str, allowed: tuple[str, ...], field: str) -> list[str]:
@@ -101,7 +130,8 @@ def _expand(names: str, allowed: tuple[str, ...], field: str) -> list[str]:
     return items
 
 
-def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path) -> list[dict]:
+def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path,
+             wbc: str = "servo") -> list[dict]:
     """Run the grid, resuming from ``out/results.jsonl``; write results.json and table.md."""
     from .methods import METHODS, check_available
 
@@ -118,14 +148,17 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
         for line in log.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                done[_job_key((r["task"], r["level"], r["method"], r["seed"]))] = r
-    jobs = [(t, l, m, seed * 10000 + k) for m in method_list for t in task_list for l in level_list for k in range(episodes)]
+                done[_record_key(r)] = r
+    if wbc not in WBCS:
+        raise ValueError(f"wbc: expected one of {WBCS}, got {wbc!r}")
+    jobs = [(t, l, m, seed * 10000 + k, wbc) for m in method_list for t in task_list for l in level_list
+            for k in range(episodes)]
     todo = [j for j in jobs if _job_key(j) not in done]
     with open(log, "a") as fh, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes") as bar:
         if workers > 1 and todo:
             with mp.get_context("fork").Pool(workers) as pool:
                 for record in pool.imap_unordered(_worker, todo, chunksize=1):
-                    done[_job_key((record["task"], record["level"], record["method"], record["seed"]))] = record
+                    done[_record_key(record)] = record
                     fh.write(json.dumps(record) + "\n")
                     fh.flush()
                     bar.update()

@@ -57,8 +57,16 @@ def format_table(records: list[dict], command: str | None = None) -> str:
                 cells.append("-" if s["dev"] is None else f"{s['dev']:.3f}")
             lines.append(f"| {level.capitalize()} | {method} | " + " | ".join(cells) + " |")
     n = sorted({s["n"] for s in stats.values()})
+    wbcs = sorted({r.get("wbc", "servo") for r in records})
+    wbc_text = {"servo": "the servoed stand-in (`ServoWBC`)",
+                "legged": "the learned legged policy (`LeggedWBC`) on the full Digit V3 model; a fall counts as not "
+                          "collision-free"}
+    falls = {m: sum(bool(r.get("fell")) for r in records if r["method"] == m) for m in methods}
     lines.append("")
     lines.append(f"Episodes per cell: {', '.join(map(str, n))}. CF: collision-free success; Dev: planar velocity "
                  "error [m/s] (locomotion) or hand-to-target distance [m] (reach), over safe steps only "
-                 "(no contact, clearance above 0.05 m in locomotion, 0.02 m in reach). WBC: the servoed stand-in (`ServoWBC`).")
+                 "(no contact, clearance above 0.05 m in locomotion, 0.02 m in reach). WBC: "
+                 + "; ".join(wbc_text[w] for w in wbcs) + ".")
+    if "legged" in wbcs:
+        lines.append("Falls: " + ", ".join(f"{m} {k}" for m, k in falls.items()) + ".")
     return "\n".join(lines) + "\n"
