@@ -67,7 +67,7 @@ def distilled(data, tmp_path_factory):
     return run, export
 
 
-def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled):
+def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled, capsys):
     out, _ = data
     run, export = distilled
     record = json.loads((run / "distill.json").read_text())
@@ -84,8 +84,10 @@ def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled):
     assert main(["distill", "--data", str(out), "--out", str(run), "--iterations", "6", "--batch-size", "2",
                  "--resume"]) == 0
     assert json.loads((run / "distill.json").read_text())["iterations"] == 6
-    with pytest.raises(ValueError, match="--resume"):
+    with pytest.raises(SystemExit) as exit_info:  # the CLI turns bad input into a message and exit code 2
         main(["distill", "--data", str(out), "--out", str(run), "--iterations", "7"])
+    assert exit_info.value.code == 2
+    assert "--resume" in capsys.readouterr().err
 
 
 def test_workers_write_their_own_shards_and_a_resume_with_other_workers_skips_done_episodes(tmp_path):
