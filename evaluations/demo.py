@@ -1,4 +1,5 @@
-"""``recal demo``: one Hard locomotion scene, run blind and with the teacher, side by side."""
+"""``recal demo``: one Hard locomotion scene, run blind, with the teacher and with the shipped
+RECAL student (when its checkpoint is there), side by side."""
 
 from __future__ import annotations
 
@@ -8,19 +9,24 @@ from .runner import run_episode
 
 
 def run_demo(task: str = "adaptive-arm", level: str = "hard", seed: int = 0) -> dict:
-    """CF, Dev and contacts of the blind WBC and of the teacher on the same scene."""
+    """CF, Dev and contacts of the blind WBC, the teacher and the RECAL student on one scene."""
+    from .methods import checkpoint_path
+
     kin = DigitKinematics()
-    return {method: run_episode(task, level, seed, method, kin) for method in ("blind", "teacher")}
+    methods = ["blind", "teacher"] + (["recal"] if checkpoint_path("recal").is_file() else [])
+    return {method: run_episode(task, level, seed, method, kin) for method in methods}
 
 
 def print_demo(report: dict) -> None:
     first = next(iter(report.values()))
     print(f"RECAL demo: {first['task']} locomotion, {first['level']} scene (seed {first['seed']}), "
           "the servoed stand-in WBC with and without the collision-aware layer.")
+    if "recal" in report:
+        print("  (recal: the small student shipped in learning/checkpoints, a pipeline check, not a trained result)")
     for method, r in report.items():
         dev = "-" if r["dev"] is None else f"{r['dev']:.3f} m/s"
         print(f"\n  {method:8s} collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "
-              f"min clearance: {r['min_distance'] + 0.0:.3f} m   time in contact: {r['time_in_contact_s']:.2f} s")
+              f"min clearance: {max(0.0, r['min_distance']):.3f} m   time in contact: {r['time_in_contact_s']:.2f} s")
         if r["force_mean_by_region"]:
             for region, force in sorted(r["force_mean_by_region"].items()):
                 print(f"    {region:12s} mean {force:7.1f} N   peak {r['force_peak_by_region'][region]:7.1f} N   "
