@@ -86,6 +86,7 @@ class BarrierRows(NamedTuple):
     h: np.ndarray  # (m,)
     pair: np.ndarray  # (m,) index into PairDistances
     point: np.ndarray  # (m, 3) the vertex of the row, base frame
+    vertex: np.ndarray | None = None  # (m,) flat core-vertex id (primitive * 8 + vertex slot)
 
     @property
     def inactive(self) -> bool:
@@ -97,7 +98,11 @@ PointMap = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def base_velocity_map(dt: float) -> PointMap:
-    """A(p) for x = (v_x, v_y, omega): displacement ``dt (v + omega z x p)``."""
+    """A(p) for x = (v_x, v_y, omega): displacement ``dt (v + omega z x p)``.
+
+    The returned map also has ``rows(g, p, n)``: the rows ``-n^T A(p)`` (m, 3) directly, and
+    ``nx`` (3), which :func:`barrier_rows` uses to skip building A.
+    """
 
     def point_map(_g: np.ndarray, p: np.ndarray) -> np.ndarray:
         A = np.zeros((len(p), 3, 3))
@@ -107,6 +112,15 @@ def base_velocity_map(dt: float) -> PointMap:
         A[:, 1, 2] = dt * p[:, 0]
         return A
 
+    def rows(_g: np.ndarray, p: np.ndarray, n: np.ndarray) -> np.ndarray:
+        G = np.empty((len(p), 3))
+        np.multiply(n[:, :2], -dt, out=G[:, :2])
+        # -dt (n_y p_x - n_x p_y)
+        G[:, 2] = dt * (n[:, 0] * p[:, 1] - n[:, 1] * p[:, 0])
+        return G
+
+    point_map.rows = rows
+    point_map.nx = 3
     return point_map
 
 
@@ -140,7 +154,8 @@ def barrier_rows(
         point_map: displacement Jacobian of a base-frame point w.r.t. x.
         gamma: discrete decay in (0, 1].
         d_min: clearance [m]; margin: extra margin per pair [m] (scalar or (P,)).
-        second_order: bound E(points) [m] on the displacement remainder of the linear map.
+        second_order: bound E(points) [m] on the displacement remainder of the linear map
+            (callable of points, or (G, 8) per core vertex).
         max_displacement: bound on |displacement| of a point over the step [m] (scalar,
             callable of points, or (G, 8) per core vertex), used only to drop rows that can
             never bind.
@@ -149,35 +164,60 @@ def barrier_rows(
     """
     if vertex_maps is not None:
         nx = vertex_maps.shape[3]
+    elif getattr(point_map, "nx", None) is not None:
+        nx = point_map.nx
     else:
         nx = point_map(np.zeros(1, dtype=np.int64), np.zeros((1, 3))).shape[2]
     if len(pairs) == 0:
-        return BarrierRows(np.zeros((0, nx)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
+        return BarrierRows(np.zeros((0, nx)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 3)),
+                           np.zeros(0, dtype=np.int64))
     g = pairs.geometry
-    V = geometry.vertices[g]  # (P, 8, 3)
-    valid = geometry.vertex_mask[g]
     n = pairs.normal
-    sigma = ((V - pairs.core_point[:, None, :]) @ n[:, :, None])[:, :, 0]
-    sigma = np.maximum(sigma, 0.0)  # >= 0 in exact arithmetic
-    h = pairs.distance - d_min - np.broadcast_to(margin, pairs.distance.shape)
+    # one candidate row per (pair, real core vertex), pair-major: flat vertex ids into (G * 8)
+    cnt = geometry.vertex_count.take(g)
+    first = np.cumsum(cnt) - cnt
+    q = int(first[-1] + cnt[-1])
+    pi = np.repeat(np.arange(len(g)), cnt)
+    vrow = np.repeat(geometry.vertex_start.take(g) - first, cnt)
+    vrow += np.arange(q)
+    vflat = geometry.vertex_flat.take(vrow)
+    pts = (geometry.vertices.reshape(-1, 3)).take(vflat, axis=0)
+    n_q = n.take(pi, axis=0)
+    sigma = np.einsum("qi,qi->q", pts - pairs.core_point.take(pi, axis=0), n_q)
+    np.maximum(sigma, 0.0, out=sigma)  # >= 0 in exact arithmetic
+    h = pairs.distance - d_min
+    if np.ndim(margin) or margin != 0.0:
+        h = h - margin
     level = reference_barrier(pairs, h)
-    rhs = (h - pairs.offsets - (1.0 - gamma) * level)[:, None] + sigma  # (P, 8), before E
-    pi, ki = np.nonzero(valid)
-    pts = V[pi, ki]
-    rhs = rhs[pi, ki]
+    base = h - (1.0 - gamma) * level
+    if pairs.offset is not None:
+        base -= pairs.offset
+    rhs = base.take(pi)
+    rhs += sigma
     if second_order is not None:
-        rhs = rhs - second_order(pts)
+        if callable(second_order):
+            rhs -= second_order(pts)
+        else:  # per core vertex (G, 8)
+            rhs -= (np.reshape(second_order, -1)).take(vflat)
     if callable(max_displacement):
         smax = max_displacement(pts)
     elif np.ndim(max_displacement) == 2:
-        smax = max_displacement[g[pi], ki]
+        smax = (np.reshape(max_displacement, -1)).take(vflat)
     else:
         smax = max_displacement
-    keep = rhs < smax  # otherwise -n^T A x <= |A x| <= smax <= rhs always
-    pi, ki, pts, rhs = pi[keep], ki[keep], pts[keep], rhs[keep]
-    A = vertex_maps[g[pi], ki] if vertex_maps is not None else point_map(g[pi], pts)
-    G = -(n[pi][:, None, :] @ A)[:, 0, :]
-    return BarrierRows(G, rhs, pi, pts)
+    keep = np.flatnonzero(rhs < smax)  # otherwise -n^T A x <= |A x| <= smax <= rhs always
+    if len(keep) < q:
+        pi, vflat, rhs = pi.take(keep), vflat.take(keep), rhs.take(keep)
+        pts, n_q = pts.take(keep, axis=0), n_q.take(keep, axis=0)
+    if vertex_maps is not None:
+        A = (vertex_maps.reshape(-1, 3, nx)).take(vflat, axis=0)
+        G = -np.einsum("qi,qij->qj", n_q, A)
+    elif getattr(point_map, "rows", None) is not None:
+        G = point_map.rows(g.take(pi), pts, n_q)
+    else:
+        A = point_map(g.take(pi), pts)
+        G = -np.einsum("qi,qij->qj", n_q, A)
+    return BarrierRows(G, rhs, pi, pts, vflat)
 
 
 def reference_barrier(pairs: PairDistances, h: np.ndarray) -> np.ndarray:
@@ -185,13 +225,16 @@ def reference_barrier(pairs: PairDistances, h: np.ndarray) -> np.ndarray:
     cloud counting as one obstacle; for a primitive obstacle simply its own h."""
     if len(h) == 0:
         return h
-    width = int(pairs.obstacle.max()) + 2
-    key = pairs.geometry * width + (pairs.obstacle + 1)
-    if not np.any(pairs.obstacle == -1):
+    cloud = pairs.obstacle == -1
+    if not cloud.any():
         return h
-    low = np.full(int(key.max()) + 1, np.inf)
-    np.minimum.at(low, key, h)
-    return np.where(pairs.obstacle == -1, low[key], h)
+    g = pairs.geometry
+    low = np.full(int(g.max()) + 1, np.inf)
+    if cloud.all():
+        np.minimum.at(low, g, h)
+        return low.take(g)
+    np.minimum.at(low, g[cloud], h[cloud])
+    return np.where(cloud, low.take(g), h)
 
 
 def barrier_values(pairs: PairDistances, d_min: float) -> np.ndarray:

@@ -110,6 +110,15 @@ class BaseVelocityFilter:
     def _motion_bounds(self):
         """(phi, phi / theta, |v|_max, omega_max) of the SE(2) remainder bound E."""
         c = self.config
+        cache = getattr(self, "_motion_cache", None)
+        if cache is not None and cache[0] is c:
+            return cache[1]
+        out = self._motion_bounds_of(c)
+        self._motion_cache = (c, out)
+        return out
+
+    @staticmethod
+    def _motion_bounds_of(c):
         vmax = np.asarray(c.v_max, float)
         theta = vmax[2] * c.dt
         phi = _phi(theta)
@@ -125,17 +134,31 @@ class BaseVelocityFilter:
         _, _, v_b, w_max = self._motion_bounds()
         return self.config.dt * (v_b + w_max * np.hypot(p[..., 0], p[..., 1])) + self._second_order(p)
 
+    def _vertex_bounds(self):
+        """(E, max displacement, relevance band) per core vertex / primitive at the geometry's
+        current vertices, computed once per geometry update (the same formulas as
+        :meth:`_second_order` and :meth:`_max_displacement`)."""
+        c = self.config
+        V = self.geometry.vertices
+        cache = getattr(self, "_vertex_cache", None)
+        if cache is not None and cache[0] is V and cache[1] is c:
+            return cache[2]
+        phi, phi_lin, v_b, w_max = self._motion_bounds()
+        rxy = np.hypot(V[..., 0], V[..., 1])  # (G, 8)
+        E = rxy * phi + v_b * c.dt * phi_lin
+        smax = c.dt * (v_b + w_max * rxy) + E
+        reach = smax + E
+        if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
+            reach = reach + c.tracking_lag * (v_b + w_max * rxy)
+        reach = np.where(self.geometry.vertex_mask, reach, 0.0)
+        out = (E, smax, reach.max(axis=1) + 1e-6)
+        self._vertex_cache = (V, c, out)
+        return out
+
     def relevance_band(self) -> np.ndarray:
         """Per primitive [m]: cloud points farther than this beyond its nearest point can
         never bind a row (see barriers: the row's right side then exceeds any displacement)."""
-        c = self.config
-        V = self.geometry.vertices
-        reach = self._max_displacement(V) + self._second_order(V)  # (G, 8)
-        if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
-            _, _, v_b, w_max = self._motion_bounds()
-            reach = reach + c.tracking_lag * (v_b + w_max * np.hypot(V[..., 0], V[..., 1]))
-        reach = np.where(self.geometry.vertex_mask, reach, 0.0)
-        return reach.max(axis=1) + 1e-6
+        return self._vertex_bounds()[2]
 
     def distances(self, q: np.ndarray, obstacles) -> tuple[PairDistances, PrimitiveObstacles | None, PointCloudObstacles | None]:
         prims, cloud = _as_obstacle_lists(obstacles)
@@ -157,9 +180,8 @@ class BaseVelocityFilter:
             A = point_map(pairs.geometry, pairs.core_point)
             vel = np.einsum("pij,j->pi", A, current_velocity) / c.dt
             margin = lag_margin(-np.einsum("pi,pi->p", pairs.normal, vel), c.tracking_lag)
-        return barrier_rows(
-            self.geometry, pairs, point_map, c.gamma, c.d_min, margin, self._second_order, self._max_displacement
-        )
+        E, smax, _ = self._vertex_bounds()
+        return barrier_rows(self.geometry, pairs, point_map, c.gamma, c.d_min, margin, E, smax)
 
     # ------------------------------------------------------------------ main
     def filter(

@@ -67,6 +67,10 @@ CLOUD = -1
 #: float32 slack on the cull [m]: rounding of |R^T (x - c)| is below 1e-6 m for |x| < 10 m
 _CULL_SLACK = 1e-4
 
+#: candidates through the cloud's cell grid (:func:`_candidates_grid`) rather than the dense
+#: float32 pass over every (primitive, point) pair (:func:`_candidates_float32`)
+_USE_GRID_CULL = False
+
 
 @dataclass(frozen=True)
 class PairDistances:
@@ -208,19 +212,20 @@ def point_primitive_distances(
     """
     if half_extents is None:
         half_extents = geometry.local_half_extents
-    R = geometry.rotations[geometry_index]
-    c = geometry.positions[geometry_index]
-    H = half_extents[geometry_index]
-    r = geometry.radii[geometry_index]
-    xl = ((points - c)[:, None, :] @ R)[:, 0, :]  # R^T (x - c)
-    ql = np.clip(xl, -H, H)
+    geometry_index = np.asarray(geometry_index, dtype=np.int64)
+    R = geometry.rotations.take(geometry_index, axis=0)
+    c = geometry.positions.take(geometry_index, axis=0)
+    H = half_extents.take(geometry_index, axis=0)
+    r = geometry.radii.take(geometry_index)
+    xl = np.einsum("pj,pja->pa", points - c, R)  # R^T (x - c)
+    ql = np.minimum(np.maximum(xl, -H), H)
     diff_l = ql - xl
     dist = np.sqrt(np.einsum("pi,pi->p", diff_l, diff_l))
-    outside = dist > 1e-12
     d = dist - r
-    if np.all(outside):
+    if len(dist) == 0 or dist.min() > 1e-12:
         n_l = diff_l / dist[:, None]
     else:
+        outside = dist > 1e-12
         n_l = np.empty_like(diff_l)
         n_l[outside] = diff_l[outside] / dist[outside, None]
         inside = ~outside
@@ -240,24 +245,36 @@ def point_primitive_distances(
         n_l[inside] = nl
         ql[inside] = qi
         d[inside] = np.where(is_box, -depth[rows, k], -r[inside])
-    Rt = R.transpose(0, 2, 1)
-    n = (n_l[:, None, :] @ Rt)[:, 0, :]
-    core = c + (ql[:, None, :] @ Rt)[:, 0, :]
+    # back to the base frame: normal R n_l and core point c + R q_l
+    n = np.einsum("pj,paj->pa", n_l, R)
+    core = np.einsum("pj,paj->pa", ql, R)
+    core += c
     robot = core - r[:, None] * n
     return d, robot, n, core
 
 
-def _candidates_float32(geometry, cloud, detection_range, geometry_mask, band):
+def _band_of(band, order: np.ndarray):
+    """The band of the primitives ``order`` (a scalar band applies to all)."""
+    band = np.asarray(band, dtype=float)
+    return band.take(order) if band.ndim else band
+
+
+def _candidates_float32(geometry, cloud, detection_range, geometry_mask, band, points32h=None):
     """(primitive, point) pairs whose float32 core distance is within the limit.
 
     Limit per primitive: ``range + r``, and with ``band`` also ``min core distance + band``.
+    ``points32h`` (4, N): the homogeneous float32 points to use (default the cloud's, in
+    valid-point order; pass a sorted copy to get the candidates in that order).
     Returns (geometry index (M,), point index (M,), float32 squared core distance (M,),
-    float32 squared nearest core distance per primitive (G,), inf where not computed).
+    float32 squared nearest core distance per primitive (G,), inf where not computed); the
+    candidates are ordered by cull row (``geometry.cull_order``), then point index.
     """
     order = geometry.cull_order
     if geometry_mask is not None:
         order = order[geometry_mask[order]]
-    m, n = len(order), len(cloud)
+    if points32h is None:
+        points32h = cloud.points32h
+    m, n = len(order), points32h.shape[1]
     if m == 0 or n == 0:
         z = np.zeros(0, dtype=np.int64)
         return z, z, np.zeros(0, dtype=np.float32), np.full(geometry.size, np.inf, dtype=np.float32)
@@ -273,7 +290,7 @@ def _candidates_float32(geometry, cloud, detection_range, geometry_mask, band):
     M32 = M.reshape(3 * m, 4).astype(np.float32)
     H32 = geometry.local_half_extents[order].T.astype(np.float32)  # (3, m)
     xl = geometry.scratch("cull_local", (3 * m, n), np.float32)
-    np.matmul(M32, cloud.points32h, out=xl)
+    np.matmul(M32, points32h, out=xl)
     # clamp excess max(|x_a| - H_a, 0) only where H_a > 0 (boxes: all axes, capsules: z)
     for a, cnt in ((0, n_box), (1, n_box), (2, n_clamp_z)):
         if cnt:
@@ -285,18 +302,79 @@ def _candidates_float32(geometry, cloud, detection_range, geometry_mask, band):
     d2 = geometry.scratch("cull_d2", (m, n), np.float32)
     np.add(xl[:m], xl[m : 2 * m], out=d2)
     np.add(d2, xl[2 * m :], out=d2)
+    rowmin = d2.min(axis=1)
     limit = detection_range + geometry.radii[order]
     if band is not None:
-        nearest = np.sqrt(d2.min(axis=1).astype(float))
-        limit = np.minimum(limit, nearest + np.broadcast_to(band, (geometry.size,))[order])
+        nearest = np.sqrt(rowmin.astype(float))
+        limit = np.minimum(limit, nearest + _band_of(band, order))
     limit = limit + _CULL_SLACK
     keep = geometry.scratch("cull_keep", (m, n), np.bool_)
     np.less_equal(d2, (limit * limit).astype(np.float32)[:, None], out=keep)
     flat = np.flatnonzero(keep)
     ri, pi = np.divmod(flat, n)
     nearest2 = np.full(geometry.size, np.inf, dtype=np.float32)
-    nearest2[order] = d2.min(axis=1)
-    return order[ri], pi, d2.reshape(-1)[flat], nearest2
+    nearest2[order] = rowmin
+    return order.take(ri), pi, (d2.reshape(-1)).take(flat), nearest2
+
+
+def _candidates_grid(geometry, grid, detection_range, geometry_mask, band):
+    """As :func:`_candidates_float32`, through the cloud's cell grid (same return values, the
+    squared core distances in float64, exact; point indices are sorted positions).
+
+    1. Per (primitive, occupied cell): a lower bound on the core distance of every point of the
+       cell from its centre, ``|max(|R^T (m - c)| - H - w, 0)|`` with ``w_a = (s/2) sum_j
+       |R_ja|`` the half-width of the cell box along local axis a (every point of the box lies
+       within w_a of the centre along that axis, so each clamp excess shrinks by at most w_a),
+       and the core distance of the cell's first point, whose minimum U bounds the primitive's
+       nearest point from above. float32, with the cull slack.
+    2. The union over primitives of the cells whose bound is within ``min(range + r, U +
+       band)`` for some primitive goes through :func:`_candidates_float32` (the dense pass,
+       on those points only). Each primitive's nearest point lies in one of its own candidate
+       cells, so its minimum, the limit and the candidates are those of the full dense pass:
+       a point outside the union has core distance >= its cell's bound > every limit.
+    """
+    order = geometry.cull_order
+    if geometry_mask is not None:
+        order = order[geometry_mask[order]]
+    m, k = len(order), len(grid.starts)
+    if m == 0 or k == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return z, z, np.zeros(0, dtype=np.float32), np.full(geometry.size, np.inf, dtype=np.float32)
+    R = geometry.rotations.take(order, axis=0)
+    c = geometry.positions.take(order, axis=0)
+    M = np.empty((3, m, 4))
+    M[:, :, :3] = R.transpose(2, 0, 1)
+    M[:, :, 3] = -np.einsum("kja,kj->ak", R, c)
+    H = geometry.local_half_extents.take(order, axis=0).T  # (3, m)
+    w = (0.5 * grid.cell_size) * np.abs(R).sum(axis=1).T  # (3, m)
+    xl = geometry.scratch("grid_local", (3 * m, 2 * k), np.float32)
+    np.matmul(M.reshape(3 * m, 4).astype(np.float32), grid.probes32h, out=xl)  # (3m, 2k)
+    np.abs(xl, out=xl)
+    np.subtract(xl[:, :k], (H + w).reshape(-1, 1).astype(np.float32), out=xl[:, :k])
+    np.subtract(xl[:, k:], H.reshape(-1, 1).astype(np.float32), out=xl[:, k:])
+    np.maximum(xl, np.float32(0.0), out=xl)
+    np.multiply(xl, xl, out=xl)
+    d2 = xl[:m] + xl[m : 2 * m]
+    d2 += xl[2 * m :]
+    r = geometry.radii.take(order)
+    limit = detection_range + r
+    if band is not None:
+        upper = np.sqrt(d2[:, k:].min(axis=1).astype(float))
+        limit = np.minimum(limit, upper + _band_of(band, order))
+    limit = limit + _CULL_SLACK
+    cand = np.flatnonzero(d2[:, :k] <= (limit * limit).astype(np.float32)[:, None])
+    if len(cand) == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return z, z, np.zeros(0, dtype=np.float32), np.full(geometry.size, np.inf, dtype=np.float32)
+    # the union over primitives of the candidate cells, expanded to their points
+    cells = np.flatnonzero(np.bincount(cand % k, minlength=k))
+    cnt = grid.counts.take(cells)
+    first = np.cumsum(cnt) - cnt
+    cols = np.repeat(grid.starts.take(cells) - first, cnt)
+    cols += np.arange(len(cols))
+    gi, cj, d2f, nearest2 = _candidates_float32(geometry, None, detection_range, geometry_mask, band,
+                                                grid.points32h.take(cols, axis=1))
+    return gi, cols.take(cj), d2f, nearest2
 
 
 def cloud_distances(
@@ -319,58 +397,90 @@ def cloud_distances(
     pts = cloud.valid_points
     if len(pts) == 0:
         return _empty(cloud.n_ignored)
-    gi, pi, d2f, nearest2 = _candidates_float32(geometry, cloud, detection_range, geometry_mask, band)
-    if len(gi) == 0:
-        return _empty(cloud.n_ignored)
-    x = pts[pi]
     if cluster_size is None:
+        gi, pi, d2f, nearest2 = _candidates_float32(geometry, cloud, detection_range, geometry_mask, band)
+        if len(gi) == 0:
+            return _empty(cloud.n_ignored)
+        x = pts.take(pi, axis=0)
         d, robot, normal, core = point_primitive_distances(geometry, gi, x)
-        keep = d <= detection_range
-        sel = np.flatnonzero(keep)
+        sel = np.flatnonzero(d <= detection_range)
         return PairDistances(gi[sel], np.full(len(sel), CLOUD, dtype=np.int64), pi[sel], d[sel], robot[sel],
                              x[sel], normal[sel], core[sel], cloud.n_ignored)
-    # clusters: (primitive, cubic cell); representative = float32-nearest member
-    cell = np.floor(x * (1.0 / cluster_size)).astype(np.int64) + (1 << 20)
-    key = ((gi * (1 << 21) + cell[:, 0]) * (1 << 21) + cell[:, 1]) * (1 << 21) + cell[:, 2]
-    inv, rep = _group_nearest(key, d2f)
+    # the cloud sorted by cell (once per cloud): the candidates, ordered by primitive then
+    # sorted point, form one contiguous run per (primitive, cell) cluster
+    grid = cloud.grid(cluster_size)
+    if _USE_GRID_CULL:
+        gi, pj, d2f, nearest2 = _candidates_grid(geometry, grid, detection_range, geometry_mask, band)
+    else:
+        gi, pj, d2f, nearest2 = _candidates_float32(geometry, cloud, detection_range, geometry_mask, band,
+                                                    grid.points32h)
+    m = len(gi)
+    if m == 0:
+        return _empty(cloud.n_ignored)
+    x = grid.points.take(pj, axis=0)
+    ck = grid.key.take(pj)
+    brk = (gi[1:] != gi[:-1]) | (ck[1:] != ck[:-1])
+    inv = np.zeros(m, dtype=np.int64)
+    np.cumsum(brk, out=inv[1:])
+    starts = np.concatenate(([0], np.flatnonzero(brk) + 1))
+    # representative: the float32-nearest member (the first one on ties)
+    low32 = np.minimum.reduceat(d2f, starts)
+    rep = np.minimum.reduceat(np.where(d2f <= low32.take(inv), np.arange(m), m), starts)
+    contiguous = True
     if max_points_per_geometry is not None:
-        inv, rep = _cap_groups(inv, rep, gi, d2f, int(max_points_per_geometry))
+        inv2, rep2 = _cap_groups(inv, rep, gi, d2f, int(max_points_per_geometry))
+        contiguous = inv2 is inv
+        inv, rep = inv2, rep2
     # near-ties of the float32 minimum are evaluated exactly: the minimum per primitive is exact
-    tie_r = np.sqrt(nearest2[gi].astype(float)) + 2.0 * _CULL_SLACK
-    ties = np.flatnonzero(d2f <= tie_r * tie_r)
-    ev = np.union1d(rep, ties)
-    d_ev, robot_ev, n_ev, core_ev = point_primitive_distances(geometry, gi[ev], x[ev])
-    slot = np.full(len(gi), -1, dtype=np.int64)
+    tie_r = np.sqrt(nearest2.astype(float)) + 2.0 * _CULL_SLACK
+    mark = d2f <= np.take(tie_r * tie_r, gi)
+    mark[rep] = True
+    ev = np.flatnonzero(mark)
+    g_ev = gi.take(ev)
+    x_ev = x.take(ev, axis=0)
+    d_ev, robot_ev, n_ev, core_ev = point_primitive_distances(geometry, g_ev, x_ev)
+    slot = np.empty(m, dtype=np.int64)
     slot[ev] = np.arange(len(ev))
-    # tau of each cluster with its representative's exact normal
-    rs = slot[rep]
-    members_rep = rs[inv]
-    proj = np.einsum("pi,pi->p", n_ev[members_rep], x - x[ev[members_rep]])
-    tau = np.zeros(len(rep))
-    np.maximum.at(tau, inv, proj)
+    rs = slot.take(rep)
+    # tau of each cluster with its representative's exact normal: max n*^T x - n*^T p*
+    n_rep = n_ev.take(rs, axis=0)
+    proj = np.einsum("pi,pi->p", n_rep.take(inv, axis=0), x)
+    if contiguous:
+        top = np.maximum.reduceat(proj, starts)
+    else:
+        top = np.full(len(rep), -np.inf)
+        np.maximum.at(top, inv, proj)
+    tau = np.maximum(top - np.einsum("ki,ki->k", n_rep, x_ev.take(rs, axis=0)), 0.0)
     low = np.full(geometry.size, np.inf)
-    np.minimum.at(low, gi[ev], d_ev)
+    np.minimum.at(low, g_ev, d_ev)
     # a cluster whose bound would undercut the primitive's minimum (d* - tau < min d) is
     # split into its points (tau 0): the clusters never tighten the nearest point's row
-    split = d_ev[rs] - tau < low[gi[rep]]
-    out_idx = [ev]
-    out_tau = [np.zeros(len(ev))]
-    is_rep = np.zeros(len(ev), dtype=bool)
-    is_rep[rs] = True
-    out_tau[0][rs] = np.where(split, 0.0, tau)
-    extra = np.zeros(0, dtype=np.int64)
-    if np.any(split):
-        extra = np.setdiff1d(np.flatnonzero(split[inv]), ev, assume_unique=False)
-    parts = [(gi[ev], pi[ev], d_ev, robot_ev, x[ev], n_ev, core_ev, out_tau[0])]
+    split = d_ev.take(rs) - tau < low.take(gi.take(rep))
+    tau_ev = np.zeros(len(ev))
+    tau_ev[rs] = np.where(split, 0.0, tau)
+    p_ev = grid.order.take(pj.take(ev))
+    extra = np.flatnonzero(split.take(inv) & ~mark) if split.any() else ev[:0]
     if len(extra):
-        d_x, robot_x, n_x, core_x = point_primitive_distances(geometry, gi[extra], x[extra])
-        parts.append((gi[extra], pi[extra], d_x, robot_x, x[extra], n_x, core_x, np.zeros(len(extra))))
-    cols = [np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts)]
-    g_o, p_o, d_o, robot_o, x_o, n_o, core_o, tau_o = cols
-    keep = np.flatnonzero(d_o - tau_o <= detection_range)
+        g_x = gi.take(extra)
+        x_x = x.take(extra, axis=0)
+        d_x, robot_x, n_x, core_x = point_primitive_distances(geometry, g_x, x_x)
+        g_o = np.concatenate((g_ev, g_x))
+        p_o = np.concatenate((p_ev, grid.order.take(pj.take(extra))))
+        d_o = np.concatenate((d_ev, d_x))
+        robot_o = np.concatenate((robot_ev, robot_x))
+        x_o = np.concatenate((x_ev, x_x))
+        n_o = np.concatenate((n_ev, n_x))
+        core_o = np.concatenate((core_ev, core_x))
+        tau_o = np.concatenate((tau_ev, np.zeros(len(extra))))
+    else:
+        g_o, p_o, d_o, robot_o, x_o, n_o, core_o, tau_o = g_ev, p_ev, d_ev, robot_ev, x_ev, n_ev, core_ev, tau_ev
+    out = d_o - tau_o <= detection_range
+    if not out.all():
+        keep = np.flatnonzero(out)
+        g_o, p_o, d_o, robot_o, x_o, n_o, core_o, tau_o = (
+            g_o[keep], p_o[keep], d_o[keep], robot_o[keep], x_o[keep], n_o[keep], core_o[keep], tau_o[keep])
     return PairDistances(
-        g_o[keep], np.full(len(keep), CLOUD, dtype=np.int64), p_o[keep], d_o[keep], robot_o[keep], x_o[keep],
-        n_o[keep], core_o[keep], cloud.n_ignored, tau_o[keep],
+        g_o, np.full(len(g_o), CLOUD, dtype=np.int64), p_o, d_o, robot_o, x_o, n_o, core_o, cloud.n_ignored, tau_o,
     )
 
 

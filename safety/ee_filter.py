@@ -373,7 +373,7 @@ class EndEffectorFilter:
         x = np.where(np.isfinite(x), x, 0.0)
         t_check = time.perf_counter()
         if len(pairs) and not self._linear_step_is_exact(x, rows, pairs):
-            x = self._exact_step(q, x, pairs, prims)
+            x = self._exact_step(q, x, pairs, prims, rows)
         check_ms = (time.perf_counter() - t_check) * 1e3
         q_next = q.copy()
         q_next[self.arm_q] += x[: self.n_arm]
@@ -418,11 +418,27 @@ class EndEffectorFilter:
         plane = np.where(geo.vertex_mask[g], plane, np.inf).min(axis=1)
         return pairs.distance - pairs.offsets + plane, R, t
 
-    def _exact_step(self, q, x, pairs, prims) -> np.ndarray:
+    def _exact_step(self, q, x, pairs, prims, rows=None) -> np.ndarray:
+        """Halve the step until every pair meets ``h_next >= (1 - gamma) H`` at the exact
+        forward kinematics (or does not decrease: ``h_next >= h - tau``).
+
+        With ``rows`` (and a valid remainder bound) only the row vertices are evaluated: a
+        vertex whose row was dropped has ``sigma + h - tau - (1 - gamma) H >= smax``, the bound
+        on its exact displacement for any step in the box, so its supporting plane already
+        meets the condition.
+        """
         c = self.config
         h = pairs.distance - c.d_min
+        tau = pairs.offsets
         need = (1.0 - c.gamma) * reference_barrier(pairs, h)
+        floor = np.minimum(need - 1e-12, h - tau)  # h_next >= floor: the pair is fine
         is_prim = np.flatnonzero(pairs.obstacle != CLOUD)
+        use_rows = rows is not None and rows.vertex is not None and self._remainder_bound_valid
+        if use_rows:
+            pr = rows.pair
+            base_r = (pairs.distance - tau - c.d_min - floor).take(pr)
+            n_r = pairs.normal.take(pr, axis=0)
+            core_r = pairs.core_point.take(pr, axis=0)
         for _ in range(c.backtracking_steps + 1):
             if not np.any(x):
                 return x
@@ -434,15 +450,25 @@ class EndEffectorFilter:
                 dz_virtual = 0.0
             else:
                 dz_virtual = dz
-            lower, R, t = self._lower_bounds_at(q_next, dz_virtual, pairs, prims)
-            h_next = lower - c.d_min
-            ok = (h_next >= need - 1e-12) | (h_next >= h - pairs.offsets)
+            if use_rows:
+                R, t, V = self.geometry.poses_at(q_next, self.data, dz_virtual)
+                Vr = V.reshape(-1, 3).take(rows.vertex, axis=0)
+                val = np.einsum("qi,qi->q", Vr - core_r, n_r)
+                val += base_r
+                bad = np.flatnonzero(val < 0.0)
+                if len(bad) == 0:
+                    return x
+                ok = np.ones(len(pairs), dtype=bool)
+                ok[pr.take(bad)] = False
+            else:
+                lower, R, t = self._lower_bounds_at(q_next, dz_virtual, pairs, prims)
+                ok = lower - c.d_min >= floor
             for k in is_prim[~ok[is_prim]].tolist():  # the plane bound failed: exact distance
                 gi, oi = int(pairs.geometry[k]), int(pairs.obstacle[k])
                 tf = coal.Transform3s(R[gi], t[gi])
                 d = coal.distance(self.geometry.shapes[gi], tf, prims.shapes[oi], prims.transforms[oi],
                                   coal.DistanceRequest(), coal.DistanceResult())
-                ok[k] = (d - c.d_min >= need[k] - 1e-12) or (d - c.d_min >= h[k])
+                ok[k] = d - c.d_min >= floor[k]
             if np.all(ok):
                 return x
             x = 0.5 * x

@@ -193,6 +193,12 @@ class ProtectedGeometry:
         self._half_extents32_by_axis = np.ascontiguousarray(half.T.reshape(-1, 1)).astype(np.float32)
         self.local_vertices = local
         self.vertex_mask = mask
+        # the real core vertices, flattened: primitive i owns flat rows
+        # vertex_start[i] : vertex_start[i] + vertex_count[i] of vertex_flat (index into (G * 8))
+        self.vertex_count = mask.sum(axis=1).astype(np.int64)
+        self.vertex_start = np.cumsum(self.vertex_count) - self.vertex_count
+        self.vertex_flat = np.flatnonzero(mask.reshape(-1))
+        self.vertex_slot = self.vertex_flat % MAX_VERTICES
         self.bounding_radii = bound
         placements = np.array([s.placement_joint for s in specs]).reshape(g, 4, 4)
         self._place_R = placements[:, :3, :3]
@@ -247,9 +253,12 @@ class ProtectedGeometry:
 
     def _joint_poses(self, data, z_offset: float):
         oMi = data.oMi
-        joint_R = np.array([oMi[j].rotation for j in self._joints_list])
-        joint_t = np.array([oMi[j].translation for j in self._joints_list])
-        joint_t[:, 2] += z_offset
+        # one 4 x 4 conversion per joint (separate rotation / translation getters cost 3x)
+        T = np.array([oMi[j].homogeneous for j in self._joints_list]).reshape(-1, 4, 4)
+        joint_R = T[:, :3, :3]
+        joint_t = np.ascontiguousarray(T[:, :3, 3])
+        if z_offset:
+            joint_t[:, 2] += z_offset
         return joint_R, joint_t
 
     def _poses(self, data, z_offset: float):
@@ -267,10 +276,7 @@ class ProtectedGeometry:
         configuration, computed in ``data`` (a ``model.createData()`` of the caller), leaving
         this object's state untouched."""
         pin.forwardKinematics(self.model, data, q)
-        oMi = data.oMi
-        joint_R = np.array([oMi[j].rotation for j in self._joints_list])
-        joint_t = np.array([oMi[j].translation for j in self._joints_list])
-        joint_t[:, 2] += z_offset
+        joint_R, joint_t = self._joint_poses(data, z_offset)
         slot = self.geometry_joint_slot
         jr, jt = joint_R[slot], joint_t[slot]
         R = jr @ self._place_R
@@ -316,14 +322,20 @@ class ProtectedGeometry:
         return self._joint_jacobians
 
     def scratch(self, name: str, shape: tuple, dtype) -> np.ndarray:
-        """A reusable work array (the cloud cull allocates ~1 MB per call otherwise)."""
-        key = (name, shape, np.dtype(dtype).str)
+        """A reusable contiguous work array (the cloud cull allocates ~1 MB per call
+        otherwise, and fresh large allocations cost page faults). One growing buffer per name
+        and dtype; the result is a view of its first ``prod(shape)`` elements."""
+        dt = np.dtype(dtype)
+        size = 1
+        for s in shape:
+            size *= int(s)
+        key = (name, dt.str)
         buf = self._scratch.get(key)
-        if buf is None:
+        if buf is None or buf.size < size:
             if len(self._scratch) > 32:
                 self._scratch.clear()
-            buf = self._scratch[key] = np.empty(shape, dtype)
-        return buf
+            buf = self._scratch[key] = np.empty(max(size, 1), dt)
+        return buf[:size].reshape(shape)
 
     @property
     def transforms(self) -> list:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import NamedTuple
 
 import coal
 import numpy as np
@@ -72,6 +73,49 @@ class PrimitiveObstacles:
         )
 
 
+class CloudGrid(NamedTuple):
+    """Valid points sorted by cell (see :meth:`PointCloudObstacles.grid`)."""
+
+    order: np.ndarray  # (N,) int64: sorted position -> index into valid_points
+    points: np.ndarray  # (N, 3) float64 valid points in sorted order
+    key: np.ndarray  # (N,) int64 cell id of each sorted point (nondecreasing)
+    points32h: np.ndarray  # (4, N) float32 homogeneous sorted points (x, y, z, 1)
+    cell_size: float = 0.0
+    starts: np.ndarray | None = None  # (K,) first sorted position of each occupied cell
+    counts: np.ndarray | None = None  # (K,) points per occupied cell
+    probes32h: np.ndarray | None = None  # (4, 2K) float32: cell centres, then each cell's first point
+
+
+def _sorted_grid(pts: np.ndarray, cell_size: float) -> CloudGrid:
+    n = len(pts)
+    P = np.ascontiguousarray(pts.T)  # (3, N): reductions along contiguous rows are fast
+    if n == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return CloudGrid(z, pts.reshape(0, 3), z, np.ones((4, 0), dtype=np.float32))
+    c = np.floor(P * (1.0 / cell_size)).astype(np.int64)
+    c -= c.min(axis=1)[:, None]
+    span = c.max(axis=1) + 1
+    key = c[0] + span[0] * (c[1] + span[1] * c[2])
+    total = int(span[0]) * int(span[1]) * int(span[2])
+    if total < (1 << 15):  # radix sort on 16-bit keys: about 4x faster than a quicksort
+        order = np.argsort(key.astype(np.int16), kind="stable")
+    else:
+        order = np.argsort(key)
+    order = order.astype(np.int64, copy=False)
+    ph = np.ones((4, n), dtype=np.float32)
+    ph[:3] = P.take(order, axis=1)
+    ks = key.take(order)
+    starts = np.concatenate(([0], np.flatnonzero(ks[1:] != ks[:-1]) + 1))
+    counts = np.diff(np.append(starts, n))
+    k = len(starts)
+    probes = np.ones((4, 2 * k), dtype=np.float32)
+    first = order.take(starts)
+    # cell centres: (integer cell + 1/2) * size, from the unshifted integer cell of the first point
+    probes[:3, :k] = (np.floor(P.take(first, axis=1) * (1.0 / cell_size)) + 0.5) * cell_size
+    probes[:3, k:] = ph[:3].take(starts, axis=1)
+    return CloudGrid(order, pts.take(order, axis=0), ks, ph, cell_size, starts, counts, probes)
+
+
 @dataclass(frozen=True)
 class PointCloudObstacles:
     """A point cloud (N, 3) in the base frame with a validity mask (N,).
@@ -120,6 +164,15 @@ class PointCloudObstacles:
         ph = np.ones((4, len(self.valid_points)), dtype=np.float32)
         ph[:3] = self.valid_points.T
         return ph
+
+    def grid(self, cell_size: float) -> "CloudGrid":
+        """The valid points sorted by cubic cell of side ``cell_size`` [m] (computed once per
+        cloud and size): every cell's points are contiguous, so per-cell groups of any subset
+        taken in sorted order are contiguous runs (no sort per step). See :class:`CloudGrid`."""
+        key = ("grid", float(cell_size))
+        if key not in self._cells:
+            self._cells[key] = _sorted_grid(self.valid_points, float(cell_size))
+        return self._cells[key]
 
     def cells(self, cell_size: float) -> np.ndarray:
         """Integer id (N,) of the cubic cell of side ``cell_size`` [m] holding each valid point

@@ -218,3 +218,41 @@ def test_cloud_clusters_cover_every_point():
             own = np.all(pair_cell == x_cell, axis=1)
             assert np.any(own), (trial, j)
             assert dj >= bound[own].min() - 1e-9, (trial, j, dj, bound[own].min())
+
+
+def test_cloud_clusters_are_per_primitive():
+    """With many primitives, every in-range point of every primitive is covered by a cluster
+    pair of that same primitive and cell (clusters of different primitives sharing a cell must
+    never merge), and the cluster offset bounds it: ``n*^T (x - p*) <= tau``."""
+    from recal.safety.toy_models import neutral_arms, toy_humanoid
+
+    rng = np.random.default_rng(11)
+    model, gmodel = toy_humanoid(height_joint=False)
+    geo = ProtectedGeometry(model, gmodel)
+    q = neutral_arms(model)
+    geo.update(q, jacobians=False)
+    cell_size = 0.1
+    checked = 0
+    for trial in range(6):
+        centre = geo.positions[rng.integers(geo.size)]
+        cloud = PointCloudObstacles(_cloud_scene(rng, centre, 0.6))
+        for band in (None, 0.05):
+            exact = compute_distances(geo, None, cloud, 0.5, None, None)
+            clustered = compute_distances(geo, None, cloud, 0.5, cell_size, None, band=band)
+            cell = np.floor(cloud.valid_points * (1.0 / cell_size)).astype(np.int64)
+            pair_cell = cell[clustered.point_index]
+            low = {}
+            for g, d in zip(exact.geometry.tolist(), exact.distance.tolist()):
+                low[g] = min(low.get(g, np.inf), d)
+            for g, k, d in zip(exact.geometry.tolist(), exact.point_index.tolist(), exact.distance.tolist()):
+                if band is not None and d > low[g] + band:
+                    continue
+                own = np.flatnonzero((clustered.geometry == g) & np.all(pair_cell == cell[k], axis=1))
+                assert len(own), (trial, g, k)
+                x = cloud.valid_points[k]
+                slack = np.einsum("pi,pi->p", clustered.normal[own], x - clustered.obstacle_point[own])
+                assert np.any(slack <= clustered.offsets[own] + 1e-9), (trial, g, k)
+                checked += 1
+            for g, d in low.items():  # the minimum per primitive stays exact
+                assert clustered.distance[clustered.geometry == g].min() == d
+    assert checked > 100
