@@ -65,7 +65,7 @@ from .model import (
     quat_to_matrix,
 )
 from .queries import BODY_KEYPOINTS, OBJECT_QUERY_SLICES, QUERY_NAMES, query_points
-from .simulator import REGIONS, Scene, StepResult
+from .simulator import REGIONS, Scene, StepResult, check_rates
 from .spec import ACTUATED_JOINTS, HAND_POINT, SPEC
 from .types import Contact, Observation, Obstacle, PrivilegedScene, WBCCommand
 from .wbc import BlindWBC, WBCAction
@@ -130,11 +130,7 @@ class LeggedSimConfig:
     held_gravcomp: bool = True
 
     def __post_init__(self):
-        if not (0 < self.physics_dt <= self.control_dt):
-            raise ValueError("physics_dt: must be positive and at most control_dt")
-        n = self.control_dt / self.physics_dt
-        if abs(n - round(n)) > 1e-9:
-            raise ValueError("control_dt: must be a whole multiple of physics_dt")
+        check_rates(self.control_dt, self.physics_dt)
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,15 @@ class Scene:
                             (centre[0], centre[1], bottom + 0.5 * height), float(np.arctan2(d[1], d[0])))
 
 
+def check_rates(control_dt: float, physics_dt: float) -> None:
+    """Raise ValueError unless the control period is a whole number of physics steps."""
+    if not (0 < physics_dt <= control_dt):
+        raise ValueError("physics_dt: must be positive and at most control_dt")
+    n = control_dt / physics_dt
+    if abs(n - round(n)) > 1e-9:
+        raise ValueError("control_dt: must be a whole multiple of physics_dt")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """control_dt and physics_dt [s]; sensors: a ``SensorConfig`` or None for no perception."""
@@ -80,11 +89,7 @@ class SimConfig:
     sensors: object | None = None
 
     def __post_init__(self):
-        if not (0 < self.physics_dt <= self.control_dt):
-            raise ValueError("physics_dt: must be positive and at most control_dt")
-        n = self.control_dt / self.physics_dt
-        if abs(n - round(n)) > 1e-9:
-            raise ValueError("control_dt: must be a whole multiple of physics_dt")
+        check_rates(self.control_dt, self.physics_dt)
 
 
 @dataclass(frozen=True)
