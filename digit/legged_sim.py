@@ -65,7 +65,7 @@ from .model import (
     quat_to_matrix,
 )
 from .queries import BODY_KEYPOINTS, OBJECT_QUERY_SLICES, QUERY_NAMES, query_points
-from .simulator import REGIONS, Scene, StepResult, check_rates
+from .simulator import REGIONS, Scene, StepResult, check_rates, perceive
 from .spec import ACTUATED_JOINTS, HAND_POINT, SPEC
 from .types import Contact, Observation, Obstacle, PrivilegedScene, WBCCommand
 from .wbc import BlindWBC, WBCAction
@@ -381,11 +381,7 @@ class LeggedSimulator:
         d = self.data
         q = self.joint_positions()
         queries, qmask = query_points(self.kin, q, self.held)
-        if self.sensors is not None:
-            cloud = self.sensors.sense(d, self.rng)
-            points, mask = cloud.points, cloud.mask
-        else:
-            points, mask = np.zeros((0, 3), np.float32), np.zeros(0, bool)
+        points, mask = perceive(self.sensors, d, self.rng)
         return Observation(
             joint_pos=q, joint_vel=d.qvel[self.llapi_qvel], base_ang_vel=quat_to_matrix(d.qpos[3:7]) @ d.qvel[3:6],
             base_quat=d.qpos[3:7], points=points, points_mask=mask,

@@ -71,6 +71,14 @@ class Scene:
                             (centre[0], centre[1], bottom + 0.5 * height), float(np.arctan2(d[1], d[0])))
 
 
+def perceive(sensors, data: mujoco.MjData, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The egocentric cloud (N, 3) float32 and its mask, or empty arrays without sensors."""
+    if sensors is None:
+        return np.zeros((0, 3), np.float32), np.zeros(0, bool)
+    cloud = sensors.sense(data, rng)
+    return cloud.points, cloud.mask
+
+
 def check_rates(control_dt: float, physics_dt: float) -> None:
     """Raise ValueError unless the control period is a whole number of physics steps."""
     if not (0 < physics_dt <= control_dt):
@@ -268,11 +276,7 @@ class DigitSimulator:
         yaw = float(d.qpos[self.base_qpos[3]])
         q = d.qpos[self.joint_qpos]
         queries, qmask = query_points(self.kin, q, self.held)
-        if self.sensors is not None:
-            cloud = self.sensors.sense(d, self.rng)
-            points, mask = cloud.points, cloud.mask
-        else:
-            points, mask = np.zeros((0, 3), np.float32), np.zeros(0, bool)
+        points, mask = perceive(self.sensors, d, self.rng)
         return Observation(
             joint_pos=q, joint_vel=d.qvel[self.joint_qvel], base_ang_vel=(0.0, 0.0, d.qvel[self.base_qvel[3]]),
             base_quat=(np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)), points=points, points_mask=mask,
