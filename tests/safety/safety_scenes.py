@@ -66,3 +66,12 @@ def random_obstacles(rng, n, centre_radius=(0.4, 1.2), z=(-0.2, 0.2)):
     return PrimitiveObstacles(shapes, placements)
 
 
+
+
+def safe_start(rng: np.random.Generator, nq: int, is_safe, tries: int = 10, bound: float = 2.0):
+    """A configuration uniform in [-bound, bound]^nq with ``is_safe(q)``, or None after ``tries``."""
+    for _ in range(tries):
+        q = rng.uniform(-bound, bound, nq)
+        if is_safe(q):
+            return q
+    return None

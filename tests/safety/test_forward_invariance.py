@@ -23,7 +23,7 @@ from recal.safety import (
 )
 from recal.safety.toy_models import planar_arm, single_primitive
 
-from safety_scenes import random_obstacles, random_rotation, random_shape, se2_step, world_to_base
+from safety_scenes import random_obstacles, random_rotation, random_shape, se2_step, world_to_base, safe_start
 
 PERIODS = [0.002, 0.01, 0.02, 0.05]
 TOL = 1e-4
@@ -131,11 +131,8 @@ def test_end_effector_filter_keeps_every_barrier_nonnegative(dt):
         cfg = EndEffectorFilterConfig(dt=dt, joint_velocity_scale=max(1.0, 0.02 / dt), posture_weight=0.0)
         flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], config=cfg, use_height=False,
                                 protected_names=geo.names)
-        for _ in range(10):
-            q = rng.uniform(-2.0, 2.0, model.nq)
-            if _min_h(geo, q, obstacles, cfg.d_min) >= 0.0:
-                break
-        else:
+        q = safe_start(rng, model.nq, lambda q: _min_h(geo, q, obstacles, cfg.d_min) >= 0.0)
+        if q is None:
             return  # no safe start found
         for _ in range(steps):
             res = flt.filter(q, None, target, obstacles)

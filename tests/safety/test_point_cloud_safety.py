@@ -25,7 +25,7 @@ from recal.safety import (
 )
 from recal.safety.toy_models import planar_arm, single_primitive
 
-from safety_scenes import random_rotation, se2_step
+from safety_scenes import random_rotation, se2_step, safe_start
 
 PERIODS = [0.002, 0.01, 0.02, 0.05]
 SETTINGS = settings(max_examples=1000, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
@@ -121,11 +121,8 @@ def test_end_effector_filter_keeps_every_point_beyond_d_min():
         flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], config=cfg, use_height=True,
                                 protected_names=geo.names)
         cloud = _cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
-        for _ in range(10):
-            q = rng.uniform(-2.0, 2.0, model.nq)
-            if _cloud_min_h(geo, q, cloud, cfg.d_min) >= 0.0:
-                break
-        else:
+        q = safe_start(rng, model.nq, lambda q: _cloud_min_h(geo, q, cloud, cfg.d_min) >= 0.0)
+        if q is None:
             return  # no safe start found
         target = cloud[int(rng.integers(len(cloud)))][None, :]  # reach into the cloud
         z = 0.0
