@@ -83,12 +83,104 @@ def bench_eval(episodes: int = 3, seed: int = 0) -> dict:
     return out
 
 
+def bench_reach_env(num_envs: int = 16, steps: int = 100, seed: int = 0) -> dict:
+    """Environment steps per wall-clock second of the RL reach teacher's ``ReachEnv`` (one
+    process, zero residual actions, episode resets included; the policy update left out): what
+    bounds ``recal train reach-teacher``."""
+    import torch
+
+    from recal.evaluations.episodes import make_episode
+    from recal.teachers.reach_env import ReachEnv
+
+    torch.set_num_threads(1)
+    env = ReachEnv(make_episode, num_envs, seed=seed)
+    actions = torch.zeros(num_envs, env.num_actions)
+    for _ in range(5):
+        env.step(actions)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(actions)
+    wall = time.perf_counter() - t0
+    return {"env_steps_per_s": num_envs * steps / wall, "num_envs": num_envs, "obs_dim": env.num_obs,
+            "num_actions": env.num_actions, "episodes_finished": len(env.finished)}
+
+
 def bench_safety() -> dict:
-    """The safety benchmark (``recal.safety.bench``) on the Digit collision set."""
+    """The safety benchmark (``recal.safety.bench``) on the Digit collision set, plus the
+    predictive base filter on Hard locomotion episodes (:func:`bench_mpc`)."""
     from recal.digit import ARM_JOINT_NAMES, DigitKinematics, load_pinocchio, standing_configuration
     from recal.safety.bench import run_benchmark
 
     kin = DigitKinematics()
-    return run_benchmark(robot=load_pinocchio(), arm_joint_names=list(ARM_JOINT_NAMES),
-                         hand_frames=["left_hand", "right_hand"], height_joint=None, held_box_frame="left_hand",
-                         q=kin.to_pinocchio(standing_configuration()))
+    out = run_benchmark(robot=load_pinocchio(), arm_joint_names=list(ARM_JOINT_NAMES),
+                        hand_frames=["left_hand", "right_hand"], height_joint=None, held_box_frame="left_hand",
+                        q=kin.to_pinocchio(standing_configuration()))
+    out.update(bench_mpc())
+    return out
+
+
+def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"), seed: int = 0) -> dict:
+    """Time per call [ms] of ``PredictiveBaseFilter.filter`` (plan + one-step check, or the
+    fallback) inside ``PredictiveLocomotionTeacher``, over one Hard episode of each locomotion
+    task in the simulator (whole episodes: approach, clutter, free stretches).
+
+    ``mpc_ms_p50/p99``: every call; ``mpc_planning_ms_p50/p99``: the calls that solved a QP
+    (an obstacle in the way of the command); ``mpc_fallback_rate``: share of calls that fell
+    back to the one-step filter (late or failed)."""
+    from recal.digit import DigitKinematics
+    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.runner import make_simulator
+    from recal.teachers.predictive import PredictiveLocomotionTeacher
+
+    kin = DigitKinematics()
+    total, planning, fallbacks = [], [], 0
+    for task in tasks:
+        episode = make_episode(task, "hard", seed, kin)
+        sim = make_simulator(episode, "teacher-mpc", seed)
+        teacher = PredictiveLocomotionTeacher(kin, frozen_arms=task != "adaptive-arm")
+        obs = sim.observation()
+        teacher.reset(obs)
+        result = sim.contacts()
+        for k in range(int(round(episode.duration / sim.config.control_dt))):
+            command = episode.command(k * sim.config.control_dt, sim.state().base_pose)
+            wbc_command, info = teacher.adapt(obs, command, sim.privileged(result))
+            res = info["predictive_result"]
+            total.append(res.total_ms)
+            if res.iterations or res.fallback:
+                planning.append(res.total_ms)
+            fallbacks += res.fallback
+            result = sim.step(wbc_command)
+            obs = sim.observation()
+            if episode.done():
+                break
+    planning = planning or [float("nan")]
+    return {"mpc_ms_p50": float(np.percentile(total, 50)), "mpc_ms_p99": float(np.percentile(total, 99)),
+            "mpc_planning_ms_p50": float(np.percentile(planning, 50)),
+            "mpc_planning_ms_p99": float(np.percentile(planning, 99)),
+            "mpc_fallback_rate": fallbacks / len(total), "mpc_calls": len(total)}
+
+
+def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
+    """``recal bench student``: batch-1 inference of each student (one thread, the deployed
+    point count, one process) and distillation throughput (default-size student, batch 16
+    lanes of 64-step chunks, all torch threads), with the full cloud and with ``train_points``
+    points per step. Top-level ``infer_ms_p50`` and ``train_samples_per_s`` are the RECAL
+    student's (full cloud)."""
+    import torch
+
+    from recal.learning import benchmark_inference
+    from recal.learning.distill import benchmark_training
+
+    out: dict = {"n_points": n_points, "torch_threads_train": torch.get_num_threads()}
+    for encoder in ("recal", "pointnet", "voxel"):
+        inf = benchmark_inference(encoder, n_points=n_points)
+        out[f"{encoder}_infer_ms_p50"], out[f"{encoder}_infer_ms_p99"] = inf["p50_ms"], inf["p99_ms"]
+    out["infer_ms_p50"] = out["recal_infer_ms_p50"]
+    for encoder in ("recal", "pointnet", "voxel"):
+        for pts in (None, train_points):
+            tr = benchmark_training(encoder, n_points=n_points, train_points=pts)
+            key = f"{encoder}_train_samples_per_s" + ("" if pts is None else f"_{pts}pts")
+            out[key] = tr["train_samples_per_s"]
+    out["train_samples_per_s"] = out["recal_train_samples_per_s"]
+    out["peak_rss_mb"] = tr["peak_rss_mb"]
+    return out

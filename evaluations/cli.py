@@ -36,7 +36,7 @@ def _cmd_collect(args) -> int:
     from recal.evaluations.collect import run_collect
 
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
-                           student=args.student, beta=args.beta, argv=args.argv)
+                           student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher)
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -48,22 +48,65 @@ def _cmd_distill(args) -> int:
 
     record = run_distill(args.encoder, args.seed, args.data, args.out, args.iterations, resume=args.resume,
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
-                         checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv)
+                         checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
+                         train_points=args.train_points)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
 
 
 def _cmd_figures(args) -> int:
-    from recal.evaluations.figures import plot_forces
+    if args.kind == "attention":
+        from recal.evaluations.figures import plot_attention
+        from recal.evaluations.methods import checkpoint_path
 
-    summary = plot_forces(Path(args.results), Path(args.out), args.level)
+        checkpoint = args.checkpoint or str(checkpoint_path("recal"))
+        if not Path(checkpoint).is_file():
+            raise ValueError(f"checkpoint: no file at {checkpoint}")
+        summary = plot_attention(checkpoint, Path(args.out), args.task, args.level, args.seed)
+    else:
+        from recal.evaluations.figures import plot_forces
+
+        if args.results is None:
+            raise ValueError("results: `recal figures forces` needs --results DIR (a folder with results.json)")
+        summary = plot_forces(Path(args.results), Path(args.out), args.level)
     print(json.dumps(summary, indent=2))
     return 0
 
 
+def _weights(text: str, names: tuple[str, ...], field: str) -> tuple[float, ...]:
+    try:
+        w = tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise ValueError(f"{field}: expected comma-separated numbers, got {text!r}") from exc
+    if len(w) != len(names) or min(w) < 0 or sum(w) <= 0:
+        raise ValueError(f"{field}: expected {len(names)} non-negative weights ({', '.join(names)}), got {text!r}")
+    return w
+
+
+def _cmd_train(args) -> int:
+    from recal.evaluations.episodes import make_episode
+    from recal.teachers.reach_env import ReachEnvConfig
+    from recal.teachers.train_reach import run_train
+
+    base = ReachEnvConfig()
+    config = ReachEnvConfig(task_weights=_weights(args.task_weights, base.tasks, "task_weights"),
+                            level_weights=_weights(args.level_weights, base.levels, "level_weights"))
+    record = run_train(make_episode, args.steps, args.seed, args.out, num_envs=args.num_envs,
+                       num_steps_per_env=args.steps_per_env, resume=args.resume, export=args.export,
+                       threads=args.threads, argv=args.argv, env_config=config)
+    print(json.dumps({k: record.get(k) for k in ("steps", "iterations", "wall_s_this_run", "wall_s_total",
+                                                 "final_reward_mean_last_100_episodes", "train_episodes_last",
+                                                 "export")}, indent=2))
+    return 0
+
+
 def _cmd_bench(args) -> int:
-    if args.target == "sim" and args.wbc == "legged":
+    if args.target == "reach-env":
+        from recal.evaluations.bench import bench_reach_env
+
+        result = bench_reach_env()
+    elif args.target == "sim" and args.wbc == "legged":
         from recal.digit.legged_sim import bench_legged
 
         result = bench_legged()
@@ -75,6 +118,10 @@ def _cmd_bench(args) -> int:
         from recal.evaluations.bench import bench_eval
 
         result = bench_eval()
+    elif args.target == "student":
+        from recal.evaluations.bench import bench_student
+
+        result = bench_student()
     else:
         from recal.evaluations.bench import bench_safety
 
@@ -96,7 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="run methods x tasks x levels and write results.json and table.md")
     ev.add_argument("--methods", default="blind,teacher",
-                    help="comma-separated: blind, teacher, recal, pointnet, voxel, recal+shield, or all; students "
+                    help="comma-separated: blind, teacher, teacher-mpc (predictive locomotion teacher), teacher-rl (reach tasks; $RECAL_RL_TEACHER or the package's "
+                         "teachers/checkpoints/reach_rl.pt), recal, pointnet, voxel, recal+shield, or all; students "
                          "load <dir>/<encoder>.pt, dir = $RECAL_CHECKPOINT_DIR or the package's learning/checkpoints")
     ev.add_argument("--tasks", default="all")
     ev.add_argument("--levels", default="all")
@@ -119,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--student", default=None, help="a student checkpoint that acts (default: the teacher acts)")
     col.add_argument("--beta", type=float, default=0.0,
                      help="with --student: probability that the teacher's command is executed instead")
+    col.add_argument("--reach-teacher", choices=["teacher", "teacher-rl"], default="teacher",
+                     help="who labels the reach tasks: the analytic reach teacher or the RL one (as in the paper)")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")
     col.set_defaults(func=_cmd_collect)
 
@@ -133,20 +183,45 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--lr", type=float, default=1e-4)
     dist.add_argument("--lr-min", type=float, default=1e-5)
     dist.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    dist.add_argument("--train-points", type=int, default=None,
+                      help="random cloud points per training step (valid first; default: all); the student still "
+                           "deploys on the full cloud")
     dist.add_argument("--checkpoint-every", type=int, default=1000, help="also keep OUT/model_<it>.pt every N iterations (0: never)")
     dist.add_argument("--export", default=None,
                       help="also write a deployable copy (no optimiser state) here, with a json of the commands beside it")
     dist.set_defaults(func=_cmd_distill)
 
     fig = sub.add_parser("figures", help="figures from results")
-    fig.add_argument("kind", choices=["forces"])
-    fig.add_argument("--results", required=True, help="a directory with results.json")
+    fig.add_argument("kind", choices=["forces", "attention"],
+                     help="forces: contact force by region from --results; attention: hand-query attention "
+                          "of a RECAL student (--checkpoint) at four moments of one episode")
+    fig.add_argument("--results", default=None, help="forces: a directory with results.json")
+    fig.add_argument("--checkpoint", default=None, help="attention: a RECAL student (default: the shipped one)")
+    fig.add_argument("--task", default="adaptive-arm", help="attention: the episode's task")
+    fig.add_argument("--seed", type=int, default=0, help="attention: the episode's seed")
     fig.add_argument("--out", required=True, help="the PNG to write")
     fig.add_argument("--level", default="hard")
     fig.set_defaults(func=_cmd_figures)
 
+    train = sub.add_parser("train", help="train a teacher")
+    train_sub = train.add_subparsers(dest="teacher", required=True)
+    rt = train_sub.add_parser("reach-teacher", help="the recurrent PPO reach teacher (rsl-rl) on the reach scenes; "
+                                                    "writes OUT/model_<it>.pt, TensorBoard logs and train.json")
+    rt.add_argument("--steps", type=int, required=True, help="total environment steps (rounded up to whole iterations)")
+    rt.add_argument("--seed", type=int, default=0)
+    rt.add_argument("--out", required=True)
+    rt.add_argument("--num-envs", type=int, default=24, help="episodes stepped side by side")
+    rt.add_argument("--steps-per-env", type=int, default=64, help="rollout length per iteration")
+    rt.add_argument("--resume", action="store_true", help="continue from the latest OUT/model_<it>.pt up to --steps")
+    rt.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    rt.add_argument("--task-weights", default="0.5,0.5", help="sampling weights of the tasks reach, reach-held")
+    rt.add_argument("--level-weights", default="0.25,0.25,0.5", help="sampling weights of easy, medium, hard")
+    rt.add_argument("--export", default=None,
+                    help="also write the deployable teacher (RLReachTeacher.load) here, with a json of the run beside it")
+    rt.set_defaults(func=_cmd_train)
+
     bench = sub.add_parser("bench", help="benchmarks, printed as one JSON object")
-    bench.add_argument("target", choices=["sim", "safety", "eval"])
+    bench.add_argument("target", choices=["sim", "safety", "eval", "student", "reach-env"])
     bench.add_argument("--json", action="store_true", help="compact single-line JSON")
     bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                        help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")

@@ -3,7 +3,10 @@
 Each episode is played in the simulator with the egocentric depth sensors on
 (``SimConfig(sensors=SensorConfig())``). Every control step
 
-    label  = the task's teacher (``methods.make_adapter("teacher", task, kin)``) on the privileged scene
+    label  = the task's teacher (``methods.make_adapter("teacher", task, kin)``) on the privileged scene;
+             for reach tasks ``reach_teacher="teacher-rl"`` labels with the RL reach teacher instead
+             (as the paper does; each episode's manifest entry names its teacher), and for
+             locomotion tasks ``loco_teacher="teacher-mpc"`` with the predictive locomotion teacher
     blind  = ``teachers.blind.Blind``: IK of the hand targets, what the blind pipeline would send
     act    = the teacher's label (no student, or with probability beta) or the student's command
 
@@ -100,7 +103,8 @@ def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sen
     return k + 1
 
 
-def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report) -> None:
+def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report,
+                  reach_teacher: str = "teacher", loco_teacher: str = "teacher") -> None:
     """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
     import torch
 
@@ -109,6 +113,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     from recal.learning import DAggerCollector, ShardWriter, StudentAdapter
     from recal.teachers.blind import Blind
 
+    from .episodes import REACH_TASKS
     from .methods import make_adapter
 
     torch.set_num_threads(1)  # batch-1 inference; workers are the parallelism
@@ -123,7 +128,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     blind = Blind(kin)
     try:
         for task, level, seed in jobs:
-            teacher = make_adapter("teacher", task, kin)
+            teacher = make_adapter(reach_teacher if task in REACH_TASKS else loco_teacher, task, kin)
             writer.teacher = type(teacher).__name__
             collector = DAggerCollector(teacher, writer, student_adapter, beta=beta,
                                         blind_fn=lambda o, c: blind.adapt(o, c)[0],
@@ -138,16 +143,17 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     report(("exit", index, None))
 
 
-def _process_main(index, jobs, out, student, beta, q) -> None:
+def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher") -> None:
     try:
-        _collect_jobs(index, jobs, out, student, beta, q.put)
+        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
 
 
 def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed: int = 0, workers: int = 1,
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
-                progress: bool = True, argv: list[str] | None = None) -> dict:
+                progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
+                loco_teacher: str = "teacher") -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
     (also written to ``out/manifest.json`` with a ``collection`` record)."""
     from recal.learning import load_manifest
@@ -165,6 +171,13 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
         raise ValueError(f"student: no checkpoint at {student!r}")
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
+    if reach_teacher not in ("teacher", "teacher-rl"):
+        raise ValueError(f"reach_teacher: expected 'teacher' or 'teacher-rl', got {reach_teacher!r}")
+    if loco_teacher not in ("teacher", "teacher-mpc"):
+        raise ValueError(f"loco_teacher: expected 'teacher' or 'teacher-mpc', got {loco_teacher!r}")
+    from .methods import check_available
+
+    check_available(reach_teacher)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)]
@@ -188,10 +201,11 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 print(f"collect: episode {episode_id(*job)} failed:\n{detail}", file=sys.stderr)
 
         if todo and workers == 1:
-            _collect_jobs(0, shares[0], str(out), student, beta, report)
+            _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher)
         elif todo:
             q = mp.get_context("fork").Queue()
-            procs = [mp.get_context("fork").Process(target=_process_main, args=(i, share, str(out), student, beta, q))
+            procs = [mp.get_context("fork").Process(target=_process_main,
+                                                    args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()
@@ -218,7 +232,8 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     manifest = load_manifest(str(out)) if glob.glob(str(out / "manifest-*.json")) else {"episodes": []}
     record = {"command": "recal collect", "tasks": task_list, "levels": level_list, "episodes": episodes,
               "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,
-              "acting": "student" if student else "teacher", "seed_rule": SEED_RULE,
+              "acting": "student" if student else "teacher", "reach_teacher": reach_teacher,
+              "loco_teacher": loco_teacher, "seed_rule": SEED_RULE,
               "collected_episodes": len(todo) - len(failures), "collected_steps": steps,
               "failed": [episode_id(*j) if j[0] != "worker" else f"worker {j[1]}" for j, _ in failures],
               "wall_s": time.perf_counter() - t0,

@@ -53,7 +53,7 @@ def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) ->
 def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, resume: bool = False,
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
-                argv: list[str] | None = None) -> dict:
+                argv: list[str] | None = None, train_points: int | None = None) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record."""
     import torch
 
@@ -80,7 +80,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
             raise ValueError(f"encoder: {path} holds a {trainer.policy.spec()['encoder']!r} student, not {encoder!r}")
     else:
         config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
-                               log_every=1, checkpoint_every=checkpoint_every, progress=progress)
+                               log_every=1, checkpoint_every=checkpoint_every, progress=progress,
+                               train_points=train_points)
         trainer = DistillationTrainer(RecurrentPolicy(encoder), dataset, config, log_dir=str(out_dir))
     start = trainer.iteration
     metrics = trainer.learn(iterations - start) if iterations > start else {}

@@ -2,6 +2,12 @@
 
 - ``blind``: IK of the hand targets, no collision layer; ``teacher``: the task's privileged
   teacher (locomotion or analytic reach).
+- ``teacher-mpc``: the locomotion teacher with the receding-horizon base filter
+  (``teachers.PredictiveLocomotionTeacher``). On the reach tasks the base stands still, so
+  there is nothing to plan: it is the analytic reach teacher there, as ``teacher`` is.
+- ``teacher-rl``: the recurrent PPO reach teacher (``teachers.RLReachTeacher``), reach tasks
+  only, loaded from ``$RECAL_RL_TEACHER`` if set, else the package's
+  ``teachers/checkpoints/reach_rl.pt``.
 - ``recal``, ``pointnet``, ``voxel``: distilled students (``learning.StudentAdapter``) with
   that encoder, loaded from ``<checkpoint dir>/<encoder>.pt``.
 - ``recal+shield``: the RECAL student behind ``digit.shield.ShieldedAdapter`` (the base
@@ -25,8 +31,9 @@ from pathlib import Path
 from recal.digit import DigitKinematics
 
 STUDENTS = {"recal": "recal", "pointnet": "pointnet", "voxel": "voxel", "recal+shield": "recal"}
-METHODS = ("blind", "teacher", "recal", "pointnet", "voxel", "recal+shield")
+METHODS = ("blind", "teacher", "teacher-mpc", "teacher-rl", "recal", "pointnet", "voxel", "recal+shield")
 CHECKPOINT_ENV = "RECAL_CHECKPOINT_DIR"
+RL_TEACHER_ENV = "RECAL_RL_TEACHER"
 
 
 def needs_perception(method: str) -> bool:
@@ -48,8 +55,21 @@ def checkpoint_path(encoder: str) -> Path:
     return checkpoint_dir() / f"{encoder}.pt"
 
 
+def rl_teacher_path() -> Path:
+    """``$RECAL_RL_TEACHER``, else the package's ``teachers/checkpoints/reach_rl.pt``."""
+    env = os.environ.get(RL_TEACHER_ENV)
+    if env:
+        return Path(env)
+    import recal.teachers
+
+    return Path(recal.teachers.__file__).resolve().parent / "checkpoints" / "reach_rl.pt"
+
+
 def check_available(method: str) -> None:
     """Raise ValueError now (not in a worker, hours in) if ``method`` lacks its checkpoint."""
+    if method == "teacher-rl" and not rl_teacher_path().is_file():
+        raise ValueError(f"method: 'teacher-rl' needs an RL reach teacher checkpoint at {rl_teacher_path()} (train "
+                         f"one with `recal train reach-teacher --export`, or set {RL_TEACHER_ENV})")
     if method in STUDENTS:
         path = checkpoint_path(STUDENTS[method])
         if not path.is_file():
@@ -73,6 +93,25 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         from recal.teachers.reach import AnalyticReachTeacher
 
         return AnalyticReachTeacher(kin)
+    if method == "teacher-mpc":
+        if task in LOCOMOTION_TASKS:
+            from recal.teachers.predictive import PredictiveLocomotionTeacher
+
+            return PredictiveLocomotionTeacher(kin, frozen_arms=task != "adaptive-arm")
+        from recal.teachers.reach import AnalyticReachTeacher
+
+        return AnalyticReachTeacher(kin)
+    if method == "teacher-rl":
+        if task in LOCOMOTION_TASKS:
+            raise ValueError(f"method: 'teacher-rl' is a reach teacher; task {task!r} is locomotion "
+                             "(use it with --tasks reach,reach-held)")
+        import torch
+
+        from recal.teachers.rl_reach import RLReachTeacher
+
+        check_available(method)
+        torch.set_num_threads(1)  # batch-1 inference; the evaluation's workers are the parallelism
+        return RLReachTeacher.load(str(rl_teacher_path()), kin)
     if method in STUDENTS:
         import torch
 

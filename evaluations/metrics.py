@@ -28,6 +28,9 @@ import numpy as np
 from recal.digit.simulator import REGIONS, StepResult
 
 SAFE_CLEARANCE = {"locomotion": 0.05, "reach": 0.02}  # [m]: closer is "near contact"
+#: a locomotion episode that ends short of this fraction of its reference path stopped making
+#: progress (stalled in front of an obstacle, or boxed in): finished runs end above 0.98
+STALL_PROGRESS = 0.95
 #: Regions of the paper's force figure (hands count with arms, feet with legs).
 FORCE_REGIONS = {"torso": "torso", "hips": "hips", "arms": "arms", "hands": "arms", "legs": "legs",
                  "feet": "legs", "held_object": "held_object"}
@@ -89,3 +92,10 @@ def reach_deviation(hands: np.ndarray, targets: np.ndarray) -> float:
 
 
 assert set(FORCE_REGIONS) == set(REGIONS)
+
+
+def stalled(record: dict) -> bool:
+    """Whether a locomotion episode record ended with progress below ``STALL_PROGRESS`` (False
+    for reach episodes, which have no path)."""
+    progress = record.get("progress")
+    return progress is not None and progress < STALL_PROGRESS

@@ -118,6 +118,12 @@ def _record_key(r: dict) -> str:
 
 
 def _worker(job):
+    import torch
+
+    # One intra-op thread per episode: the workers are the parallelism, and the batch-1
+    # networks (legged WBC, students) gain nothing from more; on shared cores a second,
+    # spinning OpenMP thread slowed legged episodes about tenfold.
+    torch.set_num_threads(1)
     task, level, method, seed, wbc = job
     return run_episode(task, level, seed, method, wbc=wbc)
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from .episodes import TASKS
 from .locomotion_scenes import LEVELS
+from .metrics import STALL_PROGRESS, stalled
 
 TASK_TITLES = {"adaptive-arm": "Adaptive-arm loco.", "frozen-arm": "Frozen-arm loco.", "carrying": "Object carrying",
                "reach": "Stationary reach", "reach-held": "Reach w/ held obj."}
@@ -29,6 +30,7 @@ def cell_statistics(records: list[dict]) -> dict:
             "cf_se": float(cf.std(ddof=1) / np.sqrt(len(cf))) if len(cf) > 1 else 0.0,
             "dev": float(np.mean(devs)) if devs else None,
             "n": len(rs),
+            "stalled": sum(stalled(r) for r in rs),
         }
     return out
 
@@ -69,4 +71,16 @@ def format_table(records: list[dict], command: str | None = None) -> str:
                  + "; ".join(wbc_text[w] for w in wbcs) + ".")
     if "legged" in wbcs:
         lines.append("Falls: " + ", ".join(f"{m} {k}" for m, k in falls.items()) + ".")
+    loco = [t for t in tasks if any(r.get("progress") is not None for r in records if r["task"] == t)]
+    if loco:
+        lines.append("")
+        lines.append(f"Stalled locomotion episodes (ended short of {STALL_PROGRESS:.0%} of the path), of each cell's:")
+        lines.append("")
+        lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in loco) + " |")
+        lines.append("|" + "---|" * (2 + len(loco)))
+        for level in levels:
+            for method in methods:
+                cells = [("-" if (s := stats.get((t, level, method))) is None else f"{s['stalled']}/{s['n']}")
+                         for t in loco]
+                lines.append(f"| {level.capitalize()} | {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

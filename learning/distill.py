@@ -58,6 +58,23 @@ def label_weight(blind_vector, teacher_vector, gain: float = 4.0, base_scale: fl
     return w
 
 
+def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Generator | None = None
+                     ) -> dict[str, torch.Tensor]:
+    """``batch`` with ``points`` / ``points_mask`` (B, T, N, ...) cut to n random points per
+    step, valid points drawn before invalid ones (unchanged if N <= n)."""
+    points, mask = batch["points"], batch["points_mask"]
+    if n < 1:
+        raise ValueError(f"train_points: must be at least 1, got {n}")
+    if points.shape[2] <= n:
+        return batch
+    score = torch.rand(mask.shape, generator=generator) + mask.to(torch.float32)
+    idx = score.topk(n, dim=-1, sorted=False).indices                      # (B, T, n)
+    out = dict(batch)
+    out["points"] = points.gather(2, idx.unsqueeze(-1).expand(*idx.shape, points.shape[-1]))
+    out["points_mask"] = mask.gather(2, idx)
+    return out
+
+
 def cosine_lr(iteration: int, total: int, lr: float, lr_min: float) -> float:
     """lr_min + (lr - lr_min) (1 + cos(pi min(i / total, 1))) / 2."""
     x = min(iteration / max(total, 1), 1.0)
@@ -68,7 +85,10 @@ def cosine_lr(iteration: int, total: int, lr: float, lr_min: float) -> float:
 class DistillConfig:
     """batch_size: lanes per iteration; total_iterations: length of the cosine schedule;
     grad_clip: max gradient norm; normalizer_chunks: chunks used to fit the normaliser before
-    the first step; log_every / checkpoint_every in iterations (0 = never)."""
+    the first step; log_every / checkpoint_every in iterations (0 = never); train_points: if
+    set, each training step sees a random subset of that many cloud points (valid points
+    first), a cheaper step and a point-dropout augmentation (every encoder is invariant to
+    the points' order and count, so the student still deploys on the full cloud)."""
 
     batch_size: int = 16
     chunk_len: int = 64
@@ -84,6 +104,7 @@ class DistillConfig:
     seed: int = 0
     progress: bool = True
     device: str = "cpu"
+    train_points: int | None = None
 
 
 class _CsvLog:
@@ -119,6 +140,7 @@ class DistillationTrainer:
         self.iteration = 0
         self.data_hash = dataset.manifest_hash()
         self._rng = np.random.default_rng(config.seed)
+        self._torch_rng = torch.Generator().manual_seed(config.seed)
         self._queue: list[int] = []
         self._lanes: list[list[int]] = [[] for _ in range(config.batch_size)]
         self._hidden = None
@@ -144,7 +166,10 @@ class DistillationTrainer:
             if not lane:
                 lane.extend(self.dataset.episode_chunks[self._next_episode()])
             items.append(self.dataset[lane.pop(0)])
-        return {k: torch.stack([it[k] for it in items]).to(self.config.device) for k in items[0]}
+        batch = {k: torch.stack([it[k] for it in items]) for k in items[0]}
+        if self.config.train_points is not None:
+            batch = subsample_points(batch, self.config.train_points, self._torch_rng)
+        return {k: v.to(self.config.device) for k, v in batch.items()}
 
     @torch.no_grad()
     def fit_normalizer(self) -> None:
@@ -260,3 +285,53 @@ def load_checkpoint(path: str, map_location: str = "cpu") -> dict:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
     return ckpt
+
+
+def benchmark_training(encoder: str = "recal", batch_size: int = 16, iterations: int = 6, warmup: int = 2,
+                       n_points: int = 1024, train_points: int | None = None, threads: int | None = None,
+                       seed: int = 0) -> dict:
+    """Training throughput of a default-size student on a small synthetic data set written
+    to a temporary folder (the real data path: shards, chunks, lanes, normaliser, AdamW).
+
+    Returns ``train_samples_per_s`` (labelled control steps per second, padding excluded),
+    ``iteration_s`` (mean), and the process's peak resident memory [MB] so far.
+    """
+    import resource
+    import tempfile
+
+    from recal.digit import Command
+
+    from .dataset import ShardWriter
+    from .student import synthetic_observation
+
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        rng = np.random.default_rng(seed)
+        with tempfile.TemporaryDirectory() as root:
+            with ShardWriter(root, shard_episodes=8, teacher="synthetic") as writer:
+                for ep in range(max(2, batch_size // 2)):
+                    writer.begin_episode(ep, task="synthetic", seed=ep)
+                    for _ in range(256):
+                        obs = synthetic_observation(n_points, rng)
+                        cmd = Command((0.5, 0.0), 0.0, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
+                        label = np.concatenate([[0.5, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
+                        writer.add(obs, cmd, label)
+                    writer.end_episode()
+            torch.manual_seed(seed)
+            config = DistillConfig(batch_size=batch_size, total_iterations=warmup + iterations, normalizer_chunks=8,
+                                   log_every=0, checkpoint_every=0, progress=False, seed=seed,
+                                   train_points=train_points)
+            trainer = DistillationTrainer(RecurrentPolicy(encoder), ChunkDataset(root), config)
+            trainer.learn(warmup)
+            steps, t0 = 0, time.perf_counter()
+            for _ in range(iterations):
+                steps += trainer.learn(1)["steps"]
+            seconds = time.perf_counter() - t0
+        return {"encoder": encoder, "batch_size": batch_size, "chunk_len": config.chunk_len, "n_points": n_points,
+                "train_points": train_points, "threads": torch.get_num_threads(),
+                "train_samples_per_s": steps / seconds, "iteration_s": seconds / iterations,
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    finally:
+        torch.set_num_threads(previous)

@@ -5,6 +5,8 @@ One control step: :class:`ProtectedGeometry` (the robot's convex primitives at q
 (base frame) -> :func:`barrier_rows` (discrete-time CBF rows, linear in the decision) -> a QP
 (:func:`solve_qp`, DAQP by default) in :class:`BaseVelocityFilter` (planar base velocity) or
 :class:`EndEffectorFilter` (differential IK of the hands) -> a :class:`FilterResult`.
+:class:`PredictiveBaseFilter` plans the base command over a horizon (CasADi SQP) and keeps the
+one-step filter as its first-step check and fallback.
 :func:`check_barrier_trajectory` verifies a recorded trajectory in your own tests.
 """
 
@@ -14,6 +16,7 @@ from .distances import CLOUD, PairDistances, compute_distances
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
 from .geometry import ProtectedGeometry
 from .obstacles import PointCloudObstacles, PrimitiveObstacles
+from .predictive_filter import PredictiveBaseFilter, PredictiveFilterConfig, PredictiveResult
 from .qp import QPSolution, solve_qp
 from .result import EndEffectorResult, FilterResult
 from .verification import BarrierReport, barrier_history, check_barrier_trajectory, worst_violation
@@ -30,6 +33,9 @@ __all__ = [
     "FilterResult",
     "PairDistances",
     "PointCloudObstacles",
+    "PredictiveBaseFilter",
+    "PredictiveFilterConfig",
+    "PredictiveResult",
     "PrimitiveObstacles",
     "ProtectedGeometry",
     "QPSolution",

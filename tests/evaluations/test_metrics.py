@@ -50,3 +50,18 @@ def test_table_has_a_row_per_level_and_method():
     table = format_table(records, "recal eval ...")
     rows = [line for line in table.splitlines() if line.startswith("| Easy") or line.startswith("| Hard")]
     assert len(rows) == 4
+
+
+def test_stalled_locomotion_episodes_are_counted_per_cell():
+    records = [{"task": "adaptive-arm", "level": "hard", "method": m, "seed": s, "cf": 1, "dev": 0.1,
+                "progress": p} for m, ps in (("teacher", (1.0, 0.5, 0.99)), ("teacher-mpc", (1.0, 0.97, 0.99)))
+               for s, p in enumerate(ps)]
+    records.append({"task": "reach", "level": "hard", "method": "teacher", "seed": 0, "cf": 1, "dev": 0.01,
+                    "progress": None})
+    stats = cell_statistics(records)
+    assert stats[("adaptive-arm", "hard", "teacher")]["stalled"] == 1
+    assert stats[("adaptive-arm", "hard", "teacher-mpc")]["stalled"] == 0
+    assert stats[("reach", "hard", "teacher")]["stalled"] == 0
+    table = format_table(records)
+    stall_rows = table.split("Stalled locomotion episodes")[1].splitlines()
+    assert "| Hard | teacher | 1/3 |" in stall_rows and "| Hard | teacher-mpc | 0/3 |" in stall_rows

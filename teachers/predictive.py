@@ -1,0 +1,98 @@
+"""``PredictiveLocomotionTeacher``: the locomotion teacher with a receding-horizon base filter.
+
+Each control step:
+
+1. Arms: exactly as :class:`~recal.teachers.locomotion.LocomotionTeacher` (hand targets
+   pushed away from obstacles, then the end-effector filter; frozen arms stay where they are).
+2. Base: :class:`recal.safety.PredictiveBaseFilter` plans (v_x, v_y, omega) over 1.5 s for the
+   whole body with the arms at their new targets (held boxes enlarged by ``held_inflation``),
+   tracking the upstream command, and may turn the body (a doorway narrower than the
+   shoulders) or go around (a wide wall) where the one-step filter stalls. Its first command
+   goes through the one-step base filter. When the plan fails or is late, the one-step
+   teacher's base step takes over unchanged (the command plus the repulsive push, filtered by
+   the one-step filter); ``info["predictive_result"].fallback`` says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from recal.digit import Command, DigitKinematics, Observation, PrivilegedScene, WBCCommand
+from recal.safety import PredictiveBaseFilter, PredictiveFilterConfig
+
+from .locomotion import LocomotionTeacher, LocomotionTeacherConfig
+
+
+def _planner_config(base) -> PredictiveFilterConfig:
+    """The planner's limits, clearance and lag are the one-step base filter's."""
+    return PredictiveFilterConfig(control_dt=base.dt, d_min=base.d_min, v_max=base.v_max,
+                                  a_max=base.a_max, tracking_lag=base.tracking_lag)
+
+
+@dataclass(frozen=True)
+class PredictiveTeacherConfig:
+    """teacher: the one-step teacher's configuration (arms, base filter, push); planner: the
+    horizon filter's (None: :func:`_planner_config` of ``teacher.base``)."""
+
+    teacher: LocomotionTeacherConfig = field(default_factory=LocomotionTeacherConfig)
+    planner: PredictiveFilterConfig | None = None
+
+    def planner_config(self) -> PredictiveFilterConfig:
+        return self.planner or _planner_config(self.teacher.base)
+
+
+class PredictiveLocomotionTeacher(LocomotionTeacher):
+    """The privileged locomotion teacher with a predictive base filter, as a ``CommandAdapter``."""
+
+    name = "teacher-mpc"
+
+    def __init__(self, kin: DigitKinematics | None = None, frozen_arms: bool = False,
+                 config: PredictiveTeacherConfig = PredictiveTeacherConfig()):
+        self.predictive_config = config
+        super().__init__(kin, frozen_arms, config.teacher)
+
+    def _build(self, held: np.ndarray) -> None:
+        super()._build(held)
+        self.predictive = PredictiveBaseFilter(self.base_geometry, self.predictive_config.planner_config(),
+                                               base_filter=self.base_filter)
+
+    def reset(self, observation: Observation) -> None:
+        super().reset(observation)
+        self.predictive.reset()
+
+    def adapt(self, observation: Observation, command: Command,
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
+        if self.cache.check(privileged):
+            self._build(privileged.held_objects)
+        world = self.cache.world(privileged)
+        obstacles = world.in_base(privileged.base_pose)
+        q = observation.joint_pos.copy()
+        info: dict = {}
+        # Arms: the one-step teacher's step (LocomotionTeacher.adapt), unchanged.
+        if self.frozen_arms or command.frozen:
+            arms = self.arms
+        else:
+            targets = self._pushed_targets(self.kin.to_pinocchio(q), np.stack([command.hand_left, command.hand_right]),
+                                           obstacles)
+            plan = q.copy()
+            if np.max(np.abs(self.arms - q[12:])) < self.config.resync:
+                plan[12:] = self.arms
+            arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, obstacles)
+            arms = arm.arm_joint_targets
+            info["arm_result"] = arm
+        self.arms = np.asarray(arms, dtype=float).copy()
+        q_next = q.copy()
+        q_next[12:] = self.arms
+        q_pin = self.kin.to_pinocchio(q_next)
+        nominal = np.array([command.v[0], command.v[1], command.omega])
+        # the fallback is the one-step teacher's base step: command plus the repulsive push
+        fallback = nominal + self._base_push(q_pin, obstacles)
+        result = self.predictive.filter(q_pin, nominal, obstacles, previous_command=self.previous,
+                                        current_velocity=privileged.base_velocity_in_base(),
+                                        fallback_nominal=fallback)
+        self.previous = result.command.copy()
+        info["base_result"] = result.base
+        info["predictive_result"] = result
+        return WBCCommand(result.command[:2], result.command[2], command.eta, self.arms), info
