@@ -36,7 +36,8 @@ def _cmd_collect(args) -> int:
     from recal.evaluations.collect import run_collect
 
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
-                           student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher)
+                           student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
+                           loco_teacher=args.loco_teacher)
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -169,6 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="with --student: probability that the teacher's command is executed instead")
     col.add_argument("--reach-teacher", choices=["teacher", "teacher-rl"], default="teacher",
                      help="who labels the reach tasks: the analytic reach teacher or the RL one (as in the paper)")
+    col.add_argument("--loco-teacher", choices=["teacher", "teacher-mpc"], default="teacher",
+                     help="who labels the locomotion tasks: the one-step teacher or the predictive one")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")
     col.set_defaults(func=_cmd_collect)
 

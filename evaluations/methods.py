@@ -65,6 +65,14 @@ def rl_teacher_path() -> Path:
     return Path(recal.teachers.__file__).resolve().parent / "checkpoints" / "reach_rl.pt"
 
 
+def applies(method: str, task: str) -> bool:
+    """Whether ``method`` has an adapter for ``task`` (``teacher-rl`` is a reach teacher; a grid
+    such as ``--methods all`` skips the cells it has none for)."""
+    from .episodes import REACH_TASKS
+
+    return method != "teacher-rl" or task in REACH_TASKS
+
+
 def check_available(method: str) -> None:
     """Raise ValueError now (not in a worker, hours in) if ``method`` lacks its checkpoint."""
     if method == "teacher-rl" and not rl_teacher_path().is_file():

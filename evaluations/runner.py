@@ -139,7 +139,7 @@ def _expand(names: str, allowed: tuple[str, ...], field: str) -> list[str]:
 def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path,
              wbc: str = "servo") -> list[dict]:
     """Run the grid, resuming from ``out/results.jsonl``; write results.json and table.md."""
-    from .methods import METHODS, check_available
+    from .methods import METHODS, applies, check_available
 
     method_list = _expand(methods, METHODS, "methods")
     for m in method_list:
@@ -158,7 +158,9 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
     if wbc not in WBCS:
         raise ValueError(f"wbc: expected one of {WBCS}, got {wbc!r}")
     jobs = [(t, l, m, seed * 10000 + k, wbc) for m in method_list for t in task_list for l in level_list
-            for k in range(episodes)]
+            for k in range(episodes) if applies(m, t)]
+    if not jobs:
+        raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")
     todo = [j for j in jobs if _job_key(j) not in done]
     with open(log, "a") as fh, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes") as bar:
         if workers > 1 and todo:

@@ -4,8 +4,10 @@ The loop is rsl-rl's ``OnPolicyRunner`` with its PPO and a recurrent actor-criti
 ``RNNModel``: LSTM then MLP; the actor's Gaussian head starts near zero with a modest std, so
 training starts from the blind pipeline). The runner prints each iteration (steps per second,
 losses, rewards, ETA), writes TensorBoard logs and ``model_<it>.pt`` checkpoints to ``out``;
-``resume`` continues from the latest one up to the requested total of environment steps.
-``export`` writes the deployable actor (``RLReachTeacher.load``) with a json of how it was made.
+``resume`` continues from the latest one up to the requested total of environment steps
+(fresh episodes, the sampling weights of this invocation). Every invocation is appended to
+``train_runs.jsonl`` when it starts and when it ends; ``train.json`` sums them up. ``export``
+writes the deployable actor (``RLReachTeacher.load``) with a json of how it was made beside it.
 """
 
 from __future__ import annotations
@@ -54,6 +56,23 @@ def latest_checkpoint(out: Path) -> Path | None:
     return max(found)[1] if found else None
 
 
+def _runs(log: Path) -> tuple[list[dict], float]:
+    """Every invocation in ``train_runs.jsonl`` (the first and each resume: the commands that made
+    the weights), with its wall time: start to end, or to the next start for a stopped run."""
+    events = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    runs = []
+    for k, e in enumerate(events):
+        if e["event"] != "start":
+            continue
+        nxt = events[k + 1] if k + 1 < len(events) else None
+        finished = nxt is not None and nxt["event"] == "end"
+        wall = nxt["wall_s"] if finished else (nxt["time"] - e["time"] if nxt else None)
+        runs.append({"command": e["command"], "iterations": [e["iteration"], nxt["iteration"] if finished else
+                     (nxt["iteration"] if nxt else None)], "finished": finished, "wall_s": wall,
+                     "env_config": e["env_config"], **({"note": nxt["note"]} if finished and "note" in nxt else {})})
+    return runs, float(sum(r["wall_s"] or 0.0 for r in runs))
+
+
 def run_train(episodes: Callable, steps: int, seed: int, out: str, num_envs: int = 24, num_steps_per_env: int = 64,
               resume: bool = False, export: str | None = None, threads: int = 1, argv: list[str] | None = None,
               env_config: ReachEnvConfig = ReachEnvConfig()) -> dict:
@@ -90,13 +109,19 @@ def run_train(episodes: Callable, steps: int, seed: int, out: str, num_envs: int
         runner.load(str(checkpoint))
         print(f"resumed from {checkpoint} at iteration {start}")
     runner.current_learning_iteration = start
+    command = "recal " + " ".join(argv) if argv else None
+    # Each invocation is logged when it starts, so a run that was stopped is on record too.
+    log = out_dir / "train_runs.jsonl"
+    with open(log, "a") as fh:
+        fh.write(json.dumps({"event": "start", "command": command, "iteration": start, "target": iterations,
+                             "time": time.time(), "env_config": asdict(env_config)}) + "\n")
     t0 = time.perf_counter()
     if iterations > start:
         runner.learn(iterations - start)
     wall = time.perf_counter() - t0
+    with open(log, "a") as fh:
+        fh.write(json.dumps({"event": "end", "iteration": iterations, "wall_s": wall, "time": time.time()}) + "\n")
     rewards = list(runner.logger.rewbuffer)
-    run = {"command": "recal " + " ".join(argv) if argv else None, "iterations": [start, iterations],
-           "wall_s": wall, "env_config": asdict(env_config)}
     record = {
         "command": "recal " + " ".join(argv) if argv else None,
         "steps": iterations * per_iteration, "iterations": iterations, "seed": seed, "num_envs": num_envs,
@@ -107,12 +132,8 @@ def run_train(episodes: Callable, steps: int, seed: int, out: str, num_envs: int
         "train_episodes_last": env.summary(),
         "env_config": asdict(env_config), "train_config": cfg,
     }
-    prev = out_dir / "train.json"
-    before = json.loads(prev.read_text()) if prev.exists() else {}
-    # Every invocation (the first and each resume), so the json says exactly how the weights were made.
-    record["runs"] = before.get("runs", []) + [run]
-    record["wall_s_total"] = before.get("wall_s_total", 0.0) + wall
-    prev.write_text(json.dumps(record, indent=1))
+    record["runs"], record["wall_s_total"] = _runs(log)
+    (out_dir / "train.json").write_text(json.dumps(record, indent=1))
     if export:
         model = {k: v for k, v in cfg["actor"].items() if k != "class_name"}
         export_checkpoint(export, runner.alg.get_policy().state_dict(), model, env_config.residual, record)

@@ -26,3 +26,12 @@ def test_an_interrupted_run_resumes_without_repeating_episodes(tmp_path):
     assert lines[: len(first)] == first and len(lines) == 2
     assert [r["level"] for r in records] == ["easy", "hard"]
     assert json.loads((out / "results.json").read_text())[0] == json.loads(first[0])
+
+
+def test_a_reach_only_method_is_skipped_on_locomotion_cells():
+    from recal.evaluations.episodes import LOCOMOTION_TASKS, REACH_TASKS
+    from recal.evaluations.methods import METHODS, applies
+
+    assert all(applies(m, t) for m in METHODS if m != "teacher-rl" for t in LOCOMOTION_TASKS + REACH_TASKS)
+    assert all(applies("teacher-rl", t) for t in REACH_TASKS)
+    assert not any(applies("teacher-rl", t) for t in LOCOMOTION_TASKS)

@@ -138,5 +138,6 @@ def test_training_checkpoints_resumes_and_exports_a_loadable_teacher(tmp_path, k
         torch.set_num_threads(threads)
     assert latest_checkpoint(out).name == "model_1.pt"
     assert [r["iterations"] for r in second["runs"]] == [[0, 1], [1, 2]]
+    assert all(r["finished"] for r in second["runs"]) and second["wall_s_total"] > 0
     teacher = RLReachTeacher.load(str(export), kin)
     assert teacher.meta["steps"] == 32 and export.with_suffix(".json").exists()
