@@ -149,11 +149,15 @@ class LocomotionTeacher:
             self._build(privileged.held_objects)
         world = self.cache.world(privileged)
         obstacles = world.in_base(privileged.base_pose)
-        q = observation.joint_pos.copy()
         info: dict = {}
-        if self.frozen_arms or command.frozen:
-            arms = self.arms
-        else:
+        q_next = self._arm_step(observation.joint_pos, command, obstacles, info)
+        base = self._base_step(self.kin.to_pinocchio(q_next), command, obstacles, privileged, info)
+        self.previous = base.copy()
+        return WBCCommand(base[:2], base[2], command.eta, self.arms), info
+
+    def _arm_step(self, q: np.ndarray, command: Command, obstacles, info: dict) -> np.ndarray:
+        """New arm joint targets (kept in ``self.arms``); returns the joint vector with them."""
+        if not (self.frozen_arms or command.frozen):
             targets = self._pushed_targets(self.kin.to_pinocchio(q), np.stack([command.hand_left, command.hand_right]), obstacles)
             # Integrate the arm plan (see AnalyticReachTeacher); re-plan from the measured
             # arm if it lags far behind.
@@ -161,16 +165,18 @@ class LocomotionTeacher:
             if np.max(np.abs(self.arms - q[12:])) < self.config.resync:
                 plan[12:] = self.arms
             arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, obstacles)
-            arms = arm.arm_joint_targets
+            self.arms = np.asarray(arm.arm_joint_targets, dtype=float).copy()
             info["arm_result"] = arm
-        self.arms = np.asarray(arms, dtype=float).copy()
         q_next = q.copy()
         q_next[12:] = self.arms
-        nominal_base = np.array([command.v[0], command.v[1], command.omega])
-        nominal_base += self._base_push(self.kin.to_pinocchio(q_next), obstacles)
-        base = self.base_filter.filter(self.kin.to_pinocchio(q_next), nominal_base, obstacles,
-                                       previous_command=self.previous,
+        return q_next
+
+    def _base_step(self, q_pin: np.ndarray, command: Command, obstacles, privileged: PrivilegedScene,
+                   info: dict) -> np.ndarray:
+        """The filtered (v_x, v_y, omega): the command plus the repulsive push, through the
+        one-step barrier filter, with the arms at their new targets (``q_pin``)."""
+        nominal = np.array([command.v[0], command.v[1], command.omega]) + self._base_push(q_pin, obstacles)
+        base = self.base_filter.filter(q_pin, nominal, obstacles, previous_command=self.previous,
                                        current_velocity=privileged.base_velocity_in_base())
-        self.previous = base.command.copy()
         info["base_result"] = base
-        return WBCCommand(base.command[:2], base.command[2], command.eta, self.arms), info
+        return base.command

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from recal.digit import Command, DigitKinematics, Observation, PrivilegedScene, WBCCommand
+from recal.digit import Command, DigitKinematics, Observation, PrivilegedScene
 from recal.safety import PredictiveBaseFilter, PredictiveFilterConfig
 
 from .locomotion import LocomotionTeacher, LocomotionTeacherConfig
@@ -62,37 +62,15 @@ class PredictiveLocomotionTeacher(LocomotionTeacher):
         super().reset(observation)
         self.predictive.reset()
 
-    def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
-        if self.cache.check(privileged):
-            self._build(privileged.held_objects)
-        world = self.cache.world(privileged)
-        obstacles = world.in_base(privileged.base_pose)
-        q = observation.joint_pos.copy()
-        info: dict = {}
-        # Arms: the one-step teacher's step (LocomotionTeacher.adapt), unchanged.
-        if self.frozen_arms or command.frozen:
-            arms = self.arms
-        else:
-            targets = self._pushed_targets(self.kin.to_pinocchio(q), np.stack([command.hand_left, command.hand_right]),
-                                           obstacles)
-            plan = q.copy()
-            if np.max(np.abs(self.arms - q[12:])) < self.config.resync:
-                plan[12:] = self.arms
-            arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, obstacles)
-            arms = arm.arm_joint_targets
-            info["arm_result"] = arm
-        self.arms = np.asarray(arms, dtype=float).copy()
-        q_next = q.copy()
-        q_next[12:] = self.arms
-        q_pin = self.kin.to_pinocchio(q_next)
+    def _base_step(self, q_pin: np.ndarray, command: Command, obstacles, privileged: PrivilegedScene,
+                   info: dict) -> np.ndarray:
+        """The predictive filter on the command; its fallback is the one-step teacher's base
+        step (command plus the repulsive push through the one-step filter)."""
         nominal = np.array([command.v[0], command.v[1], command.omega])
-        # the fallback is the one-step teacher's base step: command plus the repulsive push
         fallback = nominal + self._base_push(q_pin, obstacles)
         result = self.predictive.filter(q_pin, nominal, obstacles, previous_command=self.previous,
                                         current_velocity=privileged.base_velocity_in_base(),
                                         fallback_nominal=fallback)
-        self.previous = result.command.copy()
         info["base_result"] = result.base
         info["predictive_result"] = result
-        return WBCCommand(result.command[:2], result.command[2], command.eta, self.arms), info
+        return result.command

@@ -101,21 +101,6 @@ def test_predictive_teacher_goes_around_a_wide_wall(kin):
     assert np.linalg.norm(pose[:2] - GOAL) < 0.15
 
 
-def test_predictive_teacher_passes_the_command_through_in_free_space(kin):
-    sim = DigitSimulator(Scene())
-    teacher = PredictiveLocomotionTeacher(kin, frozen_arms=True, config=UNTIMED)
-    obs = sim.observation()
-    teacher.reset(obs)
-    command = Command((0.5, 0.1), 0.2, 1.0, NOMINAL_RIGHT, NOMINAL_LEFT, frozen=True)
-    for _ in range(30):
-        wbc, info = teacher.adapt(obs, command, sim.privileged())
-        sim.step(wbc)
-        obs = sim.observation()
-    np.testing.assert_array_equal(wbc.v, command.v)
-    assert wbc.omega == command.omega
-    assert not info["predictive_result"].fallback
-
-
 def test_predictive_teacher_falls_back_to_the_one_step_teacher(kin):
     """With no time budget every plan is late: the output is the one-step teacher's, step by step."""
     late = PredictiveTeacherConfig(planner=replace(UNTIMED.planner, budget_ms=0.0))

@@ -1,5 +1,7 @@
 """The analytic teachers avoid what the blind pipeline hits, and change nothing in free space."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,6 +10,7 @@ from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
 from recal.evaluations.runner import run_episode
 from recal.teachers.blind import Blind
 from recal.teachers.locomotion import LocomotionTeacher
+from recal.teachers.predictive import PredictiveLocomotionTeacher, PredictiveTeacherConfig
 from recal.teachers.reach import AnalyticReachTeacher
 
 
@@ -45,9 +48,15 @@ def test_locomotion_teacher_stops_before_a_wall_the_blind_pipeline_walks_into(ki
     assert abs(sim.state().base_vel[0]) < 0.05  # it stopped, it did not bounce
 
 
-def test_locomotion_teacher_passes_the_command_through_in_free_space(kin):
+UNTIMED = PredictiveTeacherConfig(planner=replace(PredictiveTeacherConfig().planner_config(), budget_ms=1e6))
+
+
+@pytest.mark.parametrize("make", [lambda kin: LocomotionTeacher(kin, frozen_arms=True),
+                                  lambda kin: PredictiveLocomotionTeacher(kin, frozen_arms=True, config=UNTIMED)],
+                         ids=["one-step", "predictive"])
+def test_locomotion_teachers_pass_the_command_through_in_free_space(kin, make):
     sim = DigitSimulator(Scene())
-    teacher = LocomotionTeacher(kin, frozen_arms=True)
+    teacher = make(kin)
     obs = sim.observation()
     teacher.reset(obs)
     command = Command((0.5, 0.1), 0.2, 1.0, NOMINAL_RIGHT, NOMINAL_LEFT, frozen=True)
@@ -57,6 +66,7 @@ def test_locomotion_teacher_passes_the_command_through_in_free_space(kin):
         obs = sim.observation()
     np.testing.assert_array_equal(wbc.v, command.v)
     assert wbc.omega == command.omega
+    assert not getattr(info.get("predictive_result"), "fallback", False)
 
 
 def test_locomotion_teacher_avoids_what_blind_hits_on_hard_scenes(kin):
