@@ -141,3 +141,18 @@ def test_training_checkpoints_resumes_and_exports_a_loadable_teacher(tmp_path, k
     assert all(r["finished"] for r in second["runs"]) and second["wall_s_total"] > 0
     teacher = RLReachTeacher.load(str(export), kin)
     assert teacher.meta["steps"] == 32 and export.with_suffix(".json").exists()
+
+
+def test_the_shipped_teacher_loads_with_the_command_that_made_it(kin, monkeypatch):
+    import json
+
+    from recal.evaluations.methods import rl_teacher_path
+
+    monkeypatch.delenv("RECAL_RL_TEACHER", raising=False)
+    path = rl_teacher_path()
+    assert path.is_file() and path.stat().st_size < 5e6
+    record = json.loads(path.with_suffix(".json").read_text())
+    assert record["runs"][0]["command"].startswith("recal train reach-teacher") and record["steps"] > 0
+    teacher = make_adapter("teacher-rl", "reach", kin)
+    out = _play(teacher, make_episode("reach", "easy", 0, kin), 5)
+    assert np.isfinite(out).all()
