@@ -129,7 +129,7 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
     back to the one-step filter (late or failed)."""
     from recal.digit import DigitKinematics
     from recal.evaluations.episodes import make_episode
-    from recal.evaluations.runner import make_simulator
+    from recal.evaluations.runner import make_simulator, play
     from recal.teachers.predictive import PredictiveLocomotionTeacher
 
     kin = DigitKinematics()
@@ -138,21 +138,12 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
         episode = make_episode(task, "hard", seed, kin)
         sim = make_simulator(episode, "teacher-mpc", seed)
         teacher = PredictiveLocomotionTeacher(kin, frozen_arms=task != "adaptive-arm")
-        obs = sim.observation()
-        teacher.reset(obs)
-        result = sim.contacts()
-        for k in range(int(round(episode.duration / sim.config.control_dt))):
-            command = episode.command(k * sim.config.control_dt, sim.state().base_pose)
-            wbc_command, info = teacher.adapt(obs, command, sim.privileged(result))
+        for _, _, _, info, _, _ in play(episode, sim, teacher):
             res = info["predictive_result"]
             total.append(res.total_ms)
             if res.iterations or res.fallback:
                 planning.append(res.total_ms)
             fallbacks += res.fallback
-            result = sim.step(wbc_command)
-            obs = sim.observation()
-            if episode.done():
-                break
     planning = planning or [float("nan")]
     return {"mpc_ms_p50": float(np.percentile(total, 50)), "mpc_ms_p99": float(np.percentile(total, 99)),
             "mpc_planning_ms_p50": float(np.percentile(planning, 50)),

@@ -61,7 +61,7 @@ def attention_trace(checkpoint: str, task: str = "adaptive-arm", level: str = "h
     from recal.learning import StudentAdapter
 
     from .episodes import make_episode
-    from .runner import ClearanceMonitor, make_simulator
+    from .runner import ClearanceMonitor, make_simulator, play
 
     kin = DigitKinematics()
     episode = make_episode(task, level, seed, kin)
@@ -70,26 +70,18 @@ def attention_trace(checkpoint: str, task: str = "adaptive-arm", level: str = "h
     if not student.return_attention:
         raise ValueError(f"checkpoint: {checkpoint} is not a RECAL-encoder student (no attention)")
     monitor = ClearanceMonitor(sim)
-    obs = sim.observation()
-    student.reset(obs)
-    result = sim.contacts()
     hands = list(HAND_QUERIES.values())
-    trace: dict[str, list] = {k: [] for k in ("t", "points", "mask", "queries", "attention", "sink", "clearance")}
-    for k in range(int(round(episode.duration / sim.config.control_dt))):
-        t = k * sim.config.control_dt
-        command = episode.command(t, sim.state().base_pose)
-        wbc_command, info = student.adapt(obs, command, None)
+    trace: dict[str, list] = {k: [] for k in ("t", "points", "mask", "queries", "attention", "sink")}
+    clearance = [monitor()]  # before each step: what the robot was at when the student looked
+    for t, seen, _, info, _, _ in play(episode, sim, student):
         trace["t"].append(t)
-        trace["points"].append(obs.points.copy())
-        trace["mask"].append(obs.points_mask.copy())
-        trace["queries"].append(obs.queries.copy())
+        trace["points"].append(seen.points.copy())
+        trace["mask"].append(seen.points_mask.copy())
+        trace["queries"].append(seen.queries.copy())
         trace["attention"].append(info["attention"][hands])
         trace["sink"].append(info["sink"][hands])
-        trace["clearance"].append(monitor())
-        result = sim.step(wbc_command)
-        obs = sim.observation()
-        if episode.done():
-            break
+        clearance.append(monitor())
+    trace["clearance"] = clearance[:-1]
     return {k: np.asarray(v) for k, v in trace.items()}
 
 

@@ -110,7 +110,7 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
 
         return AnalyticReachTeacher(kin)
     if method == "teacher-rl":
-        if task in LOCOMOTION_TASKS:
+        if not applies(method, task):
             raise ValueError(f"method: 'teacher-rl' is a reach teacher; task {task!r} is locomotion "
                              "(use it with --tasks reach,reach-held)")
         import torch

@@ -66,6 +66,25 @@ def make_simulator(episode, method: str, seed: int, wbc: str = "servo"):
     raise ValueError(f"wbc: expected one of {WBCS}, got {wbc!r}")
 
 
+def play(episode, sim, adapter):
+    """Run ``adapter`` in front of the simulator's blind WBC over ``episode``: yields, per control
+    step, ``(t, observation the adapter saw, command, adapter info, step result, next observation)``.
+    Stops at the end of the episode, when its upstream command is done, or after a fall (legged
+    WBC)."""
+    obs = sim.observation()
+    adapter.reset(obs)
+    result = sim.contacts()
+    for k in range(int(round(episode.duration / sim.config.control_dt))):
+        t = k * sim.config.control_dt
+        command = episode.command(t, sim.state().base_pose)
+        wbc_command, info = adapter.adapt(obs, command, sim.privileged(result))
+        result = sim.step(wbc_command)
+        seen, obs = obs, sim.observation()
+        yield t, seen, command, info, result, obs
+        if episode.done() or getattr(result, "fallen", False):
+            return
+
+
 def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinematics | None = None,
                 wbc: str = "servo") -> dict:
     """Play one episode and return its record (see ``metrics``). A fall (legged WBC) ends the
@@ -76,18 +95,9 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     adapter = make_adapter(method, task, kin)
     monitor = ClearanceMonitor(sim)
     metrics = EpisodeMetrics(sim.config.control_dt, SAFE_CLEARANCE[episode.kind])
-    obs = sim.observation()
-    adapter.reset(obs)
-    result = sim.contacts()
-    steps = int(round(episode.duration / sim.config.control_dt))
     fell = False
     t0 = time.perf_counter()
-    for k in range(steps):
-        t = k * sim.config.control_dt
-        command = episode.command(t, sim.state().base_pose)
-        wbc_command, _ = adapter.adapt(obs, command, sim.privileged(result))
-        result = sim.step(wbc_command)
-        obs = sim.observation()
+    for _, _, command, _, result, obs in play(episode, sim, adapter):
         state = sim.state()
         if episode.kind == "locomotion":
             c, s = np.cos(state.base_pose[3]), np.sin(state.base_pose[3])
@@ -99,8 +109,6 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
         fell = bool(getattr(result, "fallen", False))
         if fell:
             metrics.collided = True
-        if episode.done() or fell:
-            break
     record = {"task": task, "level": level, "method": method, "seed": seed, "wbc": wbc}
     record.update(metrics.record())
     record["fell"] = fell

@@ -57,6 +57,14 @@ def _random_state(rng) -> LeggedState:
     return LeggedState(np.zeros(4), np.zeros(4), np.zeros(20), np.zeros(20), qpos=qpos, qvel=qvel)
 
 
+def _reset_at_random_state(seed: int, config: LeggedWBCConfig = LeggedWBCConfig()) -> tuple[LeggedWBC, LeggedState]:
+    """A fresh LeggedWBC reset at ``_random_state`` of ``seed``."""
+    wbc = LeggedWBC(ASSETS, config)
+    s = _random_state(np.random.default_rng(seed))
+    wbc.reset(s)
+    return wbc, s
+
+
 def test_missing_asset_folder_raises_an_error_naming_it(tmp_path, monkeypatch):
     missing = tmp_path / "nowhere"
     with pytest.raises(FileNotFoundError, match="nowhere"):
@@ -83,10 +91,7 @@ def test_checkpoint_loads_with_the_facts_shapes():
 
 @needs_assets
 def test_observation_has_70_values_in_the_facts_order():
-    rng = np.random.default_rng(0)
-    wbc = LeggedWBC(ASSETS, LeggedWBCConfig(mask_arm_observation=False))
-    s = _random_state(rng)
-    wbc.reset(s)
+    wbc, s = _reset_at_random_state(0, LeggedWBCConfig(mask_arm_observation=False))
     wbc.heading = 0.3
     obs = wbc.observation(s, np.array([0.4, -0.1]), 0.2)
     assert obs.shape == (70,) and obs.dtype == np.float32
@@ -109,10 +114,7 @@ def test_observation_has_70_values_in_the_facts_order():
 
 @needs_assets
 def test_masked_arm_observation_shows_the_policys_own_setpoints_and_zero_velocity():
-    rng = np.random.default_rng(1)
-    wbc = LeggedWBC(ASSETS)
-    s = _random_state(rng)
-    wbc.reset(s)
+    wbc, s = _reset_at_random_state(1)
     obs0 = wbc.observation(s, np.zeros(2), 0.0)
     np.testing.assert_allclose(obs0[7:27][ARM_MOTORS], s.qpos[MOTOR_QPOS][ARM_MOTORS], rtol=1e-6)
     u = np.full(8, 0.2)
@@ -129,10 +131,7 @@ def test_masked_arm_observation_shows_the_policys_own_setpoints_and_zero_velocit
 
 @needs_assets
 def test_targets_are_action_plus_standing_offset_and_heading_integrates_the_turn_command():
-    rng = np.random.default_rng(2)
-    wbc = LeggedWBC(ASSETS)
-    s = _random_state(rng)
-    wbc.reset(s)
+    wbc, s = _reset_at_random_state(2)
     h0 = wbc.heading
     command = standing_command((0.3, 0.0), 0.5)
     wbc.heading = h0 + 0.5 * 0.02  # the observation act will build: heading advanced first
