@@ -50,7 +50,7 @@ def _cmd_distill(args) -> int:
     record = run_distill(args.encoder, args.seed, args.data, args.out, args.iterations, resume=args.resume,
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
-                         train_points=args.train_points)
+                         train_points=args.train_points, blind_input=args.blind_input, init=args.init)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
@@ -178,7 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     dist = sub.add_parser("distill", help="train a student on collected data; writes OUT/checkpoint.pt and distill.json")
     dist.add_argument("--encoder", choices=["recal", "pointnet", "voxel"], default="recal")
     dist.add_argument("--seed", type=int, default=0)
-    dist.add_argument("--data", required=True, help="a folder written by recal collect")
+    dist.add_argument("--data", required=True,
+                      help="a folder written by recal collect, or several, comma-separated (e.g. teacher data and "
+                           "DAgger rounds)")
     dist.add_argument("--out", required=True)
     dist.add_argument("--iterations", type=int, required=True, help="total iterations (also the cosine schedule's length)")
     dist.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt up to --iterations")
@@ -189,6 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--train-points", type=int, default=None,
                       help="random cloud points per training step (valid first; default: all); the student still "
                            "deploys on the full cloud")
+    dist.add_argument("--blind-input", action=argparse.BooleanOptionalAction, default=True,
+                      help="the student reads the blind IK command and adds its arm head to it (default); "
+                           "--no-blind-input: residual on the current arm joints (the first students)")
+    dist.add_argument("--init", default=None,
+                      help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
+                           "schedule), e.g. the previous DAgger round's student")
     dist.add_argument("--checkpoint-every", type=int, default=1000, help="also keep OUT/model_<it>.pt every N iterations (0: never)")
     dist.add_argument("--export", default=None,
                       help="also write a deployable copy (no optimiser state) here, with a json of the commands beside it")

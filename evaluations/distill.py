@@ -53,11 +53,16 @@ def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) ->
 def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, resume: bool = False,
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
-                argv: list[str] | None = None, train_points: int | None = None) -> dict:
-    """Train (or continue training) to ``iterations``; returns the distill.json record."""
+                argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
+                init: str | None = None) -> dict:
+    """Train (or continue training) to ``iterations``; returns the distill.json record.
+
+    blind_input: the student reads the blind IK command (``RecurrentPolicy``); init: a student
+    checkpoint whose weights and normaliser start a new run (its architecture is used).
+    """
     import torch
 
-    from recal.learning import ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy
+    from recal.learning import ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, load_checkpoint
     from recal.learning.policy import ENCODERS
 
     if encoder not in ENCODERS:
@@ -69,7 +74,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "checkpoint.pt"
-    dataset = ChunkDataset(data)
+    dataset = ChunkDataset(data.split(","))
     t0 = time.perf_counter()
     if path.exists():
         if not resume:
@@ -82,7 +87,15 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
                                train_points=train_points)
-        trainer = DistillationTrainer(RecurrentPolicy(encoder), dataset, config, log_dir=str(out_dir))
+        if init:
+            ckpt = load_checkpoint(init)
+            policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
+            if policy.encoder.name != encoder:
+                raise ValueError(f"init: {init} holds a {policy.encoder.name!r} student, not {encoder!r}")
+            policy.load_state_dict(ckpt["model"])
+        else:
+            policy = RecurrentPolicy(encoder, blind_input=blind_input)
+        trainer = DistillationTrainer(policy, dataset, config, log_dir=str(out_dir))
     start = trainer.iteration
     metrics = trainer.learn(iterations - start) if iterations > start else {}
     trainer.save(str(path))
@@ -98,6 +111,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         "data_summary": _data_summary(dataset.manifest),
         "iterations": trainer.iteration,
         "resumed_from_iteration": start if start else None,
+        "init": init,
+        "blind_input": trainer.policy.blind_input,
         "config": asdict(trainer.config),
         "final_loss": metrics.get("loss", losses[-1] if losses else None),
         "mean_loss_last_10pct": sum(tail) / len(tail) if tail else None,
@@ -119,10 +134,14 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
 
 
 def _collection_runs(data: str) -> list[dict]:
-    """The ``recal collect`` runs that made the data (the merged manifest's ``collection``)."""
-    path = Path(data) / "manifest.json"
-    runs = json.loads(path.read_text()).get("collection") if path.exists() else None
-    return runs if isinstance(runs, list) else []
+    """The ``recal collect`` runs that made the data (each folder's merged manifest's
+    ``collection``; ``data`` may list several folders, comma-separated)."""
+    runs: list[dict] = []
+    for folder in data.split(","):
+        path = Path(folder) / "manifest.json"
+        found = json.loads(path.read_text()).get("collection") if path.exists() else None
+        runs.extend(found if isinstance(found, list) else [])
+    return runs
 
 
 def _logged_losses(path: Path) -> list[float]:

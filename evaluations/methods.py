@@ -12,6 +12,9 @@
   that encoder, loaded from ``<checkpoint dir>/<encoder>.pt``.
 - ``recal+shield``: the RECAL student behind ``digit.shield.ShieldedAdapter`` (the base
   CBF filter on the perceived point cloud).
+- ``<student>@<s>`` (e.g. ``recal@1``, ``recal+shield@1``): the student of training seed s,
+  loaded from ``<checkpoint dir>/<encoder>-s<s>.pt``. The table averages a student's seeds
+  (mean and spread over seeds) and says which teachers labelled its data.
 
 Checkpoint dir: the environment variable ``RECAL_CHECKPOINT_DIR`` if set, else the
 ``checkpoints/`` folder of the installed ``recal.learning`` package (where the shipped
@@ -36,9 +39,23 @@ CHECKPOINT_ENV = "RECAL_CHECKPOINT_DIR"
 RL_TEACHER_ENV = "RECAL_RL_TEACHER"
 
 
+def parse_method(method: str) -> tuple[str, int | None]:
+    """``"recal@2"`` -> ("recal", 2); ``"teacher"`` -> ("teacher", None). ValueError names
+    the field for an unknown method or a seed on a method that is not a student."""
+    base, sep, seed = method.partition("@")
+    if base not in METHODS:
+        raise ValueError(f"methods: unknown {method!r} (expected one of {', '.join(METHODS)}, a student may "
+                         "carry a training seed: recal@1)")
+    if not sep:
+        return base, None
+    if base not in STUDENTS or not seed.isdigit():
+        raise ValueError(f"methods: {method!r}: only students take a training seed, as <student>@<integer>")
+    return base, int(seed)
+
+
 def needs_perception(method: str) -> bool:
     """Whether ``method`` reads the point cloud (the simulator must run the depth sensors)."""
-    return method in STUDENTS
+    return parse_method(method)[0] in STUDENTS
 
 
 def checkpoint_dir() -> Path:
@@ -51,8 +68,34 @@ def checkpoint_dir() -> Path:
     return Path(recal.learning.__file__).resolve().parent / "checkpoints"
 
 
-def checkpoint_path(encoder: str) -> Path:
-    return checkpoint_dir() / f"{encoder}.pt"
+def checkpoint_path(encoder: str, seed: int | None = None) -> Path:
+    """``<dir>/<encoder>.pt``, or ``<dir>/<encoder>-s<seed>.pt`` for a training seed."""
+    return checkpoint_dir() / (f"{encoder}.pt" if seed is None else f"{encoder}-s{seed}.pt")
+
+
+def student_checkpoint(method: str) -> Path:
+    """The checkpoint a student method (``recal``, ``voxel@2``, ...) loads."""
+    base, seed = parse_method(method)
+    if base not in STUDENTS:
+        raise ValueError(f"method: {method!r} is not a student")
+    return checkpoint_path(STUDENTS[base], seed)
+
+
+def student_provenance(method: str) -> dict:
+    """What the table says about a student: its checkpoint, training seed and the teachers
+    that labelled its data (from the json ``recal distill --export`` writes beside it)."""
+    import json
+
+    path = student_checkpoint(method)
+    info = {"checkpoint": path.name, "training_seed": parse_method(method)[1], "teachers": None}
+    record = path.with_suffix(".json")
+    if record.is_file():
+        distill = json.loads(record.read_text()).get("distill", {})
+        info["teachers"] = distill.get("data_summary", {}).get("teachers")
+        info["data_manifest_hash"] = distill.get("data_manifest_hash")
+        if info["training_seed"] is None:
+            info["training_seed"] = distill.get("seed")
+    return info
 
 
 def rl_teacher_path() -> Path:
@@ -70,7 +113,7 @@ def applies(method: str, task: str) -> bool:
     such as ``--methods all`` skips the cells it has none for)."""
     from .episodes import REACH_TASKS
 
-    return method != "teacher-rl" or task in REACH_TASKS
+    return parse_method(method)[0] != "teacher-rl" or task in REACH_TASKS
 
 
 def check_available(method: str) -> None:
@@ -78,8 +121,8 @@ def check_available(method: str) -> None:
     if method == "teacher-rl" and not rl_teacher_path().is_file():
         raise ValueError(f"method: 'teacher-rl' needs an RL reach teacher checkpoint at {rl_teacher_path()} (train "
                          f"one with `recal train reach-teacher --export`, or set {RL_TEACHER_ENV})")
-    if method in STUDENTS:
-        path = checkpoint_path(STUDENTS[method])
+    if parse_method(method)[0] in STUDENTS:
+        path = student_checkpoint(method)
         if not path.is_file():
             raise ValueError(f"method: {method!r} needs a student checkpoint at {path} (train one with "
                              f"`recal distill --export`, or point {CHECKPOINT_ENV} at a folder with {path.name})")
@@ -120,18 +163,18 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         check_available(method)
         torch.set_num_threads(1)  # batch-1 inference; the evaluation's workers are the parallelism
         return RLReachTeacher.load(str(rl_teacher_path()), kin)
-    if method in STUDENTS:
+    if parse_method(method)[0] in STUDENTS:
         import torch
 
         from recal.learning import StudentAdapter
 
         check_available(method)
-        path = checkpoint_path(STUDENTS[method])
+        path = student_checkpoint(method)
         # Batch-1 inference is fastest on one thread, and the evaluation's workers are the
         # parallelism: more intra-op threads only oversubscribe the cores.
         torch.set_num_threads(1)
-        student = StudentAdapter.load(str(path), return_attention=False)
-        if method == "recal+shield":
+        student = StudentAdapter.load(str(path), return_attention=False, kin=kin)
+        if parse_method(method)[0] == "recal+shield":
             from recal.digit.shield import ShieldedAdapter
 
             return ShieldedAdapter(student, kin=kin)

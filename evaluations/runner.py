@@ -22,7 +22,7 @@ from recal.safety.distances import compute_distances
 
 from .episodes import LOCOMOTION_TASKS, TASKS, make_episode
 from .locomotion_scenes import LEVELS
-from .methods import make_adapter, needs_perception
+from .methods import STUDENTS, make_adapter, needs_perception, parse_method, student_provenance
 from .metrics import SAFE_CLEARANCE, EpisodeMetrics, locomotion_deviation, reach_deviation
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
@@ -114,6 +114,8 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     record["fell"] = fell
     record["progress"] = float(episode.progress()) if episode.kind == "locomotion" else None
     record["wall_s"] = time.perf_counter() - t0
+    if parse_method(method)[0] in STUDENTS:
+        record["student"] = student_provenance(method)
     return record
 
 
@@ -136,10 +138,13 @@ def _worker(job):
     return run_episode(task, level, seed, method, wbc=wbc)
 
 
-def _expand(names: str, allowed: tuple[str, ...], field: str) -> list[str]:
+def _expand(names: str, allowed: tuple[str, ...], field: str, check=None) -> list[str]:
+    """A comma list (or ``all``) checked against ``allowed``, or by ``check`` when given."""
     items = list(allowed) if names == "all" else [n.strip() for n in names.split(",") if n.strip()]
     for n in items:
-        if n not in allowed:
+        if check is not None:
+            check(n)
+        elif n not in allowed:
             raise ValueError(f"{field}: unknown {n!r} (expected one of {', '.join(allowed)} or all)")
     return items
 
@@ -147,9 +152,9 @@ def _expand(names: str, allowed: tuple[str, ...], field: str) -> list[str]:
 def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path,
              wbc: str = "servo") -> list[dict]:
     """Run the grid, resuming from ``out/results.jsonl``; write results.json and table.md."""
-    from .methods import METHODS, applies, check_available
+    from .methods import METHODS, applies, check_available, parse_method
 
-    method_list = _expand(methods, METHODS, "methods")
+    method_list = _expand(methods, METHODS, "methods", check=parse_method)
     for m in method_list:
         check_available(m)
     task_list = _expand(tasks, TASKS, "tasks")

@@ -1,6 +1,11 @@
 """The results table, laid out like Table I of the paper: rows level x method, columns
 task x {CF, Dev}. Cells give the mean over episodes; Dev is the mean of the per-episode
-Dev over episodes that had any safe step."""
+Dev over episodes that had any safe step.
+
+A student evaluated at several training seeds (methods ``recal@0``, ``recal@1``, ...) is one
+row, ``recal (3 seeds)``: CF is the mean over seeds of each seed's CF, +- the standard
+deviation over seeds; Dev the mean over seeds. A footnote names each student's checkpoints
+and the teachers that labelled its data."""
 
 from __future__ import annotations
 
@@ -35,11 +40,49 @@ def cell_statistics(records: list[dict]) -> dict:
     return out
 
 
+def method_rows(methods: list[str]) -> dict[str, list[str]]:
+    """Table rows in order: row label -> the methods it merges (a student's seeds together)."""
+    groups: dict[str, list[str]] = {}
+    for m in methods:
+        groups.setdefault(m.partition("@")[0] if "@" in m else m, []).append(m)
+    return {(f"{base} ({len(ms)} seeds)" if len(ms) > 1 else ms[0]): ms for base, ms in groups.items()}
+
+
+def merge_seeds(cells: list[dict]) -> dict:
+    """One cell from the same cell of several training seeds: CF mean and spread over seeds."""
+    if len(cells) == 1:
+        return dict(cells[0], cf_seed_std=None)
+    cf = np.array([c["cf"] for c in cells])
+    devs = [c["dev"] for c in cells if c["dev"] is not None]
+    return {"cf": float(cf.mean()), "cf_seed_std": float(cf.std(ddof=1)), "dev": float(np.mean(devs)) if devs else None,
+            "n": sum(c["n"] for c in cells), "stalled": sum(c["stalled"] for c in cells), "seeds": len(cells)}
+
+
+def _students_note(records: list[dict]) -> list[str]:
+    seen: dict[str, dict] = {}
+    for r in records:
+        if r.get("student"):
+            seen.setdefault(r["method"], r["student"])
+    if not seen:
+        return []
+    parts = []
+    for method, info in seen.items():
+        teachers = ", ".join(info.get("teachers") or ["unknown (no json beside the checkpoint)"])
+        parts.append(f"{method}: `{info['checkpoint']}` (training seed {info.get('training_seed')}), labelled by {teachers}")
+    return ["", "Students and the teachers that labelled their data: " + "; ".join(parts) + "."]
+
+
 def format_table(records: list[dict], command: str | None = None) -> str:
     stats = cell_statistics(records)
     tasks = [t for t in TASKS if any(k[0] == t for k in stats)]
     levels = [l for l in LEVELS if any(k[1] == l for k in stats)]
     methods = list(dict.fromkeys(r["method"] for r in records))
+    rows = method_rows(methods)
+
+    def cell(task, level, members):
+        found = [stats[(task, level, m)] for m in members if (task, level, m) in stats]
+        return merge_seeds(found) if found else None
+
     lines = []
     if command:
         lines.append(f"`{command}`")
@@ -48,16 +91,16 @@ def format_table(records: list[dict], command: str | None = None) -> str:
     lines.append(header)
     lines.append("|" + "---|" * (2 + 2 * len(tasks)))
     for level in levels:
-        for method in methods:
+        for label, members in rows.items():
             cells = []
             for t in tasks:
-                s = stats.get((t, level, method))
+                s = cell(t, level, members)
                 if s is None:
                     cells += ["-", "-"]
                     continue
-                cells.append(f"{s['cf']:.2f}")
+                cells.append(f"{s['cf']:.2f}" + ("" if s["cf_seed_std"] is None else f" ± {s['cf_seed_std']:.2f}"))
                 cells.append("-" if s["dev"] is None else f"{s['dev']:.3f}")
-            lines.append(f"| {level.capitalize()} | {method} | " + " | ".join(cells) + " |")
+            lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
     n = sorted({s["n"] for s in stats.values()})
     wbcs = sorted({r.get("wbc", "servo") for r in records})
     wbc_text = {"servo": "the servoed stand-in (`ServoWBC`)",
@@ -69,8 +112,12 @@ def format_table(records: list[dict], command: str | None = None) -> str:
                  "error [m/s] (locomotion) or hand-to-target distance [m] (reach), over safe steps only "
                  "(no contact, clearance above 0.05 m in locomotion, 0.02 m in reach). WBC: "
                  + "; ".join(wbc_text[w] for w in wbcs) + ".")
+    if any(len(ms) > 1 for ms in rows.values()):
+        lines.append("Rows with several training seeds: CF is the mean over seeds ± the standard deviation over "
+                     "seeds (episodes per cell are per seed).")
     if "legged" in wbcs:
         lines.append("Falls: " + ", ".join(f"{m} {k}" for m, k in falls.items()) + ".")
+    lines.extend(_students_note(records))
     loco = [t for t in tasks if any(r.get("progress") is not None for r in records if r["task"] == t)]
     if loco:
         lines.append("")
@@ -79,8 +126,8 @@ def format_table(records: list[dict], command: str | None = None) -> str:
         lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in loco) + " |")
         lines.append("|" + "---|" * (2 + len(loco)))
         for level in levels:
-            for method in methods:
-                cells = [("-" if (s := stats.get((t, level, method))) is None else f"{s['stalled']}/{s['n']}")
+            for label, members in rows.items():
+                cells = [("-" if (s := cell(t, level, members)) is None else f"{s['stalled']}/{s['n']}")
                          for t in loco]
-                lines.append(f"| {level.capitalize()} | {method} | " + " | ".join(cells) + " |")
+                lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -27,7 +27,7 @@ import json
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -194,8 +194,20 @@ class ShardWriter:
         self.close()
 
 
-def load_manifest(data_dir: str) -> dict:
-    """All writers' manifests of a folder merged into one (not written; see ``merge_manifests``)."""
+def load_manifest(data_dir: str | Sequence[str]) -> dict:
+    """All writers' manifests of a folder merged into one (not written; see ``merge_manifests``).
+
+    A list of folders (e.g. the teacher-acted data and DAgger rounds) gives one manifest over
+    all of them: ``sources`` lists the folders and every episode names its folder in ``dir``
+    (shard names repeat across folders). A one-folder list is that folder's manifest.
+    """
+    if not isinstance(data_dir, str):
+        dirs = [str(d) for d in data_dir]
+        if not dirs:
+            raise ValueError("data_dir: no folder given")
+        if len(dirs) == 1:
+            return load_manifest(dirs[0])
+        return _join_manifests(dirs)
     paths = sorted(glob.glob(os.path.join(data_dir, "manifest-*.json")))
     if not paths:
         raise FileNotFoundError(f"data_dir: no manifest-*.json in {data_dir!r}")
@@ -226,6 +238,31 @@ def load_manifest(data_dir: str) -> dict:
     return merged
 
 
+def _join_manifests(dirs: list[str]) -> dict:
+    parts = [load_manifest(d) for d in dirs]
+    n_points = {p.get("n_points") for p in parts} - {None}
+    chunk_len = {p.get("chunk_len") for p in parts} - {None}
+    if len(n_points) > 1 or len(chunk_len) > 1:
+        raise ValueError(f"data_dir: folders disagree on n_points {sorted(n_points)} or chunk_len {sorted(chunk_len)}")
+    joined: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "sources": dirs, "writers": [],
+                              "shards": [], "episodes": [], "n_points": next(iter(n_points), None),
+                              "chunk_len": next(iter(chunk_len), None)}
+    seen: dict[str, str] = {}
+    for d, m in zip(dirs, parts):
+        joined["writers"].extend(dict(w, dir=d) for w in m["writers"])
+        joined["shards"].extend(dict(s, dir=d) for s in m["shards"])
+        for e in m["episodes"]:
+            if e["id"] in seen:
+                raise ValueError(f"episode {e['id']!r}: in two folders ({seen[e['id']]}, {d})")
+            seen[e["id"]] = d
+            joined["episodes"].append(dict(e, dir=d))
+    joined["teachers"] = sorted({e["teacher"] for e in joined["episodes"]})
+    joined["seeds"] = sorted({e["seed"] for e in joined["episodes"]})
+    joined["counts"] = {"shards": len(joined["shards"]), "episodes": len(joined["episodes"]),
+                        "steps": sum(s["steps"] for s in joined["shards"])}
+    return joined
+
+
 def merge_manifests(data_dir: str) -> dict:
     """Merge every writer's manifest and write the result to ``data_dir/manifest.json``."""
     merged = load_manifest(data_dir)
@@ -248,10 +285,13 @@ class ChunkDataset(Dataset):
     Keys: the feature dict, ``label`` (T, 12), ``weight`` (T, 12), ``blind`` (T, 12), ``mask``
     (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
     ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh).
-    max_open_shards bounds how many memory-mapped shards stay open.
+    data_dir: a folder or a list of folders (``load_manifest``); max_open_shards bounds how
+    many memory-mapped shards stay open.
     """
 
-    def __init__(self, data_dir: str, chunk_len: int = 64, max_open_shards: int = 8):
+    def __init__(self, data_dir: str | Sequence[str], chunk_len: int = 64, max_open_shards: int = 8):
+        if not isinstance(data_dir, str) and len(data_dir) == 1:
+            data_dir = str(data_dir[0])
         self.data_dir, self.chunk_len, self.max_open_shards = data_dir, int(chunk_len), int(max_open_shards)
         self.manifest = load_manifest(data_dir)
         self.episodes = self.manifest["episodes"]
@@ -272,11 +312,12 @@ class ChunkDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
-    def _shard(self, name: str) -> dict[str, torch.Tensor]:
+    def _shard(self, episode: dict) -> dict[str, torch.Tensor]:
+        name = os.path.join(episode.get("dir", self.data_dir), episode["shard"])
         if name in self._open:
             self._open.move_to_end(name)
             return self._open[name]
-        data = torch.load(os.path.join(self.data_dir, name), mmap=True, weights_only=True)
+        data = torch.load(name, mmap=True, weights_only=True)
         self._open[name] = data
         while len(self._open) > self.max_open_shards:
             self._open.popitem(last=False)
@@ -284,7 +325,7 @@ class ChunkDataset(Dataset):
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         ei, c, start, n = self.index[k]
-        shard = self._shard(self.episodes[ei]["shard"])
+        shard = self._shard(self.episodes[ei])
         t = self.chunk_len
         out = {}
         for key, x in shard.items():

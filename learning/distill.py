@@ -30,7 +30,6 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from .dataset import ChunkDataset
-from .features import FEATURE_KEYS, flat_vector
 from .policy import RecurrentPolicy
 
 CHECKPOINT_FORMAT = "recal-student"
@@ -177,12 +176,12 @@ class DistillationTrainer:
         n = min(self.config.normalizer_chunks, len(self.dataset))
         for k in self._rng.choice(len(self.dataset), size=n, replace=False):
             item = self.dataset[int(k)]
-            self.policy.normalizer.update(flat_vector(item), item["mask"])
+            self.policy.normalizer.update(self.policy.flat_inputs(item), item["mask"])
 
     # -- training ---------------------------------------------------------------------------
     def loss(self, batch: dict[str, torch.Tensor], hidden=None):
         """(weighted Huber loss, new hidden) of one batch of chunks."""
-        feats = {k: batch[k] for k in FEATURE_KEYS}
+        feats = {k: batch[k] for k in self.policy.feature_keys}
         pred, hidden = self.policy(feats, hidden, reset=batch["chunk"] == 0)
         mask = batch["mask"].to(pred.dtype).unsqueeze(-1)
         per = F.smooth_l1_loss(pred, batch["label"], reduction="none", beta=self.config.huber_beta)
@@ -317,7 +316,7 @@ def benchmark_training(encoder: str = "recal", batch_size: int = 16, iterations:
                         obs = synthetic_observation(n_points, rng)
                         cmd = Command((0.5, 0.0), 0.0, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
                         label = np.concatenate([[0.5, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
-                        writer.add(obs, cmd, label)
+                        writer.add(obs, cmd, label, blind=label)
                     writer.end_episode()
             torch.manual_seed(seed)
             config = DistillConfig(batch_size=batch_size, total_iterations=warmup + iterations, normalizer_chunks=8,

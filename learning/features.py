@@ -9,6 +9,8 @@ One step becomes a dict of tensors (the *feature dict*) with these keys and trai
     points_mask  (N,)      bool, False rows are padding (ignored by every encoder)
     queries      (37, 3)   robot and held-object query points, base frame [m]
     query_mask   (37,)     bool, False rows are inactive object corners
+    blind        (12,)     optional: the blind pipeline's WBC command (its IK of the hand
+                           targets), read by students built with ``blind_input=True``
 
 Batches put leading dimensions in front: (B, ...) for one step, (B, T, ...) for sequences.
 The flat vectors (proprio, command, held) are what the normaliser standardises; point sets
@@ -34,6 +36,11 @@ WBC_DIM = 12
 #: Where the current arm joints sit inside ``proprio`` (LLAPI order: legs 0-11, arms 12-19).
 ARM_SLICE = slice(12, 20)
 FEATURE_KEYS = ("proprio", "command", "held", "points", "points_mask", "queries", "query_mask")
+#: The optional feature: the blind WBC command (12,). Shards store it per step; a deployed
+#: student computes it with the blind pipeline's own IK (``HandIK``).
+BLIND_KEY = "blind"
+#: Where the arm joints sit inside a WBC command vector.
+WBC_ARM_SLICE = slice(4, 12)
 
 
 def command_vector(command: Command) -> np.ndarray:
@@ -61,10 +68,13 @@ def observation_arrays(observation: Observation, command: Command) -> dict[str, 
     }
 
 
-def step_features(observation: Observation, command: Command) -> dict[str, torch.Tensor]:
-    """The feature dict of one step as a batch of one: every tensor has a leading 1."""
-    return {k: torch.from_numpy(np.array(v, copy=True)).unsqueeze(0)
-            for k, v in observation_arrays(observation, command).items()}
+def step_features(observation: Observation, command: Command, blind=None) -> dict[str, torch.Tensor]:
+    """The feature dict of one step as a batch of one: every tensor has a leading 1.
+    blind: the blind WBC command vector (12,), added under ``BLIND_KEY`` when given."""
+    arrays = observation_arrays(observation, command)
+    if blind is not None:
+        arrays[BLIND_KEY] = np.asarray(blind, dtype=np.float32).reshape(WBC_DIM)
+    return {k: torch.from_numpy(np.array(v, copy=True)).unsqueeze(0) for k, v in arrays.items()}
 
 
 def batch_observations(observations: Sequence[Observation], commands: Sequence[Command]) -> dict[str, torch.Tensor]:
@@ -86,19 +96,37 @@ def collate_features(items: Iterable[dict[str, torch.Tensor]]) -> dict[str, torc
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
-def flat_vector(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """proprio, command and held concatenated on the last axis: (..., FLAT_DIM)."""
-    return torch.cat([batch["proprio"], batch["command"], batch["held"]], dim=-1)
+def flat_vector(batch: dict[str, torch.Tensor], blind_input: bool = False) -> torch.Tensor:
+    """proprio, command and held (and with ``blind_input`` the blind arm joints) concatenated
+    on the last axis: (..., FLAT_DIM) or (..., FLAT_DIM + 8)."""
+    parts = [batch["proprio"], batch["command"], batch["held"]]
+    if blind_input:
+        parts.append(blind_arms(batch))
+    return torch.cat(parts, dim=-1)
 
 
-def blind_equivalent(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The command part a residual head adds to: (v, omega, eta) of c_t and the current arm joints.
+def blind_arms(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The blind pipeline's arm joints (..., 8) from ``batch[BLIND_KEY]``; a clear error when
+    they are missing or not finite (old data written without a blind command has NaN there)."""
+    if BLIND_KEY not in batch:
+        raise ValueError(f"{BLIND_KEY}: this student reads the blind WBC command; the features lack it")
+    u = batch[BLIND_KEY][..., WBC_ARM_SLICE]
+    if not torch.isfinite(u).all():
+        raise ValueError(f"{BLIND_KEY}: non-finite blind command (data collected without blind_fn?)")
+    return u
 
-    This is what a blind pipeline would pass on for the base, and a "hold the arms" target for
-    u (the exact blind u is IK of the hand targets, which a student learns rather than reads).
+
+def blind_equivalent(batch: dict[str, torch.Tensor], blind_input: bool = False) -> torch.Tensor:
+    """The command part a residual head adds to: (v, omega, eta) of c_t and arm joints.
+
+    The base part is what a blind pipeline passes on. For the arms, ``blind_input=False``
+    takes the current arm joints (a "hold the arms" zero: the student learns the IK of the
+    hand targets itself); ``blind_input=True`` takes the blind IK solution, so in free space
+    the residual is zero and the head learns only the teacher's corrections.
     """
     cmd = batch["command"]
-    return torch.cat([cmd[..., 0:4], batch["proprio"][..., ARM_SLICE]], dim=-1)
+    arms = blind_arms(batch) if blind_input else batch["proprio"][..., ARM_SLICE]
+    return torch.cat([cmd[..., 0:4], arms], dim=-1)
 
 
 class RunningNormalizer(nn.Module):

@@ -1,16 +1,16 @@
 """The recurrent student: geometry encoder + proprioception + held objects + command -> c^_t.
 
-    x_t   = [E(P_t, Q_t), norm([s_t, c_t, b_t])]            encoder features and the flat vector
+    x_t   = [E(P_t, Q_t), norm([s_t, c_t, o_t, b_t])]       encoder, proprio, command, held objects, blind u
     y_t   = LSTM_2x256(W_p x_t)                             linear projection to 256 first
     c^_t  = base_t + W_h y_t                                (12,) = (v_x, v_y, omega, eta, u_1..u_8)
 
 ``base_t`` (``residual=True``, the default) is the blind-equivalent part of the command: the
-commanded (v, omega, eta) and the *current* arm joints. In free space the teacher passes the
-base command through, so the head only has to learn the corrections; for the arms, "hold
-where they are" is the natural zero, and the offset to the IK solution of the hand targets is
-learned (the student reads the targets, not an IK solver). The head starts near zero, so an
-untrained student behaves like the blind base command. ``residual=False`` predicts c^_t
-directly.
+commanded (v, omega, eta), and for the arms either the blind pipeline's IK solution u^blind
+(``blind_input=True``, the default: u^blind is also an input, b_t above) or the *current* arm
+joints (``blind_input=False``, the first students: the head then has to learn the IK of the
+hand targets too). In free space the teacher passes the blind command through, so the head
+only learns the corrections. The head starts near zero, so an untrained student behaves like
+the blind pipeline. ``residual=False`` predicts c^_t directly.
 
 The three encoders share this wrapper; only ``encoder`` changes (paper, Baselines).
 """
@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import FLAT_DIM, WBC_DIM, RunningNormalizer, blind_equivalent, flat_vector
+from .features import BLIND_KEY, FEATURE_KEYS, FLAT_DIM, WBC_DIM, RunningNormalizer, blind_equivalent, flat_vector
 from .pointnet_encoder import PointNetEncoder
 from .recal_encoder import RecalEncoder
 from .voxel_encoder import VoxelEncoder
@@ -48,23 +48,28 @@ class RecurrentPolicy(nn.Module):
     """Feature dict (B, T, ...) -> WBC command vectors (B, T, 12), with an LSTM state per lane.
 
     encoder: an encoder module (with ``name``, ``config``, ``out_dim``) or its name;
-    proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM.
+    proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM; blind_input:
+    read the blind WBC command (feature ``BLIND_KEY``) and add the head to its arm joints.
     """
 
     def __init__(self, encoder: nn.Module | str = "recal", proj_dim: int = 256, hidden_size: int = 256,
-                 num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None):
+                 num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None,
+                 blind_input: bool = True):
         super().__init__()
         if isinstance(encoder, str):
             encoder = make_encoder(encoder, **(encoder_kwargs or {}))
         self.encoder = encoder
-        self.normalizer = RunningNormalizer(FLAT_DIM)
-        self.proj = nn.Linear(encoder.out_dim + FLAT_DIM, proj_dim)
+        self.blind_input = bool(blind_input)
+        flat_dim = FLAT_DIM + (8 if self.blind_input else 0)
+        self.normalizer = RunningNormalizer(flat_dim)
+        self.proj = nn.Linear(encoder.out_dim + flat_dim, proj_dim)
         self.lstm = nn.LSTM(proj_dim, hidden_size, num_layers=num_layers, batch_first=True)
         self.head = nn.Linear(hidden_size, WBC_DIM)
         self.residual = bool(residual)
         self.hidden_size, self.num_layers = hidden_size, num_layers
         self._spec = dict(encoder=encoder.name, encoder_kwargs=dict(encoder.config), proj_dim=proj_dim,
-                          hidden_size=hidden_size, num_layers=num_layers, residual=self.residual)
+                          hidden_size=hidden_size, num_layers=num_layers, residual=self.residual,
+                          blind_input=self.blind_input)
         # Small head: an untrained residual student starts at the blind-equivalent command.
         nn.init.normal_(self.head.weight, std=0.01)
         nn.init.zeros_(self.head.bias)
@@ -76,7 +81,17 @@ class RecurrentPolicy(nn.Module):
     @classmethod
     def from_spec(cls, spec: dict[str, Any]) -> "RecurrentPolicy":
         spec = dict(spec)
+        spec.setdefault("blind_input", False)   # checkpoints from before the blind input
         return cls(spec.pop("encoder"), encoder_kwargs=spec.pop("encoder_kwargs", None), **spec)
+
+    @property
+    def feature_keys(self) -> tuple[str, ...]:
+        """The feature-dict keys this policy reads."""
+        return FEATURE_KEYS + ((BLIND_KEY,) if self.blind_input else ())
+
+    def flat_inputs(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The un-normalised flat vector (..., normaliser dim) this policy reads."""
+        return flat_vector(batch, self.blind_input)
 
     def initial_hidden(self, batch_size: int, device=None) -> Hidden:
         shape = (self.num_layers, batch_size, self.hidden_size)
@@ -99,12 +114,12 @@ class RecurrentPolicy(nn.Module):
             attention = attention.reshape(b, t, *attention.shape[1:])
         else:
             feat = self.encoder(*args)
-        x = torch.cat([feat.reshape(b, t, -1), self.normalizer(flat_vector(batch))], dim=-1)
+        x = torch.cat([feat.reshape(b, t, -1), self.normalizer(self.flat_inputs(batch))], dim=-1)
         return self.proj(x), attention
 
     def _output(self, y: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         out = self.head(y)
-        return out + blind_equivalent(batch) if self.residual else out
+        return out + blind_equivalent(batch, self.blind_input) if self.residual else out
 
     def forward(self, batch: dict[str, torch.Tensor], hidden: Hidden | None = None,
                 reset: torch.Tensor | None = None, return_attention: bool = False):

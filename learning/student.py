@@ -1,7 +1,9 @@
 """The deployable student: a ``CommandAdapter`` that runs a distilled ``RecurrentPolicy``.
 
 It reads the ``Observation`` and the upstream ``Command`` only; ``privileged`` is ignored by
-construction (a student must not see the scene). The LSTM state lives in the adapter:
+construction (a student must not see the scene). A student built with ``blind_input`` also
+reads the blind pipeline's command, computed here with the blind pipeline's own ``HandIK``
+(the IK of the hand targets the WBC would have run anyway; no geometry). The LSTM state lives in the adapter:
 ``reset`` clears it, so adapters can be swapped between two control steps.
 
 Every output is made safe before it leaves: finite and clipped to the blind WBC's command
@@ -22,7 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from recal.digit.kinematics import joint_limits
+from recal.digit.ik import HandIK
+from recal.digit.kinematics import DigitKinematics, joint_limits
 from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedScene, WBCCommand
 from recal.digit.wbc import ServoWBCConfig
 
@@ -56,13 +59,15 @@ class StudentAdapter:
 
     return_attention: put the RECAL attention into ``info`` (``attention`` (37, N) head-averaged
     weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
-    softmax instead of the fused kernel.
+    softmax instead of the fused kernel. kin: kinematics for the blind IK (students with
+    ``blind_input``; a new ``DigitKinematics`` when None).
     """
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
-                 return_attention: bool = True):
+                 return_attention: bool = True, kin: DigitKinematics | None = None):
         self.policy = policy.eval()
         self.limits = limits
+        self.blind_ik = HandIK(kin) if policy.blind_input else None
         self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
         self.hidden = None
         self.last_eta: float | None = None
@@ -80,6 +85,8 @@ class StudentAdapter:
     def reset(self, observation: Observation | None = None) -> None:
         self.hidden = None
         self.last_eta = None
+        if self.blind_ik is not None:
+            self.blind_ik.reset(None if observation is None else observation.joint_pos)
 
     def safe_command(self, observation: Observation, command: Command) -> WBCCommand:
         """The fallback: stop, hold the current height, hold the arms where they are."""
@@ -90,7 +97,8 @@ class StudentAdapter:
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
         del privileged  # a student must not read the privileged scene
-        features = step_features(observation, command)
+        blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
+        features = step_features(observation, command, blind)
         info: dict[str, Any] = {"fallback": False}
         with torch.inference_mode():
             if self.return_attention:

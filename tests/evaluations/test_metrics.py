@@ -1,6 +1,7 @@
 """Episode metrics: CF, Dev on safe steps only, forces by region."""
 
 import numpy as np
+import pytest
 
 from recal.digit import Contact
 from recal.digit.simulator import StepResult
@@ -65,3 +66,31 @@ def test_stalled_locomotion_episodes_are_counted_per_cell():
     table = format_table(records)
     stall_rows = table.split("Stalled locomotion episodes")[1].splitlines()
     assert "| Hard | teacher | 1/3 |" in stall_rows and "| Hard | teacher-mpc | 0/3 |" in stall_rows
+
+
+def test_a_students_training_seeds_share_one_row_with_their_spread_and_teachers():
+    cf_by_seed = {0: (1, 1, 1, 1), 1: (1, 1, 0, 0), 2: (1, 0, 0, 0)}          # 1.0, 0.5, 0.25
+    student = {"checkpoint": "recal-s0.pt", "training_seed": 0, "teachers": ["LocomotionTeacher"]}
+    records = [{"task": "frozen-arm", "level": "hard", "method": f"recal@{k}", "seed": s, "cf": c, "dev": 0.1,
+                "progress": 1.0, "student": dict(student, checkpoint=f"recal-s{k}.pt", training_seed=k)}
+               for k, cfs in cf_by_seed.items() for s, c in enumerate(cfs)]
+    records += [{"task": "frozen-arm", "level": "hard", "method": "teacher", "seed": s, "cf": 1, "dev": 0.1,
+                 "progress": 1.0} for s in range(4)]
+    table = format_table(records)
+    spread = np.std([1.0, 0.5, 0.25], ddof=1)
+    assert f"| Hard | recal (3 seeds) | {np.mean([1.0, 0.5, 0.25]):.2f} ± {spread:.2f} |" in table
+    assert "| Hard | teacher | 1.00 |" in table
+    assert "recal@1: `recal-s1.pt` (training seed 1), labelled by LocomotionTeacher" in table
+    assert "| Hard | recal (3 seeds) | 0/12 |" in table
+
+
+def test_method_names_with_training_seeds_are_parsed_and_checked():
+    from recal.evaluations.methods import checkpoint_path, parse_method, student_checkpoint
+
+    assert parse_method("recal+shield@2") == ("recal+shield", 2)
+    assert parse_method("teacher") == ("teacher", None)
+    assert student_checkpoint("recal+shield@2").name == "recal-s2.pt"
+    assert student_checkpoint("voxel") == checkpoint_path("voxel")
+    for bad in ("teacher@1", "recal@x", "nope"):
+        with pytest.raises(ValueError, match="methods"):
+            parse_method(bad)

@@ -18,9 +18,13 @@ def random_batch(b: int = 2, n: int = 40, t: int | None = None, seed: int = 0, v
     points = torch.rand(*lead, n, 3, generator=g) * 2 - 1
     points = points * pmask.unsqueeze(-1)
     queries = (torch.rand(*lead, 37, 3, generator=g) - 0.5) * qmask.unsqueeze(-1)
+    proprio = torch.randn(*lead, 47, generator=g) * 0.3
+    command = torch.randn(*lead, 11, generator=g) * 0.3
+    blind = torch.cat([command[..., :4], proprio[..., 12:20] + 0.1 * torch.randn(*lead, 8, generator=g)], dim=-1)
     return {
-        "proprio": torch.randn(*lead, 47, generator=g) * 0.3,
-        "command": torch.randn(*lead, 11, generator=g) * 0.3,
+        "proprio": proprio,
+        "command": command,
+        "blind": blind,
         "held": torch.randn(*lead, 33, generator=g) * 0.1,
         "points": points,
         "points_mask": pmask,

@@ -126,3 +126,21 @@ def test_label_weight_grows_with_the_teacher_deviation():
     np.testing.assert_allclose(w[8:], 1.0 + 4.0 * 0.5)
     with pytest.raises(ValueError, match="blind_vector"):
         label_weight(np.zeros(11), blind)
+
+
+def test_several_folders_are_one_data_set_with_their_episodes_in_place(tmp_path, make_command):
+    teacher_dir, dagger_dir = str(tmp_path / "teacher"), str(tmp_path / "dagger")
+    with ShardWriter(teacher_dir, shard_episodes=1, teacher="analytic") as w:    # both writers are "w0":
+        a = write_episode(w, "a", 70, make_command, seed=1)                      # shard names repeat
+    with ShardWriter(dagger_dir, shard_episodes=1, teacher="analytic") as w:
+        b = write_episode(w, "b", 30, make_command, seed=2)
+    data = ChunkDataset([teacher_dir, dagger_dir])
+    assert data.manifest["sources"] == [teacher_dir, dagger_dir]
+    assert data.manifest["counts"] == {"shards": 2, "episodes": 2, "steps": 100}
+    assert len(data) == 3                                                        # 64 + 6, then 30
+    np.testing.assert_array_equal(data[0]["label"].numpy(), a[:64])
+    np.testing.assert_array_equal(data[2]["label"][:30].numpy(), b)
+    assert data.manifest_hash() not in (manifest_hash(teacher_dir), manifest_hash(dagger_dir))
+    assert ChunkDataset([teacher_dir]).manifest_hash() == manifest_hash(teacher_dir)
+    with pytest.raises(ValueError, match="two folders"):
+        ChunkDataset([teacher_dir, teacher_dir])

@@ -36,7 +36,8 @@ def data_dir(tmp_path_factory):
             for _ in range(int(rng.integers(40, 100))):
                 obs = synthetic_observation(N_POINTS, rng)
                 cmd = Command((rng.uniform(0, 1), 0.0), rng.uniform(-0.3, 0.3), 1.0, (0.3, -0.2, 0), (0.3, 0.2, 0))
-                w.add(obs, cmd, synthetic_label(obs, cmd))
+                blind = np.concatenate([cmd.v, [cmd.omega, cmd.eta], obs.joint_pos[12:20]])
+                w.add(obs, cmd, synthetic_label(obs, cmd), blind=blind)
             w.end_episode()
     return str(root)
 
@@ -74,7 +75,7 @@ def test_distillation_fits_a_geometry_dependent_teacher_and_round_trips(data_dir
 
     adapter = StudentAdapter.load(path)
     chunk = data[0]
-    feats = {k: chunk[k][None] for k in FEATURE_KEYS}
+    feats = {k: chunk[k][None] for k in (*FEATURE_KEYS, "blind")}
     trainer.policy.eval()
     with torch.no_grad():
         expected, _ = trainer.policy(feats)

@@ -58,7 +58,27 @@ def test_state_carries_across_steps_and_reset_lanes_start_fresh(make_batch):
 def test_an_untrained_residual_policy_starts_near_the_blind_equivalent(make_batch):
     batch = make_batch(b=4, n=30, t=3)
     out, _ = small_policy()(batch)
-    assert (out - blind_equivalent(batch)).abs().max() < 0.2
+    assert (out - blind_equivalent(batch, blind_input=True)).abs().max() < 0.2
+
+
+def test_the_blind_input_student_adds_its_arm_head_to_the_blind_ik_solution(make_batch):
+    batch = make_batch(b=2, n=30)
+    policy = small_policy().eval()
+    torch.nn.init.zeros_(policy.head.weight)
+    with torch.no_grad():
+        out, _ = policy.step(batch)
+        torch.testing.assert_close(out[:, 4:], batch["blind"][:, 4:])          # not the current joints
+        torch.testing.assert_close(out[:, :4], batch["command"][:, :4])
+        old = RecurrentPolicy.from_spec({k: v for k, v in policy.spec().items() if k != "blind_input"}).eval()
+        assert not old.blind_input                                           # older checkpoints' specs
+        torch.nn.init.zeros_(old.head.weight)
+        torch.testing.assert_close(old.step(batch)[0][:, 4:], batch["proprio"][:, 12:20])
+    missing = {k: v for k, v in batch.items() if k != "blind"}
+    with pytest.raises(ValueError, match="blind"):
+        policy.step(missing)
+    nan = dict(batch, blind=torch.full_like(batch["blind"], float("nan")))
+    with pytest.raises(ValueError, match="blind"):
+        policy.step(nan)
 
 
 def test_command_vector_layout():

@@ -92,3 +92,18 @@ def test_recal_student_reports_its_attention(make_command):
 def test_benchmark_reports_percentiles():
     r = benchmark_inference("voxel", n_points=64, iterations=5, warmup=1)
     assert r["p99_ms"] >= r["p50_ms"] > 0 and r["n_points"] == 64 and r["threads"] == 1
+
+
+def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
+    adapter = small_adapter()
+    torch.nn.init.zeros_(adapter.policy.head.weight)
+    obs = synthetic_observation(50)
+    adapter.reset(obs)
+    cmd = make_command()
+    out, _ = adapter.adapt(obs, cmd)
+    from recal.digit import HandIK
+    ik = HandIK()
+    ik.reset(obs.joint_pos)
+    expected = ik(cmd).as_vector()
+    np.testing.assert_allclose(out.as_vector(), CommandLimits().clip(expected), atol=1e-5)
+    assert np.max(np.abs(expected[4:] - obs.joint_pos[12:20])) > 0.05     # IK moved the arms
