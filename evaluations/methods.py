@@ -10,8 +10,9 @@
   ``teachers/checkpoints/reach_rl.pt``.
 - ``recal``, ``pointnet``, ``voxel``: distilled students (``learning.StudentAdapter``) with
   that encoder, loaded from ``<checkpoint dir>/<encoder>.pt``.
-- ``recal+shield``: the RECAL student behind ``digit.shield.ShieldedAdapter`` (the base
-  CBF filter on the perceived point cloud).
+- ``recal+shield``: the RECAL student behind ``digit.shield.ShieldedAdapter``: the base
+  CBF filter on the perceived point cloud, and on the reach tasks (base still, arms moving)
+  also the end-effector filter on the arm targets.
 - ``<student>@<s>`` (e.g. ``recal@1``, ``recal+shield@1``): the student of training seed s,
   loaded from ``<checkpoint dir>/<encoder>-s<s>.pt``. The table averages a student's seeds
   (mean and spread over seeds) and says which teachers labelled its data.
@@ -175,8 +176,13 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         torch.set_num_threads(1)
         student = StudentAdapter.load(str(path), return_attention=False, kin=kin)
         if parse_method(method)[0] == "recal+shield":
-            from recal.digit.shield import ShieldedAdapter
+            from recal.digit.shield import ShieldConfig, ShieldedAdapter
+            from recal.safety import EndEffectorFilterConfig
 
-            return ShieldedAdapter(student, kin=kin)
+            from .episodes import REACH_TASKS
+
+            # Reach: the base stands still and the arms are what moves, so the arm filter is on.
+            arms = EndEffectorFilterConfig() if task in REACH_TASKS else None
+            return ShieldedAdapter(student, ShieldConfig(arms=arms), kin=kin)
         return student
     raise ValueError(f"method: unknown {method!r} (expected one of {', '.join(METHODS)})")
