@@ -125,12 +125,27 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     (out_dir / "distill.json").write_text(json.dumps(record, indent=1) + "\n")
     if export:
         collection = _collection_runs(data)
-        commands = ["recal " + " ".join(shlex.quote(a) for a in r["argv"]) for r in collection if r.get("argv")]
+        commands = _init_commands(init)
+        for r in collection:
+            if not r.get("argv"):
+                continue
+            line = "recal " + " ".join(shlex.quote(a) for a in r["argv"])
+            if line not in commands:
+                commands.append(line)
         commands.append(command)
         export_checkpoint(str(path), export, {"commands": commands, "distill": record, "collection": collection,
                                               "seed_rule": collection[0].get("seed_rule") if collection else None})
         record["export"] = export
     return record
+
+
+def _init_commands(init: str | None) -> list[str]:
+    """The commands that produced an ``--init`` student (from the json beside it), so an
+    exported fine-tuned student lists its whole chain."""
+    if not init:
+        return []
+    path = Path(init).with_suffix(".json")
+    return list(json.loads(path.read_text()).get("commands", [])) if path.is_file() else []
 
 
 def _collection_runs(data: str) -> list[dict]:

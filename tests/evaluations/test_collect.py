@@ -90,6 +90,25 @@ def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled, ca
     assert "--resume" in capsys.readouterr().err
 
 
+def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, distilled, tmp_path):
+    out, _ = data
+    _, export = distilled
+    dagger = tmp_path / "dagger"
+    assert main(["collect", "--tasks", "reach", "--levels", "easy", "--episodes", "1", "--seed", "5", "--student",
+                 str(export), "--beta", "0.5", "--out", str(dagger)]) == 0
+    run, tuned = tmp_path / "r1", tmp_path / "r1.pt"
+    assert main(["distill", "--data", f"{out},{dagger}", "--init", str(export), "--out", str(run), "--iterations", "2",
+                 "--batch-size", "2", "--export", str(tuned)]) == 0
+    record = json.loads((run / "distill.json").read_text())
+    assert record["init"] == str(export) and record["data_summary"]["counts"]["episodes"] == 2
+    assert record["data_manifest_hash"] == ChunkDataset([str(out), str(dagger)]).manifest_hash()
+    chain = json.loads(tuned.with_suffix(".json").read_text())["commands"]
+    first = json.loads(export.with_suffix(".json").read_text())["commands"]
+    assert chain[:len(first)] == first and any("--student" in c for c in chain) and chain[-1] == record["command"]
+    start = StudentAdapter.load(str(export)).policy.normalizer.mean
+    torch.testing.assert_close(StudentAdapter.load(str(tuned)).policy.normalizer.mean, start)   # kept from init
+
+
 def test_workers_write_their_own_shards_and_a_resume_with_other_workers_skips_done_episodes(tmp_path):
     run_collect("reach", "easy", 2, seed=4, workers=2, out=tmp_path, progress=False)
     manifest = load_manifest(str(tmp_path))
