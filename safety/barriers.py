@@ -173,18 +173,11 @@ def barrier_rows(
                            np.zeros(0, dtype=np.int64))
     g = pairs.geometry
     n = pairs.normal
-    # one candidate row per (pair, real core vertex), pair-major: flat vertex ids into (G * 8)
-    cnt = geometry.vertex_count.take(g)
-    first = np.cumsum(cnt) - cnt
-    q = int(first[-1] + cnt[-1])
-    pi = np.repeat(np.arange(len(g)), cnt)
-    vrow = np.repeat(geometry.vertex_start.take(g) - first, cnt)
-    vrow += np.arange(q)
-    vflat = geometry.vertex_flat.take(vrow)
-    pts = (geometry.vertices.reshape(-1, 3)).take(vflat, axis=0)
-    n_q = n.take(pi, axis=0)
-    sigma = np.einsum("qi,qi->q", pts - pairs.core_point.take(pi, axis=0), n_q)
-    np.maximum(sigma, 0.0, out=sigma)  # >= 0 in exact arithmetic
+    # one candidate row per (pair, vertex slot), (P, 8); the padded slots are masked out below
+    Vg = geometry.vertices.take(g, axis=0)  # (P, 8, 3)
+    rhs = np.einsum("pki,pi->pk", Vg, n)
+    rhs -= np.einsum("pi,pi->p", pairs.core_point, n)[:, None]
+    np.maximum(rhs, 0.0, out=rhs)  # sigma = n^T (v - c) >= 0 in exact arithmetic
     h = pairs.distance - d_min
     if np.ndim(margin) or margin != 0.0:
         h = h - margin
@@ -192,23 +185,28 @@ def barrier_rows(
     base = h - (1.0 - gamma) * level
     if pairs.offset is not None:
         base -= pairs.offset
-    rhs = base.take(pi)
-    rhs += sigma
+    rhs += base[:, None]
     if second_order is not None:
         if callable(second_order):
-            rhs -= second_order(pts)
+            rhs -= np.reshape(second_order(Vg.reshape(-1, 3)), rhs.shape)
         else:  # per core vertex (G, 8)
-            rhs -= (np.reshape(second_order, -1)).take(vflat)
+            rhs -= np.asarray(second_order).take(g, axis=0)
+    real = geometry.vertex_mask.take(g, axis=0)
+    # a row whose right side is at least smax can never bind: -n^T A x <= |A x| <= smax <= rhs
     if callable(max_displacement):
-        smax = max_displacement(pts)
+        real &= rhs < np.reshape(max_displacement(Vg.reshape(-1, 3)), rhs.shape)
     elif np.ndim(max_displacement) == 2:
-        smax = (np.reshape(max_displacement, -1)).take(vflat)
+        real &= rhs < np.asarray(max_displacement).take(g, axis=0)
     else:
-        smax = max_displacement
-    keep = np.flatnonzero(rhs < smax)  # otherwise -n^T A x <= |A x| <= smax <= rhs always
-    if len(keep) < q:
-        pi, vflat, rhs = pi.take(keep), vflat.take(keep), rhs.take(keep)
-        pts, n_q = pts.take(keep, axis=0), n_q.take(keep, axis=0)
+        real &= rhs < max_displacement
+    flat = real.ravel().nonzero()[0]
+    pi = flat >> 3  # MAX_VERTICES = 8 slots per pair
+    vflat = g.take(pi)
+    vflat <<= 3
+    vflat += flat & 7
+    pts = Vg.reshape(-1, 3).take(flat, axis=0)
+    n_q = n.take(pi, axis=0)
+    rhs = rhs.ravel().take(flat)
     if vertex_maps is not None:
         A = (vertex_maps.reshape(-1, 3, nx)).take(vflat, axis=0)
         G = -np.einsum("qi,qij->qj", n_q, A)

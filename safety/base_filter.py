@@ -89,7 +89,7 @@ def _vector(value, name: str, n: int) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name}: contains NaN or infinite values")
     return a
 
@@ -123,6 +123,16 @@ class BaseVelocityFilter:
         theta = vmax[2] * c.dt
         phi = _phi(theta)
         return phi, (phi / theta if theta > 0 else 0.0), float(np.hypot(vmax[0], vmax[1])), float(vmax[2])
+
+    def _box_constants(self):
+        """(-v_max, v_max, a_max dt or None, W) for the current config (cached; read-only)."""
+        c = self.config
+        cache = getattr(self, "_box_cache", None)
+        if cache is None or cache[0] is not c:
+            vmax = np.asarray(c.v_max, float)
+            step = None if c.a_max is None else np.asarray(c.a_max, float) * c.dt
+            cache = self._box_cache = (c, (-vmax, vmax.copy(), step, np.diag(np.asarray(c.weights, float))))
+        return cache[1]
 
     def _second_order(self, p: np.ndarray) -> np.ndarray:
         """E(p) [m]: remainder of the linear point displacement over one step."""
@@ -213,21 +223,18 @@ class BaseVelocityFilter:
         t_dist = time.perf_counter()
         rows = self.rows(pairs, v_cur)
 
-        vmax = np.asarray(c.v_max, float)
-        lb, ub = -vmax, vmax.copy()
-        if u_prev is not None and c.a_max is not None:
-            step = np.asarray(c.a_max, float) * c.dt
+        lb, ub, step, W = self._box_constants()
+        if u_prev is not None and step is not None:
             lb_a, ub_a = np.maximum(lb, u_prev - step), np.minimum(ub, u_prev + step)
             # a previous command outside the box: accelerate back toward the box
             lb_a, ub_a = np.minimum(lb_a, ub), np.maximum(ub_a, lb)
             lb_a, ub_a = np.minimum(lb_a, ub_a), np.maximum(lb_a, ub_a)
         else:
             lb_a, ub_a = lb, ub
-        W = np.diag(np.asarray(c.weights, float))
         qp_ms = 0.0
         feasible, slack = True, 0.0
         u_clip = np.clip(u_nom, lb_a, ub_a)
-        if rows.inactive or np.all(rows.G @ u_clip <= rows.h):
+        if rows.inactive or (rows.G @ u_clip <= rows.h).all():
             u = u_clip  # minimal intervention: nothing binds, the nominal passes (clipped)
         else:
             sol = solve_qp(W, -W @ u_nom, rows.G, rows.h, lb_a, ub_a, c.solver)
@@ -246,7 +253,7 @@ class BaseVelocityFilter:
             command=u,
             feasible=feasible,
             active_pairs=_active_pairs(self.geometry, pairs, rows, u, prims, cloud, slack),
-            min_barrier=float(np.min(pairs.distance) - c.d_min) if len(pairs) else float("inf"),
+            min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
             distance_ms=(t_dist - t0) * 1e3,
@@ -285,7 +292,7 @@ def _active_pairs(geometry, pairs, rows, x, prims, cloud, slack, tol=1e-7):
     active = rows.G @ x >= rows.h + slack - tol * (1.0 + np.abs(rows.h))
     out = []
     seen = set()
-    for p in np.unique(rows.pair[active]).tolist():
+    for p in sorted(set(rows.pair[active].tolist())):  # few rows bind: a set beats np.unique
         o = int(pairs.obstacle[p])
         name = f"{cloud.name}[{int(pairs.point_index[p])}]" if o == CLOUD else prims.names[o]
         key = (geometry.names[int(pairs.geometry[p])], name)

@@ -18,11 +18,15 @@ the clamp of the local point to ``[-H, H]`` with H = 0 (sphere), (0, 0, half_len
 used (Coal's octree distances are conservative by up to res*sqrt(3) and return swapped
 witnesses, see stack_notes).
 
-Candidate points are found by a float32 pass over every (primitive, point) pair: local
-coordinates ``R^T (x - c)`` from one matmul on homogeneous points, clamped and squared in
-place on preallocated buffers. It keeps every point whose float32 core distance is within
-1e-4 m (far above float32 rounding at these magnitudes) of the limit, so no point in range is
-ever lost; kept points are recomputed in float64, and the per-primitive minimum is exact.
+Candidate points: every point whose float32 core distance is within 1e-4 m (far above float32
+rounding at these magnitudes) of the limit is kept, so no point in range is ever lost; kept
+points are recomputed in float64, and the per-primitive minimum is exact. Without clusters a
+dense float32 pass over every (primitive, point) pair finds them (local coordinates
+``R^T (x - c)`` from one matmul on homogeneous points, clamped and squared in place). With
+clusters (:func:`_ball_candidates`) one float32 matmul gives every point's squared distance to
+every primitive's centre; a point can be within a primitive's limit L only if it lies within
+``rho + L`` of the centre (rho the core's bounding radius), so the exact clamp pass runs on
+those pairs only (about 6 % of them on the Digit benchmark).
 
 ``band`` (optional, [m], scalar or per primitive): keep only the cloud points within ``band``
 of that primitive's nearest point. A filter passes a bound on how far any vertex can move in
@@ -66,11 +70,6 @@ CLOUD = -1
 
 #: float32 slack on the cull [m]: rounding of |R^T (x - c)| is below 1e-6 m for |x| < 10 m
 _CULL_SLACK = 1e-4
-
-#: candidates through the cloud's cell grid (:func:`_candidates_grid`) rather than the dense
-#: float32 pass over every (primitive, point) pair (:func:`_candidates_float32`)
-_USE_GRID_CULL = False
-
 
 @dataclass(frozen=True)
 class PairDistances:
@@ -167,30 +166,26 @@ def primitive_distances(
     shapes, tfs = geometry.shapes, geometry.transforms
     oshapes, otfs = obstacles.shapes, obstacles.transforms
     res = coal.DistanceResult()
-    g_l, o_l, d_l, buf = [], [], [], []
+    found = []
     for g, o in zip(gi.tolist(), oi.tolist()):
         res.clear()
         d = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
-        if d > detection_range:
-            continue
-        g_l.append(g)
-        o_l.append(o)
-        d_l.append(d)
-        # copies: the getters may return views of the result, which the next pair reuses
-        buf.append(np.array(res.getNearestPoint1()))
-        buf.append(np.array(res.getNearestPoint2()))
-        buf.append(np.array(res.normal))
-    if not g_l:
+        if d <= detection_range:
+            # getNearestPoint1/2 return fresh arrays; ``normal`` is a view of res, which the
+            # next pair reuses: copy it
+            found.append((g, o, d, res.getNearestPoint1(), res.getNearestPoint2(), res.normal.copy()))
+    if not found:
         return _empty()
+    g_l, o_l, d_l, p1_l, p2_l, n_l = zip(*found)
     g = np.array(g_l, dtype=np.int64)
     o = np.array(o_l, dtype=np.int64)
     d = np.array(d_l, dtype=float)
-    w = np.array(buf, dtype=float).reshape(-1, 3, 3)
-    p1, p2, n = w[:, 0], w[:, 1], -w[:, 2]
+    w = np.array((p1_l, p2_l, n_l), dtype=float)  # (3, P, 3)
+    p1, p2, n = w[0], w[1], -w[2]
     norm = np.sqrt(np.einsum("pi,pi->p", n, n))
     # Coal's normal is unit; recompute from witnesses if it is degenerate
     bad = norm < 0.5
-    if np.any(bad):
+    if bad.any():
         diff = p1[bad] - p2[bad]
         dn = np.linalg.norm(diff, axis=1, keepdims=True)
         n[bad] = np.where(dn > 1e-12, diff / np.maximum(dn, 1e-12) * np.sign(d[bad])[:, None], [1.0, 0, 0])
@@ -310,71 +305,104 @@ def _candidates_float32(geometry, cloud, detection_range, geometry_mask, band, p
     limit = limit + _CULL_SLACK
     keep = geometry.scratch("cull_keep", (m, n), np.bool_)
     np.less_equal(d2, (limit * limit).astype(np.float32)[:, None], out=keep)
-    flat = np.flatnonzero(keep)
+    flat = keep.ravel().nonzero()[0]
     ri, pi = np.divmod(flat, n)
     nearest2 = np.full(geometry.size, np.inf, dtype=np.float32)
     nearest2[order] = rowmin
     return order.take(ri), pi, (d2.reshape(-1)).take(flat), nearest2
 
 
-def _candidates_grid(geometry, grid, detection_range, geometry_mask, band):
-    """As :func:`_candidates_float32`, through the cloud's cell grid (same return values, the
-    squared core distances in float64, exact; point indices are sorted positions).
+def _core_distance2_32(C: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """float32 squared core distance (n,) of points X (3, n) for per-column coefficients C
+    (15, n): R (row j*3 + a = R_ja), R^T c, H (all in the same frame as X)."""
+    loc = C[0:3] * X[0]
+    tmp = C[3:6] * X[1]
+    loc += tmp
+    np.multiply(C[6:9], X[2], out=tmp)
+    loc += tmp
+    loc -= C[9:12]
+    np.abs(loc, out=loc)
+    loc -= C[12:15]
+    np.maximum(loc, np.float32(0.0), out=loc)
+    np.multiply(loc, loc, out=loc)
+    dd = loc[0] + loc[1]
+    dd += loc[2]
+    return dd
 
-    1. Per (primitive, occupied cell): a lower bound on the core distance of every point of the
-       cell from its centre, ``|max(|R^T (m - c)| - H - w, 0)|`` with ``w_a = (s/2) sum_j
-       |R_ja|`` the half-width of the cell box along local axis a (every point of the box lies
-       within w_a of the centre along that axis, so each clamp excess shrinks by at most w_a),
-       and the core distance of the cell's first point, whose minimum U bounds the primitive's
-       nearest point from above. float32, with the cull slack.
-    2. The union over primitives of the cells whose bound is within ``min(range + r, U +
-       band)`` for some primitive goes through :func:`_candidates_float32` (the dense pass,
-       on those points only). Each primitive's nearest point lies in one of its own candidate
-       cells, so its minimum, the limit and the candidates are those of the full dense pass:
-       a point outside the union has core distance >= its cell's bound > every limit.
+
+def _ball_candidates(geometry, grid, detection_range, geometry_mask, band):
+    """As :func:`_candidates_float32` (same candidates and float32 distances, up to float32
+    rounding), with the point indices as sorted positions of ``grid``, without the dense
+    pass over every (primitive, point) pair.
+
+    1. Ball distances (float32, one matmul): ``|x - c|^2`` of every point to every
+       primitive's centre c, as rows ``[-2 (c - o), |c - o|^2, 1] @ [x - o; 1; |x - o|^2]``
+       (o the cloud's centre). The core distance of each primitive's centre-nearest point
+       bounds its nearest core distance from above (U).
+    2. Ball cull: a point whose core distance is within ``L = min(range + r, U + band)``
+       lies within ``T = rho + L`` of c (rho: the core's bounding radius); the test
+       ``|x - c|^2 <= T^2`` keeps a margin above float32 rounding, so no such point is lost.
+    3. Pair pass (float32, in the cloud's centred frame): the core distance of every
+       surviving pair; pairs beyond ``min(range + r, D + band)`` (+ slack, D the minimum:
+       the nearest point survives) are dropped, as in the dense pass.
     """
     order = geometry.cull_order
     if geometry_mask is not None:
         order = order[geometry_mask[order]]
-    m, k = len(order), len(grid.starts)
-    if m == 0 or k == 0:
-        z = np.zeros(0, dtype=np.int64)
-        return z, z, np.zeros(0, dtype=np.float32), np.full(geometry.size, np.inf, dtype=np.float32)
-    R = geometry.rotations.take(order, axis=0)
-    c = geometry.positions.take(order, axis=0)
-    M = np.empty((3, m, 4))
-    M[:, :, :3] = R.transpose(2, 0, 1)
-    M[:, :, 3] = -np.einsum("kja,kj->ak", R, c)
-    H = geometry.local_half_extents.take(order, axis=0).T  # (3, m)
-    w = (0.5 * grid.cell_size) * np.abs(R).sum(axis=1).T  # (3, m)
-    xl = geometry.scratch("grid_local", (3 * m, 2 * k), np.float32)
-    np.matmul(M.reshape(3 * m, 4).astype(np.float32), grid.probes32h, out=xl)  # (3m, 2k)
-    np.abs(xl, out=xl)
-    np.subtract(xl[:, :k], (H + w).reshape(-1, 1).astype(np.float32), out=xl[:, :k])
-    np.subtract(xl[:, k:], H.reshape(-1, 1).astype(np.float32), out=xl[:, k:])
-    np.maximum(xl, np.float32(0.0), out=xl)
-    np.multiply(xl, xl, out=xl)
-    d2 = xl[:m] + xl[m : 2 * m]
-    d2 += xl[2 * m :]
-    r = geometry.radii.take(order)
-    limit = detection_range + r
+    m, n = len(order), grid.points_soa.shape[1]
+    nearest2 = np.full(geometry.size, np.inf, dtype=np.float32)
+    z = np.zeros(0, dtype=np.int64)
+    if m == 0 or n == 0:
+        return z, z, np.zeros(0, dtype=np.float32), nearest2
+    R = geometry.rotations.take(order, axis=0)  # (m, 3, 3)
+    H = geometry.local_half_extents.take(order, axis=0)  # (m, 3)
+    co = geometry.positions.take(order, axis=0) - grid.origin
+    # coefficient rows per primitive (centred frame): R (row j*3 + a = R_ja), R^T (c - o), H
+    coef = np.empty((15, m))
+    coef[:9] = R.reshape(m, 9).T
+    coef[9:12] = np.einsum("kja,kj->ak", R, co)
+    coef[12:] = H.T
+    coef = coef.astype(np.float32)
+    X32 = grid.sphere32[:3]
+    cc = np.einsum("ka,ka->k", co, co)
+    A = np.empty((m, 5), dtype=np.float32)
+    A[:, :3] = -2.0 * co
+    A[:, 3] = cc
+    A[:, 4] = 1.0
+    S = geometry.scratch("ball_test", (m, n), np.float32)
+    np.matmul(A, grid.sphere32, out=S)  # |x - c|^2 up to float32 rounding
+    limit = detection_range + geometry.radii.take(order)
     if band is not None:
-        upper = np.sqrt(d2[:, k:].min(axis=1).astype(float))
+        probe = S.argmin(axis=1)
+        upper = np.sqrt(_core_distance2_32(coef, X32.take(probe, axis=1)).astype(float))
         limit = np.minimum(limit, upper + _band_of(band, order))
-    limit = limit + _CULL_SLACK
-    cand = np.flatnonzero(d2[:, :k] <= (limit * limit).astype(np.float32)[:, None])
-    if len(cand) == 0:
-        z = np.zeros(0, dtype=np.int64)
-        return z, z, np.zeros(0, dtype=np.float32), np.full(geometry.size, np.inf, dtype=np.float32)
-    # the union over primitives of the candidate cells, expanded to their points
-    cells = np.flatnonzero(np.bincount(cand % k, minlength=k))
-    cnt = grid.counts.take(cells)
-    first = np.cumsum(cnt) - cnt
-    cols = np.repeat(grid.starts.take(cells) - first, cnt)
-    cols += np.arange(len(cols))
-    gi, cj, d2f, nearest2 = _candidates_float32(geometry, None, detection_range, geometry_mask, band,
-                                                grid.points32h.take(cols, axis=1))
-    return gi, cols.take(cj), d2f, nearest2
+    T = np.sqrt(np.einsum("ka,ka->k", H, H)) + limit + 2.0 * _CULL_SLACK
+    # float32 rounding of the five-term row product is below 1e-6 of the sum of magnitudes
+    eps = 4e-6 * ((grid.radius + np.sqrt(cc)) ** 2 + T * T)
+    near = geometry.scratch("ball_near", (m, n), np.bool_)
+    np.less_equal(S, (T * T + eps).astype(np.float32)[:, None], out=near)
+    sel = near.ravel().nonzero()[0]
+    if len(sel) == 0:
+        return z, z, np.zeros(0, dtype=np.float32), nearest2
+    bounds = np.searchsorted(sel, np.arange(m + 1) * n)
+    row_pairs = np.diff(bounds)
+    pos = sel - np.arange(0, m * n, n).repeat(row_pairs)
+    present = row_pairs.nonzero()[0]
+    row_pairs = row_pairs.take(present)
+    # rows are runs: repeat each present row's coefficients over its pairs
+    d2 = _core_distance2_32(coef.take(present, axis=1).repeat(row_pairs, axis=1), X32.take(pos, axis=1))
+    low2 = np.minimum.reduceat(d2, bounds.take(present))
+    limit = limit.take(present)
+    if band is not None:
+        limit = np.minimum(limit, np.sqrt(low2.astype(float)) + _band_of(band, order.take(present)))
+    limit += _CULL_SLACK
+    keep = (d2 <= (limit * limit).astype(np.float32).repeat(row_pairs)).nonzero()[0]
+    g_present = order.take(present)
+    nearest2[g_present] = low2
+    g = g_present.repeat(row_pairs)
+    if len(keep) == len(d2):
+        return g, pos, d2, nearest2
+    return g.take(keep), pos.take(keep), d2.take(keep), nearest2
 
 
 def cloud_distances(
@@ -403,26 +431,24 @@ def cloud_distances(
             return _empty(cloud.n_ignored)
         x = pts.take(pi, axis=0)
         d, robot, normal, core = point_primitive_distances(geometry, gi, x)
-        sel = np.flatnonzero(d <= detection_range)
+        sel = (d <= detection_range).nonzero()[0]
         return PairDistances(gi[sel], np.full(len(sel), CLOUD, dtype=np.int64), pi[sel], d[sel], robot[sel],
                              x[sel], normal[sel], core[sel], cloud.n_ignored)
     # the cloud sorted by cell (once per cloud): the candidates, ordered by primitive then
     # sorted point, form one contiguous run per (primitive, cell) cluster
     grid = cloud.grid(cluster_size)
-    if _USE_GRID_CULL:
-        gi, pj, d2f, nearest2 = _candidates_grid(geometry, grid, detection_range, geometry_mask, band)
-    else:
-        gi, pj, d2f, nearest2 = _candidates_float32(geometry, cloud, detection_range, geometry_mask, band,
-                                                    grid.points32h)
+    gi, pj, d2f, nearest2 = _ball_candidates(geometry, grid, detection_range, geometry_mask, band)
     m = len(gi)
     if m == 0:
         return _empty(cloud.n_ignored)
-    x = grid.points.take(pj, axis=0)
+    X = grid.points_soa.take(pj, axis=1)  # (3, m) float64
     ck = grid.key.take(pj)
     brk = (gi[1:] != gi[:-1]) | (ck[1:] != ck[:-1])
     inv = np.zeros(m, dtype=np.int64)
     np.cumsum(brk, out=inv[1:])
-    starts = np.concatenate(([0], np.flatnonzero(brk) + 1))
+    starts = np.empty(int(inv[-1]) + 1, dtype=np.int64)
+    starts[0] = 0
+    starts[1:] = brk.nonzero()[0] + 1
     # representative: the float32-nearest member (the first one on ties)
     low32 = np.minimum.reduceat(d2f, starts)
     rep = np.minimum.reduceat(np.where(d2f <= low32.take(inv), np.arange(m), m), starts)
@@ -433,24 +459,25 @@ def cloud_distances(
         inv, rep = inv2, rep2
     # near-ties of the float32 minimum are evaluated exactly: the minimum per primitive is exact
     tie_r = np.sqrt(nearest2.astype(float)) + 2.0 * _CULL_SLACK
-    mark = d2f <= np.take(tie_r * tie_r, gi)
+    mark = d2f <= (tie_r * tie_r).take(gi)
     mark[rep] = True
-    ev = np.flatnonzero(mark)
+    ev = mark.nonzero()[0]
     g_ev = gi.take(ev)
-    x_ev = x.take(ev, axis=0)
-    d_ev, robot_ev, n_ev, core_ev = point_primitive_distances(geometry, g_ev, x_ev)
+    d_ev, robot_ev, n_ev, core_ev = point_primitive_distances(geometry, g_ev, X.take(ev, axis=1).T)
     slot = np.empty(m, dtype=np.int64)
     slot[ev] = np.arange(len(ev))
     rs = slot.take(rep)
     # tau of each cluster with its representative's exact normal: max n*^T x - n*^T p*
-    n_rep = n_ev.take(rs, axis=0)
-    proj = np.einsum("pi,pi->p", n_rep.take(inv, axis=0), x)
+    n_mem = n_ev.T.take(rs.take(inv), axis=1)
+    proj = n_mem[0] * X[0]
+    proj += n_mem[1] * X[1]
+    proj += n_mem[2] * X[2]
     if contiguous:
         top = np.maximum.reduceat(proj, starts)
     else:
         top = np.full(len(rep), -np.inf)
         np.maximum.at(top, inv, proj)
-    tau = np.maximum(top - np.einsum("ki,ki->k", n_rep, x_ev.take(rs, axis=0)), 0.0)
+    tau = np.maximum(top - proj.take(rep), 0.0)  # the same arithmetic: 0 where p* is the top
     low = np.full(geometry.size, np.inf)
     np.minimum.at(low, g_ev, d_ev)
     # a cluster whose bound would undercut the primitive's minimum (d* - tau < min d) is
@@ -458,29 +485,26 @@ def cloud_distances(
     split = d_ev.take(rs) - tau < low.take(gi.take(rep))
     tau_ev = np.zeros(len(ev))
     tau_ev[rs] = np.where(split, 0.0, tau)
-    p_ev = grid.order.take(pj.take(ev))
-    extra = np.flatnonzero(split.take(inv) & ~mark) if split.any() else ev[:0]
+    extra = (split.take(inv) & ~mark).nonzero()[0] if split.any() else ev[:0]
+    rows_o = np.concatenate((ev, extra))  # candidate rows of the pairs: marked, then split members
+    g_o = gi.take(rows_o)
+    x_o = X.take(rows_o, axis=1).T
+    p_o = grid.order.take(pj.take(rows_o))
     if len(extra):
-        g_x = gi.take(extra)
-        x_x = x.take(extra, axis=0)
-        d_x, robot_x, n_x, core_x = point_primitive_distances(geometry, g_x, x_x)
-        g_o = np.concatenate((g_ev, g_x))
-        p_o = np.concatenate((p_ev, grid.order.take(pj.take(extra))))
-        d_o = np.concatenate((d_ev, d_x))
-        robot_o = np.concatenate((robot_ev, robot_x))
-        x_o = np.concatenate((x_ev, x_x))
-        n_o = np.concatenate((n_ev, n_x))
-        core_o = np.concatenate((core_ev, core_x))
+        d_x, robot_x, n_x, core_x = point_primitive_distances(geometry, g_o[len(ev):], x_o[len(ev):])
+        d_o, robot_o = np.concatenate((d_ev, d_x)), np.concatenate((robot_ev, robot_x))
+        n_o, core_o = np.concatenate((n_ev, n_x)), np.concatenate((core_ev, core_x))
         tau_o = np.concatenate((tau_ev, np.zeros(len(extra))))
     else:
-        g_o, p_o, d_o, robot_o, x_o, n_o, core_o, tau_o = g_ev, p_ev, d_ev, robot_ev, x_ev, n_ev, core_ev, tau_ev
+        d_o, robot_o, n_o, core_o, tau_o = d_ev, robot_ev, n_ev, core_ev, tau_ev
     out = d_o - tau_o <= detection_range
     if not out.all():
-        keep = np.flatnonzero(out)
+        keep = out.nonzero()[0]
         g_o, p_o, d_o, robot_o, x_o, n_o, core_o, tau_o = (
             g_o[keep], p_o[keep], d_o[keep], robot_o[keep], x_o[keep], n_o[keep], core_o[keep], tau_o[keep])
     return PairDistances(
-        g_o, np.full(len(g_o), CLOUD, dtype=np.int64), p_o, d_o, robot_o, x_o, n_o, core_o, cloud.n_ignored, tau_o,
+        g_o, np.full(len(g_o), CLOUD, dtype=np.int64), p_o, d_o, robot_o, np.ascontiguousarray(x_o), n_o, core_o,
+        cloud.n_ignored, tau_o,
     )
 
 
@@ -490,7 +514,7 @@ def _group_nearest(key: np.ndarray, value: np.ndarray):
     k = int(inv.max()) + 1
     low = np.full(k, np.inf, dtype=value.dtype)
     np.minimum.at(low, inv, value)
-    is_min = np.flatnonzero(value <= low[inv])
+    is_min = (value <= low[inv]).nonzero()[0]
     rep = np.full(k, -1, dtype=np.int64)
     np.maximum.at(rep, inv[is_min], is_min)  # one representative per group, deterministic
     return inv, rep
@@ -506,7 +530,7 @@ def _cap_groups(inv, rep, gi, value, cap: int):
     rank = np.arange(len(gs)) - np.maximum.accumulate(np.where(start, np.arange(len(gs)), 0))
     merged = np.zeros(len(rep), dtype=bool)
     merged[order] = rank >= max(cap - 1, 0)
-    if not np.any(merged):
+    if not merged.any():
         return inv, rep
     return _group_nearest(np.where(merged[inv], -1 - gi, inv), value)
 

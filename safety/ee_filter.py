@@ -42,7 +42,7 @@ from .barriers import barrier_rows, discrete_gamma, reference_barrier
 from .base_filter import _active_pairs, _as_obstacle_lists, safest_command
 from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry
-from .qp import solve_qp
+from .qp import solve_qp, solve_qp_lazy
 from .result import EndEffectorResult
 
 
@@ -170,7 +170,7 @@ class EndEffectorFilter:
             mask |= g.held
         else:
             mask = np.array([int(pj) in self._moved_joints for pj in g.parent_joints], dtype=bool) | g.held
-        self._mask_key, self._mask = key, mask
+        self._mask_key, self._mask, self._mask_index = key, mask, mask.nonzero()[0]
         self._geometry_constants(mask)
         return mask
 
@@ -226,18 +226,29 @@ class EndEffectorFilter:
             return A
         pts = geo.vertices[idx].reshape(-1, 3)
         cols = self._columns
-        J = geo.point_jacobians(np.repeat(idx, 8), pts, cols)  # (8k, 3, len(cols))
+        J = geo.point_jacobians(idx.repeat(8), pts, cols)  # (8k, 3, len(cols))
         A[idx, :, :, : J.shape[2]] = J.reshape(len(idx), 8, 3, J.shape[2])
         if self.use_height and self.height_v is None:
             A[idx, :, 2, self.n_arm] = 1.0
         return A
 
+    def _bound_constants(self):
+        """(per-step velocity bound (n_arm,), lower and upper arm position limits) for the
+        current config (cached)."""
+        c, m = self.config, self.model
+        cache = getattr(self, "_bound_cache", None)
+        if cache is None or cache[0] is not c:
+            vstep = m.velocityLimit[self.arm_v] * c.joint_velocity_scale * c.dt
+            cache = (c, (vstep, -vstep, m.lowerPositionLimit[self.arm_q], m.upperPositionLimit[self.arm_q]))
+            self._bound_cache = cache
+        return cache[1]
+
     def _bounds(self, q: np.ndarray, z: float):
         c, m = self.config, self.model
-        qa = q[self.arm_q]
-        vstep = m.velocityLimit[self.arm_v] * c.joint_velocity_scale * c.dt
-        lb = np.maximum(-vstep, m.lowerPositionLimit[self.arm_q] - qa)
-        ub = np.minimum(vstep, m.upperPositionLimit[self.arm_q] - qa)
+        qa = q.take(self.arm_q)
+        vstep, neg_vstep, q_lo, q_hi = self._bound_constants()
+        lb = np.maximum(neg_vstep, q_lo - qa)
+        ub = np.minimum(vstep, q_hi - qa)
         if self.use_height:
             zstep = c.height_velocity * c.dt
             if self.height_q is not None:
@@ -249,7 +260,7 @@ class EndEffectorFilter:
             ub = np.append(ub, min(zstep, zhi))
         # outside a limit: allow moving back in, never further out
         lb = np.minimum(lb, np.maximum(ub, -np.abs(lb)))
-        lb = np.minimum(lb, ub)
+        np.minimum(lb, ub, out=lb)
         return lb, ub
 
     def _remainder(self, x_abs: np.ndarray) -> np.ndarray:
@@ -257,38 +268,66 @@ class EndEffectorFilter:
         s = self._moves @ x_abs[: self.n_arm]
         return 0.5 * self._lever * s * s
 
+    def _hand_constants(self):
+        """Per hand frame: (frame id, whether data.J is exact for it, its supporting decision
+        columns (len(columns),) as 0/1) (cached)."""
+        if getattr(self, "_hand_cache", None) is None:
+            m, geo, cols = self.model, self.geometry, self._columns
+            out = []
+            for f in self.hand_frames:
+                sup, fast = geo.joint_support(int(m.frames[f].parentJoint))
+                out.append((f, fast, sup[cols].astype(float)))
+            self._hand_cache = out
+        return self._hand_cache
+
     def _hand_jacobians(self):
         """(positions (H, 3), Jacobians (H, 3, nx)) of the hand frames at the geometry's state."""
         m, geo = self.model, self.geometry
         d = geo.data
-        Jw = geo.world_jacobian()
-        pos = np.empty((len(self.hand_frames), 3))
-        Jx = np.zeros((len(self.hand_frames), 3, self.nx))
-        for k, f in enumerate(self.hand_frames):
+        cols = self._columns
+        Jc = geo.world_jacobian()[:, cols]
+        nh = len(self.hand_frames)
+        pos = np.empty((nh, 3))
+        Jx = np.zeros((nh, 3, self.nx))
+        for k, (f, fast, sup) in enumerate(self._hand_constants()):
             pos[k] = pin.updateFramePlacement(m, d, f).translation
-            sup, fast = geo.joint_support(int(m.frames[f].parentJoint))
             if fast:
-                Jc = Jw[:, self._columns] * sup[self._columns]
+                J = Jc * sup
                 px, py, pz = pos[k]
-                lin = np.array([Jc[0] - (py * Jc[5] - pz * Jc[4]), Jc[1] - (pz * Jc[3] - px * Jc[5]),
-                                Jc[2] - (px * Jc[4] - py * Jc[3])])
+                lin = Jx[k, :, : len(cols)]
+                np.subtract(J[0], py * J[5] - pz * J[4], out=lin[0])
+                np.subtract(J[1], pz * J[3] - px * J[5], out=lin[1])
+                np.subtract(J[2], px * J[4] - py * J[3], out=lin[2])
             else:
-                lin = np.reshape(pin.getFrameJacobian(m, d, f, pin.LOCAL_WORLD_ALIGNED), (6, -1))[:3, self._columns]
-            Jx[k, :, : lin.shape[1]] = lin
+                Jx[k, :, : len(cols)] = np.reshape(pin.getFrameJacobian(m, d, f, pin.LOCAL_WORLD_ALIGNED), (6, -1))[:3, cols]
         return pos, Jx
+
+    def _cost_constant(self) -> np.ndarray:
+        """The constant part of the Hessian: damping, posture and height weights (cached)."""
+        c = self.config
+        cache = getattr(self, "_cost_cache", None)
+        if cache is None or cache[0] is not c:
+            H0 = c.damping * np.eye(self.nx)
+            n = self.n_arm
+            H0[np.arange(n), np.arange(n)] += c.posture_weight
+            if self.use_height:
+                H0[n, n] += c.height_weight
+            cache = self._cost_cache = (c, H0)
+        return cache[1]
 
     def _cost(self, q, z, hand_targets, z_nom):
         c = self.config
         pos, Jx = self._hand_jacobians()
         e = pos - hand_targets
         Jf = Jx.reshape(-1, self.nx)
-        H = c.damping * np.eye(self.nx) + c.hand_weight * (Jf.T @ Jf)
-        g = c.hand_weight * (Jf.T @ e.reshape(-1))
+        H = Jf.T @ Jf
+        H *= c.hand_weight
+        H += self._cost_constant()
+        g = Jf.T @ e.reshape(-1)
+        g *= c.hand_weight
         n = self.n_arm
-        H[np.arange(n), np.arange(n)] += c.posture_weight
-        g[:n] += c.posture_weight * (q[self.arm_q] - self.posture)
+        g[:n] += c.posture_weight * (q.take(self.arm_q) - self.posture)
         if self.use_height:
-            H[n, n] += c.height_weight
             g[n] += c.height_weight * (z - z_nom)
         return H, g
 
@@ -296,7 +335,8 @@ class EndEffectorFilter:
         m, d = self.model, self.data
         pin.forwardKinematics(m, d, q)
         out = np.array([pin.updateFramePlacement(m, d, f).translation for f in self.hand_frames]).reshape(-1, 3)
-        out[:, 2] += dz_virtual
+        if dz_virtual:
+            out[:, 2] += dz_virtual
         return out
 
     # ------------------------------------------------------------------ main
@@ -344,7 +384,7 @@ class EndEffectorFilter:
         geo.update(q, jacobians=True)
         lb, ub = self._bounds(q, z)
         umax = np.maximum(np.abs(lb), np.abs(ub))
-        idx = np.flatnonzero(mask)
+        idx = self._mask_index
         have_obstacles = (prims is not None and len(prims) > 0) or (cloud is not None and len(cloud) > 0)
         A = self._vertex_maps(idx) if have_obstacles else None
         e_max = self._remainder(umax)
@@ -362,7 +402,9 @@ class EndEffectorFilter:
                             smax, vertex_maps=A)
         H, g = self._cost(q, z, targets, z_nom)
 
-        sol = solve_qp(H, g, rows.G, rows.h, lb, ub, c.solver)
+        # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
+        # needs gives the full solution
+        sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, rows.h, lb, ub, c.solver)
         qp_ms = sol.solve_ms
         feasible, slack = sol.success, 0.0
         if sol.success:
@@ -370,7 +412,8 @@ class EndEffectorFilter:
         else:
             x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
             qp_ms += ms
-        x = np.where(np.isfinite(x), x, 0.0)
+        if not np.isfinite(x).all():
+            x = np.where(np.isfinite(x), x, 0.0)
         t_check = time.perf_counter()
         if len(pairs) and not self._linear_step_is_exact(x, rows, pairs):
             x = self._exact_step(q, x, pairs, prims, rows)
@@ -385,7 +428,7 @@ class EndEffectorFilter:
             command=x,
             feasible=bool(feasible),
             active_pairs=_active_pairs(geo, pairs, rows, x, prims, cloud, slack),
-            min_barrier=float(np.min(pairs.distance) - c.d_min) if len(pairs) else float("inf"),
+            min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
             distance_ms=(t_dist - t0) * 1e3 + check_ms,
@@ -405,7 +448,7 @@ class EndEffectorFilter:
             return True  # every row was dropped with E_max included
         e = self._remainder(np.abs(x))
         slack = rows.h - rows.G @ x
-        return bool(np.all(slack >= e[pairs.geometry[rows.pair]] + 1e-12))
+        return bool((slack >= e[pairs.geometry[rows.pair]] + 1e-12).all())
 
     def _lower_bounds_at(self, q_next, dz_virtual, pairs: PairDistances, prims) -> np.ndarray:
         """Lower bound on the exact h_next + d_min of every pair (supporting planes at the exact
@@ -428,11 +471,13 @@ class EndEffectorFilter:
         meets the condition.
         """
         c = self.config
+        if not x.any():
+            return x
         h = pairs.distance - c.d_min
         tau = pairs.offsets
         need = (1.0 - c.gamma) * reference_barrier(pairs, h)
         floor = np.minimum(need - 1e-12, h - tau)  # h_next >= floor: the pair is fine
-        is_prim = np.flatnonzero(pairs.obstacle != CLOUD)
+        is_prim = None
         use_rows = rows is not None and rows.vertex is not None and self._remainder_bound_valid
         if use_rows:
             pr = rows.pair
@@ -440,7 +485,7 @@ class EndEffectorFilter:
             n_r = pairs.normal.take(pr, axis=0)
             core_r = pairs.core_point.take(pr, axis=0)
         for _ in range(c.backtracking_steps + 1):
-            if not np.any(x):
+            if not x.any():
                 return x
             q_next = q.copy()
             q_next[self.arm_q] += x[: self.n_arm]
@@ -451,11 +496,12 @@ class EndEffectorFilter:
             else:
                 dz_virtual = dz
             if use_rows:
-                R, t, V = self.geometry.poses_at(q_next, self.data, dz_virtual)
+                R = t = None  # only the protected primitives' vertices: the row vertices are theirs
+                V = self.geometry.vertices_at(q_next, self.data, dz_virtual, self._mask_index)
                 Vr = V.reshape(-1, 3).take(rows.vertex, axis=0)
                 val = np.einsum("qi,qi->q", Vr - core_r, n_r)
                 val += base_r
-                bad = np.flatnonzero(val < 0.0)
+                bad = (val < 0.0).nonzero()[0]
                 if len(bad) == 0:
                     return x
                 ok = np.ones(len(pairs), dtype=bool)
@@ -463,13 +509,18 @@ class EndEffectorFilter:
             else:
                 lower, R, t = self._lower_bounds_at(q_next, dz_virtual, pairs, prims)
                 ok = lower - c.d_min >= floor
-            for k in is_prim[~ok[is_prim]].tolist():  # the plane bound failed: exact distance
+            if is_prim is None:
+                is_prim = (pairs.obstacle != CLOUD).nonzero()[0]
+            failed = is_prim[~ok[is_prim]].tolist()
+            if failed and R is None:
+                R, t, _ = self.geometry.poses_at(q_next, self.data, dz_virtual)
+            for k in failed:  # the plane bound failed: exact distance
                 gi, oi = int(pairs.geometry[k]), int(pairs.obstacle[k])
                 tf = coal.Transform3s(R[gi], t[gi])
                 d = coal.distance(self.geometry.shapes[gi], tf, prims.shapes[oi], prims.transforms[oi],
                                   coal.DistanceRequest(), coal.DistanceResult())
                 ok[k] = d - c.d_min >= floor[k]
-            if np.all(ok):
+            if ok.all():
                 return x
             x = 0.5 * x
         return np.zeros_like(x)

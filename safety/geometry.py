@@ -211,6 +211,7 @@ class ProtectedGeometry:
         # the primitives box, capsule, sphere makes the clamped rows contiguous slices
         self.cull_order = np.argsort(np.array([(BOX, CAPSULE, SPHERE).index(k) for k in self.kinds]), kind="stable")
         self._scratch: dict = {}
+        self._subsets: dict = {}
         self._support, self._fast_jacobian, self._jcols = _jacobian_supports(self.model, self.data, self.joints_used)
         self._origin_R = self._origin_t = None
         if self._q is not None:
@@ -236,7 +237,7 @@ class ProtectedGeometry:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.model.nq,):
             raise ValueError(f"q: expected shape ({self.model.nq},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             raise ValueError("q: contains NaN or infinite values")
         self._q = q.copy()
         model, data = self.model, self.data
@@ -283,9 +284,34 @@ class ProtectedGeometry:
         t = jt + (jr @ self._place_t[:, :, None])[:, :, 0]
         return R, t, t[:, None, :] + self.local_vertices @ R.transpose(0, 2, 1)
 
-    def vertices_at(self, q: np.ndarray, data, z_offset: float = 0.0) -> np.ndarray:
-        """Core vertices (G, 8, 3) at another configuration (see :meth:`poses_at`)."""
-        return self.poses_at(q, data, z_offset)[2]
+    def vertices_at(self, q: np.ndarray, data, z_offset: float = 0.0, primitives: np.ndarray | None = None) -> np.ndarray:
+        """Core vertices (G, 8, 3) at another configuration (see :meth:`poses_at`). With
+        ``primitives`` (sorted indices), only their vertices are computed (the same values);
+        the other rows are left unset."""
+        if primitives is None:
+            return self.poses_at(q, data, z_offset)[2]
+        key = primitives.tobytes()
+        sub = self._subsets.get(key)
+        if sub is None:  # the joints of the subset and each primitive's slot among them
+            slots = self.geometry_joint_slot.take(primitives)
+            used, local = np.unique(slots, return_inverse=True)
+            sub = self._subsets[key] = ([self._joints_list[k] for k in used.tolist()], local.reshape(-1),
+                                        self._place_R.take(primitives, axis=0),
+                                        self._place_t.take(primitives, axis=0)[:, :, None],
+                                        self.local_vertices.take(primitives, axis=0))
+        joints, local, place_R, place_t, local_v = sub
+        pin.forwardKinematics(self.model, data, q)
+        oMi = data.oMi
+        T = np.array([oMi[j].homogeneous for j in joints]).reshape(-1, 4, 4)
+        if z_offset:
+            T[:, 2, 3] += z_offset
+        T = T.take(local, axis=0)
+        jr = T[:, :3, :3]
+        R = jr @ place_R
+        t = T[:, :3, 3] + (jr @ place_t)[:, :, 0]
+        V = np.empty((self.size, MAX_VERTICES, 3))
+        V[primitives] = t[:, None, :] + local_v @ R.transpose(0, 2, 1)
+        return V
 
     def joint_support(self, joint: int) -> tuple[np.ndarray, bool]:
         """(velocity columns (nv,) bool that move ``joint``, whether the fast ``data.J`` path
@@ -377,9 +403,9 @@ class ProtectedGeometry:
         v[:, 2] = Jw[2] - (px * wy - py * wx)
         v *= sup[:, None, :]
         slow = ~self._fast_jacobian[slot]
-        if np.any(slow):  # joints whose Jacobian data.J does not give by masking (mimic joints)
+        if slow.any():  # joints whose Jacobian data.J does not give by masking (mimic joints)
             jac = self.joint_jacobians
-            for i in np.flatnonzero(slow).tolist():
+            for i in slow.nonzero()[0].tolist():
                 jj = jac[slot[i]][:, cols]
                 r = p[i] - self.joint_origins[slot[i]]
                 v[i] = jj[:3] - np.cross(r[:, None], jj[3:], axis=0)

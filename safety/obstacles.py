@@ -6,6 +6,7 @@ Both kinds are plain containers; distances to them are computed in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import NamedTuple
@@ -77,13 +78,12 @@ class CloudGrid(NamedTuple):
     """Valid points sorted by cell (see :meth:`PointCloudObstacles.grid`)."""
 
     order: np.ndarray  # (N,) int64: sorted position -> index into valid_points
-    points: np.ndarray  # (N, 3) float64 valid points in sorted order
-    key: np.ndarray  # (N,) int64 cell id of each sorted point (nondecreasing)
-    points32h: np.ndarray  # (4, N) float32 homogeneous sorted points (x, y, z, 1)
-    cell_size: float = 0.0
-    starts: np.ndarray | None = None  # (K,) first sorted position of each occupied cell
-    counts: np.ndarray | None = None  # (K,) points per occupied cell
-    probes32h: np.ndarray | None = None  # (4, 2K) float32: cell centres, then each cell's first point
+    points_soa: np.ndarray  # (3, N) float64 valid points in sorted order (rows x, y, z)
+    key: np.ndarray  # (N,) cell id of each sorted point (nondecreasing)
+    cell_size: float
+    origin: np.ndarray  # (3,) centre of the cloud's bounding box
+    radius: float  # max |x - origin| over the points (bounding-box half-diagonal)
+    sphere32: np.ndarray  # (5, N) float32 rows x - o, 1, |x - o|^2 (sorted), for ball tests by one matmul
 
 
 def _sorted_grid(pts: np.ndarray, cell_size: float) -> CloudGrid:
@@ -91,29 +91,33 @@ def _sorted_grid(pts: np.ndarray, cell_size: float) -> CloudGrid:
     P = np.ascontiguousarray(pts.T)  # (3, N): reductions along contiguous rows are fast
     if n == 0:
         z = np.zeros(0, dtype=np.int64)
-        return CloudGrid(z, pts.reshape(0, 3), z, np.ones((4, 0), dtype=np.float32))
-    c = np.floor(P * (1.0 / cell_size)).astype(np.int64)
-    c -= c.min(axis=1)[:, None]
-    span = c.max(axis=1) + 1
-    key = c[0] + span[0] * (c[1] + span[1] * c[2])
-    total = int(span[0]) * int(span[1]) * int(span[2])
-    if total < (1 << 15):  # radix sort on 16-bit keys: about 4x faster than a quicksort
-        order = np.argsort(key.astype(np.int16), kind="stable")
-    else:
-        order = np.argsort(key)
-    order = order.astype(np.int64, copy=False)
-    ph = np.ones((4, n), dtype=np.float32)
-    ph[:3] = P.take(order, axis=1)
-    ks = key.take(order)
-    starts = np.concatenate(([0], np.flatnonzero(ks[1:] != ks[:-1]) + 1))
-    counts = np.diff(np.append(starts, n))
-    k = len(starts)
-    probes = np.ones((4, 2 * k), dtype=np.float32)
-    first = order.take(starts)
-    # cell centres: (integer cell + 1/2) * size, from the unshifted integer cell of the first point
-    probes[:3, :k] = (np.floor(P.take(first, axis=1) * (1.0 / cell_size)) + 0.5) * cell_size
-    probes[:3, k:] = ph[:3].take(starts, axis=1)
-    return CloudGrid(order, pts.take(order, axis=0), ks, ph, cell_size, starts, counts, probes)
+        return CloudGrid(z, np.zeros((3, 0)), z, cell_size, np.zeros(3), 0.0, np.zeros((5, 0), np.float32))
+    lo, hi = P.min(axis=1), P.max(axis=1)
+    # integer cells as exact float integers; the key orders cells by (z, y, x)
+    inv = 1.0 / cell_size
+    c = np.floor(P * inv)
+    c0 = np.floor(lo * inv)
+    c -= c0[:, None]
+    span = np.floor(hi * inv) - c0 + 1.0
+    key = c[2]
+    key *= span[1]
+    key += c[1]
+    key *= span[0]
+    key += c[0]
+    # radix sort on 16-bit keys: about 4x faster than a comparison sort. Sorted points also
+    # make the cull's masks runs, which its nonzero scans several times faster
+    key = key.astype(np.int16 if span[0] * span[1] * span[2] < (1 << 15) else np.int64)
+    order = key.argsort(kind="stable").astype(np.int64, copy=False)
+    ps = P.take(order, axis=1)
+    origin = 0.5 * (lo + hi)
+    sphere = np.empty((5, n), dtype=np.float32)
+    np.subtract(ps, origin[:, None], out=sphere[:3])
+    sphere[3] = 1.0
+    s3 = sphere[:3] * sphere[:3]
+    np.add(s3[0], s3[1], out=sphere[4])
+    sphere[4] += s3[2]
+    radius = 0.5 * math.dist(lo.tolist(), hi.tolist())
+    return CloudGrid(order, ps, key.take(order), float(cell_size), origin, radius, sphere)
 
 
 @dataclass(frozen=True)
@@ -139,22 +143,22 @@ class PointCloudObstacles:
         if not np.issubdtype(pts.dtype, np.number):
             raise ValueError(f"points: expected a numeric array, got dtype {pts.dtype}")
         if self.mask is None:
-            mask = np.ones(len(pts), dtype=bool)
+            mask = True
         else:
             mask = np.asarray(self.mask)
             if mask.shape != (len(pts),):
                 raise ValueError(f"mask: expected shape ({len(pts)},), got {mask.shape}")
             mask = mask.astype(bool)
         pts = pts.astype(np.float64, copy=False)
-        if np.isfinite(pts).all():  # the common case; the per-row test below is 20x slower
-            finite = np.ones(len(pts), dtype=bool)
+        if self.mask is None and np.isfinite(pts).all():
+            # the common case, no per-row test (20x slower); a private copy: the filters must
+            # not see later edits of the caller's array
+            n_ignored, valid = 0, pts.copy()
         else:
             finite = np.isfinite(pts).all(axis=1)
-        keep = mask & finite
-        n_ignored = int(len(pts) - np.count_nonzero(finite)) if self.mask is None else int(np.count_nonzero(mask & ~finite))
+            n_ignored = int(len(pts) - np.count_nonzero(finite)) if self.mask is None else int(np.count_nonzero(mask & ~finite))
+            valid = pts[mask & finite]
         object.__setattr__(self, "n_ignored", n_ignored)
-        # a private copy: the filters must not see later edits of the caller's array
-        valid = pts.copy() if n_ignored == 0 and self.mask is None else pts[keep]
         object.__setattr__(self, "valid_points", np.ascontiguousarray(valid))
         object.__setattr__(self, "_cells", {})
 

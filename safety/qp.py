@@ -18,6 +18,10 @@ import numpy as np
 _INF = 1e30
 
 
+_DAQP_STATUS = {1: "optimal", 2: "optimal (soft)", -1: "infeasible", -2: "cycling", -3: "unbounded",
+                -4: "iteration limit", -5: "nonconvex", -6: "infeasible start"}
+
+
 class QPSolution(NamedTuple):
     x: np.ndarray | None  # None when no solution was found
     success: bool
@@ -41,14 +45,17 @@ def solve_qp(
     lb = np.full(n, -_INF) if lb is None else np.asarray(lb, float)
     ub = np.full(n, _INF) if ub is None else np.asarray(ub, float)
     t0 = time.perf_counter()
-    if np.any(lb > ub):
+    if (lb > ub).any():
         return QPSolution(None, False, "infeasible bounds", 0.0)
     if solver == "daqp":
         import daqp
 
-        bupper = np.concatenate([ub, b])
-        blower = np.concatenate([lb, np.full(len(b), -_INF)])
-        sense = np.zeros(n + len(b), dtype=np.int32)
+        m = len(b)
+        bupper = np.empty(n + m)
+        bupper[:n] = ub
+        bupper[n:] = b
+        blower = np.full(n + m, -_INF)
+        blower[:n] = lb
         try:
             x, _, exitflag, _ = daqp.solve(
                 np.ascontiguousarray(H, float),
@@ -56,17 +63,15 @@ def solve_qp(
                 np.ascontiguousarray(A, float),
                 bupper,
                 blower,
-                sense,
+                np.zeros(n + m, dtype=np.int32),
             )
         except Exception as exc:  # pragma: no cover - defensive
             return QPSolution(None, False, f"daqp error: {exc}", _ms(t0))
         ok = exitflag in (1, 2)
-        status = {1: "optimal", 2: "optimal (soft)", -1: "infeasible", -2: "cycling",
-                  -3: "unbounded", -4: "iteration limit", -5: "nonconvex", -6: "infeasible start"}
         x = np.asarray(x, float)
-        if ok and not np.all(np.isfinite(x)):
+        if ok and not np.isfinite(x).all():
             ok = False
-        return QPSolution(x if ok else None, ok, status.get(exitflag, f"exitflag {exitflag}"), _ms(t0))
+        return QPSolution(x if ok else None, ok, _DAQP_STATUS.get(exitflag, f"exitflag {exitflag}"), _ms(t0))
     import qpsolvers
 
     try:
@@ -78,9 +83,56 @@ def solve_qp(
         )
     except Exception as exc:
         return QPSolution(None, False, f"{solver} error: {exc}", _ms(t0))
-    if x is None or not np.all(np.isfinite(x)):
+    if x is None or not np.isfinite(x).all():
         return QPSolution(None, False, "infeasible", _ms(t0))
     return QPSolution(np.asarray(x, float), True, "optimal", _ms(t0))
+
+
+def solve_qp_lazy(
+    H: np.ndarray,
+    g: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    lb: np.ndarray | None = None,
+    ub: np.ndarray | None = None,
+    solver: str = "daqp",
+    full_below: int = 128,
+    max_rounds: int = 6,
+) -> QPSolution:
+    """:func:`solve_qp` for many rows of which few bind: solve with the rows that the clipped
+    unconstrained minimiser violates, then add every row the iterate violates (``A x > b``)
+    and solve again, until none is violated.
+
+    H must be positive definite: the QP then has one minimiser, and an iterate that meets
+    every row minimises the full problem too (it minimises a relaxation and is feasible), so
+    the result is :func:`solve_qp`'s. A failed subproblem, or more than ``max_rounds`` rounds,
+    falls back to the full solve (a subset that is infeasible makes the full problem
+    infeasible too, and the full solve reports it the same way). Below ``full_below`` rows
+    it is the full solve.
+    """
+    t0 = time.perf_counter()
+    m = len(b)
+    if m < full_below:
+        return solve_qp(H, g, A, b, lb, ub, solver)
+    # first rows: those the clipped unconstrained minimiser violates (a guess; the loop checks)
+    lo = -_INF if lb is None else lb
+    hi = _INF if ub is None else ub
+    try:
+        use = A @ np.clip(np.linalg.solve(H, -np.asarray(g, float)), lo, hi) > b
+    except np.linalg.LinAlgError:  # not positive definite: the full solve
+        return solve_qp(H, g, A, b, lb, ub, solver)
+    for _ in range(max_rounds):
+        idx = use.nonzero()[0]
+        sol = solve_qp(H, g, A.take(idx, axis=0), b.take(idx), lb, ub, solver)
+        if not sol.success:
+            break
+        violated = A @ sol.x > b
+        violated &= ~use
+        if not violated.any():
+            return sol._replace(solve_ms=_ms(t0))
+        use |= violated
+    sol = solve_qp(H, g, A, b, lb, ub, solver)
+    return sol._replace(solve_ms=_ms(t0))
 
 
 def _ms(t0: float) -> float:

@@ -1,0 +1,88 @@
+"""Distances: the cloud cull keeps every point in range, and primitive pairs keep their witnesses."""
+
+from __future__ import annotations
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from recal.safety import PointCloudObstacles, PrimitiveObstacles, ProtectedGeometry, compute_distances
+from recal.safety.distances import CLOUD, _ball_candidates
+from recal.safety.toy_models import planar_arm, toy_humanoid, neutral_arms
+
+from safety_scenes import random_rotation
+
+
+def _exact_core_distance(geo: ProtectedGeometry, points: np.ndarray) -> np.ndarray:
+    """(G, N) core distance of every point to every primitive, float64, no cull."""
+    xl = np.einsum("gja,gnj->gna", geo.rotations, points[None, :, :] - geo.positions[:, None, :])
+    excess = np.maximum(np.abs(xl) - geo.local_half_extents[:, None, :], 0.0)
+    return np.sqrt(np.einsum("gna,gna->gn", excess, excess))
+
+
+def test_ball_cull_keeps_every_point_within_the_limit():
+    """Every (primitive, point) pair within ``min(range + r, D + band)`` of the exact pass is a
+    candidate, and no candidate lies beyond that limit plus the float32 slack, also for clouds
+    far from the base origin (float32 rounding grows with the coordinates)."""
+    model, gmodel = toy_humanoid()
+    geo = ProtectedGeometry(model, gmodel)
+    rng = np.random.default_rng(3)
+    q0 = neutral_arms(model)
+    for trial in range(40):
+        q = q0 + rng.normal(0.0, 0.3, model.nq)
+        geo.update(q, jacobians=False)
+        offset = np.array([8.0, -6.0, 3.0]) if trial % 4 == 3 else np.zeros(3)
+        pts = rng.uniform(-1.0, 1.0, (int(rng.integers(50, 3000)), 3))
+        pts[: len(pts) // 2, 0] = rng.uniform(0.2, 0.5)  # a wall in front
+        if offset.any():
+            geo.update(q, jacobians=False, z_offset=offset[2])
+            geo.positions[:, :2] += offset[:2]
+            geo.vertices[:, :, :2] += offset[:2]
+            pts = pts + offset
+        detection_range = float(rng.choice([0.1, 0.3, 0.5]))
+        band = None if trial % 3 == 0 else rng.uniform(0.0, 0.2, geo.size)
+        mask = None if trial % 2 else rng.random(geo.size) < 0.6
+        grid = PointCloudObstacles(pts).grid(0.1)
+        gi, pos, _, _ = _ball_candidates(geo, grid, detection_range, mask, band)
+        exact = _exact_core_distance(geo, grid.points_soa.T)
+        limit = detection_range + geo.radii
+        if band is not None:
+            limit = np.minimum(limit, exact.min(axis=1) + band)
+        if mask is not None:
+            limit = np.where(mask, limit, -np.inf)
+        need = set(zip(*np.nonzero(exact <= limit[:, None] - 1e-6)))
+        got = set(zip(gi.tolist(), pos.tolist()))
+        assert need <= got, (trial, len(need - got))
+        assert np.all(exact[gi, pos] <= limit[gi] + 3e-4), trial
+
+
+def test_primitive_pairs_keep_their_own_witnesses():
+    """Several primitive pairs in one call: each pair's normal, witnesses and distance agree
+    (``p - o = d n``, ``n`` unit), and each matches a Coal call on that pair alone."""
+    model, gmodel = planar_arm(3, link_length=0.25, radius=0.04, spatial=True)
+    geo = ProtectedGeometry(model, gmodel)
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        geo.update(rng.uniform(-2.0, 2.0, model.nq), jacobians=False)
+        shapes, places = [], []
+        for _ in range(4):
+            T = np.eye(4)
+            T[:3, :3] = random_rotation(rng)
+            T[:3, 3] = rng.uniform(-0.6, 0.6, 3)
+            shapes.append(coal.Box(*rng.uniform(0.05, 0.3, 3)) if rng.random() < 0.5 else coal.Sphere(rng.uniform(0.03, 0.2)))
+            places.append(T)
+        obstacles = PrimitiveObstacles(shapes, places)
+        pairs = compute_distances(geo, obstacles, None, detection_range=2.0)
+        assert len(pairs) >= 2 and np.all(pairs.obstacle != CLOUD)
+        np.testing.assert_allclose(np.linalg.norm(pairs.normal, axis=1), 1.0, atol=1e-9)
+        gap = pairs.robot_point - pairs.obstacle_point
+        # witnesses 1e-6 apart or more: p - o is along n; touching pairs have no direction
+        far = np.abs(pairs.distance) > 1e-6
+        np.testing.assert_allclose(gap[far], pairs.distance[far][:, None] * pairs.normal[far], atol=1e-6)
+        for k in range(len(pairs)):
+            g, o = int(pairs.geometry[k]), int(pairs.obstacle[k])
+            res = coal.DistanceResult()
+            d = coal.distance(geo.shapes[g], geo.transforms[g], obstacles.shapes[o], obstacles.transforms[o],
+                              coal.DistanceRequest(), res)
+            assert abs(d - pairs.distance[k]) < 1e-12
+            np.testing.assert_allclose(-np.asarray(res.normal), pairs.normal[k], atol=1e-9)
