@@ -41,8 +41,10 @@ make_episode`` in ``recal train``), since ``teachers`` may not import ``evaluati
 
 from __future__ import annotations
 
+import json
 from collections import deque
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -85,7 +87,9 @@ class ResidualConfig:
     """The action map and observation ranges. arm_scale [rad] and height_scale [m] per unit of
     residual; actions clipped to +-action_clip; smoothing: the residual's low-pass coefficient
     lam; proximity_range and ray_range [m] clip distances; active_threshold [m]: a target this
-    far from its start makes its arm active."""
+    far from its start makes its arm active. The height residual spans +-0.1 m at the clip; the
+    analytic teacher lowers the pelvis by up to 0.16 m on Hard held-box reaches, which it cannot
+    follow (``teachers.train_reach.WarmStartConfig``)."""
 
     arm_scale: float = 0.3
     height_scale: float = 0.05
@@ -320,16 +324,24 @@ class ResidualReach:
 @dataclass(frozen=True)
 class RewardConfig:
     """Reward weights per control step. track_scale [m]; clearance_margin [m]: below it the
-    clearance penalty grows linearly to ``w_clearance`` at contact; ``contact_first`` is paid at
-    an episode's first contact, ``contact_step`` for every step in contact."""
+    clearance penalty grows as ``w_clearance (1 - c / margin) ** clearance_power`` to
+    ``w_clearance`` at contact (c: the smallest arm or held-box clearance); ``contact_first`` is
+    paid at an episode's first contact, ``contact_step`` for every step in contact.
+
+    The weights make a contact cost more than tracking a few centimetres off the upstream path
+    for a whole reach (the path is a straight line, which drags a held box over a board's front
+    edge): 2 cm off for 50 steps costs about 12, a first contact 40. The quadratic clearance
+    penalty is small at the 3 to 4 cm a held box keeps inside a Hard compartment and steep in
+    the last centimetre before a contact."""
 
     w_track: float = 1.0
-    track_scale: float = 0.05
-    w_dist: float = 2.0
-    w_clearance: float = 0.5
-    clearance_margin: float = 0.04
-    contact_first: float = 10.0
-    contact_step: float = 2.0
+    track_scale: float = 0.08
+    w_dist: float = 1.0
+    w_clearance: float = 2.0
+    clearance_margin: float = 0.05
+    clearance_power: float = 2.0
+    contact_first: float = 40.0
+    contact_step: float = 5.0
     w_rate: float = 0.1
     w_jerk: float = 0.03
     w_action: float = 0.02
@@ -347,7 +359,7 @@ def reward_terms(config: RewardConfig, hands: np.ndarray, targets: np.ndarray, m
     return {
         "track": c.w_track * float(np.exp(-d / c.track_scale)),
         "dist": -c.w_dist * d,
-        "clearance": -c.w_clearance * float(np.clip(1.0 - min_clearance / c.clearance_margin, 0.0, 1.0)),
+        "clearance": -c.w_clearance * float(np.clip(1.0 - min_clearance / c.clearance_margin, 0.0, 1.0)) ** c.clearance_power,
         "contact": -c.contact_step * float(collided) - c.contact_first * float(first_contact),
         "rate": -c.w_rate * float(np.sum((a - a1) ** 2)),
         "jerk": -c.w_jerk * float(np.sum((a - 2 * a1 + residual_before_last) ** 2)),
@@ -386,10 +398,12 @@ class ReachEnv:
 
     ``episodes(task, level, seed, kin)`` returns an episode with ``scene``, ``held``,
     ``start_pose``, ``start_q``, ``duration`` [s] and ``command(t, base_pose) -> Command``.
+    ``episode_log``: a jsonl file each finished episode's record (task, level, seed, cf, dist,
+    return and its terms) is appended to, to follow training by task and level.
     """
 
     def __init__(self, episodes: Callable, num_envs: int = 16, config: ReachEnvConfig = ReachEnvConfig(),
-                 seed: int = 0, device: str = "cpu"):
+                 seed: int = 0, device: str = "cpu", episode_log: str | Path | None = None):
         if num_envs < 1:
             raise ValueError(f"num_envs: must be positive, got {num_envs}")
         if len(config.level_weights) != len(config.levels):
@@ -408,6 +422,7 @@ class ReachEnv:
         self.kin = DigitKinematics()
         self.slots = [_Slot(self.kin, config.residual) for _ in range(num_envs)]
         self.finished: deque = deque(maxlen=400)  # records of the last finished episodes
+        self.episode_log = episode_log  # a jsonl that every finished episode's record is appended to
         self.reset(seed)
 
     # ------------------------------------------------------------------ episodes
@@ -508,14 +523,21 @@ class ReachEnv:
                 if cf:
                     log[f"/cf/{level}"] = float(np.mean(cf))
             extras["log"] = log
+            if self.episode_log is not None:
+                with open(self.episode_log, "a") as fh:
+                    fh.writelines(json.dumps(e) + "\n" for e in ended)
         return (self.get_observations(), torch.from_numpy(rewards).to(self.device),
                 torch.from_numpy(dones).to(self.device), extras)
 
     def summary(self) -> dict:
-        """CF rate, mean hand-to-target distance and return over the last finished episodes, by level."""
+        """CF rate, mean hand-to-target distance and return over the last finished episodes, by
+        level and by task and level (``"reach-held/hard"``)."""
         out = {"episodes": len(self.finished)}
-        for name, rows in [("all", list(self.finished))] + [
-                (lv, [e for e in self.finished if e["level"] == lv]) for lv in self.config.levels]:
+        groups = [("all", list(self.finished))] + [
+            (lv, [e for e in self.finished if e["level"] == lv]) for lv in self.config.levels] + [
+            (f"{task}/{lv}", [e for e in self.finished if e["task"] == task and e["level"] == lv])
+            for task in self.config.tasks for lv in self.config.levels]
+        for name, rows in groups:
             if rows:
                 out[name] = {"n": len(rows), "cf": float(np.mean([e["cf"] for e in rows])),
                              "dist": float(np.mean([e["dist"] for e in rows])),

@@ -113,3 +113,5 @@ def test_a_contact_is_penalised():
     clear = reward_terms(c, hands, hands, 0.1, False, False, a, a[0])
     assert touching["contact"] == -(c.contact_first + c.contact_step) and clear["contact"] == 0.0
     assert touching["clearance"] == -c.w_clearance and clear["clearance"] == 0.0
+    near = reward_terms(c, hands, hands, 0.5 * c.clearance_margin, False, False, a, a[0])["clearance"]
+    assert -c.w_clearance < near < 0.0  # grows toward contact

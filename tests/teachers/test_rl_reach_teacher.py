@@ -156,3 +156,47 @@ def test_the_shipped_teacher_loads_with_the_command_that_made_it(kin, monkeypatc
     teacher = make_adapter("teacher-rl", "reach", kin)
     out = _play(teacher, make_episode("reach", "easy", 0, kin), 5)
     assert np.isfinite(out).all()
+
+
+def test_the_teacher_action_reproduces_the_command_it_labels(kin):
+    from recal.digit import WBCCommand
+    from recal.teachers.reach_env import ResidualReach
+    from recal.teachers.train_reach import teacher_action
+
+    episode = make_episode("reach-held", "hard", 0, kin)
+    sim = DigitSimulator(episode.scene, episode.held)
+    sim.reset(episode.start_pose, episode.start_q)
+    io = ResidualReach(kin)
+    io.reset(sim.joint_positions())
+    st = sim.state()
+    io.observe(st.q, st.qd, st.base_pose, episode.held.array(), tuple(episode.scene.obstacles), set(),
+               episode.command(0.0, st.base_pose))
+    io.residuals[0] = 0.05  # a residual left from earlier steps: the label undoes its low-pass
+    wanted = WBCCommand((0.0, 0.0), 0.0, io.blind.eta - 0.004, io.blind.u + 0.02)
+    done = io.act(teacher_action(io, wanted))
+    assert abs(done.eta - wanted.eta) < 1e-9 and np.abs(done.u - wanted.u).max() < 1e-9
+    far = WBCCommand((0.0, 0.0), 0.0, io.blind.eta - 1.0, io.blind.u)
+    assert np.abs(teacher_action(io, far)).max() <= io.config.action_clip  # clipped to the action range
+
+
+def test_the_warm_start_fits_the_teacher_and_hands_over_to_ppo(tmp_path):
+    import json
+
+    from recal.teachers.train_reach import WarmStartConfig, latest_checkpoint, run_train, run_warm_start
+
+    threads = torch.get_num_threads()
+    out = tmp_path / "run"
+    try:
+        run_train(make_episode, steps=16, seed=0, out=str(out), num_envs=2, num_steps_per_env=8, argv=["train"])
+        config = WarmStartConfig(betas=(1.0, 0.0), episodes_per_round=1, epochs=3)
+        record = run_warm_start(make_episode, str(out / "model_0.pt"), str(out), config=config, argv=["warm-start"])
+        assert latest_checkpoint(out).name == "model_1.pt" and record["iteration"] == 1
+        assert record["rounds"][-1]["loss"] < 10.0 and [r["beta"] for r in record["rounds"]] == [1.0, 0.0]
+        final = run_train(make_episode, steps=48, seed=0, out=str(out), num_envs=2, num_steps_per_env=8,
+                          resume=True, argv=["train", "--resume"])
+    finally:
+        torch.set_num_threads(threads)
+    assert [r["command"] for r in final["runs"]] == ["recal train", "warm-start", "recal train --resume"]
+    assert [r["iterations"] for r in final["runs"]] == [[0, 1], [1, 2], [2, 3]] and "DAgger" in final["runs"][1]["note"]
+    events = [json.loads(line) for line in (out / "train_runs.jsonl").read_text().splitlines()]
+    assert events[2]["warm_start"]["episodes_per_round"] == 1
