@@ -1,5 +1,6 @@
-"""``recal demo``: one Hard locomotion scene, run blind, with the teacher and with the shipped
-RECAL student (when its checkpoint is there), side by side."""
+"""``recal demo``: one Hard locomotion scene, run blind, with the teacher, with the shipped
+RECAL student and with the student behind the safety shield (when its checkpoint is there),
+side by side."""
 
 from __future__ import annotations
 
@@ -9,11 +10,11 @@ from .runner import run_episode
 
 
 def run_demo(task: str = "adaptive-arm", level: str = "hard", seed: int = 0) -> dict:
-    """CF, Dev and contacts of the blind WBC, the teacher and the RECAL student on one scene."""
+    """CF, Dev and contacts of the blind WBC, the teacher and the (shielded) RECAL student on one scene."""
     from .methods import checkpoint_path
 
     kin = DigitKinematics()
-    methods = ["blind", "teacher"] + (["recal"] if checkpoint_path("recal").is_file() else [])
+    methods = ["blind", "teacher"] + (["recal", "recal+shield"] if checkpoint_path("recal").is_file() else [])
     return {method: run_episode(task, level, seed, method, kin) for method in methods}
 
 
@@ -22,10 +23,12 @@ def print_demo(report: dict) -> None:
     print(f"RECAL demo: {first['task']} locomotion, {first['level']} scene (seed {first['seed']}), "
           "the servoed stand-in WBC with and without the collision-aware layer.")
     if "recal" in report:
-        print("  (recal: the small student shipped in learning/checkpoints, a pipeline check, not a trained result)")
+        print("  (recal: the student shipped in learning/checkpoints (its commands in recal.json); recal+shield: the same "
+              "student behind the base CBF filter on the perceived cloud. Measured over 50 episodes per cell in "
+              "evaluations/results/students/)")
     for method, r in report.items():
         dev = "-" if r["dev"] is None else f"{r['dev']:.3f} m/s"
-        print(f"\n  {method:8s} collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "
+        print(f"\n  {method:12s} collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "
               f"min clearance: {max(0.0, r['min_distance']):.3f} m   time in contact: {r['time_in_contact_s']:.2f} s")
         if r["force_mean_by_region"]:
             for region, force in sorted(r["force_mean_by_region"].items()):
