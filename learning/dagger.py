@@ -11,6 +11,12 @@ with what the simulator gave it. Each step
 so the data covers the states the student itself visits (beta = 1: plain behaviour cloning
 of the teacher; anneal beta toward 0 over collection rounds). Both adapters are reset at
 ``begin_episode``; the student never receives the privileged scene.
+
+Teachers that integrate their own plan (arm joints, height, a rate limit) would otherwise
+label from where *they* would be, not from where the student drove the robot. After a step
+in which the student's command was executed, a teacher with a ``sync(observation, executed,
+privileged)`` method is told the executed command and re-plans from the measured state, so
+each label is the teacher's action from the state in the data.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ class DAggerCollector:
         self.beta = 1.0 if student is None else float(beta)
         self.blind_fn = blind_fn
         self.rng = rng or np.random.default_rng(0)
+        self._executed_student: WBCCommand | None = None
 
     def begin_episode(self, observation: Observation, episode_id, task: str = "", level: str = "", seed: int = 0) -> bool:
         """Reset both adapters and start recording; False (and nothing recorded) if the
@@ -57,10 +64,14 @@ class DAggerCollector:
         if self.student is not None:
             self.student.reset(observation)
         self.writer.begin_episode(episode_id, task, level, seed)
+        self._executed_student = None
         return True
 
     def step(self, observation: Observation, command: Command, privileged: PrivilegedScene) -> WBCCommand:
         """Label and record this step; return the command to execute."""
+        if self._executed_student is not None and hasattr(self.teacher, "sync"):
+            self.teacher.sync(observation, self._executed_student, privileged)
+        self._executed_student = None
         label, _ = self.teacher.adapt(observation, command, privileged)
         blind = self.blind_fn(observation, command).as_vector()
         self.writer.add(observation, command, label.as_vector(), label_weight(blind, label.as_vector()), blind)
@@ -68,7 +79,8 @@ class DAggerCollector:
             if self.student is not None:
                 self.student.adapt(observation, command, None)   # keep its recurrent state in step
             return label
-        return self.student.adapt(observation, command, None)[0]
+        self._executed_student = self.student.adapt(observation, command, None)[0]
+        return self._executed_student
 
     def end_episode(self) -> None:
         self.writer.end_episode()

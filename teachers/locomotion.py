@@ -83,6 +83,13 @@ class LocomotionTeacher:
         self.previous = np.zeros(3)
         self.arms = observation.joint_pos[12:].copy()
 
+    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None) -> None:
+        """Plan the next label from the state another policy drove to (DAgger): the arm plan
+        restarts at the measured joints and the base rate limit at the executed command."""
+        del privileged
+        self.arms = observation.joint_pos[12:].copy()
+        self.previous = np.array([*executed.v, executed.omega], dtype=float)
+
     def _pushed_targets(self, q_pin: np.ndarray, targets: np.ndarray, obstacles) -> np.ndarray:
         """Hand targets moved away from obstacles nearer than ``push_distance``."""
         c = self.config

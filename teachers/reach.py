@@ -55,6 +55,13 @@ class AnalyticReachTeacher:
         self.height = None
         self.plan = observation.joint_pos.copy()
 
+    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None) -> None:
+        """Plan the next label from the state another policy drove to (DAgger): the arm plan
+        restarts at the measured joints and the height at the measured pelvis height (the
+        executed height command without the privileged pose)."""
+        self.plan = observation.joint_pos.copy()
+        self.height = float(privileged.base_pose[2]) if privileged is not None else float(executed.eta)
+
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
         if self.cache.check(privileged):

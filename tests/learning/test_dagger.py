@@ -69,3 +69,49 @@ def test_a_real_student_adapter_can_be_the_actor(tmp_path, make_command):
     dagger.begin_episode(obs, 1)
     for _ in range(4):
         assert np.all(np.isfinite(dagger.step(obs, make_command(), privileged=None).as_vector()))
+
+
+class PlanningTeacher(BrakingTeacher):
+    """Records the ``sync`` calls a stateful teacher gets."""
+
+    def __init__(self):
+        super().__init__()
+        self.synced = []
+
+    def sync(self, observation, executed, privileged):
+        self.synced.append((len(self.seen_privileged), executed.v[0]))
+
+
+def test_a_planning_teacher_replans_from_the_state_after_each_student_step(tmp_path, make_command):
+    teacher = PlanningTeacher()
+    dagger = DAggerCollector(teacher, ShardWriter(str(tmp_path)), SpyStudent(), beta=0.5,
+                             rng=np.random.default_rng(3))
+    obs = synthetic_observation(16)
+    dagger.begin_episode(obs, "ep")
+    executed = [float(dagger.step(obs, make_command(vx=0.8), privileged="scene").v[0]) for _ in range(12)]
+    student_steps = [k for k, v in enumerate(executed) if v == 0.8]
+    assert 0 < len(student_steps) < 12                                   # both acted
+    # sync before step k + 1 exactly when the student's command was executed at step k
+    assert [k for k, _ in teacher.synced] == [k + 1 for k in student_steps if k + 1 < 12]
+    assert all(v == 0.8 for _, v in teacher.synced)
+
+
+def test_the_analytic_teachers_sync_to_the_measured_state():
+    from recal.digit import DigitKinematics
+    from recal.teachers.locomotion import LocomotionTeacher
+    from recal.teachers.reach import AnalyticReachTeacher
+
+    kin = DigitKinematics()
+    obs = synthetic_observation(16)
+    moved = synthetic_observation(16, np.random.default_rng(5))
+    executed = WBCCommand((0.3, -0.1), 0.2, 0.9, moved.joint_pos[12:20])
+    reach = AnalyticReachTeacher(kin)
+    reach.reset(obs)
+    reach.sync(moved, executed, None)
+    np.testing.assert_array_equal(reach.plan, moved.joint_pos)
+    assert reach.height == 0.9
+    loco = LocomotionTeacher(kin)
+    loco.reset(obs)
+    loco.sync(moved, executed)
+    np.testing.assert_array_equal(loco.arms, moved.joint_pos[12:20])
+    np.testing.assert_allclose(loco.previous, [0.3, -0.1, 0.2])
