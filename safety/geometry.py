@@ -262,27 +262,30 @@ class ProtectedGeometry:
             joint_t[:, 2] += z_offset
         return joint_R, joint_t
 
+    @staticmethod
+    def _compose(jr, jt, place_R, place_t, local_vertices):
+        """Primitive rotations, positions and core vertices from their joints' poses (jr, jt)
+        and their placements in those joints (place_t as (G, 3, 1))."""
+        R = jr @ place_R
+        t = jt + (jr @ place_t)[:, :, 0]
+        return R, t, t[:, None, :] + local_vertices @ R.transpose(0, 2, 1)
+
+    def _placed(self, joint_R, joint_t):
+        slot = self.geometry_joint_slot
+        return self._compose(joint_R[slot], joint_t[slot], self._place_R, self._place_t[:, :, None],
+                             self.local_vertices)
+
     def _poses(self, data, z_offset: float):
         joint_R, joint_t = self._joint_poses(data, z_offset)
         self.joint_origins = joint_t
-        slot = self.geometry_joint_slot
-        jr, jt = joint_R[slot], joint_t[slot]
-        R = jr @ self._place_R
-        t = jt + (jr @ self._place_t[:, :, None])[:, :, 0]
-        V = t[:, None, :] + self.local_vertices @ R.transpose(0, 2, 1)
-        return R, t, V
+        return self._placed(joint_R, joint_t)
 
     def poses_at(self, q: np.ndarray, data, z_offset: float = 0.0):
         """(rotations (G,3,3), positions (G,3), core vertices (G,8,3)) at another
         configuration, computed in ``data`` (a ``model.createData()`` of the caller), leaving
         this object's state untouched."""
         pin.forwardKinematics(self.model, data, q)
-        joint_R, joint_t = self._joint_poses(data, z_offset)
-        slot = self.geometry_joint_slot
-        jr, jt = joint_R[slot], joint_t[slot]
-        R = jr @ self._place_R
-        t = jt + (jr @ self._place_t[:, :, None])[:, :, 0]
-        return R, t, t[:, None, :] + self.local_vertices @ R.transpose(0, 2, 1)
+        return self._placed(*self._joint_poses(data, z_offset))
 
     def vertices_at(self, q: np.ndarray, data, z_offset: float = 0.0, primitives: np.ndarray | None = None) -> np.ndarray:
         """Core vertices (G, 8, 3) at another configuration (see :meth:`poses_at`). With
@@ -306,11 +309,8 @@ class ProtectedGeometry:
         if z_offset:
             T[:, 2, 3] += z_offset
         T = T.take(local, axis=0)
-        jr = T[:, :3, :3]
-        R = jr @ place_R
-        t = T[:, :3, 3] + (jr @ place_t)[:, :, 0]
         V = np.empty((self.size, MAX_VERTICES, 3))
-        V[primitives] = t[:, None, :] + local_v @ R.transpose(0, 2, 1)
+        V[primitives] = self._compose(T[:, :3, :3], T[:, :3, 3], place_R, place_t, local_v)[2]
         return V
 
     def joint_support(self, joint: int) -> tuple[np.ndarray, bool]:

@@ -86,3 +86,14 @@ def test_primitive_pairs_keep_their_own_witnesses():
                               coal.DistanceRequest(), res)
             assert abs(d - pairs.distance[k]) < 1e-12
             np.testing.assert_allclose(-np.asarray(res.normal), pairs.normal[k], atol=1e-9)
+
+
+def test_vertices_of_a_subset_of_primitives_equal_the_full_pass():
+    model, gmodel = toy_humanoid()
+    geo = ProtectedGeometry(model, gmodel)
+    data = model.createData()
+    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+    full = geo.poses_at(q, data, 0.05)[2]
+    subset = np.arange(geo.size)[1::2]
+    np.testing.assert_array_equal(geo.vertices_at(q, data, 0.05, subset)[subset], full[subset])
+    np.testing.assert_array_equal(geo.vertices_at(q, data, 0.05), full)
