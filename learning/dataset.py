@@ -231,11 +231,16 @@ def load_manifest(data_dir: str | Sequence[str]) -> dict:
                 raise ValueError(f"episode {e['id']!r}: written by two writers ({seen[e['id']]}, {m['writer']})")
             seen[e["id"]] = m["writer"]
             merged["episodes"].append(e)
-    merged["teachers"] = sorted({e["teacher"] for e in merged["episodes"]})
-    merged["seeds"] = sorted({e["seed"] for e in merged["episodes"]})
-    merged["counts"] = {"shards": len(merged["shards"]), "episodes": len(merged["episodes"]),
-                        "steps": sum(s["steps"] for s in merged["shards"])}
-    return merged
+    return _summarised(merged)
+
+
+def _summarised(manifest: dict) -> dict:
+    """``manifest`` with its teachers, seeds and counts filled in from its episodes and shards."""
+    manifest["teachers"] = sorted({e["teacher"] for e in manifest["episodes"]})
+    manifest["seeds"] = sorted({e["seed"] for e in manifest["episodes"]})
+    manifest["counts"] = {"shards": len(manifest["shards"]), "episodes": len(manifest["episodes"]),
+                          "steps": sum(s["steps"] for s in manifest["shards"])}
+    return manifest
 
 
 def _join_manifests(dirs: list[str]) -> dict:
@@ -256,11 +261,7 @@ def _join_manifests(dirs: list[str]) -> dict:
                 raise ValueError(f"episode {e['id']!r}: in two folders ({seen[e['id']]}, {d})")
             seen[e["id"]] = d
             joined["episodes"].append(dict(e, dir=d))
-    joined["teachers"] = sorted({e["teacher"] for e in joined["episodes"]})
-    joined["seeds"] = sorted({e["seed"] for e in joined["episodes"]})
-    joined["counts"] = {"shards": len(joined["shards"]), "episodes": len(joined["episodes"]),
-                        "steps": sum(s["steps"] for s in joined["shards"])}
-    return joined
+    return _summarised(joined)
 
 
 def merge_manifests(data_dir: str) -> dict:
