@@ -54,9 +54,14 @@ def parse_method(method: str) -> tuple[str, int | None]:
     return base, int(seed)
 
 
+def is_student(method: str) -> bool:
+    """Whether ``method`` (seeded or not) is a distilled student."""
+    return parse_method(method)[0] in STUDENTS
+
+
 def needs_perception(method: str) -> bool:
     """Whether ``method`` reads the point cloud (the simulator must run the depth sensors)."""
-    return parse_method(method)[0] in STUDENTS
+    return is_student(method)
 
 
 def checkpoint_dir() -> Path:
@@ -122,7 +127,7 @@ def check_available(method: str) -> None:
     if method == "teacher-rl" and not rl_teacher_path().is_file():
         raise ValueError(f"method: 'teacher-rl' needs an RL reach teacher checkpoint at {rl_teacher_path()} (train "
                          f"one with `recal train reach-teacher --export`, or set {RL_TEACHER_ENV})")
-    if parse_method(method)[0] in STUDENTS:
+    if is_student(method):
         path = student_checkpoint(method)
         if not path.is_file():
             raise ValueError(f"method: {method!r} needs a student checkpoint at {path} (train one with "
@@ -164,7 +169,7 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         check_available(method)
         torch.set_num_threads(1)  # batch-1 inference; the evaluation's workers are the parallelism
         return RLReachTeacher.load(str(rl_teacher_path()), kin)
-    if parse_method(method)[0] in STUDENTS:
+    if is_student(method):
         import torch
 
         from recal.learning import StudentAdapter

@@ -22,7 +22,7 @@ from recal.safety.distances import compute_distances
 
 from .episodes import LOCOMOTION_TASKS, TASKS, make_episode
 from .locomotion_scenes import LEVELS
-from .methods import STUDENTS, make_adapter, needs_perception, parse_method, student_provenance
+from .methods import is_student, make_adapter, needs_perception, student_provenance
 from .metrics import SAFE_CLEARANCE, EpisodeMetrics, locomotion_deviation, reach_deviation
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
@@ -114,7 +114,7 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     record["fell"] = fell
     record["progress"] = float(episode.progress()) if episode.kind == "locomotion" else None
     record["wall_s"] = time.perf_counter() - t0
-    if parse_method(method)[0] in STUDENTS:
+    if is_student(method):
         record["student"] = student_provenance(method)
     return record
 
