@@ -190,7 +190,6 @@ class ProtectedGeometry:
             elif s.kind == BOX:
                 half[i] = s.size
         self.local_half_extents = half  # clamp box of the core in the local frame
-        self._half_extents32_by_axis = np.ascontiguousarray(half.T.reshape(-1, 1)).astype(np.float32)
         self.local_vertices = local
         self.vertex_mask = mask
         # the real core vertices, flattened: primitive i owns flat rows
@@ -207,10 +206,6 @@ class ProtectedGeometry:
         self._joint_slot = {int(j): k for k, j in enumerate(self.joints_used)}
         self.geometry_joint_slot = np.array([self._joint_slot[int(j)] for j in self.parent_joints])
         self._joints_list = [int(j) for j in self.joints_used]
-        # the cloud cull clamps boxes on 3 axes, capsules on z only, spheres on none: ordering
-        # the primitives box, capsule, sphere makes the clamped rows contiguous slices
-        self.cull_order = np.argsort(np.array([(BOX, CAPSULE, SPHERE).index(k) for k in self.kinds]), kind="stable")
-        self._scratch: dict = {}
         self._subsets: dict = {}
         self._support, self._fast_jacobian, self._jcols = _jacobian_supports(self.model, self.data, self.joints_used)
         self._origin_R = self._origin_t = None
@@ -346,22 +341,6 @@ class ProtectedGeometry:
                 jac[k] = np.reshape(pin.getJointJacobian(model, data, j, pin.LOCAL_WORLD_ALIGNED), (6, -1))
             self._joint_jacobians = jac
         return self._joint_jacobians
-
-    def scratch(self, name: str, shape: tuple, dtype) -> np.ndarray:
-        """A reusable contiguous work array (the cloud cull allocates ~1 MB per call
-        otherwise, and fresh large allocations cost page faults). One growing buffer per name
-        and dtype; the result is a view of its first ``prod(shape)`` elements."""
-        dt = np.dtype(dtype)
-        size = 1
-        for s in shape:
-            size *= int(s)
-        key = (name, dt.str)
-        buf = self._scratch.get(key)
-        if buf is None or buf.size < size:
-            if len(self._scratch) > 32:
-                self._scratch.clear()
-            buf = self._scratch[key] = np.empty(max(size, 1), dt)
-        return buf[:size].reshape(shape)
 
     @property
     def transforms(self) -> list:

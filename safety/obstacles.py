@@ -6,14 +6,14 @@ Both kinds are plain containers; distances to them are computed in
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import NamedTuple
 
 import coal
 import numpy as np
 import pinocchio as pin
+
+from .cloud_kernel import sort_cells
 
 
 def _as_transform(placement) -> coal.Transform3s:
@@ -74,50 +74,15 @@ class PrimitiveObstacles:
         )
 
 
-class CloudGrid(NamedTuple):
-    """Valid points sorted by cell (see :meth:`PointCloudObstacles.grid`)."""
+class CloudCells(NamedTuple):
+    """Valid points sorted by cubic cell (see :meth:`PointCloudObstacles.grid`)."""
 
     order: np.ndarray  # (N,) int64: sorted position -> index into valid_points
-    points_soa: np.ndarray  # (3, N) float64 valid points in sorted order (rows x, y, z)
-    key: np.ndarray  # (N,) cell id of each sorted point (nondecreasing)
+    points: np.ndarray  # (3, N) float64 valid points in sorted order (rows x, y, z)
+    start: np.ndarray  # (K + 1,) int64: first sorted position of each occupied cell, then N
+    centre: np.ndarray  # (3, K) centre of the bounding box of each cell's points
+    radius: np.ndarray  # (K,) half-diagonal of that box
     cell_size: float
-    origin: np.ndarray  # (3,) centre of the cloud's bounding box
-    radius: float  # max |x - origin| over the points (bounding-box half-diagonal)
-    sphere32: np.ndarray  # (5, N) float32 rows x - o, 1, |x - o|^2 (sorted), for ball tests by one matmul
-
-
-def _sorted_grid(pts: np.ndarray, cell_size: float) -> CloudGrid:
-    n = len(pts)
-    P = np.ascontiguousarray(pts.T)  # (3, N): reductions along contiguous rows are fast
-    if n == 0:
-        z = np.zeros(0, dtype=np.int64)
-        return CloudGrid(z, np.zeros((3, 0)), z, cell_size, np.zeros(3), 0.0, np.zeros((5, 0), np.float32))
-    lo, hi = P.min(axis=1), P.max(axis=1)
-    # integer cells as exact float integers; the key orders cells by (z, y, x)
-    inv = 1.0 / cell_size
-    c = np.floor(P * inv)
-    c0 = np.floor(lo * inv)
-    c -= c0[:, None]
-    span = np.floor(hi * inv) - c0 + 1.0
-    key = c[2]
-    key *= span[1]
-    key += c[1]
-    key *= span[0]
-    key += c[0]
-    # radix sort on 16-bit keys: about 4x faster than a comparison sort. Sorted points also
-    # make the cull's masks runs, which its nonzero scans several times faster
-    key = key.astype(np.int16 if span[0] * span[1] * span[2] < (1 << 15) else np.int64)
-    order = key.argsort(kind="stable").astype(np.int64, copy=False)
-    ps = P.take(order, axis=1)
-    origin = 0.5 * (lo + hi)
-    sphere = np.empty((5, n), dtype=np.float32)
-    np.subtract(ps, origin[:, None], out=sphere[:3])
-    sphere[3] = 1.0
-    s3 = sphere[:3] * sphere[:3]
-    np.add(s3[0], s3[1], out=sphere[4])
-    sphere[4] += s3[2]
-    radius = 0.5 * math.dist(lo.tolist(), hi.tolist())
-    return CloudGrid(order, ps, key.take(order), float(cell_size), origin, radius, sphere)
 
 
 @dataclass(frozen=True)
@@ -162,31 +127,15 @@ class PointCloudObstacles:
         object.__setattr__(self, "valid_points", np.ascontiguousarray(valid))
         object.__setattr__(self, "_cells", {})
 
-    @cached_property
-    def points32h(self) -> np.ndarray:
-        """(4, N) float32 homogeneous valid points (rows x, y, z, 1), for the distance cull."""
-        ph = np.ones((4, len(self.valid_points)), dtype=np.float32)
-        ph[:3] = self.valid_points.T
-        return ph
-
-    def grid(self, cell_size: float) -> "CloudGrid":
-        """The valid points sorted by cubic cell of side ``cell_size`` [m] (computed once per
-        cloud and size): every cell's points are contiguous, so per-cell groups of any subset
-        taken in sorted order are contiguous runs (no sort per step). See :class:`CloudGrid`."""
-        key = ("grid", float(cell_size))
+    def grid(self, cell_size: float) -> CloudCells:
+        """The valid points sorted by cubic cell of side ``cell_size`` [m], with each cell's
+        bounding box (computed once per cloud and size). See :class:`CloudCells`."""
+        key = float(cell_size)
         if key not in self._cells:
-            self._cells[key] = _sorted_grid(self.valid_points, float(cell_size))
+            if not key > 0.0:
+                raise ValueError(f"cell_size: expected a positive size [m], got {cell_size}")
+            self._cells[key] = CloudCells(*sort_cells(self.valid_points, key), key)
         return self._cells[key]
-
-    def cells(self, cell_size: float) -> np.ndarray:
-        """Integer id (N,) of the cubic cell of side ``cell_size`` [m] holding each valid point
-        (computed once per cloud and size)."""
-        if cell_size not in self._cells:
-            c = np.floor(self.valid_points / cell_size).astype(np.int64)
-            c -= c.min(axis=0) if len(c) else 0
-            span = c.max(axis=0) + 1 if len(c) else np.ones(3, dtype=np.int64)
-            self._cells[cell_size] = c[:, 0] + span[0] * (c[:, 1] + span[1] * c[:, 2])
-        return self._cells[cell_size]
 
     def __len__(self) -> int:
         return len(self.valid_points)

@@ -87,12 +87,13 @@ class ResidualConfig:
     """The action map and observation ranges. arm_scale [rad] and height_scale [m] per unit of
     residual; actions clipped to +-action_clip; smoothing: the residual's low-pass coefficient
     lam; proximity_range and ray_range [m] clip distances; active_threshold [m]: a target this
-    far from its start makes its arm active. The height residual spans +-0.1 m at the clip; the
-    analytic teacher lowers the pelvis by up to 0.16 m on Hard held-box reaches, which it cannot
-    follow (``teachers.train_reach.WarmStartConfig``)."""
+    far from its start makes its arm active. The height residual spans +-0.2 m at the clip: the
+    analytic teacher lowers the pelvis by up to 0.16 m on Hard held-box reaches (p90 of its
+    largest drop 0.154 m over 16 episodes), and with its height clipped to the blind height
+    +-0.1 m it stays collision-free in only 11 of those 16 (16 of 16 at +-0.2 m)."""
 
     arm_scale: float = 0.3
-    height_scale: float = 0.05
+    height_scale: float = 0.1
     action_clip: float = 2.0
     smoothing: float = 0.8
     proximity_range: float = 0.3

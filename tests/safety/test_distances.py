@@ -7,23 +7,26 @@ import numpy as np
 import pinocchio as pin
 
 from recal.safety import PointCloudObstacles, PrimitiveObstacles, ProtectedGeometry, compute_distances
-from recal.safety.distances import CLOUD, _ball_candidates
+from recal.safety.distances import CLOUD
 from recal.safety.toy_models import planar_arm, toy_humanoid, neutral_arms
 
 from safety_scenes import random_rotation
 
 
-def _exact_core_distance(geo: ProtectedGeometry, points: np.ndarray) -> np.ndarray:
-    """(G, N) core distance of every point to every primitive, float64, no cull."""
+def _exact_pairs(geo: ProtectedGeometry, points: np.ndarray):
+    """(G, N) core distance and signed distance of every point to every primitive, float64,
+    no cull."""
     xl = np.einsum("gja,gnj->gna", geo.rotations, points[None, :, :] - geo.positions[:, None, :])
     excess = np.maximum(np.abs(xl) - geo.local_half_extents[:, None, :], 0.0)
-    return np.sqrt(np.einsum("gna,gna->gn", excess, excess))
+    core = np.sqrt(np.einsum("gna,gna->gn", excess, excess))
+    return core, core - geo.radii[:, None]
 
 
-def test_ball_cull_keeps_every_point_within_the_limit():
-    """Every (primitive, point) pair within ``min(range + r, D + band)`` of the exact pass is a
-    candidate, and no candidate lies beyond that limit plus the float32 slack, also for clouds
-    far from the base origin (float32 rounding grows with the coordinates)."""
+def test_cloud_pairs_are_every_point_in_range_with_exact_witnesses():
+    """Without clusters the pairs are exactly the (primitive, point) pairs of a brute-force
+    float64 pass within the range (and within ``band`` of each primitive's nearest point),
+    up to 1e-4 m at the limits, with their exact distances and ``p - o = d n``; also for
+    clouds far from the base origin and for masked primitives."""
     model, gmodel = toy_humanoid()
     geo = ProtectedGeometry(model, gmodel)
     rng = np.random.default_rng(3)
@@ -42,18 +45,41 @@ def test_ball_cull_keeps_every_point_within_the_limit():
         detection_range = float(rng.choice([0.1, 0.3, 0.5]))
         band = None if trial % 3 == 0 else rng.uniform(0.0, 0.2, geo.size)
         mask = None if trial % 2 else rng.random(geo.size) < 0.6
-        grid = PointCloudObstacles(pts).grid(0.1)
-        gi, pos, _, _ = _ball_candidates(geo, grid, detection_range, mask, band)
-        exact = _exact_core_distance(geo, grid.points_soa.T)
-        limit = detection_range + geo.radii
-        if band is not None:
-            limit = np.minimum(limit, exact.min(axis=1) + band)
+        pairs = compute_distances(geo, None, PointCloudObstacles(pts), detection_range, geometry_mask=mask, band=band)
+        core, signed = _exact_pairs(geo, pts)
+        limit = np.full(geo.size, np.inf) if band is None else core.min(axis=1) + band
         if mask is not None:
             limit = np.where(mask, limit, -np.inf)
-        need = set(zip(*np.nonzero(exact <= limit[:, None] - 1e-6)))
-        got = set(zip(gi.tolist(), pos.tolist()))
+        inside = (signed <= detection_range) & (core <= limit[:, None])
+        need = set(zip(*np.nonzero(inside & (signed <= detection_range - 1e-4) & (core <= limit[:, None] - 1e-4))))
+        got = set(zip(pairs.geometry.tolist(), pairs.point_index.tolist()))
         assert need <= got, (trial, len(need - got))
-        assert np.all(exact[gi, pos] <= limit[gi] + 3e-4), trial
+        assert np.all(core[pairs.geometry, pairs.point_index] <= limit[pairs.geometry] + 1e-4), trial
+        outside = core[pairs.geometry, pairs.point_index] > 1e-12  # inside a box: d = -depth < 0
+        np.testing.assert_allclose(pairs.distance[outside], signed[pairs.geometry, pairs.point_index][outside], atol=1e-12)
+        assert np.all(pairs.distance[~outside] < 0.0)
+        np.testing.assert_allclose(pairs.obstacle_point, pts[pairs.point_index], atol=0)
+        np.testing.assert_allclose(np.linalg.norm(pairs.normal, axis=1), 1.0, atol=1e-9)
+        np.testing.assert_allclose(pairs.robot_point - pairs.obstacle_point,
+                                   pairs.distance[:, None] * pairs.normal, atol=1e-9)
+        assert pairs.offset is None
+
+
+def test_cloud_pairs_of_points_on_the_core():
+    """A point inside a box leaves through the nearest face (d = -depth); a point on a
+    capsule's axis gets d = -r and a unit normal: no NaN from a zero direction."""
+    model, gmodel = toy_humanoid()
+    geo = ProtectedGeometry(model, gmodel)
+    geo.update(neutral_arms(model), jacobians=False)
+    for g in range(geo.size):
+        R, c, H = geo.rotations[g], geo.positions[g], geo.local_half_extents[g]
+        local = np.where(H > 0, 0.5 * H, 0.0)
+        pairs = compute_distances(geo, None, PointCloudObstacles((c + R @ local)[None]), 0.5,
+                                  geometry_mask=np.arange(geo.size) == g)
+        assert len(pairs) == 1 and np.all(np.isfinite(pairs.normal))
+        np.testing.assert_allclose(np.linalg.norm(pairs.normal), 1.0, atol=1e-12)
+        expected = -np.min(np.where(H > 0, H - np.abs(local), np.inf)) if np.all(H > 0) else -geo.radii[g]
+        assert abs(pairs.distance[0] - expected) < 1e-12, geo.names[g]
 
 
 def test_primitive_pairs_keep_their_own_witnesses():
