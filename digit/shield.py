@@ -21,7 +21,11 @@ safest one (brake, back off along the barrier gradients). This is the infeasibil
 the paper lists as missing; a caller can hand control back to a human or a teacher on it.
 
 Limits, honestly: the shield protects only against what the cameras see (the sensors'
-field of view is forward; what is beside or behind the robot is not in the cloud). The
+field of view is forward; what is beside or behind the robot is not in the cloud). With
+``ShieldConfig.memory`` the clouds of the last seconds are kept too (:class:`CloudMemory`),
+carried along by odometry (the yaw change of ``observation.base_quat`` and the translation of
+the executed-velocity estimate below), so an obstacle the robot walks past stays in the cloud
+while it is beside the arms; remembered points are only as good as that odometry. The
 observation carries no base linear velocity, so the lag margin of the filter uses an
 estimate: the reference WBC's own tracking model (first-order lag ``tau``, acceleration
 limits) run on the commands the shield sent since ``reset``. Swapped in while the robot is
@@ -46,8 +50,10 @@ from recal.safety import (BaseFilterConfig, BaseVelocityFilter, EndEffectorFilte
                           PointCloudObstacles)
 
 from .adapters import CommandAdapter
+from .cloud_memory import CloudMemory, CloudMemoryConfig
 from .collision import ALL_GEOMETRY, protected_geometry
 from .kinematics import DigitKinematics, standing_configuration
+from .legged import quat_yaw
 from .spec import ARM_JOINT_NAMES
 from .types import Command, Observation, PrivilegedScene, WBCCommand
 from .wbc import ServoWBCConfig
@@ -63,6 +69,10 @@ class ShieldConfig:
     command must pass unchanged; the lag margin, not the acceleration bound, is what keeps
     the barrier under a lagging WBC) and the velocity box of the reference WBC's envelope.
     arms: an end-effector filter config to also filter the arm targets (None: base only).
+    memory: remember the clouds of the last seconds (:class:`CloudMemory`; None: the current
+    cloud only). On Hard locomotion (recal student, 8 episodes each) it raised the shielded
+    CF from 0.625 to 0.875 (adaptive-arm); the obstacles the arms hit are beside the robot,
+    seen only before it reached them.
     wbc: the tracking model used to estimate the executed base velocity (lag margin).
     protected: the Digit primitives that get barrier rows (held boxes are always added).
     """
@@ -72,6 +82,7 @@ class ShieldConfig:
         v_max=(_WBC.max_forward, _WBC.max_lateral, _WBC.max_turn), a_max=None, weights=(1.0, 1.0, 2.0),
         tracking_lag=_WBC.tau))
     arms: EndEffectorFilterConfig | None = None
+    memory: CloudMemoryConfig | None = field(default_factory=CloudMemoryConfig)
     wbc: ServoWBCConfig = ServoWBCConfig()
     protected: tuple[str, ...] = ALL_GEOMETRY
     resync: float = 0.35  # [rad]: re-plan the arms from the measured joints when they lag more
@@ -103,6 +114,8 @@ class ShieldedAdapter:
         self._held_key: bytes | None = None
         self.velocity = np.zeros(3)   # estimated executed (v_x, v_y, omega), base frame
         self.arm_plan: np.ndarray | None = None
+        self.memory = CloudMemory(config.memory) if config.memory is not None else None
+        self._yaw: float | None = None
 
     # ------------------------------------------------------------------ geometry
     def _build(self, held: np.ndarray) -> None:
@@ -126,6 +139,9 @@ class ShieldedAdapter:
         self._build(observation.held_objects)
         self.velocity = np.zeros(3)
         self.arm_plan = None
+        if self.memory is not None:
+            self.memory.reset()
+        self._yaw = None
 
     def _track(self, command: np.ndarray) -> None:
         """Advance the executed-velocity estimate by one step of the WBC's tracking model."""
@@ -134,13 +150,29 @@ class ShieldedAdapter:
         lim = np.array([w.accel, w.accel, w.yaw_accel]) * dt
         self.velocity = self.velocity + np.clip(step, -lim, lim)
 
+    def _remembered(self, cloud: PointCloudObstacles, base_quat: np.ndarray | None) -> PointCloudObstacles:
+        """The current cloud plus the memory, moved by the odometry of the last step: the
+        translation of the executed-velocity estimate, the yaw change of the IMU quaternion
+        (of the estimate without one)."""
+        dt = self.config.base.dt
+        yaw = None if base_quat is None else quat_yaw(np.asarray(base_quat, dtype=float))
+        dyaw = self.velocity[2] * dt if yaw is None or self._yaw is None else float(np.angle(np.exp(1j * (yaw - self._yaw))))
+        self._yaw = yaw
+        points = self.memory.update(cloud.valid_points, (self.velocity[0] * dt, self.velocity[1] * dt, dyaw))
+        remembered = PointCloudObstacles(points, name=cloud.name)
+        object.__setattr__(remembered, "n_ignored", cloud.n_ignored)
+        return remembered
+
     def shield(self, command: WBCCommand, joint_pos: np.ndarray, points: np.ndarray, points_mask: np.ndarray | None,
-               held_objects: np.ndarray) -> tuple[WBCCommand, dict[str, Any]]:
+               held_objects: np.ndarray, base_quat: np.ndarray | None = None) -> tuple[WBCCommand, dict[str, Any]]:
         """Filter one ``WBCCommand`` against a cloud (N, 3) in the base frame (rows with
-        ``points_mask`` False or non-finite values are ignored)."""
+        ``points_mask`` False or non-finite values are ignored). ``base_quat`` (w, x, y, z):
+        the IMU orientation, for the memory's odometry."""
         t0 = time.perf_counter()
         self._ensure_geometry(held_objects)
         cloud = PointCloudObstacles(np.asarray(points, dtype=float), points_mask)
+        if self.memory is not None:
+            cloud = self._remembered(cloud, base_quat)
         q = np.array(joint_pos, dtype=float)
         info: dict[str, Any] = {}
         u = command.u
@@ -180,7 +212,7 @@ class ShieldedAdapter:
               privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
         proposed, inner_info = self.inner.adapt(observation, command, privileged)
         out, info = self.shield(proposed, observation.joint_pos, observation.points, observation.points_mask,
-                                observation.held_objects)
+                                observation.held_objects, observation.base_quat)
         info["inner"] = inner_info
         info["proposed"] = proposed
         return out, info

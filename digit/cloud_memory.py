@@ -1,0 +1,83 @@
+"""``CloudMemory``: the egocentric clouds of the last seconds, carried into the current base frame.
+
+The cameras look forward; an obstacle the robot walks past leaves their view while it is still
+beside the arms. The memory keeps the perceived points for ``horizon`` seconds, moves them with
+the robot's odometry into the current base frame, and returns the current cloud (every point,
+untouched) plus the remembered points within ``radius`` of the base, thinned to the newest
+point per ``voxel`` cell so the cloud stays a few thousand points.
+
+Odometry is the caller's: the planar motion ``(dx, dy, dyaw)`` of the base over the last step,
+in the previous base frame. An odometry error moves the remembered points by as much, and the
+thinning drops points up to ``voxel * sqrt(3)`` from a kept one: remembered points are a best
+effort (hence the short horizon), the current cloud is exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CloudMemoryConfig:
+    """horizon [s]: how long a point is remembered; dt [s]: the update period; voxel [m]: the
+    thinning cell; radius [m]: horizontal distance from the base beyond which remembered points
+    are dropped (the filters' detection ranges are 0.4 to 0.6 m)."""
+
+    horizon: float = 2.0
+    dt: float = 0.02
+    voxel: float = 0.03
+    radius: float = 1.2
+
+    def __post_init__(self):
+        for name in ("horizon", "dt", "voxel", "radius"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name}: expected a positive finite value, got {value}")
+
+
+class CloudMemory:
+    """Remembered points (M, 3) in the current base frame with their ages (M,) [s]."""
+
+    def __init__(self, config: CloudMemoryConfig = CloudMemoryConfig()):
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        self.points = np.zeros((0, 3))
+        self.age = np.zeros(0)
+
+    def update(self, points: np.ndarray, motion) -> np.ndarray:
+        """Move the memory by ``motion`` = (dx, dy, dyaw) (the base's displacement over the last
+        step, previous base frame), add ``points`` (N, 3) (finite, current base frame) and return
+        the cloud to filter against: ``points`` followed by the remembered points."""
+        points = np.asarray(points, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points: expected shape (N, 3), got {points.shape}")
+        dx, dy, dyaw = (float(v) for v in motion)
+        if not np.isfinite([dx, dy, dyaw]).all():
+            raise ValueError(f"motion: expected finite (dx, dy, dyaw), got {motion}")
+        c = self.config
+        old, age = self.points, self.age + c.dt
+        if len(old):
+            cos, sin = np.cos(dyaw), np.sin(dyaw)
+            x, y = old[:, 0] - dx, old[:, 1] - dy
+            old = np.column_stack([cos * x + sin * y, -sin * x + cos * y, old[:, 2]])
+            keep = (age <= c.horizon) & (old[:, 0] ** 2 + old[:, 1] ** 2 <= c.radius ** 2)
+            old, age = old[keep], age[keep]
+        # newest first: the thinning keeps each cell's first point
+        stacked = np.concatenate([points, old]) if len(old) else points
+        ages = np.concatenate([np.zeros(len(points)), age])
+        near = stacked[:, 0] ** 2 + stacked[:, 1] ** 2 <= c.radius ** 2
+        stacked, ages = stacked[near], ages[near]
+        if len(stacked):
+            cells = np.floor(stacked / c.voxel).astype(np.int64)
+            cells -= cells.min(axis=0)
+            span = cells.max(axis=0) + 1
+            key = cells[:, 0] + span[0] * (cells[:, 1] + span[1] * cells[:, 2])
+            _, first = np.unique(key, return_index=True)
+            stacked, ages = stacked[first], ages[first]
+        self.points, self.age = stacked, ages
+        remembered = self.points[self.age > 0.0]
+        return np.concatenate([points, remembered]) if len(remembered) else points

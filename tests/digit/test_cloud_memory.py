@@ -1,0 +1,104 @@
+"""CloudMemory: remembered points move with the odometry, expire, and thin; the current cloud is
+returned whole. A shield with memory keeps braking for a wall that has left the cameras' view."""
+
+import numpy as np
+import pytest
+
+from recal.digit import Observation, WBCCommand, standing_configuration
+from recal.digit.cloud_memory import CloudMemory, CloudMemoryConfig
+from recal.digit.shield import ShieldConfig, ShieldedAdapter
+from recal.digit.types import HELD_OBJECT_DIM
+
+Q0 = standing_configuration()
+
+
+def test_remembered_points_move_with_the_odometry():
+    memory = CloudMemory(CloudMemoryConfig(voxel=0.001))
+    memory.update(np.array([[1.0, 0.0, 0.2]]), (0.0, 0.0, 0.0))
+    # the base moved 0.1 m forward: the point is 0.9 m ahead
+    out = memory.update(np.zeros((0, 3)), (0.1, 0.0, 0.0))
+    np.testing.assert_allclose(out, [[0.9, 0.0, 0.2]], atol=1e-12)
+    # then turned +90 deg (left) in place: the point is now on the right (negative y)
+    out = memory.update(np.zeros((0, 3)), (0.0, 0.0, np.pi / 2))
+    np.testing.assert_allclose(out, [[0.0, -0.9, 0.2]], atol=1e-12)
+    # a translation is in the previous base frame: after the turn, +x is the old -y
+    out = memory.update(np.zeros((0, 3)), (0.4, 0.0, 0.0))
+    np.testing.assert_allclose(out, [[-0.4, -0.9, 0.2]], atol=1e-12)
+
+
+def test_points_expire_after_the_horizon_and_beyond_the_radius():
+    memory = CloudMemory(CloudMemoryConfig(horizon=0.1, dt=0.02, radius=1.0))
+    memory.update(np.array([[0.5, 0.0, 0.0], [0.0, 0.95, 0.0]]), (0.0, 0.0, 0.0))
+    for _ in range(5):  # 0.1 s: still there
+        out = memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0))
+    assert len(out) == 2
+    out = memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0))  # 0.12 s: gone
+    assert len(out) == 0
+    memory.reset()
+    memory.update(np.array([[0.0, 0.95, 0.0]]), (0.0, 0.0, 0.0))
+    out = memory.update(np.zeros((0, 3)), (0.0, -0.1, 0.0))  # now 1.05 m to the side
+    assert len(out) == 0
+
+
+def test_the_current_cloud_is_returned_whole_and_the_memory_thinned():
+    rng = np.random.default_rng(0)
+    memory = CloudMemory(CloudMemoryConfig(voxel=0.1))
+    current = rng.uniform(-0.05, 0.05, (50, 3)) + [0.5, 0.0, 0.0]  # all in about one cell
+    out = memory.update(current, (0.0, 0.0, 0.0))
+    np.testing.assert_array_equal(out, current)
+    out = memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0))
+    assert 1 <= len(out) <= 8  # at most one point per 0.1 m cell remains
+    assert np.all(np.min(np.linalg.norm(out[:, None] - current[None], axis=2), axis=1) < 1e-12)
+
+
+def test_bad_input_names_the_field():
+    memory = CloudMemory()
+    with pytest.raises(ValueError, match="points"):
+        memory.update(np.zeros((4, 2)), (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="motion"):
+        memory.update(np.zeros((4, 3)), (np.nan, 0.0, 0.0))
+    with pytest.raises(ValueError, match="voxel"):
+        CloudMemoryConfig(voxel=0.0)
+
+
+class Sideways:
+    """An inner adapter that always proposes the same leftward command."""
+
+    def reset(self, observation):
+        pass
+
+    def adapt(self, observation, command, privileged):
+        return WBCCommand((0.0, 0.4), 0.0, 1.0, Q0[12:]), {}
+
+
+def _observation(points):
+    return Observation(Q0, np.zeros(20), np.zeros(3), (1.0, 0.0, 0.0, 0.0), points, np.ones(len(points), bool),
+                       np.zeros((3, HELD_OBJECT_DIM)), np.zeros((37, 3)), np.zeros(37, bool))
+
+
+@pytest.mark.parametrize("remember", [True, False])
+def test_a_shield_with_memory_brakes_for_a_wall_out_of_view(remember):
+    """A wall on the left seen once, then out of view: with memory the lateral command is
+    stopped before it; without, the shield lets the robot drive into where it was."""
+    y, zs = 0.75, np.arange(-0.9, 0.8, 0.05)
+    xx, zz = np.meshgrid(np.arange(-0.5, 0.5, 0.05), zs)
+    wall = np.stack([xx.ravel(), np.full(xx.size, y), zz.ravel()], axis=1).astype(np.float32)
+    config = ShieldConfig(memory=CloudMemoryConfig(horizon=3.0) if remember else None)
+    shield = ShieldedAdapter(Sideways(), config)
+    shield.reset(_observation(wall))
+    shield.adapt(_observation(wall), None, None)
+    travelled = 0.0
+    for _ in range(100):
+        out, _ = shield.adapt(_observation(np.zeros((0, 3), np.float32)), None, None)
+        travelled += shield.velocity[1] * 0.02
+    if remember:
+        assert out.v[1] < 0.05 and travelled < 0.5  # stopped short of the remembered wall
+    else:
+        assert out.v[1] == pytest.approx(0.4) and travelled > 0.6  # nothing seen: nothing filtered
+
+
+def test_a_cloud_entirely_beyond_the_radius_leaves_an_empty_memory():
+    memory = CloudMemory(CloudMemoryConfig(radius=1.0))
+    far = np.array([[3.0, 0.0, 0.0], [0.0, -2.0, 0.5]])
+    np.testing.assert_array_equal(memory.update(far, (0.0, 0.0, 0.0)), far)  # the current cloud: whole
+    assert len(memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0))) == 0
