@@ -20,8 +20,9 @@ per protected primitive g (core: centre, segment or box; radius r; local frame R
    smallest exact distance is split into its points (tau 0). Pairs with ``d - tau`` beyond
    the range are dropped.
 
-Compiled on first use and cached on disk (``cache=True``): the first call in a fresh
-environment takes a few seconds, later processes load the machine code.
+Compiled on first use and cached on disk (``cache=True``): the first compilation on a
+machine takes about 10 s, later processes load the machine code in well under a second.
+:func:`warm_up` does it ahead of the control loop (the filters call it when built).
 """
 
 from __future__ import annotations
@@ -359,3 +360,15 @@ def cloud_pairs(points, start, centre, radius, primitives, R, c, H, r, is_box, b
                 n_out += 1
     return (o_g[:n_out], o_pos[:n_out], o_d[:n_out], o_robot[:n_out], o_normal[:n_out], o_core[:n_out],
             o_tau[:n_out])
+
+
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) both kernels for the argument types the
+    distances pass, so the first control step does not pay for it. The filters call it when
+    they are built: the first build on a machine takes some seconds, later ones milliseconds."""
+    points = np.zeros((1, 3))
+    order, sorted_points, start, centre, radius = sort_cells(points, 0.1)
+    eye = np.eye(3)[None].copy()
+    zero = np.zeros((1, 3))
+    cloud_pairs(sorted_points, start, centre, radius, np.zeros(1, dtype=np.int64), eye, zero, zero, np.zeros(1),
+                np.zeros(1, dtype=np.bool_), np.full(1, np.inf), 0.1, 1e-4, True, 0)

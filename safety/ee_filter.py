@@ -40,6 +40,7 @@ import pinocchio as pin
 
 from .barriers import barrier_rows, discrete_gamma, reference_barrier
 from .base_filter import _active_pairs, _as_obstacle_lists, safest_command
+from .cloud_kernel import warm_up
 from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry
 from .qp import solve_qp, solve_qp_lazy
@@ -102,6 +103,7 @@ class EndEffectorFilter:
     ) -> None:
         self.geometry = geometry
         self.config = config or EndEffectorFilterConfig()
+        warm_up()  # the cloud kernel compiles (or loads) here, not in the first control step
         model = geometry.model
         self.model = model
         for name in arm_joint_names:
