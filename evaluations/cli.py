@@ -88,13 +88,20 @@ def _weights(text: str, names: tuple[str, ...], field: str) -> tuple[float, ...]
 def _cmd_train(args) -> int:
     from recal.evaluations.episodes import make_episode
     from recal.teachers.reach_env import ReachEnvConfig
-    from recal.teachers.train_reach import run_train
+    from recal.teachers.train_reach import latest_checkpoint, run_train, run_warm_start
 
     base = ReachEnvConfig()
     config = ReachEnvConfig(task_weights=_weights(args.task_weights, base.tasks, "task_weights"),
                             level_weights=_weights(args.level_weights, base.levels, "level_weights"))
+    resume = args.resume
+    if args.warm_start is not None:
+        if resume or latest_checkpoint(Path(args.out)) is not None:
+            raise ValueError("warm_start: starts a run (OUT must hold no checkpoint; without --resume)")
+        run_warm_start(make_episode, args.warm_start, args.out, seed=args.seed, env_config=config,
+                       threads=args.threads, argv=args.argv)
+        resume = True  # PPO goes on from the warm-started actor
     record = run_train(make_episode, args.steps, args.seed, args.out, num_envs=args.num_envs,
-                       num_steps_per_env=args.steps_per_env, resume=args.resume, export=args.export,
+                       num_steps_per_env=args.steps_per_env, resume=resume, export=args.export,
                        threads=args.threads, argv=args.argv, env_config=config)
     print(json.dumps({k: record.get(k) for k in ("steps", "iterations", "wall_s_this_run", "wall_s_total",
                                                  "final_reward_mean_last_100_episodes", "train_episodes_last",
@@ -229,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--level-weights", default="0.25,0.25,0.5", help="sampling weights of easy, medium, hard")
     rt.add_argument("--export", default=None,
                     help="also write the deployable teacher (RLReachTeacher.load) here, with a json of the run beside it")
+    rt.add_argument("--warm-start", default=None, metavar="CK",
+                    help="first DAgger the actor of the rsl-rl checkpoint CK (an OUT/model_<it>.pt) toward the analytic "
+                         "reach teacher (teachers.train_reach.WarmStartConfig), then PPO from it")
     rt.set_defaults(func=_cmd_train)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as one JSON object")

@@ -200,3 +200,18 @@ def test_the_warm_start_fits_the_teacher_and_hands_over_to_ppo(tmp_path):
     assert [r["iterations"] for r in final["runs"]] == [[0, 1], [1, 2], [2, 3]] and "DAgger" in final["runs"][1]["note"]
     events = [json.loads(line) for line in (out / "train_runs.jsonl").read_text().splitlines()]
     assert events[2]["warm_start"]["episodes_per_round"] == 1
+
+
+def test_the_warm_start_flag_refuses_a_run_that_already_holds_checkpoints(tmp_path, capsys):
+    """``recal train reach-teacher --warm-start CK`` starts a run: an OUT with a checkpoint (or
+    --resume) is a clear error naming the option, before any training."""
+    from recal.evaluations.cli import main
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "model_3.pt").write_bytes(b"")
+    for extra in ([], ["--resume"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["train", "reach-teacher", "--steps", "16", "--out", str(out), "--warm-start", str(out / "model_3.pt"),
+                  *extra])
+        assert exc.value.code == 2 and "warm_start" in capsys.readouterr().err
