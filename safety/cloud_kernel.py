@@ -35,38 +35,33 @@ import numpy as np
 
 @nb.njit(cache=True)
 def sort_cells(points: np.ndarray, cell_size: float):
-    """Points (N, 3) sorted by cubic cell of side ``cell_size``.
+    """Points (N, 3) sorted by cubic cell of side ``cell_size`` (the cells of the lattice of
+    multiples of ``cell_size``).
 
     Returns ``order`` (N,) sorted position -> point index, ``sorted_points`` (3, N) (rows x, y,
     z: contiguous runs for the compiled loops), ``start`` (K + 1,) the first sorted position of
     each of the K occupied cells, and per cell the centre (3, K) and half-diagonal (K,) of the
     bounding box of its points."""
     n = points.shape[0]
-    lo = np.empty(3)
-    hi = np.empty(3)
-    for a in range(3):
-        lo[a] = np.inf
-        hi[a] = -np.inf
+    lx = ly = lz = np.inf
+    hx = hy = hz = -np.inf
     for i in range(n):
-        for a in range(3):
-            v = points[i, a]
-            if v < lo[a]:
-                lo[a] = v
-            if v > hi[a]:
-                hi[a] = v
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        lx, ly, lz = min(lx, x), min(ly, y), min(lz, z)
+        hx, hy, hz = max(hx, x), max(hy, y), max(hz, z)
     inv = 1.0 / cell_size
-    base = np.floor(lo * inv)
-    span = np.floor(hi * inv) - base + 1.0
+    # cells of the global lattice (multiples of cell_size), numbered from the lowest corner's
+    bx, by, bz = np.floor(lx * inv), np.floor(ly * inv), np.floor(lz * inv)
+    sx = np.int64(np.floor(hx * inv) - bx) + 1
+    sy = np.int64(np.floor(hy * inv) - by) + 1
+    sz = np.int64(np.floor(hz * inv) - bz) + 1
     key = np.empty(n, dtype=np.int64)
     for i in range(n):
-        kx = np.floor(points[i, 0] * inv) - base[0]
-        ky = np.floor(points[i, 1] * inv) - base[1]
-        kz = np.floor(points[i, 2] * inv) - base[2]
-        key[i] = np.int64(kx + span[0] * (ky + span[1] * kz))
-    n_keys = span[0] * span[1] * span[2]
-    if n_keys <= 8.0 * n + 4096.0:
+        key[i] = np.int64(np.floor(points[i, 0] * inv) - bx) + sx * (
+            np.int64(np.floor(points[i, 1] * inv) - by) + sy * np.int64(np.floor(points[i, 2] * inv) - bz))
+    if sx * sy * sz <= 8 * n + 4096:
         # counting sort (stable) over the dense cell range
-        count = np.zeros(np.int64(n_keys) + 1, dtype=np.int64)
+        count = np.zeros(sx * sy * sz + 1, dtype=np.int64)
         for i in range(n):
             count[key[i] + 1] += 1
         for b in range(1, len(count)):
@@ -79,30 +74,31 @@ def sort_cells(points: np.ndarray, cell_size: float):
         order = np.argsort(key, kind="mergesort")
     sorted_points = np.empty((3, n))
     start = np.empty(n + 1, dtype=np.int64)
-    k = 0
+    centre = np.empty((3, n))
+    radius = np.empty(n)
+    k, prev = -1, -1
+    x0 = x1 = y0 = y1 = z0 = z1 = 0.0  # bounding box of the current cell
     for j in range(n):
         i = order[j]
-        for a in range(3):
-            sorted_points[a, j] = points[i, a]
-        if j == 0 or key[i] != key[order[j - 1]]:
-            start[k] = j
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        sorted_points[0, j], sorted_points[1, j], sorted_points[2, j] = x, y, z
+        if key[i] != prev:
+            if k >= 0:
+                centre[0, k], centre[1, k], centre[2, k] = 0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.5 * (z0 + z1)
+                radius[k] = 0.5 * np.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2)
             k += 1
+            start[k], prev = j, key[i]
+            x0 = x1 = x
+            y0 = y1 = y
+            z0 = z1 = z
+        else:
+            x0, x1, y0, y1, z0, z1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y), min(z0, z), max(z1, z)
+    if k >= 0:
+        centre[0, k], centre[1, k], centre[2, k] = 0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.5 * (z0 + z1)
+        radius[k] = 0.5 * np.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2)
+    k += 1
     start[k] = n
-    centre = np.empty((3, k))
-    radius = np.empty(k)
-    for cell in range(k):
-        s = 0.0
-        for a in range(3):
-            b_lo, b_hi = np.inf, -np.inf
-            for j in range(start[cell], start[cell + 1]):
-                v = sorted_points[a, j]
-                b_lo = min(b_lo, v)
-                b_hi = max(b_hi, v)
-            centre[a, cell] = 0.5 * (b_lo + b_hi)
-            h = 0.5 * (b_hi - b_lo)
-            s += h * h
-        radius[cell] = np.sqrt(s)
-    return order, sorted_points, start[: k + 1].copy(), centre, radius
+    return order, sorted_points, start[: k + 1].copy(), centre[:, :k].copy(), radius[:k].copy()
 
 
 @nb.njit(cache=True, inline="always")
