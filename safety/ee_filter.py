@@ -68,6 +68,11 @@ class EndEffectorFilterConfig:
     # thousands of points are relevant; clusters cut the rows about 6x. None: one per point
     cluster_size: float | None = 0.1
     max_points_per_geometry: int | None = None
+    # exact row generation: first only the cloud points within 1.5 x the last step's largest
+    # vertex motion + this margin [m] of each primitive's nearest point; if the step moves some
+    # vertex farther, again with the full band (the motion bound over the whole velocity box).
+    # None: the full band at once
+    lazy_band: float | None = 0.02
     solver: str = "daqp"
 
     @property
@@ -104,6 +109,7 @@ class EndEffectorFilter:
         self.geometry = geometry
         self.config = config or EndEffectorFilterConfig()
         warm_up()  # the cloud kernel compiles (or loads) here, not in the first control step
+        self._last_moved: np.ndarray | None = None  # per primitive, the last step's vertex motion [m]
         model = geometry.model
         self.model = model
         for name in arm_joint_names:
@@ -396,26 +402,21 @@ class EndEffectorFilter:
             band = smax.max(axis=1) + 1e-6
         else:
             smax, band = np.inf, None
-        pairs = compute_distances(
-            geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, mask, band
-        )
-        t_dist = time.perf_counter()
-        rows = barrier_rows(geo, pairs, None if A is not None else self.point_map(), c.gamma, c.d_min, 0.0, None,
-                            smax, vertex_maps=A)
         H, g = self._cost(q, z, targets, z_nom)
-
-        # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
-        # needs gives the full solution
-        sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, rows.h, lb, ub, c.solver)
-        qp_ms = sol.solve_ms
-        feasible, slack = sol.success, 0.0
-        if sol.success:
-            x = sol.x
-        else:
-            x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
+        thin = band
+        if (band is not None and c.lazy_band is not None and cloud is not None and len(cloud) > 0
+                and self._remainder_bound_valid and self._last_moved is not None
+                and self._last_moved.shape == band.shape):
+            thin = np.minimum(band, 1.5 * self._last_moved + c.lazy_band)
+            if np.all(thin.take(idx) > 0.5 * band.take(idx)):
+                thin = band  # hardly thinner: not worth a second solve when it fails
+        pairs, rows, x, feasible, slack, qp_ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, thin, smax, A)
+        moved = self._moved(x, A) if A is not None else None
+        if thin is not band and not self._band_covers(moved, thin, pairs):
+            pairs, rows, x, feasible, slack, ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, band, smax, A)
+            moved = self._moved(x, A)
             qp_ms += ms
-        if not np.isfinite(x).all():
-            x = np.where(np.isfinite(x), x, 0.0)
+        self._last_moved = moved
         t_check = time.perf_counter()
         if len(pairs) and not self._linear_step_is_exact(x, rows, pairs):
             x = self._exact_step(q, x, pairs, prims, rows)
@@ -441,6 +442,47 @@ class EndEffectorFilter:
             height_target=(z + dz) if self.use_height else None,
             hand_positions=hands,
         )
+
+    def _solve(self, H, g, lb, ub, prims, cloud, mask, band, smax, A):
+        """Distances with ``band``, barrier rows and the QP: (pairs, rows, x, feasible, slack,
+        qp_ms, the time the distances were done)."""
+        c, geo = self.config, self.geometry
+        pairs = compute_distances(
+            geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, mask, band
+        )
+        t_dist = time.perf_counter()
+        rows = barrier_rows(geo, pairs, None if A is not None else self.point_map(), c.gamma, c.d_min, 0.0, None,
+                            smax, vertex_maps=A)
+        # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
+        # needs gives the full solution
+        sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, rows.h, lb, ub, c.solver)
+        qp_ms = sol.solve_ms
+        feasible, slack = sol.success, 0.0
+        if sol.success:
+            x = sol.x
+        else:
+            x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
+            qp_ms += ms
+        if not np.isfinite(x).all():
+            x = np.where(np.isfinite(x), x, 0.0)
+        return pairs, rows, x, feasible, slack, qp_ms, t_dist
+
+    def _moved(self, x: np.ndarray, A: np.ndarray) -> np.ndarray:
+        """Per primitive, the most any core vertex moves over the step x: ``|A(v) x| + E(x)``
+        (exact, with the remainder bound)."""
+        Ax = A @ x
+        return np.sqrt(np.einsum("gki,gki->gk", Ax, Ax)).max(axis=1) + self._remainder(np.abs(x))
+
+    def _band_covers(self, moved: np.ndarray, band: np.ndarray, pairs: PairDistances) -> bool:
+        """Whether the cloud points beyond ``band`` (per primitive) cannot bind at a step that
+        moves each primitive's vertices by at most ``moved``: such a point has ``h_x - (1 -
+        gamma) H >= band`` when no pair penetrates the margin (H >= 0). Then the step solves the
+        problem with every point too (their rows, a superset, hold at it), and the exact check
+        needs no other vertex (halving the step only shortens the motion)."""
+        if len(pairs) and pairs.distance.min() < self.config.d_min:
+            return False
+        idx = self._mask_index
+        return bool((moved.take(idx) < band.take(idx)).all())
 
     def _linear_step_is_exact(self, x: np.ndarray, rows, pairs: PairDistances) -> bool:
         """True when every row holds with slack >= the remainder bound E of the step."""

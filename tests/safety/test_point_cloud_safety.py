@@ -253,3 +253,41 @@ def test_cloud_clusters_are_per_primitive():
             for g, d in low.items():  # the minimum per primitive stays exact
                 assert clustered.distance[clustered.geometry == g].min() == d
     assert checked > 100
+
+
+def test_end_effector_lazy_band_keeps_the_barrier_and_without_clusters_the_full_step():
+    """Rows first from the points near each primitive's nearest one (1.5 x the last step's
+    motion + ``lazy_band``), the full band only when the step moves farther. Without clusters
+    the step is the full band's exactly; with clusters (their offsets depend on which points
+    are in the band) it may differ, and every step keeps ``h_next >= (1 - gamma) h`` over the
+    whole cloud. Both branches occur (fewer rows when the thin band covers the step)."""
+    rng = np.random.default_rng(11)
+    thin = wide = 0
+    for trial in range(40):
+        model, gmodel = planar_arm(3, link_length=0.25, radius=0.04, spatial=True)
+        model.velocityLimit[:] = 8.0  # a wide band (0.1 to 0.2 m per step), most of it unused
+        geo = ProtectedGeometry(model, gmodel)
+        cloud = _cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
+        cluster = None if trial % 4 < 2 else 0.1
+        base = dict(dt=0.02, posture_weight=1e-3, detection_range=0.4, cluster_size=cluster)
+        filters = [EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], use_height=False,
+                                     config=EndEffectorFilterConfig(lazy_band=lazy, **base), protected_names=geo.names)
+                   for lazy in (0.005, None)]
+        gamma, d_min = filters[0].config.gamma, filters[0].config.d_min
+        q = safe_start(rng, model.nq, lambda q: _cloud_min_h(geo, q, cloud, d_min) >= 0.0)
+        if q is None:
+            continue
+        near = filters[1]._hand_positions(q) + rng.normal(0.0, 0.02, (1, 3))  # a small correction: slow steps
+        far = cloud[int(rng.integers(len(cloud)))][None, :]  # then a reach into the cloud: fast steps
+        for k in range(12):
+            target = near if k < 6 else far
+            lazy_res, full_res = (f.filter(q, None, target, PointCloudObstacles(cloud)) for f in filters)
+            if cluster is None:
+                np.testing.assert_allclose(lazy_res.command, full_res.command, atol=1e-9, rtol=0)
+            h = _cloud_min_h(geo, q, cloud, d_min)
+            q = lazy_res.arm_joint_targets.copy()
+            if h + d_min < 0.2:  # well inside the detection range (0.4 m) even after a fast step
+                assert _cloud_min_h(geo, q, cloud, d_min) >= (1.0 - gamma) * h - 1e-9, trial
+            thin += lazy_res.n_rows < full_res.n_rows
+            wide += lazy_res.n_rows == full_res.n_rows
+    assert thin >= 20 and wide >= 20, (thin, wide)
