@@ -164,9 +164,9 @@ class WarmStartConfig:
     reach cell), the trade PPO alone did not find for held boxes entering a tight compartment.
 
     Measured (from the fine-tune's model_1550.pt, 4 to 6 rounds of 40 to 48 episodes, 4 to 5 min): with
-    the default residual the teacher's own actions, executed, stayed collision-free in only 79 %
-    of the episodes (its pelvis drops of up to 0.16 m are clipped at 0.1 m); with
-    ``height_scale=0.1`` they did in 96 to 100 %, but the cloned actor's own rollouts stalled at
+    the earlier residual (``height_scale=0.05``) the teacher's own actions, executed, stayed
+    collision-free in only 79 % of the episodes (its pelvis drops of up to 0.16 m are clipped at
+    0.1 m); with ``height_scale=0.1`` (the default since) they did in 96 to 100 %, but the cloned actor's own rollouts stalled at
     50 to 68 % CF (50 episodes on Hard: reach 0.46, reach-held 0.50): not yet better than PPO."""
 
     betas: tuple[float, ...] = (1.0, 0.5, 0.0)
