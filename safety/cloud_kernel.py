@@ -171,8 +171,8 @@ def cloud_pairs(points, start, centre, radius, primitives, R, c, H, r, is_box, b
     n_cells = len(radius)
     # 1. cell cull: lower and upper bounds core(b) -+ rho of every member's core distance; the
     # smallest upper bound bounds D, so a cell beyond min(range + r, upper + band) is skipped
-    lower = np.empty((m, n_cells))
-    upper_k = np.empty(n_cells)
+    lower = np.empty(n_cells)
+    upper = np.empty(n_cells)
     keep = np.zeros((m, n_cells), dtype=np.bool_)
     total = 0
     for gi in range(m):
@@ -180,12 +180,11 @@ def cloud_pairs(points, start, centre, radius, primitives, R, c, H, r, is_box, b
         f = _frame(R, c, H, g)
         for k in range(n_cells):  # no branch: vectorised
             v = np.sqrt(_core_distance2(f, centre[0, k], centre[1, k], centre[2, k]))
-            lower[gi, k] = v - radius[k]
-            upper_k[k] = v + radius[k]
-        upper = upper_k.min()
-        limit = min(detection_range + r[g], upper + band[g]) + slack
+            lower[k] = v - radius[k]
+            upper[k] = v + radius[k]
+        limit = min(detection_range + r[g], upper.min() + band[g]) + slack
         for k in range(n_cells):
-            if lower[gi, k] <= limit:
+            if lower[k] <= limit:
                 keep[gi, k] = True
                 total += start[k + 1] - start[k]
     # 2. exact (squared) core distances of those points

@@ -192,12 +192,6 @@ class ProtectedGeometry:
         self.local_half_extents = half  # clamp box of the core in the local frame
         self.local_vertices = local
         self.vertex_mask = mask
-        # the real core vertices, flattened: primitive i owns flat rows
-        # vertex_start[i] : vertex_start[i] + vertex_count[i] of vertex_flat (index into (G * 8))
-        self.vertex_count = mask.sum(axis=1).astype(np.int64)
-        self.vertex_start = np.cumsum(self.vertex_count) - self.vertex_count
-        self.vertex_flat = np.flatnonzero(mask.reshape(-1))
-        self.vertex_slot = self.vertex_flat % MAX_VERTICES
         self.bounding_radii = bound
         placements = np.array([s.placement_joint for s in specs]).reshape(g, 4, 4)
         self._place_R = placements[:, :3, :3]
@@ -208,7 +202,6 @@ class ProtectedGeometry:
         self._joints_list = [int(j) for j in self.joints_used]
         self._subsets: dict = {}
         self._support, self._fast_jacobian, self._jcols = _jacobian_supports(self.model, self.data, self.joints_used)
-        self._origin_R = self._origin_t = None
         if self._q is not None:
             self.update(self._q)
 
