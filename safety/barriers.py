@@ -58,7 +58,11 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from .distances import PairDistances
-from .geometry import ProtectedGeometry
+from .geometry import MAX_VERTICES, ProtectedGeometry
+from .row_kernel import barrier_levels, vertex_rows
+
+_BASE_MAP = np.zeros((0, MAX_VERTICES, 3, 3))  # vertex_rows: the base velocity map
+_ZEROS = np.zeros(())
 
 
 def discrete_gamma(alpha: float, dt: float) -> float:
@@ -100,8 +104,8 @@ PointMap = Callable[[np.ndarray, np.ndarray], np.ndarray]
 def base_velocity_map(dt: float) -> PointMap:
     """A(p) for x = (v_x, v_y, omega): displacement ``dt (v + omega z x p)``.
 
-    The returned map also has ``rows(g, p, n)``: the rows ``-n^T A(p)`` (m, 3) directly, and
-    ``nx`` (3), which :func:`barrier_rows` uses to skip building A.
+    The returned map also has ``rows(g, p, n)``: the rows ``-n^T A(p)`` (m, 3) directly,
+    ``nx`` (3) and ``dt``, which :func:`barrier_rows` uses to skip building A.
     """
 
     def point_map(_g: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -121,6 +125,7 @@ def base_velocity_map(dt: float) -> PointMap:
 
     point_map.rows = rows
     point_map.nx = 3
+    point_map.dt = dt
     return point_map
 
 
@@ -171,6 +176,18 @@ def barrier_rows(
     if len(pairs) == 0:
         return BarrierRows(np.zeros((0, nx)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 3)),
                            np.zeros(0, dtype=np.int64))
+    compiled = vertex_maps is not None or getattr(point_map, "dt", None) is not None
+    per_vertex = (geometry.size, MAX_VERTICES)
+    if compiled and not callable(second_order) and not callable(max_displacement):
+        # the same rows from one compiled pass (row_kernel.vertex_rows)
+        maps = _BASE_MAP if vertex_maps is None else vertex_maps
+        E = _ZEROS if second_order is None else second_order
+        c = np.ascontiguousarray
+        return BarrierRows(*vertex_rows(
+            c(geometry.vertices), c(geometry.vertex_mask), c(pairs.geometry), c(pairs.obstacle), c(pairs.distance),
+            c(pairs.normal), c(pairs.core_point), c(pairs.offsets), _filled(margin, (len(pairs),)), float(d_min), float(gamma),
+            _filled(E, per_vertex), _filled(max_displacement, per_vertex), maps,
+            float(getattr(point_map, "dt", 0.0) or 0.0)))
     g = pairs.geometry
     n = pairs.normal
     # one candidate row per (pair, vertex slot), (P, 8); the padded slots are masked out below
@@ -218,21 +235,23 @@ def barrier_rows(
     return BarrierRows(G, rhs, pi, pts, vflat)
 
 
+def _filled(x, shape) -> np.ndarray:
+    """``x`` (scalar or array) as a C-contiguous float64 array of ``shape`` (one kernel
+    specialisation for every caller)."""
+    a = np.asarray(x, dtype=float)
+    if a.shape == shape and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(np.broadcast_to(a, shape))
+
+
 def reference_barrier(pairs: PairDistances, h: np.ndarray) -> np.ndarray:
     """H per pair: the minimum of ``h`` over the pairs of the same (primitive, obstacle), the
     cloud counting as one obstacle; for a primitive obstacle simply its own h."""
     if len(h) == 0:
         return h
-    cloud = pairs.obstacle == -1
-    if not cloud.any():
-        return h
-    g = pairs.geometry
-    low = np.full(int(g.max()) + 1, np.inf)
-    if cloud.all():
-        np.minimum.at(low, g, h)
-        return low.take(g)
-    np.minimum.at(low, g[cloud], h[cloud])
-    return np.where(cloud, low.take(g), h)
+    g = np.ascontiguousarray(pairs.geometry)
+    return barrier_levels(g, np.ascontiguousarray(pairs.obstacle), np.ascontiguousarray(h, dtype=float),
+                          int(g.max()) + 1)
 
 
 def barrier_values(pairs: PairDistances, d_min: float) -> np.ndarray:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .barriers import barrier_rows, base_velocity_map, discrete_gamma, lag_margin
-from .cloud_kernel import warm_up
+from . import cloud_kernel, row_kernel
 from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry
 from .obstacles import PointCloudObstacles, PrimitiveObstacles
@@ -106,7 +106,8 @@ class BaseVelocityFilter:
     def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None) -> None:
         self.geometry = geometry
         self.config = config or BaseFilterConfig()
-        warm_up()  # the cloud kernel compiles (or loads) here, not in the first control step
+        cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
+        row_kernel.warm_up()
 
     # ------------------------------------------------------------------ pieces
     def _motion_bounds(self):

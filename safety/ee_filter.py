@@ -40,11 +40,12 @@ import pinocchio as pin
 
 from .barriers import barrier_rows, discrete_gamma, reference_barrier
 from .base_filter import _active_pairs, _as_obstacle_lists, safest_command
-from .cloud_kernel import warm_up
+from . import cloud_kernel, row_kernel
 from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry
 from .qp import solve_qp, solve_qp_lazy
 from .result import EndEffectorResult
+from .row_kernel import joint_vertex_maps
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,8 @@ class EndEffectorFilter:
     ) -> None:
         self.geometry = geometry
         self.config = config or EndEffectorFilterConfig()
-        warm_up()  # the cloud kernel compiles (or loads) here, not in the first control step
+        cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
+        row_kernel.warm_up()
         self._last_moved: np.ndarray | None = None  # per primitive, the last step's vertex motion [m]
         model = geometry.model
         self.model = model
@@ -226,19 +228,41 @@ class EndEffectorFilter:
 
         return point_map
 
-    def _vertex_maps(self, idx: np.ndarray) -> np.ndarray:
-        """A of every core vertex of the primitives ``idx``: (G, 8, 3, nx), zero elsewhere."""
+    def _vertex_maps(self, idx: np.ndarray, umax: np.ndarray, e_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A of every core vertex of the primitives ``idx``: (G, 8, 3, nx), zero elsewhere, and
+        smax (G, 8): ``sum_i |A_i(v)| umax_i + E_max``, the most the vertex moves over any step
+        in the box ``|x| <= umax`` (E_max alone for the other primitives)."""
         geo = self.geometry
+        support = self._column_support()
+        if support is not None:  # one compiled pass (row_kernel)
+            return joint_vertex_maps(geo.vertices, idx, support, np.ascontiguousarray(geo.world_jacobian()[:, self._columns]), self.nx,
+                                     self.use_height and self.height_v is None, umax, e_max)
         A = np.zeros((geo.size, 8, 3, self.nx))
-        if len(idx) == 0:
-            return A
-        pts = geo.vertices[idx].reshape(-1, 3)
-        cols = self._columns
-        J = geo.point_jacobians(idx.repeat(8), pts, cols)  # (8k, 3, len(cols))
-        A[idx, :, :, : J.shape[2]] = J.reshape(len(idx), 8, 3, J.shape[2])
-        if self.use_height and self.height_v is None:
-            A[idx, :, 2, self.n_arm] = 1.0
-        return A
+        if len(idx):
+            pts = geo.vertices[idx].reshape(-1, 3)
+            cols = self._columns
+            J = geo.point_jacobians(idx.repeat(8), pts, cols)  # (8k, 3, len(cols))
+            A[idx, :, :, : J.shape[2]] = J.reshape(len(idx), 8, 3, J.shape[2])
+            if self.use_height and self.height_v is None:
+                A[idx, :, 2, self.n_arm] = 1.0
+        # |A(v) x| + E <= sum_i |A_i(v)| umax_i + E_max for every x in the box
+        smax = np.sqrt(np.einsum("gkij,gkij->gkj", A, A)) @ umax + e_max[:, None]
+        return A, smax
+
+    def _column_support(self) -> np.ndarray | None:
+        """(G, len(columns)) 0/1: the decision columns that move each primitive, for the
+        compiled vertex maps; None when a protected primitive hangs on a chain whose Jacobian
+        ``data.J`` does not give by masking (mimic joints: the per-joint path). Cached per
+        geometry set."""
+        geo = self.geometry
+        key = tuple(geo.names)
+        cache = getattr(self, "_support_cache", None)
+        if cache is None or cache[0] != key:
+            slot = geo.geometry_joint_slot
+            fast = bool(geo._fast_jacobian[slot.take(self._mask_index)].all())
+            support = np.ascontiguousarray(geo._support[slot][:, self._columns], dtype=float) if fast else None
+            cache = self._support_cache = (key, support)
+        return cache[1]
 
     def _bound_constants(self):
         """(per-step velocity bound (n_arm,), lower and upper arm position limits) for the
@@ -394,14 +418,12 @@ class EndEffectorFilter:
         umax = np.maximum(np.abs(lb), np.abs(ub))
         idx = self._mask_index
         have_obstacles = (prims is not None and len(prims) > 0) or (cloud is not None and len(cloud) > 0)
-        A = self._vertex_maps(idx) if have_obstacles else None
         e_max = self._remainder(umax)
-        if A is not None:
-            # |A(v) x| + E <= sum_i |A_i(v)| umax_i + E_max for every x in the box
-            smax = np.sqrt(np.einsum("gkij,gkij->gkj", A, A)) @ umax + e_max[:, None]
+        if have_obstacles:
+            A, smax = self._vertex_maps(idx, umax, e_max)
             band = smax.max(axis=1) + 1e-6
         else:
-            smax, band = np.inf, None
+            A, smax, band = None, np.inf, None
         H, g = self._cost(q, z, targets, z_nom)
         thin = band
         if (band is not None and c.lazy_band is not None and cloud is not None and len(cloud) > 0

@@ -1,0 +1,144 @@
+"""Compiled (numba) kernels of the barrier rows, their reference levels and the end-effector
+vertex maps.
+
+:func:`vertex_rows` is :func:`recal.safety.barriers.barrier_rows` for per-vertex bounds and a
+precomputed map: one pass over the (pair, vertex slot) candidates instead of some thirty numpy
+calls, the same rows in the same order (pair-major, then vertex slot), the same float64
+arithmetic. :func:`joint_vertex_maps` builds the end-effector filter's vertex maps
+``A(v) = [J_v[:, columns], height column]`` and the motion bound ``smax`` of every core vertex
+over the step box in one pass. Both compile on first use and are cached on disk, like
+:mod:`recal.safety.cloud_kernel`; :func:`warm_up` loads them ahead of the control loop.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+MAX_VERTICES = 8  # core-vertex slots per primitive (see geometry)
+
+
+@nb.njit(cache=True)
+def barrier_levels(g, obstacle, h, n_geometries):
+    """H per pair: the smallest h of the cloud pairs (obstacle -1) of its primitive g for a
+    cloud pair, its own h for a primitive obstacle."""
+    low = np.full(n_geometries, np.inf)
+    for p in range(g.shape[0]):
+        if obstacle[p] == -1 and h[p] < low[g[p]]:
+            low[g[p]] = h[p]
+    out = np.empty(g.shape[0])
+    for p in range(g.shape[0]):
+        out[p] = low[g[p]] if obstacle[p] == -1 else h[p]
+    return out
+
+
+@nb.njit(cache=True)
+def vertex_rows(vertices, vertex_mask, g, obstacle, distance, normal, core, offset, margin, d_min, gamma,
+                second_order, max_displacement, maps, dt):
+    """Rows ``-n^T A(v_k) x <= sigma_k + h - tau - (1 - gamma) H - E_k`` of every pair's core
+    vertices whose right side is below ``max_displacement`` (the rest can never bind).
+
+    vertices (G, 8, 3), vertex_mask (G, 8); per pair (P,): primitive g, obstacle (-1: the
+    cloud, whose pairs share one reference barrier H per primitive), distance, normal (P, 3),
+    core point (P, 3), offset tau, margin; second_order E and max_displacement per core vertex
+    (G, 8); maps: A per core vertex (G, 8, 3, nx), or an empty (0, 8, 3, 3) array for the base
+    velocity map with period ``dt`` (``A(p) = dt [[1, 0, -p_y], [0, 1, p_x], [0, 0, 0]]``).
+
+    Returns (G (m, nx), rhs (m,), pair (m,), points (m, 3), flat vertex id (m,) = g * 8 + slot).
+    """
+    n_pairs = g.shape[0]
+    base_map = maps.shape[0] == 0
+    nx = 3 if base_map else maps.shape[3]
+    h = np.empty(n_pairs)
+    for p in range(n_pairs):
+        h[p] = distance[p] - d_min - margin[p]
+    levels = barrier_levels(g, obstacle, h, vertices.shape[0])
+    cap = n_pairs * MAX_VERTICES
+    G = np.empty((cap, nx))
+    rhs = np.empty(cap)
+    pair = np.empty(cap, dtype=np.int64)
+    points = np.empty((cap, 3))
+    vflat = np.empty(cap, dtype=np.int64)
+    m = 0
+    for p in range(n_pairs):
+        gp = g[p]
+        n0, n1, n2 = normal[p, 0], normal[p, 1], normal[p, 2]
+        base = h[p] - (1.0 - gamma) * levels[p] - offset[p]
+        cn = core[p, 0] * n0 + core[p, 1] * n1 + core[p, 2] * n2
+        for k in range(MAX_VERTICES):
+            if not vertex_mask[gp, k]:
+                continue
+            v0, v1, v2 = vertices[gp, k, 0], vertices[gp, k, 1], vertices[gp, k, 2]
+            sigma = max(v0 * n0 + v1 * n1 + v2 * n2 - cn, 0.0)  # >= 0 in exact arithmetic
+            r = sigma + base - second_order[gp, k]
+            if not r < max_displacement[gp, k]:
+                continue
+            rhs[m] = r
+            pair[m] = p
+            vflat[m] = gp * MAX_VERTICES + k
+            points[m, 0], points[m, 1], points[m, 2] = v0, v1, v2
+            if base_map:
+                G[m, 0] = -dt * n0
+                G[m, 1] = -dt * n1
+                G[m, 2] = dt * (n0 * v1 - n1 * v0)
+            else:
+                for j in range(nx):
+                    G[m, j] = -(n0 * maps[gp, k, 0, j] + n1 * maps[gp, k, 1, j] + n2 * maps[gp, k, 2, j])
+            m += 1
+    return G[:m], rhs[:m], pair[:m], points[:m], vflat[:m]
+
+
+@nb.njit(cache=True)
+def joint_vertex_maps(vertices, primitives, support, jacobian, nx, virtual_height, umax, remainder):
+    """Vertex maps and motion bounds of the end-effector filter.
+
+    vertices (G, 8, 3); primitives (k,) the protected ones; support (G, c) 0/1 per primitive
+    and decision column (the columns that move it); jacobian (6, c) world-frame joint-space
+    Jacobian of the decision columns (rows v at the base origin, then omega); nx >= c the
+    decision size; virtual_height: the column c is a height that lifts every protected part
+    (dz along z); umax (nx,) the step box's half-widths; remainder (G,) the bound E_max.
+
+    Returns A (G, 8, 3, nx), ``J_v - v x J_w`` on the supported columns of the protected
+    primitives and zero elsewhere, and smax (G, 8) = ``sum_j |A_j(v)| umax_j + E_max``, a bound
+    on the displacement of each core vertex over the box (E_max alone for the others).
+    """
+    n_geo = vertices.shape[0]
+    c = jacobian.shape[1]
+    A = np.zeros((n_geo, MAX_VERTICES, 3, nx))
+    smax = np.empty((n_geo, MAX_VERTICES))
+    for gi in range(n_geo):
+        for k in range(MAX_VERTICES):
+            smax[gi, k] = remainder[gi]
+    for gi in primitives:
+        for k in range(MAX_VERTICES):
+            px, py, pz = vertices[gi, k, 0], vertices[gi, k, 1], vertices[gi, k, 2]
+            s = 0.0
+            for j in range(c):
+                if support[gi, j] == 0.0:
+                    continue
+                wx, wy, wz = jacobian[3, j], jacobian[4, j], jacobian[5, j]
+                a0 = jacobian[0, j] - (py * wz - pz * wy)
+                a1 = jacobian[1, j] - (pz * wx - px * wz)
+                a2 = jacobian[2, j] - (px * wy - py * wx)
+                A[gi, k, 0, j], A[gi, k, 1, j], A[gi, k, 2, j] = a0, a1, a2
+                s += np.sqrt(a0 * a0 + a1 * a1 + a2 * a2) * umax[j]
+            if virtual_height:
+                A[gi, k, 2, c] = 1.0
+                s += umax[c]
+            smax[gi, k] = s + remainder[gi]
+    return A, smax
+
+
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) both kernels for the argument types the
+    filters pass."""
+    V = np.zeros((1, MAX_VERTICES, 3))
+    mask = np.ones((1, MAX_VERTICES), dtype=np.bool_)
+    i1 = np.zeros(1, dtype=np.int64)
+    f1 = np.zeros(1)
+    f3 = np.zeros((1, 3))
+    per_vertex = np.zeros((1, MAX_VERTICES))
+    for maps in (np.zeros((0, MAX_VERTICES, 3, 3)), np.zeros((1, MAX_VERTICES, 3, 2))):
+        vertex_rows(V, mask, i1, i1, f1, f3, f3, f1, f1, 0.0, 0.5, per_vertex, per_vertex, maps, 0.02)
+    joint_vertex_maps(V, i1, np.ones((1, 1)), np.zeros((6, 1)), 2, True, np.ones(2), f1)
+    barrier_levels(i1, i1, f1, 1)
