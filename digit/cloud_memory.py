@@ -6,8 +6,9 @@ the robot's odometry into the current base frame, and returns the current cloud 
 untouched) plus the remembered points within ``radius`` of the base, thinned to the newest
 point per ``voxel`` cell so the cloud stays a few thousand points.
 
-Odometry is the caller's: the planar motion ``(dx, dy, dyaw)`` of the base over the last step,
-in the previous base frame. An odometry error moves the remembered points by as much, and the
+Odometry is the caller's: the motion ``(dx, dy, dyaw)`` of the base over the last step, in
+the previous base frame, optionally with the pelvis height change ``dz`` (a robot that
+crouches sees the world rise by as much). An odometry error moves the remembered points by as much, and the
 thinning drops points up to ``voxel * sqrt(3)`` from a kept one: remembered points are a best
 effort (hence the short horizon), the current cloud is exact.
 """
@@ -49,21 +50,24 @@ class CloudMemory:
         self.age = np.zeros(0)
 
     def update(self, points: np.ndarray, motion) -> np.ndarray:
-        """Move the memory by ``motion`` = (dx, dy, dyaw) (the base's displacement over the last
-        step, previous base frame), add ``points`` (N, 3) (finite, current base frame) and return
-        the cloud to filter against: ``points`` followed by the remembered points."""
+        """Move the memory by ``motion`` = (dx, dy, dyaw) or (dx, dy, dyaw, dz) (the base's
+        displacement over the last step, previous base frame; dz the height change), add
+        ``points`` (N, 3) (finite, current base frame) and return the cloud to filter against:
+        ``points`` followed by the remembered points."""
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points: expected shape (N, 3), got {points.shape}")
-        dx, dy, dyaw = (float(v) for v in motion)
-        if not np.isfinite([dx, dy, dyaw]).all():
-            raise ValueError(f"motion: expected finite (dx, dy, dyaw), got {motion}")
+        motion = np.asarray(motion, dtype=float).reshape(-1)
+        if motion.shape not in ((3,), (4,)) or not np.isfinite(motion).all():
+            raise ValueError(f"motion: expected finite (dx, dy, dyaw) or (dx, dy, dyaw, dz), got {motion}")
+        dx, dy, dyaw = motion[:3]
+        dz = motion[3] if len(motion) == 4 else 0.0
         c = self.config
         old, age = self.points, self.age + c.dt
         if len(old):
             cos, sin = np.cos(dyaw), np.sin(dyaw)
             x, y = old[:, 0] - dx, old[:, 1] - dy
-            old = np.column_stack([cos * x + sin * y, -sin * x + cos * y, old[:, 2]])
+            old = np.column_stack([cos * x + sin * y, -sin * x + cos * y, old[:, 2] - dz])
             keep = (age <= c.horizon) & (old[:, 0] ** 2 + old[:, 1] ** 2 <= c.radius ** 2)
             old, age = old[keep], age[keep]
         # newest first: the thinning keeps each cell's first point

@@ -32,16 +32,23 @@ limits) run on the commands the shield sent since ``reset``. Swapped in while th
 moving, the estimate starts at rest.
 
 Arms (``ShieldConfig.arms``, off by default): the end-effector filter on the same cloud
-moves the inner adapter's arm targets (as hand targets by forward kinematics) one safe
-differential-IK step at a time. It turns the student's joint targets into a rate-limited IK
-plan, so it changes the arm command even in free space; the base filter alone is minimal
-intervention (free space: the command passes unchanged).
+moves the inner adapter's arm targets (as hand targets by forward kinematics) and its pelvis
+height one safe differential-IK step at a time. It turns the student's joint targets into a
+rate-limited IK plan, so it changes the arm command even in free space; the base filter alone
+is minimal intervention (free space: the command passes unchanged). The height is the
+filter's virtual height: every protected part moves with it (lowering the pelvis lowers a
+held box onto a shelf board as surely as the arm does). The observation carries no pelvis
+height, so the shield keeps an estimate: the reference WBC's height reference (it moves
+toward the commanded height at most ``height_rate``) run on the heights the shield sent,
+from ``ShieldConfig.start_height`` (the standing height, where episodes start) at ``reset``;
+the filter's height step is that rate, so what it plans is what the WBC executes. Swapped in
+at another height, the estimate is off by the difference.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -54,7 +61,7 @@ from .cloud_memory import CloudMemory, CloudMemoryConfig
 from .collision import ALL_GEOMETRY, protected_geometry
 from .kinematics import DigitKinematics, standing_configuration
 from .legged import quat_yaw
-from .spec import ARM_JOINT_NAMES
+from .spec import ARM_JOINT_NAMES, STANDING_HEIGHT
 from .types import Command, Observation, PrivilegedScene, WBCCommand
 from .wbc import ServoWBCConfig
 
@@ -68,7 +75,9 @@ class ShieldConfig:
     that make it a shield rather than a planner: no acceleration limits (in free space the
     command must pass unchanged; the lag margin, not the acceleration bound, is what keeps
     the barrier under a lagging WBC) and the velocity box of the reference WBC's envelope.
-    arms: an end-effector filter config to also filter the arm targets (None: base only).
+    arms: an end-effector filter config to also filter the arm targets and the height (None:
+    base only); its height step and range are replaced by the reference WBC's height rate and
+    range (the filter's height must be the executed one).
     memory: remember the clouds of the last seconds (:class:`CloudMemory`; None: the current
     cloud only). On Hard locomotion (recal student, 8 episodes each) it raised the shielded
     CF from 0.625 to 0.875 (adaptive-arm); the obstacles the arms hit are beside the robot,
@@ -86,6 +95,7 @@ class ShieldConfig:
     wbc: ServoWBCConfig = ServoWBCConfig()
     protected: tuple[str, ...] = ALL_GEOMETRY
     resync: float = 0.35  # [rad]: re-plan the arms from the measured joints when they lag more
+    start_height: float = STANDING_HEIGHT  # [m]: the pelvis height estimate at reset
 
 
 class ShieldedAdapter:
@@ -116,6 +126,8 @@ class ShieldedAdapter:
         self._held_key: bytes | None = None
         self.velocity = np.zeros(3)   # estimated executed (v_x, v_y, omega), base frame
         self.arm_plan: np.ndarray | None = None
+        self.height = config.start_height   # estimated WBC height reference [m]
+        self._last_dz = 0.0                  # its change over the last step [m]
         self.memory = CloudMemory(config.memory) if config.memory is not None else None
         self._yaw: float | None = None
 
@@ -125,9 +137,11 @@ class ShieldedAdapter:
         self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair), self.config.base)
         self.arm_filter = None
         if self.config.arms is not None:
+            w = self.config.wbc
+            arms = replace(self.config.arms, height_velocity=w.height_rate, height_range=(w.min_height, w.max_height))
             self.arm_filter = EndEffectorFilter(protected_geometry(held, self.config.protected, pair),
                                                 list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
-                                                config=self.config.arms, use_height=False,
+                                                config=arms, use_height=True,
                                                 posture=standing_configuration()[12:])
         self._held_key = np.asarray(held, dtype=float).tobytes()
 
@@ -141,6 +155,8 @@ class ShieldedAdapter:
         self._build(observation.held_objects)
         self.velocity = np.zeros(3)
         self.arm_plan = None
+        self.height = self.config.start_height
+        self._last_dz = 0.0
         if self.memory is not None:
             self.memory.reset()
         self._yaw = None
@@ -155,12 +171,13 @@ class ShieldedAdapter:
     def _remembered(self, cloud: PointCloudObstacles, base_quat: np.ndarray | None) -> PointCloudObstacles:
         """The current cloud plus the memory, moved by the odometry of the last step: the
         translation of the executed-velocity estimate, the yaw change of the IMU quaternion
-        (of the estimate without one)."""
+        (of the estimate without one), the height change of the height estimate."""
         dt = self.config.base.dt
         yaw = None if base_quat is None else quat_yaw(np.asarray(base_quat, dtype=float))
         dyaw = self.velocity[2] * dt if yaw is None or self._yaw is None else float(np.angle(np.exp(1j * (yaw - self._yaw))))
         self._yaw = yaw
-        points = self.memory.update(cloud.valid_points, (self.velocity[0] * dt, self.velocity[1] * dt, dyaw))
+        points = self.memory.update(cloud.valid_points, (self.velocity[0] * dt, self.velocity[1] * dt, dyaw,
+                                                         self._last_dz))
         remembered = PointCloudObstacles(points, name=cloud.name)
         object.__setattr__(remembered, "n_ignored", cloud.n_ignored)
         return remembered
@@ -177,7 +194,8 @@ class ShieldedAdapter:
             cloud = self._remembered(cloud, base_quat)
         q = np.array(joint_pos, dtype=float)
         info: dict[str, Any] = {}
-        u = command.u
+        u, eta = command.u, command.eta
+        w = self.config.wbc
         if self.arm_filter is not None:
             plan = q.copy()
             if self.arm_plan is not None and np.max(np.abs(self.arm_plan - q[12:])) < self.config.resync:
@@ -185,12 +203,17 @@ class ShieldedAdapter:
             target_q = q.copy()
             target_q[12:] = command.u
             targets = self.kin.hand_positions(target_q)
-            arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, cloud)
+            arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), float(np.clip(eta, w.min_height, w.max_height)),
+                                         targets, cloud, current_height=self.height)
             u = np.asarray(arm.arm_joint_targets, dtype=float)
+            eta = float(arm.height_target)
             self.arm_plan = u.copy()
             info["arm_result"] = arm
         q[12:] = u
-        w = self.config.wbc
+        # the WBC's height reference: toward eta at most height_rate (eta clipped to its range)
+        step = w.height_rate * self.config.base.dt
+        self._last_dz = float(np.clip(np.clip(eta, w.min_height, w.max_height) - self.height, -step, step))
+        self.height += self._last_dz
         # The WBC clips to its envelope anyway; filtering the clipped command makes the
         # barrier rows hold for what is executed.
         nominal = np.array([np.clip(command.v[0], -w.max_backward, w.max_forward),
@@ -208,7 +231,7 @@ class ShieldedAdapter:
         info["feasible"] = (base is None or base.feasible) and ("arm_result" not in info or info["arm_result"].feasible)
         info["n_ignored_points"] = cloud.n_ignored
         info["shield_ms"] = (time.perf_counter() - t0) * 1e3
-        return WBCCommand(base_cmd, omega, command.eta, u), info
+        return WBCCommand(base_cmd, omega, eta, u), info
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:

@@ -102,3 +102,12 @@ def test_a_cloud_entirely_beyond_the_radius_leaves_an_empty_memory():
     far = np.array([[3.0, 0.0, 0.0], [0.0, -2.0, 0.5]])
     np.testing.assert_array_equal(memory.update(far, (0.0, 0.0, 0.0)), far)  # the current cloud: whole
     assert len(memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0))) == 0
+
+
+def test_a_height_change_moves_the_remembered_points_the_other_way():
+    memory = CloudMemory(CloudMemoryConfig())
+    memory.update(np.array([[0.5, 0.0, 0.2]]), (0.0, 0.0, 0.0))
+    out = memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0, -0.05))  # the pelvis went down 5 cm
+    np.testing.assert_allclose(out, [[0.5, 0.0, 0.25]])
+    with pytest.raises(ValueError, match="motion"):
+        memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0, np.nan))

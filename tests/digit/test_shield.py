@@ -118,3 +118,42 @@ def test_arm_filter_option_moves_the_arm_targets_and_stays_feasible():
     out, info = shield.adapt(obs, None, None)
     assert "arm_result" in info and info["feasible"] is True
     np.testing.assert_allclose(out.u, Q0[12:], atol=1e-3)         # targets = current arms: no motion
+
+
+class Crouch(Constant):
+    """Proposes standing still with the arms held, the pelvis lowered to ``eta``."""
+
+    def __init__(self, eta):
+        super().__init__(vx=0.0)
+        self.cmd = WBCCommand((0.0, 0.0), 0.0, eta, Q0[12:])
+
+
+def test_arm_filter_stops_a_crouch_above_a_table_under_the_hands():
+    from recal.digit import DigitKinematics
+
+    hands = DigitKinematics().hand_positions(Q0)
+    gap = 0.10  # table top this far below the lower hand [m]
+    # two patches under the hands, clear of the legs
+    xs, ys = np.meshgrid(np.arange(0.04, 0.32, 0.02), np.arange(0.26, 0.44, 0.02))
+    patch = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, hands[:, 2].min() - gap)], axis=1)
+    table = np.concatenate([patch, patch * [1.0, -1.0, 1.0]])
+    config = ShieldConfig(arms=EndEffectorFilterConfig(dt=0.02))
+    shield = ShieldedAdapter(Crouch(eta=0.80), config)
+    shield.reset(observation(table.astype(np.float32)))
+    heights, barriers = [], []
+    for _ in range(75):  # 1.5 s: the WBC could lower the pelvis by 0.2 m (0.25 m/s) meanwhile
+        # the table is fixed in the world: it rises in the base frame as the pelvis goes down
+        seen = table + np.array([0.0, 0.0, config.start_height - shield.height])
+        out, info = shield.adapt(observation(seen.astype(np.float32)), None, None)
+        # (the base filter, with its larger d_min, reports the hands' vertical approach as
+        # infeasible: planar motion cannot undo it; the arm filter is the one that must hold)
+        assert info["arm_result"].feasible is True
+        heights.append(shield.height)
+        # the exact clearance of the arms, hands and boxes at this step's pose and height
+        barriers.append(info["arm_result"].min_barrier)
+        assert out.eta == pytest.approx(shield.height)   # the height sent is the one the WBC reaches
+    drop = config.start_height - min(heights)
+    assert drop > 0.02                                   # it did crouch toward the table ...
+    assert min(barriers) > -1e-3                         # ... and nothing came closer than d_min
+    assert min(barriers) < 0.01                          # (it got there: the barrier was binding)
+    assert drop < 0.2 - 1e-3                             # the full 0.2 m the WBC could do was not taken
