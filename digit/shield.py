@@ -77,7 +77,10 @@ class ShieldConfig:
     the barrier under a lagging WBC) and the velocity box of the reference WBC's envelope.
     arms: an end-effector filter config to also filter the arm targets and the height (None:
     base only); its height step and range are replaced by the reference WBC's height rate and
-    range (the filter's height must be the executed one).
+    range (the filter's height must be the executed one), and the base filter then uses the
+    smaller of the two clearances: with the base's 6 cm, an arm the arm filter lets reach
+    within 3 cm of a shelf made every base step infeasible, and the base's safest command
+    backed the whole robot away from the shelf (0.26 to 0.29 m over Hard held-box reaches).
     memory: remember the clouds of the last seconds (:class:`CloudMemory`; None: the current
     cloud only). On Hard locomotion (recal student, 8 episodes each) it raised the shielded
     CF from 0.625 to 0.875 (adaptive-arm); the obstacles the arms hit are beside the robot,
@@ -134,7 +137,10 @@ class ShieldedAdapter:
     # ------------------------------------------------------------------ geometry
     def _build(self, held: np.ndarray) -> None:
         pair = (self.kin.model, self.kin.geometry)
-        self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair), self.config.base)
+        base = self.config.base
+        if self.config.arms is not None:  # one clearance for both filters (see ShieldConfig.arms)
+            base = replace(base, d_min=min(base.d_min, self.config.arms.d_min))
+        self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair), base)
         self.arm_filter = None
         if self.config.arms is not None:
             w = self.config.wbc
@@ -160,6 +166,13 @@ class ShieldedAdapter:
         if self.memory is not None:
             self.memory.reset()
         self._yaw = None
+
+    def _planned_dz(self, eta: float) -> float:
+        """The height change [m] the WBC makes this step for the commanded ``eta``: its height
+        reference moves toward eta (clipped to its range) by at most ``height_rate`` dt."""
+        w = self.config.wbc
+        step = w.height_rate * self.config.base.dt
+        return float(np.clip(np.clip(eta, w.min_height, w.max_height) - self.height, -step, step))
 
     def _track(self, command: np.ndarray) -> None:
         """Advance the executed-velocity estimate by one step of the WBC's tracking model."""
@@ -210,10 +223,6 @@ class ShieldedAdapter:
             self.arm_plan = u.copy()
             info["arm_result"] = arm
         q[12:] = u
-        # the WBC's height reference: toward eta at most height_rate (eta clipped to its range)
-        step = w.height_rate * self.config.base.dt
-        self._last_dz = float(np.clip(np.clip(eta, w.min_height, w.max_height) - self.height, -step, step))
-        self.height += self._last_dz
         # The WBC clips to its envelope anyway; filtering the clipped command makes the
         # barrier rows hold for what is executed.
         nominal = np.array([np.clip(command.v[0], -w.max_backward, w.max_forward),
@@ -223,8 +232,14 @@ class ShieldedAdapter:
             base_cmd, base = command.v, None
             omega = command.omega
         else:
-            base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, cloud, current_velocity=self.velocity)
+            # the base is filtered at the pose the arm filter planned: its arm targets and its
+            # height (the world, fixed, moves by -dz in the base frame)
+            dz = self._planned_dz(eta)
+            seen = cloud if dz == 0.0 else cloud.transformed(np.eye(3), (0.0, 0.0, -dz))
+            base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, seen, current_velocity=self.velocity)
             base_cmd, omega = base.command[:2], float(base.command[2])
+        self._last_dz = self._planned_dz(eta)
+        self.height += self._last_dz
         self._track(np.array([*np.clip(base_cmd, [-w.max_backward, -w.max_lateral], [w.max_forward, w.max_lateral]),
                               np.clip(omega, -w.max_turn, w.max_turn)]))
         info["base_result"] = base

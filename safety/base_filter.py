@@ -237,7 +237,7 @@ class BaseVelocityFilter:
         qp_ms = 0.0
         feasible, slack = True, 0.0
         u_clip = np.clip(u_nom, lb_a, ub_a)
-        if rows.inactive or (rows.G @ u_clip <= rows.h).all():
+        if self._passes(rows, u_clip):
             u = u_clip  # minimal intervention: nothing binds, the nominal passes (clipped)
         else:
             sol = solve_qp(W, -W @ u_nom, rows.G, rows.h, lb_a, ub_a, c.solver)
@@ -264,6 +264,28 @@ class BaseVelocityFilter:
             total_ms=(time.perf_counter() - t0) * 1e3,
             n_rows=len(rows.h),
         )
+
+    def _passes(self, rows, u: np.ndarray) -> bool:
+        """Whether the command u meets every row with the remainder bound of u itself.
+
+        The rows carry E for the whole velocity box (the QP may pick any command in it); for one
+        given u the remainder of the exact motion is at most ``E_u(p) = |p_xy| phi(theta_u) +
+        |v_u| dt phi(theta_u) / theta_u``, theta_u = |omega_u| dt, which is 0 for a pure
+        translation and for u = 0: standing still, or moving straight, is not refused for a
+        rotation it does not make. Dropped rows stay unbinding (E_u <= E)."""
+        if rows.inactive:
+            return True
+        Gu = rows.G @ u
+        if (Gu <= rows.h).all():
+            return True
+        c = self.config
+        theta = abs(float(u[2])) * c.dt
+        phi = _phi(theta)
+        E_u = np.hypot(rows.point[:, 0], rows.point[:, 1]) * phi
+        if theta > 0.0:
+            E_u += float(np.hypot(u[0], u[1])) * c.dt * phi / theta
+        E, _, _ = self._vertex_bounds()
+        return bool((Gu <= rows.h + E.reshape(-1).take(rows.vertex) - E_u).all())
 
     def _safest(self, rows, W, lb, ub):
         """min 1/2 eps u^T W u + 1/2 rho t^2 s.t. G u - t <= h, lb <= u <= ub, t >= 0."""

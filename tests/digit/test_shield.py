@@ -145,9 +145,10 @@ def test_arm_filter_stops_a_crouch_above_a_table_under_the_hands():
         # the table is fixed in the world: it rises in the base frame as the pelvis goes down
         seen = table + np.array([0.0, 0.0, config.start_height - shield.height])
         out, info = shield.adapt(observation(seen.astype(np.float32)), None, None)
-        # (the base filter, with its larger d_min, reports the hands' vertical approach as
-        # infeasible: planar motion cannot undo it; the arm filter is the one that must hold)
-        assert info["arm_result"].feasible is True
+        # both filters keep the same clearance: the base has nothing to undo and stands still
+        assert info["feasible"] is True
+        np.testing.assert_array_equal(out.v, [0.0, 0.0])
+        assert out.omega == 0.0
         heights.append(shield.height)
         # the exact clearance of the arms, hands and boxes at this step's pose and height
         barriers.append(info["arm_result"].min_barrier)
