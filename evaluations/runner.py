@@ -96,9 +96,12 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     monitor = ClearanceMonitor(sim)
     metrics = EpisodeMetrics(sim.config.control_dt, SAFE_CLEARANCE[episode.kind])
     fell = False
+    start = sim.state().base_pose[:2].copy()
+    drift = 0.0
     t0 = time.perf_counter()
     for _, _, command, _, result, obs in play(episode, sim, adapter):
         state = sim.state()
+        drift = max(drift, float(np.hypot(*(state.base_pose[:2] - start))))
         if episode.kind == "locomotion":
             c, s = np.cos(state.base_pose[3]), np.sin(state.base_pose[3])
             vx, vy = state.base_vel[:2]
@@ -113,6 +116,9 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     record.update(metrics.record())
     record["fell"] = fell
     record["progress"] = float(episode.progress()) if episode.kind == "locomotion" else None
+    # reach: the base is asked to stand still (targets are in the base frame, so the hand
+    # deviation alone would not show a base that walks away from the shelf)
+    record["base_drift_m"] = drift if episode.kind != "locomotion" else None
     record["wall_s"] = time.perf_counter() - t0
     if is_student(method):
         record["student"] = student_provenance(method)

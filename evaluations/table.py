@@ -30,7 +30,10 @@ def cell_statistics(records: list[dict]) -> dict:
     for key, rs in groups.items():
         cf = np.array([r["cf"] for r in rs], dtype=float)
         devs = [r["dev"] for r in rs if r["dev"] is not None]
+        drift = [r["base_drift_m"] for r in rs if r.get("base_drift_m") is not None]
         out[key] = {
+            "drift": float(np.mean(drift)) if drift else None,
+            "drift_max": float(np.max(drift)) if drift else None,
             "cf": float(cf.mean()),
             "cf_se": float(cf.std(ddof=1) / np.sqrt(len(cf))) if len(cf) > 1 else 0.0,
             "dev": float(np.mean(devs)) if devs else None,
@@ -54,7 +57,10 @@ def merge_seeds(cells: list[dict]) -> dict:
         return dict(cells[0], cf_seed_std=None)
     cf = np.array([c["cf"] for c in cells])
     devs = [c["dev"] for c in cells if c["dev"] is not None]
+    drift = [c["drift"] for c in cells if c.get("drift") is not None]
+    drift_max = [c["drift_max"] for c in cells if c.get("drift_max") is not None]
     return {"cf": float(cf.mean()), "cf_seed_std": float(cf.std(ddof=1)), "dev": float(np.mean(devs)) if devs else None,
+            "drift": float(np.mean(drift)) if drift else None, "drift_max": max(drift_max) if drift_max else None,
             "n": sum(c["n"] for c in cells), "stalled": sum(c["stalled"] for c in cells), "seeds": len(cells)}
 
 
@@ -129,5 +135,19 @@ def format_table(records: list[dict], command: str | None = None) -> str:
             for label, members in rows.items():
                 cells = [("-" if (s := cell(t, level, members)) is None else f"{s['stalled']}/{s['n']}")
                          for t in loco]
+                lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
+    reach = [t for t in tasks if any(r.get("base_drift_m") is not None for r in records if r["task"] == t)]
+    if reach:
+        lines.append("")
+        lines.append("Base drift in the reach tasks (the base is asked to stand still; the hand targets are in the "
+                     "base frame, so Dev alone would not show a base that moves away): mean / largest planar "
+                     "distance [m] of the base from its start, per episode, of each cell's:")
+        lines.append("")
+        lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in reach) + " |")
+        lines.append("|" + "---|" * (2 + len(reach)))
+        for level in levels:
+            for label, members in rows.items():
+                cells = [("-" if (s := cell(t, level, members)) is None or s["drift"] is None
+                          else f"{s['drift']:.3f} / {s['drift_max']:.3f}") for t in reach]
                 lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -94,3 +94,18 @@ def test_method_names_with_training_seeds_are_parsed_and_checked():
     for bad in ("teacher@1", "recal@x", "nope"):
         with pytest.raises(ValueError, match="methods"):
             parse_method(bad)
+
+
+def test_reach_base_drift_is_tabled_per_cell_mean_and_largest():
+    records = [{"task": "reach", "level": "hard", "method": m, "seed": s, "cf": 1, "dev": 0.01, "progress": None,
+                "base_drift_m": d} for m, ds in (("teacher", (0.0, 0.0)), ("recal+shield", (0.1, 0.3)))
+               for s, d in enumerate(ds)]
+    records.append({"task": "reach", "level": "hard", "method": "blind", "seed": 0, "cf": 0, "dev": 0.02})  # older record
+    stats = cell_statistics(records)
+    assert stats[("reach", "hard", "recal+shield")]["drift"] == pytest.approx(0.2)
+    assert stats[("reach", "hard", "recal+shield")]["drift_max"] == pytest.approx(0.3)
+    assert stats[("reach", "hard", "blind")]["drift"] is None
+    table = format_table(records)
+    drift_rows = table.split("Base drift")[1].splitlines()
+    assert "| Hard | recal+shield | 0.200 / 0.300 |" in drift_rows
+    assert "| Hard | blind | - |" in drift_rows

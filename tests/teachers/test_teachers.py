@@ -83,3 +83,4 @@ def test_reach_teacher_is_collision_free_where_blind_reaching_collides(kin):
         r = run_episode("reach-held", "hard", s, "teacher", kin)
         assert r["cf"] == 1
         assert r["dev"] is not None and r["dev"] < 0.2
+        assert r["base_drift_m"] < 0.02  # the teacher commands no base motion (the servo base sways ~5 mm)
