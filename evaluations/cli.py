@@ -50,7 +50,8 @@ def _cmd_distill(args) -> int:
     record = run_distill(args.encoder, args.seed, args.data, args.out, args.iterations, resume=args.resume,
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
-                         train_points=args.train_points, blind_input=args.blind_input, init=args.init)
+                         train_points=args.train_points, blind_input=args.blind_input, init=args.init,
+                         distance_bias=args.distance_bias)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
@@ -201,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--blind-input", action=argparse.BooleanOptionalAction, default=True,
                       help="the student reads the blind IK command and adds its arm head to it (default); "
                            "--no-blind-input: residual on the current arm joints (the first students)")
+    dist.add_argument("--distance-bias", action="store_true",
+                      help="recal encoder: each attention head adds a learned -s |p - x|^2 locality bias "
+                           "(RecalEncoder distance_bias)")
     dist.add_argument("--init", default=None,
                       help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
                            "schedule), e.g. the previous DAgger round's student")

@@ -82,6 +82,8 @@ class RecurrentPolicy(nn.Module):
     def from_spec(cls, spec: dict[str, Any]) -> "RecurrentPolicy":
         spec = dict(spec)
         spec.setdefault("blind_input", False)   # checkpoints from before the blind input
+        if spec.get("encoder") == "recal":         # ... and from before the distance bias
+            spec["encoder_kwargs"] = {"distance_bias": False, **(spec.get("encoder_kwargs") or {})}
         return cls(spec.pop("encoder"), encoder_kwargs=spec.pop("encoder_kwargs", None), **spec)
 
     @property

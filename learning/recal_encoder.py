@@ -6,6 +6,12 @@
     z_i = q_i + W_o sum_j a_ij W_v e_j,   z_i += FFN(z_i)          (per head, concatenated)
     out = MLP_c( [z_1 W_c, ..., z_37 W_c, query_mask] )            a flat vector
 
+With ``distance_bias`` each head adds ``-s_h |p_j - x_i|^2`` to the logits (``s_h = softplus``
+of a learned scalar, starting at 1 / (2 * 0.3 m)^2): the locality prior of "which obstacle
+is near which robot point", which absolute-position dot products must otherwise learn from
+data; a head can still widen (s_h -> 0) to look at distant geometry along the motion. The
+sink gets no bias.
+
 The sink is a learned key/value pair that is always valid: a query with nothing relevant
 nearby can put its attention there, so the weights over real points may sum to less than 1,
 and a query still gets a finite feature when every point is masked. Masked points get zero
@@ -48,11 +54,15 @@ class RecalEncoder(nn.Module):
     name = "recal"
 
     def __init__(self, d_model: int = 64, heads: int = 4, query_dim: int = 16, out_dim: int = 128,
-                 n_queries: int = N_QUERIES):
+                 n_queries: int = N_QUERIES, distance_bias: bool = False):
         super().__init__()
         if d_model % heads:
             raise ValueError(f"d_model: {d_model} is not divisible by heads={heads}")
-        self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries)
+        self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries,
+                           distance_bias=bool(distance_bias))
+        self.distance_bias = bool(distance_bias)
+        if self.distance_bias:  # softplus^-1 of 1 / (2 * 0.3^2) per head
+            self.distance_scale = nn.Parameter(torch.full((heads,), math.log(math.expm1(1.0 / (2 * 0.3**2)))))
         self.d_model, self.heads, self.n_queries, self.out_dim = d_model, heads, n_queries, out_dim
         self.point_mlp = mlp([3, d_model, d_model])
         self.query_mlp = mlp([3, d_model, d_model])
@@ -91,11 +101,21 @@ class RecalEncoder(nn.Module):
         kh, vh = self._heads(k), self._heads(v)
         valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
         attn_mask = valid[:, None, None, :]                               # (B, 1, 1, N+1)
+        if self.distance_bias:
+            # -s_h |p_j - x_i|^2 on the points, 0 on the sink, -inf where masked: (B, H, M, N+1)
+            d2 = (queries.square().sum(-1, keepdim=True) + points.square().sum(-1).unsqueeze(1)
+                  - 2.0 * queries @ points.transpose(1, 2)).clamp_min(0.0)  # (B, M, N)
+            d2 = torch.cat([d2, d2.new_zeros(b, d2.shape[1], 1)], dim=-1)
+            bias = -F.softplus(self.distance_scale).view(1, -1, 1, 1) * d2.unsqueeze(1)
+            attn_mask = bias.masked_fill(~attn_mask, float("-inf"))
 
         weights = None
         if return_attention:
             scores = qh @ kh.transpose(-2, -1) / math.sqrt(qh.shape[-1])
-            scores = scores.masked_fill(~attn_mask, float("-inf"))
+            if self.distance_bias:
+                scores = scores + attn_mask
+            else:
+                scores = scores.masked_fill(~attn_mask, float("-inf"))
             weights = scores.softmax(dim=-1)                               # (B, H, M, N+1)
             ctx = weights @ vh
         else:

@@ -6,6 +6,8 @@ import torch
 from recal.learning import PointNetEncoder, RecalEncoder, VoxelEncoder, make_encoder
 
 ENCODER_NAMES = ("recal", "pointnet", "voxel")
+#: every encoder, and RECAL with the attention distance bias too
+VARIANTS = (("recal", {}), ("recal", {"distance_bias": True}), ("pointnet", {}), ("voxel", {}))
 
 
 def _args(batch):
@@ -44,16 +46,17 @@ def _garble_masked(batch, seed=1):
     return out
 
 
-@pytest.mark.parametrize("name", ENCODER_NAMES)
-def test_masked_points_and_queries_do_not_change_the_output(name, make_batch):
-    enc = make_encoder(name).eval()
+@pytest.mark.parametrize("name,kwargs", VARIANTS)
+def test_masked_points_and_queries_do_not_change_the_output(name, kwargs, make_batch):
+    enc = make_encoder(name, **kwargs).eval()
     batch = make_batch(b=2, n=60, valid=0.5)
     torch.testing.assert_close(enc(*_args(_garble_masked(batch))), enc(*_args(batch)), rtol=0, atol=1e-6)
 
 
-def test_recal_output_depends_on_valid_points_and_active_queries(make_batch):
+@pytest.mark.parametrize("bias", [False, True])
+def test_recal_output_depends_on_valid_points_and_active_queries(bias, make_batch):
     """The masking test above is only meaningful if the inputs do matter."""
-    enc = RecalEncoder().eval()
+    enc = RecalEncoder(distance_bias=bias).eval()
     batch = make_batch(b=1, n=60)
     base = enc(*_args(batch))
     moved = dict(batch, points=batch["points"] + 0.3 * batch["points_mask"].unsqueeze(-1))
@@ -63,8 +66,9 @@ def test_recal_output_depends_on_valid_points_and_active_queries(make_batch):
     assert not torch.allclose(enc(*_args(dict(batch, query_mask=qmask))), base, atol=1e-5)
 
 
-def test_the_sink_lets_a_query_attend_to_nothing(make_batch):
-    enc = RecalEncoder().eval()
+@pytest.mark.parametrize("bias", [False, True])
+def test_the_sink_lets_a_query_attend_to_nothing(bias, make_batch):
+    enc = RecalEncoder(distance_bias=bias).eval()
     batch = make_batch(b=2, n=30)
     w = enc.attention(*_args(batch))                   # (B, 37, N + 1)
     active = batch["query_mask"]
@@ -80,17 +84,18 @@ def test_the_sink_lets_a_query_attend_to_nothing(make_batch):
     torch.testing.assert_close(weights[..., -1], torch.ones_like(weights[..., -1]))
 
 
-def test_explicit_attention_path_matches_the_fused_kernel(make_batch):
-    enc = RecalEncoder().eval()
+@pytest.mark.parametrize("bias", [False, True])
+def test_explicit_attention_path_matches_the_fused_kernel(bias, make_batch):
+    enc = RecalEncoder(distance_bias=bias).eval()
     batch = make_batch(b=2, n=45)
     fused = enc(*_args(batch))
     explicit, _ = enc(*_args(batch), return_attention=True)
     torch.testing.assert_close(explicit, fused, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("cls", (RecalEncoder, PointNetEncoder, VoxelEncoder))
-def test_point_order_does_not_matter(cls, make_batch):
-    enc = cls().eval()
+@pytest.mark.parametrize("name,kwargs", VARIANTS)
+def test_point_order_does_not_matter(name, kwargs, make_batch):
+    enc = make_encoder(name, **kwargs).eval()
     batch = make_batch(b=2, n=64)
     perm = torch.randperm(64)
     shuffled = dict(batch, points=batch["points"][:, perm], points_mask=batch["points_mask"][:, perm])
@@ -118,3 +123,29 @@ def test_voxel_grid_counts_distinct_cells_per_batch_item():
     mask = torch.tensor([[True, True, True], [True, False, False]])
     occ = enc.voxelize(points, mask)
     assert occ[0].sum() == 2.0 and occ[1].sum() == 1.0
+
+
+def test_distance_bias_pulls_attention_toward_the_nearest_points(make_batch):
+    """With the bias (and nothing learned yet) a query attends more to points near it."""
+    batch = make_batch(b=1, n=200)
+    enc = RecalEncoder(distance_bias=True).eval()
+    with torch.no_grad():
+        enc.distance_scale.fill_(4.0)  # softplus(4) ~ 4 per m^2
+        w = enc.attention(*_args(batch))[0, :, :-1]                 # (37, N)
+    q, p = batch["queries"][0], batch["points"][0]
+    d = torch.cdist(q, p)
+    valid, active = batch["points_mask"][0], batch["query_mask"][0]
+    for i in torch.nonzero(active).flatten().tolist():
+        near = valid & (d[i] <= d[i][valid].median())
+        far = valid & ~near
+        assert w[i][near].sum() > w[i][far].sum()
+
+
+def test_checkpoints_from_before_the_distance_bias_load_without_it():
+    from recal.learning import RecurrentPolicy
+
+    spec = RecurrentPolicy("recal").spec()
+    spec["encoder_kwargs"].pop("distance_bias")       # what an older checkpoint stored
+    assert RecurrentPolicy.from_spec(spec).encoder.distance_bias is False
+    biased = RecurrentPolicy("recal", encoder_kwargs={"distance_bias": True})
+    assert RecurrentPolicy.from_spec(biased.spec()).encoder.distance_bias is True
