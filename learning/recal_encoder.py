@@ -34,6 +34,9 @@ from torch import nn
 from recal.digit.types import N_QUERIES
 
 
+GEOMETRY = 5  # query/key dimensions per head that carry the distance bias
+
+
 def mlp(sizes: list[int], activate_last: bool = False) -> nn.Sequential:
     """Linear layers with ELU between them (and after the last when ``activate_last``)."""
     layers: list[nn.Module] = []
@@ -61,6 +64,12 @@ class RecalEncoder(nn.Module):
         self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries,
                            distance_bias=bool(distance_bias))
         self.distance_bias = bool(distance_bias)
+        head_dim = d_model // heads
+        # with the distance bias, GEOMETRY of each head's query/key dimensions are the fixed
+        # [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1] (see forward) and the learned part is narrower
+        self.key_dim = head_dim - (GEOMETRY if self.distance_bias else 0)
+        if self.key_dim < 1:
+            raise ValueError(f"d_model: {d_model} / heads={heads} leaves no learned key dimension with distance_bias")
         if self.distance_bias:  # softplus^-1 of 1 / (2 * 0.3^2) per head
             self.distance_scale = nn.Parameter(torch.full((heads,), math.log(math.expm1(1.0 / (2 * 0.3**2)))))
         self.d_model, self.heads, self.n_queries, self.out_dim = d_model, heads, n_queries, out_dim
@@ -68,8 +77,8 @@ class RecalEncoder(nn.Module):
         self.query_mlp = mlp([3, d_model, d_model])
         self.query_identity = nn.Parameter(torch.randn(n_queries, d_model) * 0.1)
         # One fused projection for K and V of the points; Q from the queries.
-        self.q_proj = nn.Linear(d_model, d_model)
-        self.kv_proj = nn.Linear(d_model, 2 * d_model)
+        self.q_proj = nn.Linear(d_model, heads * self.key_dim)
+        self.kv_proj = nn.Linear(d_model, heads * self.key_dim + d_model)
         self.out_proj = nn.Linear(d_model, d_model)
         self.sink = nn.Parameter(torch.randn(1, d_model) * 0.1)
         self.ffn = mlp([d_model, 2 * d_model, d_model])
@@ -78,8 +87,8 @@ class RecalEncoder(nn.Module):
         self.compress = mlp([n_queries * (query_dim + 1), 256, out_dim], activate_last=True)
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, _ = x.shape
-        return x.view(b, n, self.heads, self.d_model // self.heads).transpose(1, 2)
+        b, n, width = x.shape
+        return x.view(b, n, self.heads, width // self.heads).transpose(1, 2)
 
     def forward(self, points: torch.Tensor, points_mask: torch.Tensor, queries: torch.Tensor,
                 query_mask: torch.Tensor, return_attention: bool = False):
@@ -93,33 +102,37 @@ class RecalEncoder(nn.Module):
 
         e = self.point_mlp(points)                                        # (B, N, d)
         q = self.query_mlp(queries) + self.query_identity                 # (B, M, d)
-        k, v = F.linear(e, self.kv_proj.weight, self.kv_proj.bias).chunk(2, dim=-1)
-        sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).chunk(2, dim=-1)
+        split = (self.heads * self.key_dim, self.d_model)
+        k, v = F.linear(e, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
+        sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
         k = torch.cat([k, sink_k.expand(b, 1, -1)], dim=1)                # (B, N+1, d)
         v = torch.cat([v, sink_v.expand(b, 1, -1)], dim=1)
         qh = self._heads(F.linear(q, self.q_proj.weight, self.q_proj.bias))
         kh, vh = self._heads(k), self._heads(v)
         valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
         attn_mask = valid[:, None, None, :]                               # (B, 1, 1, N+1)
+        scale = None
         if self.distance_bias:
-            # -s_h |p_j - x_i|^2 on the points, 0 on the sink, -inf where masked: (B, H, M, N+1)
-            d2 = (queries.square().sum(-1, keepdim=True) + points.square().sum(-1).unsqueeze(1)
-                  - 2.0 * queries @ points.transpose(1, 2)).clamp_min(0.0)  # (B, M, N)
-            d2 = torch.cat([d2, d2.new_zeros(b, d2.shape[1], 1)], dim=-1)
-            bias = -F.softplus(self.distance_scale).view(1, -1, 1, 1) * d2.unsqueeze(1)
-            attn_mask = bias.masked_fill(~attn_mask, float("-inf"))
+            # -s_h |p - x|^2 = [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1]: the last GEOMETRY dimensions
+            # of each head's query and key (the sink's are 0: no bias). Query, key and value
+            # keep one head width, which CPU's fused kernel needs.
+            h = self.heads
+            s_h = F.softplus(self.distance_scale).view(1, h, 1, 1)
+            qa = torch.cat([queries, torch.ones_like(queries[..., :1]), queries.square().sum(-1, keepdim=True)], -1)
+            ka = torch.cat([2.0 * points, -points.square().sum(-1, keepdim=True), -torch.ones_like(points[..., :1])], -1)
+            ka = torch.cat([ka, ka.new_zeros(b, 1, GEOMETRY)], dim=1)      # (B, N+1, GEOMETRY)
+            qh = torch.cat([qh * (1.0 / math.sqrt(self.key_dim)), qa.unsqueeze(1).expand(-1, h, -1, -1)], -1)
+            kh = torch.cat([kh, s_h * ka.unsqueeze(1)], -1)
+            scale = 1.0
 
         weights = None
         if return_attention:
-            scores = qh @ kh.transpose(-2, -1) / math.sqrt(qh.shape[-1])
-            if self.distance_bias:
-                scores = scores + attn_mask
-            else:
-                scores = scores.masked_fill(~attn_mask, float("-inf"))
+            scores = qh @ kh.transpose(-2, -1) * (1.0 / math.sqrt(qh.shape[-1]) if scale is None else scale)
+            scores = scores.masked_fill(~attn_mask, float("-inf"))
             weights = scores.softmax(dim=-1)                               # (B, H, M, N+1)
             ctx = weights @ vh
         else:
-            ctx = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
+            ctx = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask, scale=scale)
         ctx = ctx.transpose(1, 2).reshape(b, self.n_queries, self.d_model)
         z = q + F.linear(ctx, self.out_proj.weight, self.out_proj.bias)
         z = z + self.ffn(self.norm(z))
