@@ -79,8 +79,8 @@ class ShieldConfig:
     base only); its height step and range are replaced by the reference WBC's height rate and
     range (the filter's height must be the executed one), and the base filter then uses the
     smaller of the two clearances: with the base's 6 cm, an arm the arm filter lets reach
-    within 3 cm of a shelf made every base step infeasible, and the base's safest command
-    backed the whole robot away from the shelf (0.26 to 0.29 m over Hard held-box reaches).
+    within 3 cm of a shelf made the base step infeasible, and the base's safest command
+    backed the whole robot away from the shelf (at up to 1.2 m/s, during a stationary reach).
     memory: remember the clouds of the last seconds (:class:`CloudMemory`; None: the current
     cloud only). On Hard locomotion (recal student, 8 episodes each) it raised the shielded
     CF from 0.625 to 0.875 (adaptive-arm); the obstacles the arms hit are beside the robot,
