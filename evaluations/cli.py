@@ -202,9 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--blind-input", action=argparse.BooleanOptionalAction, default=True,
                       help="the student reads the blind IK command and adds its arm head to it (default); "
                            "--no-blind-input: residual on the current arm joints (the first students)")
-    dist.add_argument("--distance-bias", action="store_true",
+    dist.add_argument("--distance-bias", action=argparse.BooleanOptionalAction, default=True,
                       help="recal encoder: each attention head adds a learned -s |p - x|^2 locality bias "
-                           "(RecalEncoder distance_bias)")
+                           "(default; --no-distance-bias: the first RECAL students' plain dot-product attention)")
     dist.add_argument("--init", default=None,
                       help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
                            "schedule), e.g. the previous DAgger round's student")

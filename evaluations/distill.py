@@ -54,12 +54,13 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
                 argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
-                init: str | None = None, distance_bias: bool = False) -> dict:
+                init: str | None = None, distance_bias: bool = True) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
     blind_input: the student reads the blind IK command (``RecurrentPolicy``); init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
-    distance_bias: the RECAL encoder's attention locality bias (``RecalEncoder``).
+    distance_bias: the RECAL encoder's attention locality bias (``RecalEncoder``; ignored by the
+    other encoders).
     """
     import torch
 
@@ -70,8 +71,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {encoder!r}")
     if iterations < 1:
         raise ValueError(f"iterations: must be at least 1, got {iterations}")
-    if distance_bias and encoder != "recal":
-        raise ValueError(f"distance_bias: only the recal encoder has attention, not {encoder!r}")
+
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     out_dir = Path(out)
@@ -97,7 +97,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 raise ValueError(f"init: {init} holds a {policy.encoder.name!r} student, not {encoder!r}")
             policy.load_state_dict(ckpt["model"])
         else:
-            kwargs = {"distance_bias": True} if distance_bias else None
+            kwargs = {"distance_bias": bool(distance_bias)} if encoder == "recal" else None
             policy = RecurrentPolicy(encoder, blind_input=blind_input, encoder_kwargs=kwargs)
         trainer = DistillationTrainer(policy, dataset, config, log_dir=str(out_dir))
     start = trainer.iteration

@@ -6,7 +6,7 @@
     z_i = q_i + W_o sum_j a_ij W_v e_j,   z_i += FFN(z_i)          (per head, concatenated)
     out = MLP_c( [z_1 W_c, ..., z_37 W_c, query_mask] )            a flat vector
 
-With ``distance_bias`` each head adds ``-s_h |p_j - x_i|^2`` to the logits (``s_h = softplus``
+With ``distance_bias`` (the default) each head adds ``-s_h |p_j - x_i|^2`` to the logits (``s_h = softplus``
 of a learned scalar, starting at 1 / (2 * 0.3 m)^2): the locality prior of "which obstacle
 is near which robot point", which absolute-position dot products must otherwise learn from
 data; a head can still widen (s_h -> 0) to look at distant geometry along the motion. The
@@ -57,7 +57,7 @@ class RecalEncoder(nn.Module):
     name = "recal"
 
     def __init__(self, d_model: int = 64, heads: int = 4, query_dim: int = 16, out_dim: int = 128,
-                 n_queries: int = N_QUERIES, distance_bias: bool = False):
+                 n_queries: int = N_QUERIES, distance_bias: bool = True):
         super().__init__()
         if d_model % heads:
             raise ValueError(f"d_model: {d_model} is not divisible by heads={heads}")

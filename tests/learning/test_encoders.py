@@ -6,8 +6,8 @@ import torch
 from recal.learning import PointNetEncoder, RecalEncoder, VoxelEncoder, make_encoder
 
 ENCODER_NAMES = ("recal", "pointnet", "voxel")
-#: every encoder, and RECAL with the attention distance bias too
-VARIANTS = (("recal", {}), ("recal", {"distance_bias": True}), ("pointnet", {}), ("voxel", {}))
+#: every encoder, and RECAL without its attention distance bias too (the first students)
+VARIANTS = (("recal", {}), ("recal", {"distance_bias": False}), ("pointnet", {}), ("voxel", {}))
 
 
 def _args(batch):
