@@ -223,6 +223,7 @@ class ShieldedAdapter:
             self.arm_plan = u.copy()
             info["arm_result"] = arm
         q[12:] = u
+        dz = self._planned_dz(eta)  # what the WBC's height does this step
         # The WBC clips to its envelope anyway; filtering the clipped command makes the
         # barrier rows hold for what is executed.
         nominal = np.array([np.clip(command.v[0], -w.max_backward, w.max_forward),
@@ -234,12 +235,11 @@ class ShieldedAdapter:
         else:
             # the base is filtered at the pose the arm filter planned: its arm targets and its
             # height (the world, fixed, moves by -dz in the base frame)
-            dz = self._planned_dz(eta)
             seen = cloud if dz == 0.0 else cloud.transformed(np.eye(3), (0.0, 0.0, -dz))
             base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, seen, current_velocity=self.velocity)
             base_cmd, omega = base.command[:2], float(base.command[2])
-        self._last_dz = self._planned_dz(eta)
-        self.height += self._last_dz
+        self._last_dz = dz
+        self.height += dz
         self._track(np.array([*np.clip(base_cmd, [-w.max_backward, -w.max_lateral], [w.max_forward, w.max_lateral]),
                               np.clip(omega, -w.max_turn, w.max_turn)]))
         info["base_result"] = base

@@ -67,6 +67,17 @@ def _phi(t: float) -> float:
     return float(np.expm1(t) - t)
 
 
+def _se2_phi(theta: float) -> tuple[float, float]:
+    """(phi(theta), phi(theta) / theta) of the SE(2) remainder for a turn of theta [rad]."""
+    phi = _phi(theta)
+    return phi, (phi / theta if theta > 0 else 0.0)
+
+
+def _se2_remainder(rxy, speed: float, dt: float, phi: float, phi_lin: float):
+    """E [m] = |p_xy| phi(theta) + |v| dt phi(theta) / theta (see the module docstring)."""
+    return rxy * phi + speed * dt * phi_lin
+
+
 def _as_obstacle_lists(obstacles):
     prims, clouds = [], []
     if obstacles is None:
@@ -123,9 +134,8 @@ class BaseVelocityFilter:
     @staticmethod
     def _motion_bounds_of(c):
         vmax = np.asarray(c.v_max, float)
-        theta = vmax[2] * c.dt
-        phi = _phi(theta)
-        return phi, (phi / theta if theta > 0 else 0.0), float(np.hypot(vmax[0], vmax[1])), float(vmax[2])
+        phi, phi_lin = _se2_phi(vmax[2] * c.dt)
+        return phi, phi_lin, float(np.hypot(vmax[0], vmax[1])), float(vmax[2])
 
     def _box_constants(self):
         """(-v_max, v_max, a_max dt or None, W) for the current config (cached; read-only)."""
@@ -140,7 +150,7 @@ class BaseVelocityFilter:
     def _second_order(self, p: np.ndarray) -> np.ndarray:
         """E(p) [m]: remainder of the linear point displacement over one step."""
         phi, phi_lin, v_b, _ = self._motion_bounds()
-        return np.hypot(p[..., 0], p[..., 1]) * phi + v_b * self.config.dt * phi_lin
+        return _se2_remainder(np.hypot(p[..., 0], p[..., 1]), v_b, self.config.dt, phi, phi_lin)
 
     def _max_displacement(self, p: np.ndarray) -> np.ndarray:
         """Bound [m] on |linear displacement| + E of a point over one step, for any command."""
@@ -158,7 +168,7 @@ class BaseVelocityFilter:
             return cache[2]
         phi, phi_lin, v_b, w_max = self._motion_bounds()
         rxy = np.hypot(V[..., 0], V[..., 1])  # (G, 8)
-        E = rxy * phi + v_b * c.dt * phi_lin
+        E = _se2_remainder(rxy, v_b, c.dt, phi, phi_lin)
         smax = c.dt * (v_b + w_max * rxy) + E
         reach = smax + E
         if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
@@ -279,11 +289,8 @@ class BaseVelocityFilter:
         if (Gu <= rows.h).all():
             return True
         c = self.config
-        theta = abs(float(u[2])) * c.dt
-        phi = _phi(theta)
-        E_u = np.hypot(rows.point[:, 0], rows.point[:, 1]) * phi
-        if theta > 0.0:
-            E_u += float(np.hypot(u[0], u[1])) * c.dt * phi / theta
+        phi, phi_lin = _se2_phi(abs(float(u[2])) * c.dt)
+        E_u = _se2_remainder(np.hypot(rows.point[:, 0], rows.point[:, 1]), float(np.hypot(u[0], u[1])), c.dt, phi, phi_lin)
         E, _, _ = self._vertex_bounds()
         return bool((Gu <= rows.h + E.reshape(-1).take(rows.vertex) - E_u).all())
 

@@ -258,9 +258,10 @@ class EndEffectorFilter:
         key = tuple(geo.names)
         cache = getattr(self, "_support_cache", None)
         if cache is None or cache[0] != key:
-            slot = geo.geometry_joint_slot
-            fast = bool(geo._fast_jacobian[slot.take(self._mask_index)].all())
-            support = np.ascontiguousarray(geo._support[slot][:, self._columns], dtype=float) if fast else None
+            per_primitive = [geo.joint_support(int(j)) for j in geo.parent_joints]
+            fast = all(per_primitive[i][1] for i in self._mask_index.tolist())
+            support = (np.ascontiguousarray(np.array([sup for sup, _ in per_primitive])[:, self._columns], dtype=float)
+                       if fast else None)
             cache = self._support_cache = (key, support)
         return cache[1]
 

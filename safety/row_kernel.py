@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-MAX_VERTICES = 8  # core-vertex slots per primitive (see geometry)
+from .geometry import MAX_VERTICES  # core-vertex slots per primitive
 
 
 @nb.njit(cache=True)
