@@ -51,7 +51,7 @@ def _cmd_distill(args) -> int:
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
                          train_points=args.train_points, blind_input=args.blind_input, init=args.init,
-                         distance_bias=args.distance_bias)
+                         distance_bias=args.distance_bias, stationary_base_weight=args.stationary_base_weight)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--distance-bias", action=argparse.BooleanOptionalAction, default=True,
                       help="recal encoder: each attention head adds a learned -s |p - x|^2 locality bias "
                            "(default; --no-distance-bias: the first RECAL students' plain dot-product attention)")
+    dist.add_argument("--stationary-base-weight", type=float, default=10.0,
+                      help="factor on the base velocity's loss weight on steps whose command stands the base still "
+                           "(the stationary reaches; default 10; 1: the first students' weighting)")
     dist.add_argument("--init", default=None,
                       help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
                            "schedule), e.g. the previous DAgger round's student")

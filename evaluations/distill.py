@@ -16,6 +16,7 @@ commands that produced it (collection and distillation) and the data summary.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shlex
 import sys
@@ -54,13 +55,13 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
                 argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
-                init: str | None = None, distance_bias: bool = True) -> dict:
+                init: str | None = None, distance_bias: bool = True, stationary_base_weight: float = 10.0) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
     blind_input: the student reads the blind IK command (``RecurrentPolicy``); init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
     distance_bias: the RECAL encoder's attention locality bias (``RecalEncoder``; ignored by the
-    other encoders).
+    other encoders); stationary_base_weight: ``DistillConfig.stationary_base_weight``.
     """
     import torch
 
@@ -71,6 +72,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {encoder!r}")
     if iterations < 1:
         raise ValueError(f"iterations: must be at least 1, got {iterations}")
+    if not math.isfinite(stationary_base_weight) or stationary_base_weight < 0:
+        raise ValueError(f"stationary_base_weight: must be finite and >= 0, got {stationary_base_weight}")
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -89,7 +92,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     else:
         config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
-                               train_points=train_points)
+                               train_points=train_points, stationary_base_weight=stationary_base_weight)
         if init:
             ckpt = load_checkpoint(init)
             policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])

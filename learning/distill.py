@@ -7,7 +7,11 @@ above): quadratic for errors under 0.1 (m/s, rad/s, m, rad), linear beyond, so r
 corrections do not dominate the gradient. m_t masks padding; w_tk are the per-component
 weights the writer stored (``label_weight``): larger where the teacher deflects the base or
 moves a hand away from the blind command, the rare events that matter (paper, Student
-Distillation).
+Distillation). On steps whose command asks the base to stand still (v = omega = 0: the
+stationary reach tasks) the base components' weights are multiplied by
+``stationary_base_weight``: there the label is exactly zero, and a small velocity error that
+Huber prices low (0.05 m/s costs 0.0125) integrates into a base that walks away from its
+spot (0.05 m/s over a 12 s reach is 0.6 m).
 
 Truncated BPTT with carried state: the batch is ``batch_size`` lanes, each walking through
 one episode's chunks in order. The LSTM state is carried (detached) from one chunk to the
@@ -57,6 +61,17 @@ def label_weight(blind_vector, teacher_vector, gain: float = 4.0, base_scale: fl
     return w
 
 
+def stationary_weighting(weight: torch.Tensor, command: torch.Tensor, factor: float) -> torch.Tensor:
+    """``weight`` (..., 12) with its base components (v_x, v_y, omega) times ``factor`` on the
+    steps whose ``command`` (..., 11) asks the base to stand still (v = omega = 0)."""
+    if factor == 1.0:
+        return weight
+    still = (command[..., 0:3] == 0).all(-1, keepdim=True)
+    scale = torch.ones_like(weight)
+    scale[..., 0:3] = torch.where(still, weight.new_tensor(float(factor)), weight.new_tensor(1.0))
+    return weight * scale
+
+
 def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Generator | None = None
                      ) -> dict[str, torch.Tensor]:
     """``batch`` with ``points`` / ``points_mask`` (B, T, N, ...) cut to n random points per
@@ -87,7 +102,9 @@ class DistillConfig:
     the first step; log_every / checkpoint_every in iterations (0 = never); train_points: if
     set, each training step sees a random subset of that many cloud points (valid points
     first), a cheaper step and a point-dropout augmentation (every encoder is invariant to
-    the points' order and count, so the student still deploys on the full cloud)."""
+    the points' order and count, so the student still deploys on the full cloud);
+    stationary_base_weight: factor on the base components' loss weights on steps whose command
+    has v = omega = 0 (1: the paper's weighting alone)."""
 
     batch_size: int = 16
     chunk_len: int = 64
@@ -104,6 +121,7 @@ class DistillConfig:
     progress: bool = True
     device: str = "cpu"
     train_points: int | None = None
+    stationary_base_weight: float = 10.0
 
 
 class _CsvLog:
@@ -185,7 +203,8 @@ class DistillationTrainer:
         pred, hidden = self.policy(feats, hidden, reset=batch["chunk"] == 0)
         mask = batch["mask"].to(pred.dtype).unsqueeze(-1)
         per = F.smooth_l1_loss(pred, batch["label"], reduction="none", beta=self.config.huber_beta)
-        loss = (per * batch["weight"] * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1.0)
+        weight = stationary_weighting(batch["weight"], batch["command"], self.config.stationary_base_weight)
+        loss = (per * weight * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1.0)
         return loss, hidden
 
     def learn(self, num_iterations: int) -> dict[str, float]:
@@ -272,7 +291,8 @@ class DistillationTrainer:
     def resume(cls, path: str, dataset: ChunkDataset, log_dir: str | None = None, **overrides) -> "DistillationTrainer":
         """A trainer rebuilt from a checkpoint (its policy spec and config, ``overrides`` applied)."""
         ckpt = load_checkpoint(path)
-        config = DistillConfig(**{**ckpt["config"], **overrides})
+        # Checkpoints from before stationary_base_weight existed trained without it.
+        config = DistillConfig(**{"stationary_base_weight": 1.0, **ckpt["config"], **overrides})
         trainer = cls(RecurrentPolicy.from_spec(ckpt["policy_spec"]), dataset, config, log_dir)
         trainer.load(path)
         return trainer

@@ -10,6 +10,7 @@ import torch
 from recal.digit import Command
 from recal.learning import (ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, ShardWriter,
                             StudentAdapter, cosine_lr, synthetic_observation)
+from recal.learning.distill import stationary_weighting
 from recal.learning.features import FEATURE_KEYS
 
 N_POINTS = 24
@@ -106,3 +107,36 @@ def test_cosine_schedule_runs_from_lr_to_lr_min():
     assert cosine_lr(100, 100, 1e-4, 1e-5) == pytest.approx(1e-5)
     assert cosine_lr(500, 100, 1e-4, 1e-5) == pytest.approx(1e-5)
     assert math.isclose(DistillConfig().huber_beta, 0.1) and DistillConfig().chunk_len == 64
+
+
+def test_stationary_weighting_scales_the_base_only_where_the_command_stands_still():
+    weight = torch.full((2, 3, 12), 2.0)
+    command = torch.zeros(2, 3, 11)
+    command[0, 1, 0] = 0.3  # walking step
+    command[1, 2, 2] = -0.1  # turning step
+    out = stationary_weighting(weight, command, 10.0)
+    still = torch.ones(2, 3, dtype=torch.bool)
+    still[0, 1] = still[1, 2] = False
+    torch.testing.assert_close(out[still][:, 0:3], torch.full((4, 3), 20.0))
+    torch.testing.assert_close(out[~still][:, 0:3], torch.full((2, 3), 2.0))
+    torch.testing.assert_close(out[..., 3:], weight[..., 3:])
+    assert stationary_weighting(weight, command, 1.0) is weight
+
+
+def test_the_stationary_base_weight_enters_the_loss_and_old_checkpoints_resume_without_it(data_dir, tmp_path):
+    data = ChunkDataset(data_dir)
+    batch = {k: torch.stack([data[i][k] for i in range(4)]) for k in data[0]}
+    batch["command"][..., 0:3] = 0.0  # every step stands still
+    batch["label"][..., 0] += 0.05  # a base label the untrained student misses by ~5 cm/s
+    losses = []
+    for factor in (1.0, 10.0):
+        torch.manual_seed(0)
+        trainer = DistillationTrainer(small_policy(), data, DistillConfig(**{**CONFIG.__dict__,
+                                                                             "stationary_base_weight": factor}))
+        with torch.no_grad():
+            losses.append(float(trainer.loss(batch)[0]))
+    assert losses[1] > 1.5 * losses[0]
+    ckpt = trainer.checkpoint()
+    del ckpt["config"]["stationary_base_weight"]
+    torch.save(ckpt, tmp_path / "old.pt")
+    assert DistillationTrainer.resume(str(tmp_path / "old.pt"), data).config.stationary_base_weight == 1.0
