@@ -18,7 +18,10 @@ discrete barrier condition holds for the exact kinematics:
   ``d^2 p / dq_i dq_j`` is a double cross product with unit axes, at most the lever arm R, the
   chain length from the first arm joint to p); the virtual height or a prismatic height joint
   upstream of the arm adds nothing. If every row holds with that much slack (and the rows
-  dropped as unbinding were dropped with it included), the step is exact as it is;
+  dropped as unbinding were dropped with it included), the step is exact as it is. To make
+  that the common case where rows bind, the rows are solved already tightened by the bound
+  for a step a little larger than the previous one (``remainder_growth``; a fraction of a
+  millimetre at arm speeds near an obstacle): a step no larger needs no other check;
 * otherwise the supporting-plane bound of every pair is evaluated at the candidate's exact
   forward kinematics (Coal for primitive pairs that fail it), and the step is halved until
   every pair meets ``h_next >= (1 - gamma) H`` (dq = 0 always does from h >= 0).
@@ -74,6 +77,10 @@ class EndEffectorFilterConfig:
     # vertex farther, again with the full band (the motion bound over the whole velocity box).
     # None: the full band at once
     lazy_band: float | None = 0.02
+    # the rows are tightened by the remainder bound of a step this many times the previous
+    # one's |dq| (plus 1e-3 rad): a step within it is exact without the forward-kinematics
+    # check; None: untightened rows (the check runs whenever a row binds)
+    remainder_growth: float | None = 1.25
     solver: str = "daqp"
 
     @property
@@ -112,6 +119,7 @@ class EndEffectorFilter:
         cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
         row_kernel.warm_up()
         self._last_moved: np.ndarray | None = None  # per primitive, the last step's vertex motion [m]
+        self._last_step: np.ndarray | None = None  # the last step x
         model = geometry.model
         self.model = model
         for name in arm_joint_names:
@@ -426,6 +434,10 @@ class EndEffectorFilter:
         else:
             A, smax, band = None, np.inf, None
         H, g = self._cost(q, z, targets, z_nom)
+        e_rows = None  # per primitive, the remainder bound the rows are tightened by
+        if (have_obstacles and c.remainder_growth is not None and self._remainder_bound_valid
+                and self._last_step is not None and self._last_step.shape == umax.shape):
+            e_rows = self._remainder(np.minimum(c.remainder_growth * np.abs(self._last_step) + 1e-3, umax))
         thin = band
         if (band is not None and c.lazy_band is not None and cloud is not None and len(cloud) > 0
                 and self._remainder_bound_valid and self._last_moved is not None
@@ -433,16 +445,20 @@ class EndEffectorFilter:
             thin = np.minimum(band, 1.5 * self._last_moved + c.lazy_band)
             if np.all(thin.take(idx) > 0.5 * band.take(idx)):
                 thin = band  # hardly thinner: not worth a second solve when it fails
-        pairs, rows, x, feasible, slack, qp_ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, thin, smax, A)
-        moved = self._moved(x, A) if A is not None else None
+        pairs, rows, solved, x, feasible, slack, qp_ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, thin,
+                                                                             smax, A, e_rows)
+        has_cloud = cloud is not None and len(cloud) > 0
+        moved = self._moved(x, A) if A is not None and has_cloud else None  # only the lazy band reads it
         if thin is not band and not self._band_covers(moved, thin, pairs):
-            pairs, rows, x, feasible, slack, ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, band, smax, A)
+            pairs, rows, solved, x, feasible, slack, ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, band,
+                                                                              smax, A, e_rows)
             moved = self._moved(x, A)
             qp_ms += ms
         self._last_moved = moved
         t_check = time.perf_counter()
         if len(pairs) and not self._linear_step_is_exact(x, rows, pairs):
             x = self._exact_step(q, x, pairs, prims, rows)
+        self._last_step = x
         check_ms = (time.perf_counter() - t_check) * 1e3
         q_next = q.copy()
         q_next[self.arm_q] += x[: self.n_arm]
@@ -453,7 +469,7 @@ class EndEffectorFilter:
         return EndEffectorResult(
             command=x,
             feasible=bool(feasible),
-            active_pairs=_active_pairs(geo, pairs, rows, x, prims, cloud, slack),
+            active_pairs=_active_pairs(geo, pairs, solved, x, prims, cloud, slack),
             min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
@@ -466,9 +482,10 @@ class EndEffectorFilter:
             hand_positions=hands,
         )
 
-    def _solve(self, H, g, lb, ub, prims, cloud, mask, band, smax, A):
-        """Distances with ``band``, barrier rows and the QP: (pairs, rows, x, feasible, slack,
-        qp_ms, the time the distances were done)."""
+    def _solve(self, H, g, lb, ub, prims, cloud, mask, band, smax, A, e_rows=None):
+        """Distances with ``band``, barrier rows and the QP: (pairs, rows, the rows as solved
+        (tightened by ``e_rows`` per primitive), x, feasible, slack, qp_ms, the time the distances
+        were done)."""
         c, geo = self.config, self.geometry
         pairs = compute_distances(
             geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, mask, band
@@ -476,19 +493,25 @@ class EndEffectorFilter:
         t_dist = time.perf_counter()
         rows = barrier_rows(geo, pairs, None if A is not None else self.point_map(), c.gamma, c.d_min, 0.0, None,
                             smax, vertex_maps=A)
+        h = rows.h
+        if e_rows is not None and len(h):
+            # tightened by at most the row's own right side: x = 0 stays feasible from h >= 0
+            h = h - np.clip(h, 0.0, e_rows.take(pairs.geometry.take(rows.pair)))
         # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
         # needs gives the full solution
-        sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, rows.h, lb, ub, c.solver)
+        sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, h, lb, ub, c.solver)
         qp_ms = sol.solve_ms
         feasible, slack = sol.success, 0.0
+        solved = rows if h is rows.h else rows._replace(h=h)
         if sol.success:
             x = sol.x
         else:
             x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
             qp_ms += ms
+            solved = rows
         if not np.isfinite(x).all():
             x = np.where(np.isfinite(x), x, 0.0)
-        return pairs, rows, x, feasible, slack, qp_ms, t_dist
+        return pairs, rows, solved, x, feasible, slack, qp_ms, t_dist
 
     def _moved(self, x: np.ndarray, A: np.ndarray) -> np.ndarray:
         """Per primitive, the most any core vertex moves over the step x: ``|A(v) x| + E(x)``
@@ -515,7 +538,7 @@ class EndEffectorFilter:
             return True  # every row was dropped with E_max included
         e = self._remainder(np.abs(x))
         slack = rows.h - rows.G @ x
-        return bool((slack >= e[pairs.geometry[rows.pair]] + 1e-12).all())
+        return bool((slack >= e.take(pairs.geometry.take(rows.pair)) + 1e-12).all())
 
     def _lower_bounds_at(self, q_next, dz_virtual, pairs: PairDistances, prims) -> np.ndarray:
         """Lower bound on the exact h_next + d_min of every pair (supporting planes at the exact

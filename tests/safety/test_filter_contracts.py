@@ -16,6 +16,7 @@ from recal.safety import (
     PrimitiveObstacles,
     ProtectedGeometry,
     check_barrier_trajectory,
+    compute_distances,
 )
 from recal.safety.toy_models import neutral_arms, planar_arm, single_primitive, toy_humanoid, toy_humanoid_arm_joints
 
@@ -198,3 +199,32 @@ def test_verification_reports_the_worst_violation():
         pose = se2_step(pose, res.command, cfg.dt)
     rep = check_barrier_trajectory(geo, [np.zeros(0)] * 150, wall, cfg.gamma, cfg.d_min, base_poses=poses)
     assert rep.ok(), rep
+
+
+def test_remainder_tightened_rows_spare_the_exact_check_and_keep_the_barrier():
+    """An arm sliding along obstacles (rows binding): with rows tightened by the remainder
+    bound of the last step the forward-kinematics check is rarely needed; untightened, it runs
+    on most steps. Both keep every barrier at or above zero (exact distances)."""
+    from recal.safety import bench
+
+    obstacles = bench._arm_obstacles()
+    checks, worst = {}, {}
+    for growth in (None, 1.25):
+        model, gmodel = planar_arm(3, link_length=0.25, radius=0.04)
+        geo = ProtectedGeometry(model, gmodel)
+        cfg = EndEffectorFilterConfig(dt=0.02, d_min=0.02, detection_range=0.3, remainder_growth=growth)
+        flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], use_height=False, config=cfg)
+        calls = []
+        exact = flt._exact_step
+        flt._exact_step = lambda *a, **k: calls.append(1) or exact(*a, **k)
+        q, h_min, binding = bench._ARM_START.copy(), np.inf, 0
+        for k in range(200):
+            res = flt.filter(q, None, bench._ARM_TARGETS[(k // 50) % 4][None, :], obstacles)
+            binding += bool(res.active_pairs)
+            q = res.arm_joint_targets
+            geo.update(q, jacobians=False)
+            h_min = min(h_min, compute_distances(geo, obstacles, None, 1.0).distance.min() - 0.02)
+        assert binding > 60, binding  # the scene makes rows bind
+        checks[growth], worst[growth] = len(calls), h_min
+    assert checks[None] > 120 and checks[1.25] < checks[None] / 2, checks
+    assert min(worst.values()) >= -1e-9, worst
