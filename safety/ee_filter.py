@@ -570,10 +570,8 @@ class EndEffectorFilter:
         is_prim = None
         use_rows = rows is not None and rows.vertex is not None and self._remainder_bound_valid
         if use_rows:
-            pr = rows.pair
-            base_r = (pairs.distance - tau - c.d_min - floor).take(pr)
-            n_r = pairs.normal.take(pr, axis=0)
-            core_r = pairs.core_point.take(pr, axis=0)
+            base = pairs.distance - tau - c.d_min - floor
+            normal, core = np.ascontiguousarray(pairs.normal), np.ascontiguousarray(pairs.core_point)
         for _ in range(c.backtracking_steps + 1):
             if not x.any():
                 return x
@@ -588,14 +586,9 @@ class EndEffectorFilter:
             if use_rows:
                 R = t = None  # only the protected primitives' vertices: the row vertices are theirs
                 V = self.geometry.vertices_at(q_next, self.data, dz_virtual, self._mask_index)
-                Vr = V.reshape(-1, 3).take(rows.vertex, axis=0)
-                val = np.einsum("qi,qi->q", Vr - core_r, n_r)
-                val += base_r
-                bad = (val < 0.0).nonzero()[0]
-                if len(bad) == 0:
+                ok = row_kernel.pairs_meeting_planes(V.reshape(-1, 3), rows.vertex, rows.pair, normal, core, base)
+                if ok.all():
                     return x
-                ok = np.ones(len(pairs), dtype=bool)
-                ok[pr.take(bad)] = False
             else:
                 lower, R, t = self._lower_bounds_at(q_next, dz_virtual, pairs, prims)
                 ok = lower - c.d_min >= floor

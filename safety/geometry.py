@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import coal
+import numba as nb
 import numpy as np
 import pinocchio as pin
 
@@ -194,8 +195,8 @@ class ProtectedGeometry:
         self.vertex_mask = mask
         self.bounding_radii = bound
         placements = np.array([s.placement_joint for s in specs]).reshape(g, 4, 4)
-        self._place_R = placements[:, :3, :3]
-        self._place_t = placements[:, :3, 3]
+        self._place_R = np.ascontiguousarray(placements[:, :3, :3])
+        self._place_t = np.ascontiguousarray(placements[:, :3, 3])
         self.joints_used = np.unique(self.parent_joints)
         self._joint_slot = {int(j): k for k, j in enumerate(self.joints_used)}
         self.geometry_joint_slot = np.array([self._joint_slot[int(j)] for j in self.parent_joints])
@@ -240,40 +241,30 @@ class ProtectedGeometry:
         self.rotations, self.positions, self.vertices = R, t, V
         self._transforms_stale = True  # set on first use: clouds alone never need them
 
-    def _joint_poses(self, data, z_offset: float):
+    @staticmethod
+    def _joint_transforms(data, joints: list[int], z_offset: float) -> np.ndarray:
+        """(J, 4, 4) homogeneous base-frame poses of ``joints`` (lifted by ``z_offset``)."""
         oMi = data.oMi
         # one 4 x 4 conversion per joint (separate rotation / translation getters cost 3x)
-        T = np.array([oMi[j].homogeneous for j in self._joints_list]).reshape(-1, 4, 4)
-        joint_R = T[:, :3, :3]
-        joint_t = np.ascontiguousarray(T[:, :3, 3])
+        T = np.array([oMi[j].homogeneous for j in joints]).reshape(-1, 4, 4)
         if z_offset:
-            joint_t[:, 2] += z_offset
-        return joint_R, joint_t
+            T[:, 2, 3] += z_offset
+        return T
 
-    @staticmethod
-    def _compose(jr, jt, place_R, place_t, local_vertices):
-        """Primitive rotations, positions and core vertices from their joints' poses (jr, jt)
-        and their placements in those joints (place_t as (G, 3, 1))."""
-        R = jr @ place_R
-        t = jt + (jr @ place_t)[:, :, 0]
-        return R, t, t[:, None, :] + local_vertices @ R.transpose(0, 2, 1)
-
-    def _placed(self, joint_R, joint_t):
-        slot = self.geometry_joint_slot
-        return self._compose(joint_R[slot], joint_t[slot], self._place_R, self._place_t[:, :, None],
-                             self.local_vertices)
+    def _placed(self, T: np.ndarray):
+        return place_primitives(T, self.geometry_joint_slot, self._place_R, self._place_t, self.local_vertices)
 
     def _poses(self, data, z_offset: float):
-        joint_R, joint_t = self._joint_poses(data, z_offset)
-        self.joint_origins = joint_t
-        return self._placed(joint_R, joint_t)
+        T = self._joint_transforms(data, self._joints_list, z_offset)
+        self.joint_origins = np.ascontiguousarray(T[:, :3, 3])
+        return self._placed(T)
 
     def poses_at(self, q: np.ndarray, data, z_offset: float = 0.0):
         """(rotations (G,3,3), positions (G,3), core vertices (G,8,3)) at another
         configuration, computed in ``data`` (a ``model.createData()`` of the caller), leaving
         this object's state untouched."""
         pin.forwardKinematics(self.model, data, q)
-        return self._placed(*self._joint_poses(data, z_offset))
+        return self._placed(self._joint_transforms(data, self._joints_list, z_offset))
 
     def vertices_at(self, q: np.ndarray, data, z_offset: float = 0.0, primitives: np.ndarray | None = None) -> np.ndarray:
         """Core vertices (G, 8, 3) at another configuration (see :meth:`poses_at`). With
@@ -286,19 +277,16 @@ class ProtectedGeometry:
         if sub is None:  # the joints of the subset and each primitive's slot among them
             slots = self.geometry_joint_slot.take(primitives)
             used, local = np.unique(slots, return_inverse=True)
-            sub = self._subsets[key] = ([self._joints_list[k] for k in used.tolist()], local.reshape(-1),
+            sub = self._subsets[key] = ([self._joints_list[k] for k in used.tolist()],
+                                        np.ascontiguousarray(local.reshape(-1), dtype=np.int64),
                                         self._place_R.take(primitives, axis=0),
-                                        self._place_t.take(primitives, axis=0)[:, :, None],
+                                        self._place_t.take(primitives, axis=0),
                                         self.local_vertices.take(primitives, axis=0))
         joints, local, place_R, place_t, local_v = sub
         pin.forwardKinematics(self.model, data, q)
-        oMi = data.oMi
-        T = np.array([oMi[j].homogeneous for j in joints]).reshape(-1, 4, 4)
-        if z_offset:
-            T[:, 2, 3] += z_offset
-        T = T.take(local, axis=0)
+        T = self._joint_transforms(data, joints, z_offset)
         V = np.empty((self.size, MAX_VERTICES, 3))
-        V[primitives] = self._compose(T[:, :3, :3], T[:, :3, 3], place_R, place_t, local_v)[2]
+        V[primitives] = place_primitives(T, local, place_R, place_t, local_v)[2]
         return V
 
     def joint_support(self, joint: int) -> tuple[np.ndarray, bool]:
@@ -442,3 +430,28 @@ def _velocity_jacobian(J_ext: np.ndarray, nv: int, cols) -> np.ndarray:
     out = np.zeros((6, nv))
     out[:, cols[1]] = J_ext[:, cols[0]]
     return out
+
+
+@nb.njit(cache=True)
+def place_primitives(T, slot, place_R, place_t, local_vertices):
+    """Rotations (G, 3, 3), positions (G, 3) and core vertices (G, 8, 3) of primitives placed
+    by ``place_R, place_t`` in the joints ``T[slot]`` (homogeneous (J, 4, 4) base-frame
+    poses): ``R = R_j R_p``, ``t = t_j + R_j t_p``, ``v = t + R v_local``."""
+    g = slot.shape[0]
+    R = np.empty((g, 3, 3))
+    t = np.empty((g, 3))
+    V = np.empty((g, local_vertices.shape[1], 3))
+    for i in range(g):
+        j = slot[i]
+        for a in range(3):
+            s = T[j, a, 3]
+            for b in range(3):
+                s += T[j, a, b] * place_t[i, b]
+                R[i, a, b] = T[j, a, 0] * place_R[i, 0, b] + T[j, a, 1] * place_R[i, 1, b] + T[j, a, 2] * place_R[i, 2, b]
+            t[i, a] = s
+        for k in range(local_vertices.shape[1]):
+            for a in range(3):
+                V[i, k, a] = (t[i, a] + R[i, a, 0] * local_vertices[i, k, 0] + R[i, a, 1] * local_vertices[i, k, 1]
+                              + R[i, a, 2] * local_vertices[i, k, 2])
+    return R, t, V
+

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .geometry import MAX_VERTICES  # core-vertex slots per primitive
+from .geometry import MAX_VERTICES, place_primitives  # core-vertex slots per primitive
 
 
 @nb.njit(cache=True)
@@ -129,8 +129,23 @@ def joint_vertex_maps(vertices, primitives, support, jacobian, nx, virtual_heigh
     return A, smax
 
 
+@nb.njit(cache=True)
+def pairs_meeting_planes(vertices, vertex, pair, normal, core, base):
+    """Per pair, whether every row vertex meets its supporting plane at the moved vertices:
+    ``n_p^T (v - c_p) + base_p >= 0`` for each row (vertex id ``vertex``, pair ``pair``), with
+    ``vertices`` (G * 8, 3) the core vertices at the candidate configuration."""
+    ok = np.ones(normal.shape[0], dtype=np.bool_)
+    for r in range(vertex.shape[0]):
+        p, v = pair[r], vertex[r]
+        val = (base[p] + normal[p, 0] * (vertices[v, 0] - core[p, 0]) + normal[p, 1] * (vertices[v, 1] - core[p, 1])
+               + normal[p, 2] * (vertices[v, 2] - core[p, 2]))
+        if val < 0.0:
+            ok[p] = False
+    return ok
+
+
 def warm_up() -> None:
-    """Compile (or load from the on-disk cache) both kernels for the argument types the
+    """Compile (or load from the on-disk cache) the kernels for the argument types the
     filters pass."""
     V = np.zeros((1, MAX_VERTICES, 3))
     mask = np.ones((1, MAX_VERTICES), dtype=np.bool_)
@@ -142,3 +157,5 @@ def warm_up() -> None:
         vertex_rows(V, mask, i1, i1, f1, f3, f3, f1, f1, 0.0, 0.5, per_vertex, per_vertex, maps, 0.02)
     joint_vertex_maps(V, i1, np.ones((1, 1)), np.zeros((6, 1)), 2, True, np.ones(2), f1)
     barrier_levels(i1, i1, f1, 1)
+    place_primitives(np.eye(4)[None], i1, np.eye(3)[None], f3, V)
+    pairs_meeting_planes(f3, i1, i1, f3, f3, f1)
