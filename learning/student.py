@@ -13,6 +13,13 @@ height (the last height this adapter commanded since ``reset``; the Observation 
 pelvis height, so before any finite output the commanded eta, clipped), and the current arm
 joints - sets ``info["fallback"] = True`` and clears the recurrent state (a NaN state would
 poison every later step).
+
+Still base (``still_base=True``, the default): when the upstream command asks the base to
+stand still (v = omega = 0: the stationary reaches), the output keeps that base command and
+only the height and arms are adapted. The teacher of those steps is the end-effector filter,
+which never moves the base; a student that drives its own states carries locomotion-style base
+deflections into reaches (measured on the shipped student over 6 Easy and Hard reach
+episodes: lateral commands up to 0.14 m/s, bases 0.12-0.52 m from their spot at the end).
 """
 
 from __future__ import annotations
@@ -60,15 +67,17 @@ class StudentAdapter:
     return_attention: put the RECAL attention into ``info`` (``attention`` (37, N) head-averaged
     weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
     softmax instead of the fused kernel. kin: kinematics for the blind IK (students with
-    ``blind_input``; a new ``DigitKinematics`` when None).
+    ``blind_input``; a new ``DigitKinematics`` when None). still_base: keep a stand-still base
+    command (see the module docstring).
     """
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
-                 return_attention: bool = True, kin: DigitKinematics | None = None):
+                 return_attention: bool = True, kin: DigitKinematics | None = None, still_base: bool = True):
         self.policy = policy.eval()
         self.limits = limits
         self.blind_ik = HandIK(kin) if policy.blind_input else None
         self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
+        self.still_base = bool(still_base)
         self.hidden = None
         self.last_eta: float | None = None
 
@@ -116,6 +125,8 @@ class StudentAdapter:
             return self.safe_command(observation, command), info
         self.hidden = hidden
         x = self.limits.clip(raw)
+        if self.still_base and command.omega == 0.0 and not np.any(command.v):
+            x[0:3] = 0.0
         self.last_eta = float(x[3])
         return WBCCommand.from_vector(x), info
 

@@ -1,5 +1,7 @@
 """The StudentAdapter: a CommandAdapter that never returns NaN and never reads privileged data."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -107,3 +109,20 @@ def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
     expected = ik(cmd).as_vector()
     np.testing.assert_allclose(out.as_vector(), CommandLimits().clip(expected), atol=1e-5)
     assert np.max(np.abs(expected[4:] - obs.joint_pos[12:20])) > 0.05     # IK moved the arms
+
+
+def test_a_stand_still_command_keeps_the_base_still_and_a_walking_one_is_adapted(make_command):
+    for still_base in (True, False):
+        adapter = small_adapter(still_base=still_base)
+        with torch.no_grad():
+            adapter.policy.head.bias[0:3] = torch.tensor([0.3, -0.2, 0.1])  # a student that deflects the base
+        obs = synthetic_observation(50)
+        adapter.reset(obs)
+        still = dataclasses.replace(make_command(vx=0.0), omega=0.0)
+        out = adapter.adapt(obs, still)[0].as_vector()
+        if still_base:
+            np.testing.assert_array_equal(out[0:3], 0.0)
+        else:
+            assert np.abs(out[0:3]).min() > 0.05
+        walking = adapter.adapt(obs, make_command(vx=0.4))[0].as_vector()
+        assert abs(walking[1]) > 0.05  # a walking command's base is the student's
