@@ -20,8 +20,9 @@ discrete barrier condition holds for the exact kinematics:
   upstream of the arm adds nothing. If every row holds with that much slack (and the rows
   dropped as unbinding were dropped with it included), the step is exact as it is. To make
   that the common case where rows bind, the rows are solved already tightened by the bound
-  for a step a little larger than the previous one (``remainder_growth``; a fraction of a
-  millimetre at arm speeds near an obstacle): a step no larger needs no other check;
+  for a step a little larger than the previous one (``remainder_growth``; never below 0 for
+  a row whose right side is >= 0): a step no larger needs no other check. Where that bound
+  exceeds the rows' slack (Digit's arms at full speed: a few cm) the check below still runs;
 * otherwise the supporting-plane bound of every pair is evaluated at the candidate's exact
   forward kinematics (Coal for primitive pairs that fail it), and the step is halved until
   every pair meets ``h_next >= (1 - gamma) H`` (dq = 0 always does from h >= 0).
@@ -426,7 +427,8 @@ class EndEffectorFilter:
         lb, ub = self._bounds(q, z)
         umax = np.maximum(np.abs(lb), np.abs(ub))
         idx = self._mask_index
-        have_obstacles = (prims is not None and len(prims) > 0) or (cloud is not None and len(cloud) > 0)
+        has_cloud = cloud is not None and len(cloud) > 0
+        have_obstacles = (prims is not None and len(prims) > 0) or has_cloud
         e_max = self._remainder(umax)
         if have_obstacles:
             A, smax = self._vertex_maps(idx, umax, e_max)
@@ -439,7 +441,7 @@ class EndEffectorFilter:
                 and self._last_step is not None and self._last_step.shape == umax.shape):
             e_rows = self._remainder(np.minimum(c.remainder_growth * np.abs(self._last_step) + 1e-3, umax))
         thin = band
-        if (band is not None and c.lazy_band is not None and cloud is not None and len(cloud) > 0
+        if (band is not None and c.lazy_band is not None and has_cloud
                 and self._remainder_bound_valid and self._last_moved is not None
                 and self._last_moved.shape == band.shape):
             thin = np.minimum(band, 1.5 * self._last_moved + c.lazy_band)
@@ -447,7 +449,6 @@ class EndEffectorFilter:
                 thin = band  # hardly thinner: not worth a second solve when it fails
         pairs, rows, solved, x, feasible, slack, qp_ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, thin,
                                                                              smax, A, e_rows)
-        has_cloud = cloud is not None and len(cloud) > 0
         moved = self._moved(x, A) if A is not None and has_cloud else None  # only the lazy band reads it
         if thin is not band and not self._band_covers(moved, thin, pairs):
             pairs, rows, solved, x, feasible, slack, ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, band,
@@ -502,13 +503,13 @@ class EndEffectorFilter:
         sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, h, lb, ub, c.solver)
         qp_ms = sol.solve_ms
         feasible, slack = sol.success, 0.0
-        solved = rows if h is rows.h else rows._replace(h=h)
+        # the rows the returned x was solved against (the safest command uses the untightened ones)
+        solved = rows._replace(h=h) if sol.success and h is not rows.h else rows
         if sol.success:
             x = sol.x
         else:
             x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
             qp_ms += ms
-            solved = rows
         if not np.isfinite(x).all():
             x = np.where(np.isfinite(x), x, 0.0)
         return pairs, rows, solved, x, feasible, slack, qp_ms, t_dist

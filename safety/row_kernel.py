@@ -6,8 +6,11 @@ precomputed map: one pass over the (pair, vertex slot) candidates instead of som
 calls, the same rows in the same order (pair-major, then vertex slot), the same float64
 arithmetic. :func:`joint_vertex_maps` builds the end-effector filter's vertex maps
 ``A(v) = [J_v[:, columns], height column]`` and the motion bound ``smax`` of every core vertex
-over the step box in one pass. Both compile on first use and are cached on disk, like
-:mod:`recal.safety.cloud_kernel`; :func:`warm_up` loads them ahead of the control loop.
+over the step box in one pass. :func:`pairs_meeting_planes` is the end-effector filter's exact
+check: every row vertex at the candidate configuration against its pair's supporting plane.
+They compile on first use and are cached on disk, like :mod:`recal.safety.cloud_kernel`;
+:func:`warm_up` loads them (and :func:`recal.safety.geometry.place_primitives`) ahead of the
+control loop.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .geometry import MAX_VERTICES, place_primitives  # core-vertex slots per primitive
+from .geometry import MAX_VERTICES, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
 
 
 @nb.njit(cache=True)
