@@ -8,7 +8,10 @@ Every point carries a one-hot type (environment, robot body keypoint, held-objec
     out = MLP_out(g)
 
 A global summary: it does not bind which robot point is near which obstacle, which is the
-inductive bias RECAL adds (paper, Baselines).
+inductive bias RECAL adds (paper, Baselines). The paper gives no widths; the default (64, 128)
+keeps the per-point cost near RECAL's 64-d point embedding: one forward and backward pass over
+1024 frames of 256 + 37 points took 0.98 s at (64, 128) against 2.8 s at (64, 128, 256) and
+1.3 s for RECAL's encoder (one thread, this machine).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ class PointNetEncoder(nn.Module):
 
     name = "pointnet"
 
-    def __init__(self, widths: tuple[int, ...] = (64, 128, 256), out_dim: int = 128):
+    def __init__(self, widths: tuple[int, ...] = (64, 128), out_dim: int = 128):
         super().__init__()
         self.config = dict(widths=list(widths), out_dim=out_dim)
         self.out_dim = out_dim

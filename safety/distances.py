@@ -156,9 +156,9 @@ def primitive_distances(
     if obstacles is None or len(obstacles) == 0:
         return _empty()
     gap = geometry.positions[:, None, :] - obstacles.positions[None, :, :]
-    centre_gap = np.sqrt(np.einsum("goi,goi->go", gap, gap))
-    lower = centre_gap - geometry.bounding_radii[:, None] - obstacles.bounding_radii[None, :]
-    near = lower <= detection_range
+    # bounding spheres within the range: |c_g - c_o| <= range + r_g + r_o (squared)
+    reach = detection_range + geometry.bounding_radii[:, None] + obstacles.bounding_radii[None, :]
+    near = np.einsum("goi,goi->go", gap, gap) <= reach * reach
     if geometry_mask is not None:
         near &= geometry_mask[:, None]
     gi, oi = np.nonzero(near)
@@ -167,22 +167,23 @@ def primitive_distances(
     shapes, tfs = geometry.shapes, geometry.transforms
     oshapes, otfs = obstacles.shapes, obstacles.transforms
     res = coal.DistanceResult()
-    found = []
-    for g, o in zip(gi.tolist(), oi.tolist()):
+    n_near = len(gi)
+    d = np.empty(n_near)
+    w = np.empty((n_near, 3, 3))  # per pair: nearest point on the robot, on the obstacle, Coal's normal
+    keep = np.zeros(n_near, dtype=bool)
+    for k, (g, o) in enumerate(zip(gi.tolist(), oi.tolist())):
         res.clear()
-        d = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
-        if d <= detection_range:
-            # getNearestPoint1/2 return fresh arrays; ``normal`` is a view of res, which the
-            # next pair reuses: copy it
-            found.append((g, o, d, res.getNearestPoint1(), res.getNearestPoint2(), res.normal.copy()))
-    if not found:
+        dk = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
+        if dk <= detection_range:
+            # normal is a view of res, which the next pair reuses: copied by the assignment
+            d[k], keep[k] = dk, True
+            w[k, 0], w[k, 1], w[k, 2] = res.getNearestPoint1(), res.getNearestPoint2(), res.normal
+    if not keep.any():
         return _empty()
-    g_l, o_l, d_l, p1_l, p2_l, n_l = zip(*found)
-    g = np.array(g_l, dtype=np.int64)
-    o = np.array(o_l, dtype=np.int64)
-    d = np.array(d_l, dtype=float)
-    w = np.array((p1_l, p2_l, n_l), dtype=float)  # (3, P, 3)
-    p1, p2, n = w[0], w[1], -w[2]
+    if not keep.all():
+        gi, oi, d, w = gi[keep], oi[keep], d[keep], w[keep]
+    g, o = gi.astype(np.int64, copy=False), oi.astype(np.int64, copy=False)
+    p1, p2, n = w[:, 0], w[:, 1], -w[:, 2]
     norm = np.sqrt(np.einsum("pi,pi->p", n, n))
     # Coal's normal is unit; recompute from witnesses if it is degenerate
     bad = norm < 0.5
@@ -191,7 +192,7 @@ def primitive_distances(
         dn = np.linalg.norm(diff, axis=1, keepdims=True)
         n[bad] = np.where(dn > 1e-12, diff / np.maximum(dn, 1e-12) * np.sign(d[bad])[:, None], [1.0, 0, 0])
         norm = np.linalg.norm(n, axis=1)
-    n = n / norm[:, None]
+    n /= norm[:, None]
     core = p1 + geometry.radii[g][:, None] * n
     return PairDistances(g, o, np.full(len(g), -1, dtype=np.int64), d, p1, p2, n, core)
 

@@ -179,7 +179,7 @@ class EndEffectorFilter:
 
     def _protected_mask(self) -> np.ndarray:
         g = self.geometry
-        key = tuple(g.names)
+        key = g.revision
         if self._mask_key == key:
             return self._mask
         if self._protected_names is not None:
@@ -264,7 +264,7 @@ class EndEffectorFilter:
         ``data.J`` does not give by masking (mimic joints: the per-joint path). Cached per
         geometry set."""
         geo = self.geometry
-        key = tuple(geo.names)
+        key = geo.revision
         cache = getattr(self, "_support_cache", None)
         if cache is None or cache[0] != key:
             per_primitive = [geo.joint_support(int(j)) for j in geo.parent_joints]
@@ -275,31 +275,32 @@ class EndEffectorFilter:
         return cache[1]
 
     def _bound_constants(self):
-        """(per-step velocity bound (n_arm,), lower and upper arm position limits) for the
-        current config (cached)."""
+        """(per-step velocity bounds (nx,) with the height's last, lower and upper position
+        limits (nx,): the arm joints' and, for the height, the joint's or ``height_range``)
+        for the current config (cached)."""
         c, m = self.config, self.model
         cache = getattr(self, "_bound_cache", None)
         if cache is None or cache[0] is not c:
             vstep = m.velocityLimit[self.arm_v] * c.joint_velocity_scale * c.dt
-            cache = (c, (vstep, -vstep, m.lowerPositionLimit[self.arm_q], m.upperPositionLimit[self.arm_q]))
+            q_lo, q_hi = m.lowerPositionLimit[self.arm_q], m.upperPositionLimit[self.arm_q]
+            if self.use_height:
+                vstep = np.append(vstep, c.height_velocity * c.dt)
+                if self.height_q is not None:
+                    z_lo, z_hi = m.lowerPositionLimit[self.height_q], m.upperPositionLimit[self.height_q]
+                else:
+                    z_lo, z_hi = c.height_range
+                q_lo, q_hi = np.append(q_lo, z_lo), np.append(q_hi, z_hi)
+            cache = (c, (vstep, -vstep, q_lo, q_hi))
             self._bound_cache = cache
         return cache[1]
 
     def _bounds(self, q: np.ndarray, z: float):
-        c, m = self.config, self.model
-        qa = q.take(self.arm_q)
         vstep, neg_vstep, q_lo, q_hi = self._bound_constants()
-        lb = np.maximum(neg_vstep, q_lo - qa)
-        ub = np.minimum(vstep, q_hi - qa)
+        pos = q.take(self.arm_q)
         if self.use_height:
-            zstep = c.height_velocity * c.dt
-            if self.height_q is not None:
-                zlo = m.lowerPositionLimit[self.height_q] - z
-                zhi = m.upperPositionLimit[self.height_q] - z
-            else:
-                zlo, zhi = c.height_range[0] - z, c.height_range[1] - z
-            lb = np.append(lb, max(-zstep, zlo))
-            ub = np.append(ub, min(zstep, zhi))
+            pos = np.append(pos, z)
+        lb = np.maximum(neg_vstep, q_lo - pos)
+        ub = np.minimum(vstep, q_hi - pos)
         # outside a limit: allow moving back in, never further out
         lb = np.minimum(lb, np.maximum(ub, -np.abs(lb)))
         np.minimum(lb, ub, out=lb)
@@ -312,14 +313,20 @@ class EndEffectorFilter:
 
     def _hand_constants(self):
         """Per hand frame: (frame id, whether data.J is exact for it, its supporting decision
-        columns (len(columns),) as 0/1) (cached)."""
+        columns (len(columns),) as 0/1) (cached), and for the compiled path (every hand exact)
+        the arrays (parent joints, positions in them, supports) or None."""
         if getattr(self, "_hand_cache", None) is None:
             m, geo, cols = self.model, self.geometry, self._columns
             out = []
             for f in self.hand_frames:
                 sup, fast = geo.joint_support(int(m.frames[f].parentJoint))
                 out.append((f, fast, sup[cols].astype(float)))
-            self._hand_cache = out
+            compiled = None
+            if all(fast for _, fast, _ in out):
+                compiled = (np.array([m.frames[f].parentJoint for f in self.hand_frames], dtype=np.int64),
+                            np.array([m.frames[f].placement.translation for f in self.hand_frames]).reshape(-1, 3),
+                            np.ascontiguousarray([sup for _, _, sup in out]))
+            self._hand_cache = (out, compiled)
         return self._hand_cache
 
     def _hand_jacobians(self):
@@ -327,11 +334,16 @@ class EndEffectorFilter:
         m, geo = self.model, self.geometry
         d = geo.data
         cols = self._columns
+        per_hand, compiled = self._hand_constants()
+        if compiled is not None and geo.joint_poses is not None:  # one compiled pass
+            joints, local, support = compiled
+            return row_kernel.frame_point_maps(geo.joint_poses, joints, local, support,
+                                               np.ascontiguousarray(geo.world_jacobian()[:, cols]), self.nx)
         Jc = geo.world_jacobian()[:, cols]
         nh = len(self.hand_frames)
         pos = np.empty((nh, 3))
         Jx = np.zeros((nh, 3, self.nx))
-        for k, (f, fast, sup) in enumerate(self._hand_constants()):
+        for k, (f, fast, sup) in enumerate(per_hand):
             pos[k] = pin.updateFramePlacement(m, d, f).translation
             if fast:
                 J = Jc * sup
@@ -375,8 +387,13 @@ class EndEffectorFilter:
 
     def _hand_positions(self, q, dz_virtual=0.0):
         m, d = self.model, self.data
-        pin.forwardKinematics(m, d, q)
-        out = np.array([pin.updateFramePlacement(m, d, f).translation for f in self.hand_frames]).reshape(-1, 3)
+        chain = self.geometry.chain
+        compiled = self._hand_constants()[1]
+        if chain is not None and compiled is not None:
+            out = chain.points(q, compiled[0], compiled[1])
+        else:
+            pin.forwardKinematics(m, d, q)
+            out = np.array([pin.updateFramePlacement(m, d, f).translation for f in self.hand_frames]).reshape(-1, 3)
         if dz_virtual:
             out[:, 2] += dz_virtual
         return out
@@ -499,8 +516,11 @@ class EndEffectorFilter:
             # tightened by at most the row's own right side: x = 0 stays feasible from h >= 0
             h = h - np.clip(h, 0.0, e_rows.take(pairs.geometry.take(rows.pair)))
         # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
-        # needs gives the full solution
-        sol = (solve_qp_lazy if c.damping > 0.0 else solve_qp)(H, g, rows.G, h, lb, ub, c.solver)
+        # needs gives the full solution (first guess: the rows the previous step also violates)
+        if c.damping > 0.0:
+            sol = solve_qp_lazy(H, g, rows.G, h, lb, ub, c.solver, x_guess=self._last_step)
+        else:
+            sol = solve_qp(H, g, rows.G, h, lb, ub, c.solver)
         qp_ms = sol.solve_ms
         feasible, slack = sol.success, 0.0
         # the rows the returned x was solved against (the safest command uses the untightened ones)
@@ -517,8 +537,7 @@ class EndEffectorFilter:
     def _moved(self, x: np.ndarray, A: np.ndarray) -> np.ndarray:
         """Per primitive, the most any core vertex moves over the step x: ``|A(v) x| + E(x)``
         (exact, with the remainder bound)."""
-        Ax = A @ x
-        return np.sqrt(np.einsum("gki,gki->gk", Ax, Ax)).max(axis=1) + self._remainder(np.abs(x))
+        return row_kernel.vertex_motion(A, self._mask_index, x) + self._remainder(np.abs(x))
 
     def _band_covers(self, moved: np.ndarray, band: np.ndarray, pairs: PairDistances) -> bool:
         """Whether the cloud points beyond ``band`` (per primitive) cannot bind at a step that

@@ -28,6 +28,8 @@ import numba as nb
 import numpy as np
 import pinocchio as pin
 
+from .chain_kernel import JointChain
+
 SPHERE, CAPSULE, BOX = 0, 1, 2
 KIND_NAMES = ("sphere", "capsule", "box")
 MAX_VERTICES = 8
@@ -99,6 +101,8 @@ class ProtectedGeometry:
     ) -> None:
         self.model = model
         self.data = model.createData()
+        # the joint tree compiled (recal.safety.chain_kernel), or None: Pinocchio's placements are read
+        self.chain = JointChain.from_model(model)
         objects = {g.name: g for g in geometry_model.geometryObjects}
         if names is None:
             names = [g.name for g in geometry_model.geometryObjects]
@@ -156,6 +160,8 @@ class ProtectedGeometry:
         self._rebuild()
 
     def _rebuild(self) -> None:
+        # counts the changes of the primitive set (attach / detach): a key for users' caches
+        self.revision = getattr(self, "revision", -1) + 1
         self.specs: list[PrimitiveSpec] = self._robot_specs + self._held
         specs = self.specs
         g = len(specs)
@@ -220,7 +226,9 @@ class ProtectedGeometry:
 
         With ``jacobians``, also the world-aligned 6 x nv Jacobians of the parent joints
         (``joint_jacobians`` (J, 6, nv), rows (v, omega) at the joint origin) and the joint
-        origins ``joint_origins`` (J, 3), J = number of distinct parent joints.
+        origins ``joint_origins`` (J, 3), J = number of distinct parent joints. ``joint_poses``
+        (njoints, 4, 4) holds every joint's base-frame pose (before ``z_offset``) where the
+        compiled chain applies (:mod:`recal.safety.chain_kernel`), else None.
         ``z_offset`` [m] lifts every pose (a base-height change without a height joint).
         """
         q = np.asarray(q, dtype=float)
@@ -237,16 +245,22 @@ class ProtectedGeometry:
         self._has_jacobians = bool(jacobians)
         self._joint_jacobians = None
         self._J_world = _velocity_jacobian(data.J, model.nv, self._jcols) if (jacobians and model.nv > 0) else None
-        R, t, V = self._poses(data, z_offset)
+        R, t, V = self._poses(q, data, z_offset)
         self.rotations, self.positions, self.vertices = R, t, V
         self._transforms_stale = True  # set on first use: clouds alone never need them
 
-    @staticmethod
-    def _joint_transforms(data, joints: list[int], z_offset: float) -> np.ndarray:
-        """(J, 4, 4) homogeneous base-frame poses of ``joints`` (lifted by ``z_offset``)."""
-        oMi = data.oMi
-        # one 4 x 4 conversion per joint (separate rotation / translation getters cost 3x)
-        T = np.array([oMi[j].homogeneous for j in joints]).reshape(-1, 4, 4)
+    def _joint_transforms(self, q: np.ndarray, data, joints, z_offset: float, data_at_q: bool = False) -> np.ndarray:
+        """(J, 4, 4) homogeneous base-frame poses of ``joints`` (index array) at ``q``, lifted
+        by ``z_offset``: the compiled chain's, else read from ``data`` after Pinocchio's forward
+        kinematics (already done there with ``data_at_q``)."""
+        if self.chain is not None:
+            T = self.chain.poses(q)[joints]
+        else:
+            if not data_at_q:
+                pin.forwardKinematics(self.model, data, q)
+            oMi = data.oMi
+            # one 4 x 4 conversion per joint (separate rotation / translation getters cost 3x)
+            T = np.array([oMi[j].homogeneous for j in np.asarray(joints).tolist()]).reshape(-1, 4, 4)
         if z_offset:
             T[:, 2, 3] += z_offset
         return T
@@ -254,17 +268,24 @@ class ProtectedGeometry:
     def _placed(self, T: np.ndarray):
         return place_primitives(T, self.geometry_joint_slot, self._place_R, self._place_t, self.local_vertices)
 
-    def _poses(self, data, z_offset: float):
-        T = self._joint_transforms(data, self._joints_list, z_offset)
+    def _poses(self, q, data, z_offset: float):
+        if self.chain is not None:  # every joint's pose, kept for frame points (unlifted)
+            self.joint_poses = self.chain.poses(q)
+            T = self.joint_poses[self.joints_used]
+            if z_offset:
+                T[:, 2, 3] += z_offset
+        else:
+            self.joint_poses = None
+            T = self._joint_transforms(q, data, self.joints_used, z_offset, data_at_q=True)
         self.joint_origins = np.ascontiguousarray(T[:, :3, 3])
         return self._placed(T)
 
     def poses_at(self, q: np.ndarray, data, z_offset: float = 0.0):
         """(rotations (G,3,3), positions (G,3), core vertices (G,8,3)) at another
-        configuration, computed in ``data`` (a ``model.createData()`` of the caller), leaving
-        this object's state untouched."""
-        pin.forwardKinematics(self.model, data, q)
-        return self._placed(self._joint_transforms(data, self._joints_list, z_offset))
+        configuration, leaving this object's state untouched (``data``, a ``model.createData()``
+        of the caller, holds Pinocchio's forward kinematics where the compiled chain does not
+        apply; its contents are unspecified afterwards)."""
+        return self._placed(self._joint_transforms(q, data, self.joints_used, z_offset))
 
     def vertices_at(self, q: np.ndarray, data, z_offset: float = 0.0, primitives: np.ndarray | None = None) -> np.ndarray:
         """Core vertices (G, 8, 3) at another configuration (see :meth:`poses_at`). With
@@ -277,14 +298,13 @@ class ProtectedGeometry:
         if sub is None:  # the joints of the subset and each primitive's slot among them
             slots = self.geometry_joint_slot.take(primitives)
             used, local = np.unique(slots, return_inverse=True)
-            sub = self._subsets[key] = ([self._joints_list[k] for k in used.tolist()],
+            sub = self._subsets[key] = (self.joints_used.take(used),
                                         np.ascontiguousarray(local.reshape(-1), dtype=np.int64),
                                         self._place_R.take(primitives, axis=0),
                                         self._place_t.take(primitives, axis=0),
                                         self.local_vertices.take(primitives, axis=0))
         joints, local, place_R, place_t, local_v = sub
-        pin.forwardKinematics(self.model, data, q)
-        T = self._joint_transforms(data, joints, z_offset)
+        T = self._joint_transforms(q, data, joints, z_offset)
         V = np.empty((self.size, MAX_VERTICES, 3))
         V[primitives] = place_primitives(T, local, place_R, place_t, local_v)[2]
         return V
@@ -377,8 +397,9 @@ def _jacobian_supports(model: pin.Model, data, joints_used):
     that joint's Jacobian exactly (checked once at a random configuration; chains through mimic
     joints take the slow per-joint path).
 
-    Returns (support (J, nv) bool, fast (J,) bool, (ext_cols, v_cols)): ``data.J`` has one
-    column per joint velocity (mimic joints included); its column ext_cols[i] is velocity v_cols[i].
+    Returns (support (J, nv) bool, fast (J,) bool, (ext_cols, v_cols, in_order)): ``data.J`` has
+    one column per joint velocity (mimic joints included); its column ext_cols[i] is velocity
+    v_cols[i]; in_order: v_cols is 0 .. nv - 1.
     """
     nv = model.nv
     support = np.zeros((len(joints_used), nv), dtype=bool)
@@ -390,6 +411,7 @@ def _jacobian_supports(model: pin.Model, data, joints_used):
             ext_cols += list(range(jm.idx_vExtended, jm.idx_vExtended + jm.nv))
             v_cols += list(range(jm.idx_v, jm.idx_v + jm.nv))
     cols = (np.array(ext_cols, dtype=np.int64), np.array(v_cols, dtype=np.int64))
+    cols += (bool(np.array_equal(cols[1], np.arange(nv))),)  # every velocity in order: a gather
     if nv == 0:
         return support, ok, cols
     for k, j in enumerate(joints_used):
@@ -427,6 +449,8 @@ def _velocity_jacobian(J_ext: np.ndarray, nv: int, cols) -> np.ndarray:
     J_ext = np.asarray(J_ext).reshape(6, -1)  # Pinocchio returns a 1-dof Jacobian as 1-D
     if J_ext.shape[1] == nv and len(cols[0]) == nv:
         return J_ext
+    if cols[2]:  # every velocity has its column, in order (the mimic joints' are extra)
+        return J_ext.take(cols[0], axis=1)
     out = np.zeros((6, nv))
     out[:, cols[1]] = J_ext[:, cols[0]]
     return out

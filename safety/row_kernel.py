@@ -7,7 +7,9 @@ calls, the same rows in the same order (pair-major, then vertex slot), the same 
 arithmetic. :func:`joint_vertex_maps` builds the end-effector filter's vertex maps
 ``A(v) = [J_v[:, columns], height column]`` and the motion bound ``smax`` of every core vertex
 over the step box in one pass. :func:`pairs_meeting_planes` is the end-effector filter's exact
-check: every row vertex at the candidate configuration against its pair's supporting plane.
+check: every row vertex at the candidate configuration against its pair's supporting plane;
+:func:`vertex_motion` the largest linear motion of each primitive's vertices over a step;
+:func:`frame_point_maps` the hand positions and their maps.
 They compile on first use and are cached on disk, like :mod:`recal.safety.cloud_kernel`;
 :func:`warm_up` loads them (and :func:`recal.safety.geometry.place_primitives`) ahead of the
 control loop.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .chain_kernel import frame_points
 from .geometry import MAX_VERTICES, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
 
 
@@ -147,6 +150,48 @@ def pairs_meeting_planes(vertices, vertex, pair, normal, core, base):
     return ok
 
 
+@nb.njit(cache=True)
+def vertex_motion(maps, primitives, x):
+    """Per primitive (G,), the largest ``|A(v) x|`` over its core-vertex slots (maps (G, 8, 3,
+    nx) as from :func:`joint_vertex_maps`; 0 for the primitives not listed)."""
+    out = np.zeros(maps.shape[0])
+    nx = maps.shape[3]
+    for gi in primitives:
+        best = 0.0
+        for k in range(MAX_VERTICES):
+            s = 0.0
+            for a in range(3):
+                t = 0.0
+                for j in range(nx):
+                    t += maps[gi, k, a, j] * x[j]
+                s += t * t
+            best = max(best, s)
+        out[gi] = np.sqrt(best)
+    return out
+
+
+@nb.njit(cache=True)
+def frame_point_maps(joint_poses, joints, local_points, support, jacobian, nx):
+    """Base-frame positions (H, 3) of points fixed in joint frames (``local_points`` (H, 3) in
+    ``joint_poses[joints]``) and their linear maps (H, 3, nx): ``J_v - p x J_w`` on the
+    decision columns that move each (``support`` (H, c) 0/1, ``jacobian`` (6, c) as in
+    :func:`joint_vertex_maps`), zero in the other columns."""
+    n = joints.shape[0]
+    c = jacobian.shape[1]
+    pos = frame_points(joint_poses, joints, local_points)
+    A = np.zeros((n, 3, nx))
+    for k in range(n):
+        px, py, pz = pos[k, 0], pos[k, 1], pos[k, 2]
+        for j in range(c):
+            if support[k, j] == 0.0:
+                continue
+            wx, wy, wz = jacobian[3, j], jacobian[4, j], jacobian[5, j]
+            A[k, 0, j] = jacobian[0, j] - (py * wz - pz * wy)
+            A[k, 1, j] = jacobian[1, j] - (pz * wx - px * wz)
+            A[k, 2, j] = jacobian[2, j] - (px * wy - py * wx)
+    return pos, A
+
+
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) the kernels for the argument types the
     filters pass."""
@@ -162,3 +207,5 @@ def warm_up() -> None:
     barrier_levels(i1, i1, f1, 1)
     place_primitives(np.eye(4)[None], i1, np.eye(3)[None], f3, V)
     pairs_meeting_planes(f3, i1, i1, f3, f3, f1)
+    vertex_motion(np.zeros((1, MAX_VERTICES, 3, 2)), i1, np.zeros(2))
+    frame_point_maps(np.eye(4)[None], i1, f3, np.ones((1, 1)), np.zeros((6, 1)), 2)
