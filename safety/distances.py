@@ -136,6 +136,8 @@ def _concat(parts: list[PairDistances], n_ignored: int) -> PairDistances:
         return _empty(n_ignored)
     if len(parts) == 1:
         p = parts[0]
+        if p.n_ignored_points == n_ignored:
+            return p
         return PairDistances(*[getattr(p, f) for f in _FIELDS], n_ignored, p.offset)
     offset = None
     if any(p.offset is not None for p in parts):

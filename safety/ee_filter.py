@@ -556,9 +556,9 @@ class EndEffectorFilter:
             return False
         if rows.inactive:
             return True  # every row was dropped with E_max included
-        e = self._remainder(np.abs(x))
-        slack = rows.h - rows.G @ x
-        return bool((slack >= e.take(pairs.geometry.take(rows.pair)) + 1e-12).all())
+        c = np.ascontiguousarray
+        return bool(row_kernel.rows_hold_with_slack(c(rows.G), c(rows.h), c(x), c(rows.pair), c(pairs.geometry),
+                                                    self._remainder(np.abs(x))))
 
     def _lower_bounds_at(self, q_next, dz_virtual, pairs: PairDistances, prims) -> np.ndarray:
         """Lower bound on the exact h_next + d_min of every pair (supporting planes at the exact

@@ -9,7 +9,8 @@ arithmetic. :func:`joint_vertex_maps` builds the end-effector filter's vertex ma
 over the step box in one pass. :func:`pairs_meeting_planes` is the end-effector filter's exact
 check: every row vertex at the candidate configuration against its pair's supporting plane;
 :func:`vertex_motion` the largest linear motion of each primitive's vertices over a step;
-:func:`frame_point_maps` the hand positions and their maps.
+:func:`frame_point_maps` the hand positions and their maps; :func:`rows_hold_with_slack` the
+test that a linear step is exact.
 They compile on first use and are cached on disk, like :mod:`recal.safety.cloud_kernel`;
 :func:`warm_up` loads them (and :func:`recal.safety.geometry.place_primitives`) ahead of the
 control loop.
@@ -192,6 +193,20 @@ def frame_point_maps(joint_poses, joints, local_points, support, jacobian, nx):
     return pos, A
 
 
+@nb.njit(cache=True)
+def rows_hold_with_slack(G, h, x, pair, pair_geometry, slack):
+    """Whether every row holds at x with at least its primitive's ``slack`` to spare:
+    ``h_r - G_r x >= slack[pair_geometry[pair[r]]] + 1e-12`` for all r."""
+    nx = x.shape[0]
+    for r in range(G.shape[0]):
+        s = h[r]
+        for j in range(nx):
+            s -= G[r, j] * x[j]
+        if not s >= slack[pair_geometry[pair[r]]] + 1e-12:
+            return False
+    return True
+
+
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) the kernels for the argument types the
     filters pass."""
@@ -209,3 +224,4 @@ def warm_up() -> None:
     pairs_meeting_planes(f3, i1, i1, f3, f3, f1)
     vertex_motion(np.zeros((1, MAX_VERTICES, 3, 2)), i1, np.zeros(2))
     frame_point_maps(np.eye(4)[None], i1, f3, np.ones((1, 1)), np.zeros((6, 1)), 2)
+    rows_hold_with_slack(np.zeros((1, 2)), f1, np.zeros(2), i1, i1, f1)
