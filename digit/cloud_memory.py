@@ -24,9 +24,15 @@ import numpy as np
 class CloudMemoryConfig:
     """horizon [s]: how long a point is remembered; dt [s]: the update period; voxel [m]: the
     thinning cell; radius [m]: horizontal distance from the base beyond which remembered points
-    are dropped (the filters' detection ranges are 0.4 to 0.6 m)."""
+    are dropped (the filters' detection ranges are 0.4 to 0.6 m).
 
-    horizon: float = 2.0
+    The horizon is 6 s, not 2: a bar at pelvis height closer than ~0.4 m in front is in the
+    band between the two cameras' fields of view, and a shielded robot that waits in front of
+    one (the filter slows it there) forgot it after 2 s and then hit it with a hand. Replayed,
+    4 of the 5 first traced Hard frozen-arm failures of the shielded RECAL student (seeds 0,
+    7, 8, 17, 22) were gone with 6 s; seed 8 still hits a bar no camera saw where it hit."""
+
+    horizon: float = 6.0
     dt: float = 0.02
     voxel: float = 0.03
     radius: float = 1.2
