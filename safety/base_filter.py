@@ -321,13 +321,13 @@ def safest_command(rows, W, lb, ub, solver="daqp"):
 def _active_pairs(geometry, pairs, rows, x, prims, cloud, slack, tol=1e-7):
     if rows.inactive:
         return []
-    active = rows.G @ x >= rows.h + slack - tol * (1.0 + np.abs(rows.h))
-    out = []
-    seen = set()
-    for p in sorted(set(rows.pair[active].tolist())):  # few rows bind: a set beats np.unique
-        o = int(pairs.obstacle[p])
-        name = f"{cloud.name}[{int(pairs.point_index[p])}]" if o == CLOUD else prims.names[o]
-        key = (geometry.names[int(pairs.geometry[p])], name)
+    h = rows.h
+    active = rows.G @ x >= h + slack - tol * (1.0 + np.abs(h))  # the binding rows
+    binding = np.unique(rows.pair[active])  # sorted pair indices
+    names, out, seen = geometry.names, [], set()
+    for g, o, k in zip(pairs.geometry.take(binding).tolist(), pairs.obstacle.take(binding).tolist(),
+                       pairs.point_index.take(binding).tolist()):
+        key = (names[g], f"{cloud.name}[{k}]" if o == CLOUD else prims.names[o])
         if key not in seen:
             seen.add(key)
             out.append(key)
