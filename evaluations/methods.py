@@ -186,11 +186,11 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
 
             from .episodes import REACH_TASKS
 
-            # Reach: the base stands still and the arms are what moves, so the arm filter is on;
-            # adaptive-arm lets the arms adapt too (the base filter alone cannot keep a hand off
-            # an obstacle beside the robot: 4 of 5 traced Hard failures were gone with it).
-            # Frozen-arm and carrying keep the commanded arms, as their teacher does.
-            arms = EndEffectorFilterConfig() if task in REACH_TASKS or task == "adaptive-arm" else None
+            # Reach: the base stands still and the arms are what moves, so the arm filter is on.
+            # Locomotion: base only. On Hard adaptive-arm the arm filter as well removed 4 of the
+            # 5 failures of the base-only shield but added 4 others (hands and forearms held
+            # against bars its cloud missed) and one on Medium: CF 0.90 either way.
+            arms = EndEffectorFilterConfig() if task in REACH_TASKS else None
             return ShieldedAdapter(student, ShieldConfig(arms=arms), kin=kin)
         return student
     raise ValueError(f"method: unknown {method!r} (expected one of {', '.join(METHODS)})")

@@ -129,12 +129,12 @@ def test_students_run_in_the_evaluation_with_the_point_cloud(distilled, monkeypa
     assert methods.needs_perception("recal+shield") and not methods.needs_perception("teacher")
     record = run_episode("reach", "easy", 0, "recal+shield")
     assert record["method"] == "recal+shield" and record["steps"] > 100
-    # the shield filters the arms where the task lets them move, and keeps them where it does not
+    # the shield filters the arms on the reaches only
     from recal.digit import DigitKinematics
 
     kin = DigitKinematics()
     arms = {task: methods.make_adapter("recal+shield", task, kin).config.arms is not None
             for task in ("reach", "reach-held", "adaptive-arm", "frozen-arm", "carrying")}
-    assert arms == {"reach": True, "reach-held": True, "adaptive-arm": True, "frozen-arm": False, "carrying": False}
+    assert arms == {"reach": True, "reach-held": True, "adaptive-arm": False, "frozen-arm": False, "carrying": False}
     with pytest.raises(ValueError, match="RECAL_CHECKPOINT_DIR"):
         methods.make_adapter("pointnet", "reach", None)
