@@ -249,12 +249,14 @@ class ProtectedGeometry:
         self.rotations, self.positions, self.vertices = R, t, V
         self._transforms_stale = True  # set on first use: clouds alone never need them
 
-    def _joint_transforms(self, q: np.ndarray, data, joints, z_offset: float, data_at_q: bool = False) -> np.ndarray:
+    def _joint_transforms(self, q: np.ndarray, data, joints, z_offset: float, data_at_q: bool = False,
+                          poses: np.ndarray | None = None) -> np.ndarray:
         """(J, 4, 4) homogeneous base-frame poses of ``joints`` (index array) at ``q``, lifted
-        by ``z_offset``: the compiled chain's, else read from ``data`` after Pinocchio's forward
-        kinematics (already done there with ``data_at_q``)."""
+        by ``z_offset``: the compiled chain's (``poses``, every joint's, if already computed),
+        else read from ``data`` after Pinocchio's forward kinematics (already done there with
+        ``data_at_q``)."""
         if self.chain is not None:
-            T = self.chain.poses(q)[joints]
+            T = (self.chain.poses(q) if poses is None else poses)[joints]
         else:
             if not data_at_q:
                 pin.forwardKinematics(self.model, data, q)
@@ -269,14 +271,9 @@ class ProtectedGeometry:
         return place_primitives(T, self.geometry_joint_slot, self._place_R, self._place_t, self.local_vertices)
 
     def _poses(self, q, data, z_offset: float):
-        if self.chain is not None:  # every joint's pose, kept for frame points (unlifted)
-            self.joint_poses = self.chain.poses(q)
-            T = self.joint_poses[self.joints_used]
-            if z_offset:
-                T[:, 2, 3] += z_offset
-        else:
-            self.joint_poses = None
-            T = self._joint_transforms(q, data, self.joints_used, z_offset, data_at_q=True)
+        # every joint's pose, kept for frame points (unlifted)
+        self.joint_poses = self.chain.poses(q) if self.chain is not None else None
+        T = self._joint_transforms(q, data, self.joints_used, z_offset, data_at_q=True, poses=self.joint_poses)
         self.joint_origins = np.ascontiguousarray(T[:, :3, 3])
         return self._placed(T)
 
