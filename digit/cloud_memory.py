@@ -11,13 +11,23 @@ the previous base frame, optionally with the pelvis height change ``dz`` (a robo
 crouches sees the world rise by as much). An odometry error moves the remembered points by as much, and the
 thinning drops points up to ``voxel * sqrt(3)`` from a kept one: remembered points are a best
 effort (hence the short horizon), the current cloud is exact.
+
+``RememberedCloud`` is the same memory as a perception stage for a student: it carries its own
+odometry (:class:`CommandOdometry`, from the commands the WBC received and the IMU yaw) and
+packs the current and remembered points into the observation's fixed N slots, so a network
+trained on fixed-size clouds sees both.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from .odometry import CommandOdometry
+from .spec import STANDING_HEIGHT
+from .types import Observation, WBCCommand
+from .wbc import ServoWBCConfig
 
 
 @dataclass(frozen=True)
@@ -36,12 +46,15 @@ class CloudMemoryConfig:
     dt: float = 0.02
     voxel: float = 0.03
     radius: float = 1.2
+    reserve: int = 256  # slots kept for remembered points in a fixed-size cloud (``pack_cloud``)
 
     def __post_init__(self):
         for name in ("horizon", "dt", "voxel", "radius"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name}: expected a positive finite value, got {value}")
+        if not (isinstance(self.reserve, (int, np.integer)) and self.reserve >= 0):
+            raise ValueError(f"reserve: expected a non-negative integer, got {self.reserve!r}")
 
 
 class CloudMemory:
@@ -91,3 +104,57 @@ class CloudMemory:
         self.points, self.age = stacked, ages
         remembered = self.points[self.age > 0.0]
         return np.concatenate([points, remembered]) if len(remembered) else points
+
+
+def _evenly(points: np.ndarray, k: int) -> np.ndarray:
+    """``k`` of ``points`` at evenly spaced indices (all of them when k >= len)."""
+    if k >= len(points):
+        return points
+    return points[np.linspace(0, len(points) - 1, k).round().astype(np.int64)] if k > 0 else points[:0]
+
+
+def pack_cloud(current: np.ndarray, remembered: np.ndarray, n: int, reserve: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (n, 3) float32, mask (n,))``: the current points first, then remembered ones.
+
+    When both do not fit, the remembered points keep ``min(reserve, n)`` slots (more if the
+    current cloud leaves them free) and each part is thinned at evenly spaced indices; unused
+    slots are zeros with mask False."""
+    free_for_memory = min(len(remembered), max(n - len(current), min(reserve, n)))
+    parts = [_evenly(current, n - free_for_memory), _evenly(remembered, free_for_memory)]
+    kept = np.concatenate(parts) if len(parts[1]) else parts[0]
+    points = np.zeros((n, 3), dtype=np.float32)
+    mask = np.zeros(n, dtype=bool)
+    points[:len(kept)] = kept
+    mask[:len(kept)] = True
+    return points, mask
+
+
+class RememberedCloud:
+    """A perception stage: each ``observe`` returns the observation with its cloud replaced
+    by the current points plus the remembered ones (``pack_cloud``, same N); ``executed``
+    tells it the command the WBC received this step (its odometry; call it once per step,
+    after ``observe``). ``n_current`` / ``n_remembered``: what the last packed cloud holds."""
+
+    def __init__(self, config: CloudMemoryConfig = CloudMemoryConfig(), wbc: ServoWBCConfig = ServoWBCConfig(),
+                 start_height: float = STANDING_HEIGHT):
+        self.config = config
+        self.memory = CloudMemory(config)
+        self.odometry = CommandOdometry(wbc, config.dt, start_height)
+        self.n_current = self.n_remembered = 0
+
+    def reset(self) -> None:
+        self.memory.reset()
+        self.odometry.reset()
+        self.n_current = self.n_remembered = 0
+
+    def observe(self, observation: Observation) -> Observation:
+        pts = observation.points
+        current = pts[observation.points_mask & np.isfinite(pts).all(axis=1)].astype(float)
+        merged = self.memory.update(current, self.odometry.motion(observation.base_quat))
+        packed, mask = pack_cloud(current, merged[len(current):], len(pts), self.config.reserve)
+        self.n_current = min(len(current), int(mask.sum()))
+        self.n_remembered = int(mask.sum()) - self.n_current
+        return replace(observation, points=packed, points_mask=mask)
+
+    def executed(self, command: WBCCommand) -> None:
+        self.odometry.executed(command.v, command.omega, command.eta)

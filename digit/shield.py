@@ -60,7 +60,7 @@ from .adapters import CommandAdapter
 from .cloud_memory import CloudMemory, CloudMemoryConfig
 from .collision import ALL_GEOMETRY, protected_geometry
 from .kinematics import DigitKinematics, standing_configuration
-from .legged import quat_yaw
+from .odometry import CommandOdometry
 from .spec import ARM_JOINT_NAMES, STANDING_HEIGHT
 from .types import Command, Observation, PrivilegedScene, WBCCommand
 from .wbc import ServoWBCConfig
@@ -127,12 +127,20 @@ class ShieldedAdapter:
         self.inner, self.config = inner, config
         self.kin = kin or DigitKinematics()
         self._held_key: bytes | None = None
-        self.velocity = np.zeros(3)   # estimated executed (v_x, v_y, omega), base frame
+        # executed (v_x, v_y, omega) and WBC height reference, estimated from the commands sent
+        self.odometry = CommandOdometry(config.wbc, config.base.dt, config.start_height)
         self.arm_plan: np.ndarray | None = None
-        self.height = config.start_height   # estimated WBC height reference [m]
-        self._last_dz = 0.0                  # its change over the last step [m]
         self.memory = CloudMemory(config.memory) if config.memory is not None else None
-        self._yaw: float | None = None
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Estimated executed (v_x, v_y, omega) in the base frame."""
+        return self.odometry.velocity
+
+    @property
+    def height(self) -> float:
+        """Estimated WBC height reference [m]."""
+        return self.odometry.height
 
     # ------------------------------------------------------------------ geometry
     def _build(self, held: np.ndarray) -> None:
@@ -159,38 +167,15 @@ class ShieldedAdapter:
     def reset(self, observation: Observation) -> None:
         self.inner.reset(observation)
         self._build(observation.held_objects)
-        self.velocity = np.zeros(3)
+        self.odometry.reset()
         self.arm_plan = None
-        self.height = self.config.start_height
-        self._last_dz = 0.0
         if self.memory is not None:
             self.memory.reset()
-        self._yaw = None
-
-    def _planned_dz(self, eta: float) -> float:
-        """The height change [m] the WBC makes this step for the commanded ``eta``: its height
-        reference moves toward eta (clipped to its range) by at most ``height_rate`` dt."""
-        w = self.config.wbc
-        step = w.height_rate * self.config.base.dt
-        return float(np.clip(np.clip(eta, w.min_height, w.max_height) - self.height, -step, step))
-
-    def _track(self, command: np.ndarray) -> None:
-        """Advance the executed-velocity estimate by one step of the WBC's tracking model."""
-        w, dt = self.config.wbc, self.config.base.dt
-        step = dt / w.tau * (command - self.velocity)
-        lim = np.array([w.accel, w.accel, w.yaw_accel]) * dt
-        self.velocity = self.velocity + np.clip(step, -lim, lim)
 
     def _remembered(self, cloud: PointCloudObstacles, base_quat: np.ndarray | None) -> PointCloudObstacles:
-        """The current cloud plus the memory, moved by the odometry of the last step: the
-        translation of the executed-velocity estimate, the yaw change of the IMU quaternion
-        (of the estimate without one), the height change of the height estimate."""
-        dt = self.config.base.dt
-        yaw = None if base_quat is None else quat_yaw(np.asarray(base_quat, dtype=float))
-        dyaw = self.velocity[2] * dt if yaw is None or self._yaw is None else float(np.angle(np.exp(1j * (yaw - self._yaw))))
-        self._yaw = yaw
-        points = self.memory.update(cloud.valid_points, (self.velocity[0] * dt, self.velocity[1] * dt, dyaw,
-                                                         self._last_dz))
+        """The current cloud plus the memory, moved by the odometry of the last step
+        (``CommandOdometry.motion``)."""
+        points = self.memory.update(cloud.valid_points, self.odometry.motion(base_quat))
         remembered = PointCloudObstacles(points, name=cloud.name)
         object.__setattr__(remembered, "n_ignored", cloud.n_ignored)
         return remembered
@@ -223,12 +208,10 @@ class ShieldedAdapter:
             self.arm_plan = u.copy()
             info["arm_result"] = arm
         q[12:] = u
-        dz = self._planned_dz(eta)  # what the WBC's height does this step
+        dz = self.odometry.planned_dz(eta)  # what the WBC's height does this step
         # The WBC clips to its envelope anyway; filtering the clipped command makes the
         # barrier rows hold for what is executed.
-        nominal = np.array([np.clip(command.v[0], -w.max_backward, w.max_forward),
-                            np.clip(command.v[1], -w.max_lateral, w.max_lateral),
-                            np.clip(command.omega, -w.max_turn, w.max_turn)])
+        nominal = self.odometry.clip(command.v, command.omega)
         if len(cloud) == 0:  # nothing perceived: nothing to filter (minimal intervention)
             base_cmd, base = command.v, None
             omega = command.omega
@@ -238,10 +221,7 @@ class ShieldedAdapter:
             seen = cloud if dz == 0.0 else cloud.transformed(np.eye(3), (0.0, 0.0, -dz))
             base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, seen, current_velocity=self.velocity)
             base_cmd, omega = base.command[:2], float(base.command[2])
-        self._last_dz = dz
-        self.height += dz
-        self._track(np.array([*np.clip(base_cmd, [-w.max_backward, -w.max_lateral], [w.max_forward, w.max_lateral]),
-                              np.clip(omega, -w.max_turn, w.max_turn)]))
+        self.odometry.executed(base_cmd, omega, eta)
         info["base_result"] = base
         info["feasible"] = (base is None or base.feasible) and ("arm_result" not in info or info["arm_result"].feasible)
         info["n_ignored_points"] = cloud.n_ignored
@@ -255,4 +235,6 @@ class ShieldedAdapter:
                                 observation.held_objects, observation.base_quat)
         info["inner"] = inner_info
         info["proposed"] = proposed
+        if hasattr(self.inner, "executed"):  # e.g. a student's own odometry: what the WBC got
+            self.inner.executed(out)
         return out, info

@@ -37,7 +37,7 @@ def _cmd_collect(args) -> int:
 
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
                            student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
-                           loco_teacher=args.loco_teacher)
+                           loco_teacher=args.loco_teacher, memory=args.memory)
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -180,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="who labels the reach tasks: the analytic reach teacher or the RL one (as in the paper)")
     col.add_argument("--loco-teacher", choices=["teacher", "teacher-mpc"], default="teacher",
                      help="who labels the locomotion tasks: the one-step teacher or the predictive one")
+    col.add_argument("--memory", action="store_true",
+                     help="record remembered clouds: the current points plus the last seconds' (CloudMemory), "
+                          "for students that keep what the forward cameras saw before (a memory student's DAgger "
+                          "data always has its memory)")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")
     col.set_defaults(func=_cmd_collect)
 

@@ -14,6 +14,13 @@ and ``learning.DAggerCollector`` writes (observation, command, label, ``label_we
 label)``, blind) through a ``learning.ShardWriter``: one writer per worker process, named
 ``w<worker index>``, so workers never share a file.
 
+Remembered clouds (``memory=True``, ``recal collect --memory``): every recorded observation
+carries the current cloud plus a ``CloudMemory`` of the last seconds (``digit.cloud_memory.
+RememberedCloud``, default ``CloudMemoryConfig``), packed into the same N points, for students
+that must keep in view what the forward cameras saw before. The config goes into the manifests
+(``cloud_memory``); a student distilled on the data rebuilds it. With a ``student`` trained
+on remembered clouds, the data is recorded with its memory (``memory`` may be left False).
+
 Seeds: episode k of a run with ``--seed S`` plays the scene of seed
 ``TRAINING_SEED_OFFSET + S * 10000 + k``. ``recal eval`` plays ``S * 10000 + k``, so for any
 S below 1000 training scenes never repeat evaluation scenes. The rule is written into every
@@ -104,11 +111,12 @@ def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sen
 
 
 def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report,
-                  reach_teacher: str = "teacher", loco_teacher: str = "teacher") -> None:
+                  reach_teacher: str = "teacher", loco_teacher: str = "teacher", memory: dict | None = None) -> None:
     """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
     import torch
 
     from recal.digit import DigitKinematics
+    from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
     from recal.digit.sensors import SensorConfig
     from recal.learning import DAggerCollector, ShardWriter, StudentAdapter
     from recal.teachers.blind import Blind
@@ -124,7 +132,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     writer.manifest["seed_rule"] = SEED_RULE
     writer.manifest["sensors"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(sensors).items()
                                   if k != "mounts"}
-    student_adapter = StudentAdapter.load(student, return_attention=False) if student else None
+    if memory is not None:
+        writer.manifest["cloud_memory"] = memory
+    # the collector remembers for the student (it knows which command was executed)
+    student_adapter = StudentAdapter.load(student, remember=False, return_attention=False) if student else None
     blind = Blind(kin)
     try:
         for task, level, seed in jobs:
@@ -132,7 +143,8 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
             writer.teacher = type(teacher).__name__
             collector = DAggerCollector(teacher, writer, student_adapter, beta=beta,
                                         blind_fn=lambda o, c: blind.adapt(o, c)[0],
-                                        rng=np.random.default_rng([seed, 17]))
+                                        rng=np.random.default_rng([seed, 17]),
+                                        remember=None if memory is None else RememberedCloud(CloudMemoryConfig(**memory)))
             try:
                 n = collect_episode(collector, blind, task, level, seed, kin, sensors)
                 report(("done", (task, level, seed), n))
@@ -143,17 +155,36 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     report(("exit", index, None))
 
 
-def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher") -> None:
+def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None) -> None:
     try:
-        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher)
+        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
+
+
+def _memory_for(student: str | None, memory: bool) -> dict | None:
+    """The cloud memory to record with (as a manifest dict): the student's if it has one, the
+    default ``CloudMemoryConfig`` with ``memory``, else None. A ``memory`` request with a
+    student trained on current clouds is refused (its data would not be its inputs)."""
+    from recal.digit.cloud_memory import CloudMemoryConfig
+
+    config = None
+    if student is not None:
+        from recal.learning.student import memory_config
+
+        config = memory_config(student)
+        if memory and config is None:
+            raise ValueError(f"memory: the student {student} was trained on current clouds only; collect its "
+                             "DAgger data without --memory")
+    elif memory:
+        config = CloudMemoryConfig()
+    return None if config is None else asdict(config)
 
 
 def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed: int = 0, workers: int = 1,
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
                 progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
-                loco_teacher: str = "teacher") -> dict:
+                loco_teacher: str = "teacher", memory: bool = False) -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
     (also written to ``out/manifest.json`` with a ``collection`` record)."""
     from recal.learning import load_manifest
@@ -178,10 +209,17 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     from .methods import check_available
 
     check_available(reach_teacher)
+    memory_dict = _memory_for(student, memory)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)]
     done = done_episodes(out)
+    for path in glob.glob(os.path.join(out, "manifest-*.json")):
+        with open(path) as fh:
+            recorded = json.load(fh).get("cloud_memory")
+        if recorded != memory_dict:
+            raise ValueError(f"memory: {out} holds data recorded with cloud_memory={recorded}, this run would record "
+                             f"cloud_memory={memory_dict}; use another --out")
     todo = [j for j in jobs if episode_id(*j) not in done]
     workers = min(workers, max(len(todo), 1))
     shares = [todo[i::workers] for i in range(workers)]
@@ -201,11 +239,12 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 print(f"collect: episode {episode_id(*job)} failed:\n{detail}", file=sys.stderr)
 
         if todo and workers == 1:
-            _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher)
+            _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict)
         elif todo:
             q = mp.get_context("fork").Queue()
             procs = [mp.get_context("fork").Process(target=_process_main,
-                                                    args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher))
+                                                    args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher,
+                                                          memory_dict))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()
@@ -233,7 +272,7 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     record = {"command": "recal collect", "tasks": task_list, "levels": level_list, "episodes": episodes,
               "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,
               "acting": "student" if student else "teacher", "reach_teacher": reach_teacher,
-              "loco_teacher": loco_teacher, "seed_rule": SEED_RULE,
+              "loco_teacher": loco_teacher, "cloud_memory": memory_dict, "seed_rule": SEED_RULE,
               "collected_episodes": len(todo) - len(failures), "collected_steps": steps,
               "failed": [episode_id(*j) if j[0] != "worker" else f"worker {j[1]}" for j, _ in failures],
               "wall_s": time.perf_counter() - t0,

@@ -31,7 +31,8 @@ def _data_summary(manifest: dict) -> dict:
         key = f"{e['task']}/{e['level']}"
         by_task[key] = by_task.get(key, 0) + 1
     return {"counts": manifest["counts"], "n_points": manifest.get("n_points"), "teachers": manifest["teachers"],
-            "episodes_by_task_level": by_task, "seed_min": min(manifest["seeds"]), "seed_max": max(manifest["seeds"])}
+            "episodes_by_task_level": by_task, "seed_min": min(manifest["seeds"]), "seed_max": max(manifest["seeds"]),
+            "cloud_memory": manifest.get("cloud_memory")}
 
 
 def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) -> str:

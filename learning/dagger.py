@@ -17,6 +17,12 @@ label from where *they* would be, not from where the student drove the robot. Af
 in which the student's command was executed, a teacher with a ``sync(observation, executed,
 privileged)`` method is told the executed command and re-plans from the measured state, so
 each label is the teacher's action from the state in the data.
+
+Remembered clouds (``remember``, a ``RememberedCloud``): the recorded observation and the
+student's carry the current plus the remembered points, moved by the odometry of the commands
+executed (teacher's or student's, whichever acted); the teacher and the blind pipeline read the
+sensor's observation. A student trained on such data must then be given without its own memory
+(``StudentAdapter.load(path, remember=False)``): the collector's is the one it sees.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from typing import Callable
 import numpy as np
 
 from recal.digit.adapters import CommandAdapter
+from recal.digit.cloud_memory import RememberedCloud
 from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
 
 from .dataset import ShardWriter
@@ -46,7 +53,7 @@ class DAggerCollector:
 
     def __init__(self, teacher: CommandAdapter, writer: ShardWriter, student: CommandAdapter | None = None,
                  beta: float = 0.0, blind_fn: Callable[[Observation, Command], WBCCommand] = hold_arms_blind,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, remember: RememberedCloud | None = None):
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
         self.teacher, self.student, self.writer = teacher, student, writer
@@ -54,6 +61,8 @@ class DAggerCollector:
         self.blind_fn = blind_fn
         self.rng = rng or np.random.default_rng(0)
         self._executed_student: WBCCommand | None = None
+        self.remember = remember
+        self._executed: WBCCommand | None = None
 
     def begin_episode(self, observation: Observation, episode_id, task: str = "", level: str = "", seed: int = 0) -> bool:
         """Reset both adapters and start recording; False (and nothing recorded) if the
@@ -65,6 +74,9 @@ class DAggerCollector:
             self.student.reset(observation)
         self.writer.begin_episode(episode_id, task, level, seed)
         self._executed_student = None
+        self._executed = None
+        if self.remember is not None:
+            self.remember.reset()
         return True
 
     def step(self, observation: Observation, command: Command, privileged: PrivilegedScene) -> WBCCommand:
@@ -74,12 +86,19 @@ class DAggerCollector:
         self._executed_student = None
         label, _ = self.teacher.adapt(observation, command, privileged)
         blind = self.blind_fn(observation, command).as_vector()
-        self.writer.add(observation, command, label.as_vector(), label_weight(blind, label.as_vector()), blind)
+        seen = observation
+        if self.remember is not None:
+            if self._executed is not None:
+                self.remember.executed(self._executed)
+            seen = self.remember.observe(observation)
+        self.writer.add(seen, command, label.as_vector(), label_weight(blind, label.as_vector()), blind)
         if self.student is None or self.rng.random() < self.beta:
             if self.student is not None:
-                self.student.adapt(observation, command, None)   # keep its recurrent state in step
+                self.student.adapt(seen, command, None)   # keep its recurrent state in step
+            self._executed = label
             return label
-        self._executed_student = self.student.adapt(observation, command, None)[0]
+        self._executed_student = self.student.adapt(seen, command, None)[0]
+        self._executed = self._executed_student
         return self._executed_student
 
     def end_episode(self) -> None:

@@ -214,9 +214,11 @@ def load_manifest(data_dir: str | Sequence[str]) -> dict:
     merged: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "writers": [], "shards": [],
                               "episodes": []}
     seen: dict[str, str] = {}
+    manifests = []
     for path in paths:
         with open(path) as fh:
             m = json.load(fh)
+        manifests.append(m)
         if m.get("format") != FORMAT:
             raise ValueError(f"{path}: not a {FORMAT} manifest")
         for key in ("chunk_len", "n_points"):
@@ -231,6 +233,11 @@ def load_manifest(data_dir: str | Sequence[str]) -> dict:
                 raise ValueError(f"episode {e['id']!r}: written by two writers ({seen[e['id']]}, {m['writer']})")
             seen[e["id"]] = m["writer"]
             merged["episodes"].append(e)
+    memories = {json.dumps(m.get("cloud_memory"), sort_keys=True) for m in manifests}
+    if len(memories) > 1:
+        raise ValueError(f"cloud_memory: writers of {data_dir!r} recorded with different cloud memories {sorted(memories)}")
+    if manifests[0].get("cloud_memory") is not None:  # absent (not None) without one: old hashes stay
+        merged["cloud_memory"] = manifests[0]["cloud_memory"]
     return _summarised(merged)
 
 
@@ -249,9 +256,15 @@ def _join_manifests(dirs: list[str]) -> dict:
     chunk_len = {p.get("chunk_len") for p in parts} - {None}
     if len(n_points) > 1 or len(chunk_len) > 1:
         raise ValueError(f"data_dir: folders disagree on n_points {sorted(n_points)} or chunk_len {sorted(chunk_len)}")
+    memories = {json.dumps(p.get("cloud_memory"), sort_keys=True) for p in parts}
+    if len(memories) > 1:
+        raise ValueError(f"cloud_memory: the folders {dirs} were recorded with different cloud memories "
+                         f"({', '.join(sorted(memories))}); a student trains on one kind of cloud")
     joined: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "sources": dirs, "writers": [],
                               "shards": [], "episodes": [], "n_points": next(iter(n_points), None),
                               "chunk_len": next(iter(chunk_len), None)}
+    if parts[0].get("cloud_memory") is not None:
+        joined["cloud_memory"] = parts[0]["cloud_memory"]
     seen: dict[str, str] = {}
     for d, m in zip(dirs, parts):
         joined["writers"].extend(dict(w, dir=d) for w in m["writers"])

@@ -259,6 +259,9 @@ class DistillationTrainer:
             "config": asdict(self.config),
             "normalizer": self.policy.normalizer.state_dict(),
             "data_manifest_hash": self.data_hash,
+            # the cloud memory the data was recorded with (None: current clouds); the student
+            # adapter rebuilds it (``student.memory_config``)
+            "cloud_memory": self.dataset.manifest.get("cloud_memory"),
         }
 
     def save(self, path: str) -> str:

@@ -20,6 +20,13 @@ only the height and arms are adapted. The teacher of those steps is the end-effe
 which never moves the base; a student that drives its own states carries locomotion-style base
 deflections into reaches (measured on the shipped student over 6 Easy and Hard reach
 episodes: lateral commands up to 0.14 m/s, bases 0.12-0.52 m from their spot at the end).
+
+Remembered cloud: a student distilled on data collected with a cloud memory (the checkpoint's
+``cloud_memory``, from the data manifest) sees its observations through a
+:class:`recal.digit.cloud_memory.RememberedCloud`, as the data did: the current points plus
+the remembered ones in the same N slots, carried by the odometry of the commands it sent.
+Behind a filter that changes its command, the filter tells it what the WBC received
+(``executed``; the shield does), so the odometry follows the executed motion.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
 from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, joint_limits
 from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedScene, WBCCommand
@@ -68,12 +76,16 @@ class StudentAdapter:
     weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
     softmax instead of the fused kernel. kin: kinematics for the blind IK (students with
     ``blind_input``; a new ``DigitKinematics`` when None). still_base: keep a stand-still base
-    command (see the module docstring).
+    command (see the module docstring). memory: the cloud memory the student was trained with
+    (None: the current cloud only; ``load`` reads it from the checkpoint).
     """
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
-                 return_attention: bool = True, kin: DigitKinematics | None = None, still_base: bool = True):
+                 return_attention: bool = True, kin: DigitKinematics | None = None, still_base: bool = True,
+                 memory: CloudMemoryConfig | None = None):
         self.policy = policy.eval()
+        self.remembered = RememberedCloud(memory) if memory is not None else None
+        self._sent: WBCCommand | None = None
         self.limits = limits
         self.blind_ik = HandIK(kin) if policy.blind_input else None
         self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
@@ -82,18 +94,23 @@ class StudentAdapter:
         self.last_eta: float | None = None
 
     @classmethod
-    def load(cls, path: str, **kwargs) -> "StudentAdapter":
-        """An adapter from a ``DistillationTrainer`` checkpoint."""
+    def load(cls, path: str, remember: bool = True, **kwargs) -> "StudentAdapter":
+        """An adapter from a ``DistillationTrainer`` checkpoint. remember=False: leave the
+        checkpoint's cloud memory out (the caller passes remembered observations itself, as
+        ``recal collect`` does); ``memory_config(path)`` says which one it is."""
         ckpt = load_checkpoint(path)
         policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
         policy.load_state_dict(ckpt["model"])
-        adapter = cls(policy, **kwargs)
+        adapter = cls(policy, memory=memory_config(ckpt) if remember else None, **kwargs)
         adapter.checkpoint_info = {"iteration": ckpt["iteration"], "data_manifest_hash": ckpt["data_manifest_hash"]}
         return adapter
 
     def reset(self, observation: Observation | None = None) -> None:
         self.hidden = None
         self.last_eta = None
+        self._sent = None
+        if self.remembered is not None:
+            self.remembered.reset()
         if self.blind_ik is not None:
             self.blind_ik.reset(None if observation is None else observation.joint_pos)
 
@@ -106,6 +123,23 @@ class StudentAdapter:
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
         del privileged  # a student must not read the privileged scene
+        if self.remembered is not None:
+            if self._sent is not None:
+                self.remembered.executed(self._sent)
+            observation = self.remembered.observe(observation)
+        out, info = self._adapt(observation, command)
+        if self.remembered is not None:
+            info["points"], info["points_mask"] = observation.points, observation.points_mask  # what it saw
+            info["n_remembered"] = self.remembered.n_remembered
+        self._sent = out
+        return out, info
+
+    def executed(self, command: WBCCommand) -> None:
+        """What the WBC received this step, when a filter changed this student's command
+        (the odometry of the cloud memory follows it)."""
+        self._sent = command
+
+    def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, dict[str, Any]]:
         blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
         features = step_features(observation, command, blind)
         info: dict[str, Any] = {"fallback": False}
@@ -129,6 +163,13 @@ class StudentAdapter:
             x[0:3] = 0.0
         self.last_eta = float(x[3])
         return WBCCommand.from_vector(x), info
+
+
+def memory_config(checkpoint: dict | str) -> CloudMemoryConfig | None:
+    """The cloud memory a student checkpoint (dict or path) was trained with, None if none."""
+    ckpt = load_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
+    config = ckpt.get("cloud_memory")
+    return None if config is None else CloudMemoryConfig(**config)
 
 
 def synthetic_observation(n_points: int = 1024, rng: np.random.Generator | None = None,

@@ -111,3 +111,53 @@ def test_a_height_change_moves_the_remembered_points_the_other_way():
     np.testing.assert_allclose(out, [[0.5, 0.0, 0.25]])
     with pytest.raises(ValueError, match="motion"):
         memory.update(np.zeros((0, 3)), (0.0, 0.0, 0.0, np.nan))
+
+
+def test_packing_keeps_the_current_points_first_and_reserves_slots_for_the_memory():
+    from recal.digit.cloud_memory import pack_cloud
+
+    current = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
+    remembered = np.column_stack([np.zeros(6), np.arange(6.0), np.ones(6)])
+    points, mask = pack_cloud(current, remembered, 32, reserve=4)      # both fit: all of both
+    assert mask.sum() == 16 and not points[~mask].any()
+    np.testing.assert_array_equal(points[:10], current)
+    np.testing.assert_array_equal(points[10:16], remembered)
+    points, mask = pack_cloud(current, remembered, 8, reserve=3)       # too many: 5 current + 3 remembered
+    assert mask.all()
+    assert (points[:5, 2] == 0).all() and (points[5:, 2] == 1).all()
+    assert points[0, 0] == 0 and points[4, 0] == 9                     # thinned evenly, ends kept
+    points, mask = pack_cloud(current[:2], remembered, 8, reserve=3)   # a small current cloud leaves room
+    assert mask.sum() == 8 and (points[2:, 2] == 1).all()
+    points, mask = pack_cloud(current, remembered[:0], 8, reserve=3)   # nothing remembered: current fills
+    assert mask.all() and (points[:, 2] == 0).all()
+
+
+def _sized_observation(points: np.ndarray, n: int = 16, yaw: float = 0.0) -> Observation:
+    cloud = np.zeros((n, 3), dtype=np.float32)
+    mask = np.zeros(n, dtype=bool)
+    cloud[:len(points)], mask[:len(points)] = points, True
+    quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    return Observation(Q0, np.zeros(20), np.zeros(3), quat, cloud, mask, np.zeros((3, HELD_OBJECT_DIM)),
+                       np.zeros((37, 3)), np.zeros(37, dtype=bool))
+
+
+def test_a_remembered_cloud_keeps_a_point_out_of_view_where_the_executed_commands_carried_it():
+    from recal.digit.cloud_memory import RememberedCloud
+    from recal.digit.odometry import CommandOdometry
+
+    remembered = RememberedCloud(CloudMemoryConfig(voxel=0.001))
+    reference = CommandOdometry()
+    seen = remembered.observe(_sized_observation(np.array([[0.8, 0.3, 0.1]])))
+    assert seen.points_mask.sum() == 1 and remembered.n_remembered == 0
+    x = 0.8
+    command = WBCCommand((0.4, 0.0), 0.0, 1.0, Q0[12:])
+    for _ in range(25):                               # the point has left the (empty) current view
+        remembered.executed(command)
+        reference.executed(command.v, command.omega, command.eta)
+        x -= reference.velocity[0] * 0.02
+        seen = remembered.observe(_sized_observation(np.zeros((0, 3))))
+    assert seen.points.shape == (16, 3) and seen.points_mask.sum() == 1 and remembered.n_remembered == 1
+    np.testing.assert_allclose(seen.points[0], [x, 0.3, 0.1], atol=1e-6)
+    assert x < 0.7                                    # it did move
+    remembered.reset()
+    assert remembered.observe(_sized_observation(np.zeros((0, 3)))).points_mask.sum() == 0

@@ -138,3 +138,31 @@ def test_students_run_in_the_evaluation_with_the_point_cloud(distilled, monkeypa
     assert arms == {"reach": True, "reach-held": True, "adaptive-arm": False, "frozen-arm": False, "carrying": False}
     with pytest.raises(ValueError, match="RECAL_CHECKPOINT_DIR"):
         methods.make_adapter("pointnet", "reach", None)
+
+
+def test_remembered_cloud_data_trains_a_student_that_remembers(data, distilled, tmp_path):
+    from recal.evaluations.collect import _memory_for
+
+    out, _ = data
+    mem = tmp_path / "mem"
+    assert main(["collect", "--tasks", "reach", "--levels", "easy", "--episodes", "1", "--seed", "6", "--memory",
+                 "--out", str(mem)]) == 0
+    manifest = load_manifest(str(mem))
+    assert manifest["cloud_memory"]["horizon"] == 6.0 and manifest["cloud_memory"]["reserve"] == 256
+    assert "cloud_memory" not in load_manifest(str(out))          # old data: no key, unchanged hash
+    with pytest.raises(ValueError, match="memory"):              # resuming it without the memory
+        run_collect("reach", "easy", 2, seed=6, out=mem, progress=False)
+    with pytest.raises(ValueError, match="cloud_memory"):        # one student, one kind of cloud
+        load_manifest([str(out), str(mem)])
+    run, export = tmp_path / "run", tmp_path / "recal.pt"
+    assert main(["distill", "--data", str(mem), "--out", str(run), "--iterations", "2", "--batch-size", "2",
+                 "--export", str(export)]) == 0
+    assert json.loads((run / "distill.json").read_text())["data_summary"]["cloud_memory"] == manifest["cloud_memory"]
+    student = StudentAdapter.load(str(export), return_attention=False)
+    assert student.remembered is not None and student.remembered.config.horizon == 6.0
+    assert StudentAdapter.load(str(export), remember=False).remembered is None
+    # DAgger data: a memory student's is recorded with its memory; a current-cloud student's cannot have one
+    assert _memory_for(str(export), False) == manifest["cloud_memory"]
+    with pytest.raises(ValueError, match="memory"):
+        _memory_for(str(distilled[1]), True)
+    assert _memory_for(str(distilled[1]), False) is None

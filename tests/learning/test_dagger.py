@@ -115,3 +115,44 @@ def test_the_analytic_teachers_sync_to_the_measured_state():
     loco.sync(moved, executed)
     np.testing.assert_array_equal(loco.arms, moved.joint_pos[12:20])
     np.testing.assert_allclose(loco.previous, [0.3, -0.1, 0.2])
+
+
+def test_with_a_cloud_memory_the_data_and_the_student_see_the_points_the_executed_commands_carried(tmp_path,
+                                                                                                 make_command):
+    from dataclasses import replace
+
+    from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
+    from recal.digit.odometry import CommandOdometry
+
+    class Seen(SpyStudent):
+        def __init__(self):
+            super().__init__()
+            self.clouds = []
+
+        def adapt(self, observation, command, privileged):
+            self.clouds.append(observation.points[observation.points_mask].copy())
+            return super().adapt(observation, command, privileged)
+
+    student = Seen()
+    dagger = DAggerCollector(BrakingTeacher(), ShardWriter(str(tmp_path)), student, beta=1.0,
+                             remember=RememberedCloud(CloudMemoryConfig(voxel=0.001)))
+    base = synthetic_observation(16)
+    first = replace(base, points=np.zeros((16, 3), np.float32) + [0.9, 0.2, 0.1], points_mask=np.eye(16, dtype=bool)[0])
+    empty = replace(base, points_mask=np.zeros(16, dtype=bool))
+    dagger.begin_episode(first, "ep")
+    cmd = make_command(vx=0.8)
+    reference, x, z = CommandOdometry(), 0.9, 0.1
+    for k in range(6):
+        act = dagger.step(first if k == 0 else empty, cmd, privileged=None)
+        if k < 5:
+            reference.executed(act.v, act.omega, act.eta)      # beta 1: the teacher's (halved) command acted
+            x -= reference.velocity[0] * 0.02
+            z -= reference.last_dz                              # eta 0.95: the pelvis lowers, the world rises
+    dagger.end_episode()
+    dagger.writer.close()
+    item = ChunkDataset(str(tmp_path))[0]
+    assert item["points_mask"][:6].sum(dim=1).tolist() == [1] * 6          # recorded: the remembered point
+    recorded = item["points"][5][item["points_mask"][5]].numpy()
+    np.testing.assert_allclose(recorded, [[x, 0.2, z]], atol=1e-5)
+    assert z > 0.12
+    np.testing.assert_allclose(student.clouds[5], recorded)                 # the student saw the same cloud

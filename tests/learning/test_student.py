@@ -126,3 +126,27 @@ def test_a_stand_still_command_keeps_the_base_still_and_a_walking_one_is_adapted
             assert np.abs(out[0:3]).min() > 0.05
         walking = adapter.adapt(obs, make_command(vx=0.4))[0].as_vector()
         assert abs(walking[1]) > 0.05  # a walking command's base is the student's
+
+
+def test_a_memory_student_sees_a_point_out_of_view_carried_by_the_command_the_wbc_received(make_command):
+    from dataclasses import replace
+
+    from recal.digit import WBCCommand
+    from recal.digit.cloud_memory import CloudMemoryConfig
+
+    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32)
+    base = synthetic_observation(16)
+    first = replace(base, points=np.zeros((16, 3), np.float32) + [0.9, 0.2, 0.1], points_mask=np.eye(16, dtype=bool)[0])
+    empty = replace(base, points_mask=np.zeros(16, dtype=bool))
+    seen = {}
+    for told in (False, True):
+        student = StudentAdapter(policy, memory=CloudMemoryConfig(voxel=0.001), return_attention=False)
+        student.reset(first)
+        for k in range(10):
+            _, info = student.adapt(first if k == 0 else empty, make_command(vx=0.8))
+            if told:   # a filter stopped the base: the odometry must follow what was executed
+                student.executed(WBCCommand((0.0, 0.0), 0.0, 1.0, base.joint_pos[12:20]))
+        assert info["n_remembered"] == 1 and info["points_mask"].sum() == 1
+        seen[told] = info["points"][info["points_mask"]][0]
+    np.testing.assert_allclose(seen[True][:2], [0.9, 0.2], atol=1e-6)       # stopped: the point stays
+    assert abs(seen[False][0] - 0.9) > 0.01                                  # its own command moved it
