@@ -75,8 +75,9 @@ def attention_trace(checkpoint: str, task: str = "adaptive-arm", level: str = "h
     clearance = [monitor()]  # before each step: what the robot was at when the student looked
     for t, seen, _, info, _, _ in play(episode, sim, student):
         trace["t"].append(t)
-        trace["points"].append(seen.points.copy())
-        trace["mask"].append(seen.points_mask.copy())
+        # a memory student attends over its remembered cloud, not the sensor's
+        trace["points"].append(np.array(info.get("points", seen.points)))
+        trace["mask"].append(np.array(info.get("points_mask", seen.points_mask)))
         trace["queries"].append(seen.queries.copy())
         trace["attention"].append(info["attention"][hands])
         trace["sink"].append(info["sink"][hands])

@@ -144,6 +144,15 @@ class JointChain:
             else:
                 return None
         chain = cls(parent, placement, kind, axis, q_index, scaling, offset)
+        # A chain already checked for a model with the same joints (types, tables, limits) is
+        # reused: the check is most of the build (~1.2 of 1.5 ms on Digit), and a shield
+        # rebuilds its geometry whenever the held objects change.
+        key = "".join(model.joints[j].shortname() for j in range(n)).encode() + b"".join(
+            np.ascontiguousarray(a).tobytes() for a in (parent, placement, kind, axis, q_index, scaling, offset,
+                                                        model.lowerPositionLimit, model.upperPositionLimit))
+        key += f"{checks},{tol!r}".encode()
+        if key in _CHECKED:
+            return _CHECKED[key]
         rng = np.random.default_rng(0)
         lo = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -1.0)
         hi = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, 1.0)
@@ -154,7 +163,14 @@ class JointChain:
             for j in range(n):
                 if not np.allclose(T[j], data.oMi[j].homogeneous, atol=tol, rtol=0.0):
                     return None
+        if len(_CHECKED) >= 32:
+            _CHECKED.pop(next(iter(_CHECKED)))
+        _CHECKED[key] = chain
         return chain
+
+
+#: Chains that passed ``JointChain.from_model``'s check, by the model's joint tables (oldest dropped first).
+_CHECKED: dict[bytes, JointChain] = {}
 
 
 def _probe_mimic(model: pin.Model, data, j: int, scaling: float, offset: float):

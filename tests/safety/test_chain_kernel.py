@@ -68,3 +68,18 @@ def test_a_wrong_table_is_caught_by_the_check(monkeypatch):
     assert JointChain.from_model(model) is not None
     monkeypatch.setitem(chain_kernel._AXES, "Z", (0.0, 0.0, -1.0))
     assert JointChain.from_model(model) is None
+
+
+def test_a_checked_chain_is_reused_only_for_the_same_joints():
+    model = planar_arm(3)[0]
+    first = JointChain.from_model(model)
+    assert JointChain.from_model(model) is first                  # same joints: the checked chain
+    moved = planar_arm(3)[0]
+    placement = moved.jointPlacements[2]
+    placement.translation = placement.translation + np.array([0.0, 0.05, 0.0])
+    moved.jointPlacements[2] = placement
+    other = JointChain.from_model(moved)
+    assert other is not None and other is not first               # a changed joint: built and checked anew
+    data, q = moved.createData(), np.array([0.3, -0.4, 0.5])
+    pin.forwardKinematics(moved, data, q)
+    np.testing.assert_allclose(other.poses(q)[3], data.oMi[3].homogeneous, atol=1e-12)
