@@ -323,8 +323,10 @@ def _active_pairs(geometry, pairs, rows, x, prims, cloud, slack, tol=1e-7):
         return []
     h = rows.h
     active = rows.G @ x >= h + slack - tol * (1.0 + np.abs(h))  # the binding rows
-    binding = np.unique(rows.pair[active])  # sorted pair indices
+    binding = sorted(set(rows.pair[active].tolist()))  # pair indices (a handful: a set beats np.unique)
     names, out, seen = geometry.names, [], set()
+    if not binding:
+        return out
     for g, o, k in zip(pairs.geometry.take(binding).tolist(), pairs.obstacle.take(binding).tolist(),
                        pairs.point_index.take(binding).tolist()):
         key = (names[g], f"{cloud.name}[{k}]" if o == CLOUD else prims.names[o])
