@@ -113,8 +113,8 @@ def _evenly(points: np.ndarray, k: int) -> np.ndarray:
     return points[np.linspace(0, len(points) - 1, k).round().astype(np.int64)] if k > 0 else points[:0]
 
 
-def pack_cloud(current: np.ndarray, remembered: np.ndarray, n: int, reserve: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(points (n, 3) float32, mask (n,))``: the current points first, then remembered ones.
+def pack_cloud(current: np.ndarray, remembered: np.ndarray, n: int, reserve: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(points (n, 3) float32, mask (n,), k)``: the k current points kept first, then remembered ones.
 
     When both do not fit, the remembered points keep ``min(reserve, n)`` slots (more if the
     current cloud leaves them free) and each part is thinned at evenly spaced indices; unused
@@ -126,7 +126,7 @@ def pack_cloud(current: np.ndarray, remembered: np.ndarray, n: int, reserve: int
     mask = np.zeros(n, dtype=bool)
     points[:len(kept)] = kept
     mask[:len(kept)] = True
-    return points, mask
+    return points, mask, len(parts[0])
 
 
 class RememberedCloud:
@@ -151,8 +151,7 @@ class RememberedCloud:
         pts = observation.points
         current = pts[observation.points_mask & np.isfinite(pts).all(axis=1)].astype(float)
         merged = self.memory.update(current, self.odometry.motion(observation.base_quat))
-        packed, mask = pack_cloud(current, merged[len(current):], len(pts), self.config.reserve)
-        self.n_current = min(len(current), int(mask.sum()))
+        packed, mask, self.n_current = pack_cloud(current, merged[len(current):], len(pts), self.config.reserve)
         self.n_remembered = int(mask.sum()) - self.n_current
         return replace(observation, points=packed, points_mask=mask)
 

@@ -118,17 +118,17 @@ def test_packing_keeps_the_current_points_first_and_reserves_slots_for_the_memor
 
     current = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
     remembered = np.column_stack([np.zeros(6), np.arange(6.0), np.ones(6)])
-    points, mask = pack_cloud(current, remembered, 32, reserve=4)      # both fit: all of both
+    points, mask, kept = pack_cloud(current, remembered, 32, reserve=4)      # both fit: all of both
     assert mask.sum() == 16 and not points[~mask].any()
     np.testing.assert_array_equal(points[:10], current)
     np.testing.assert_array_equal(points[10:16], remembered)
-    points, mask = pack_cloud(current, remembered, 8, reserve=3)       # too many: 5 current + 3 remembered
-    assert mask.all()
+    points, mask, kept = pack_cloud(current, remembered, 8, reserve=3)       # too many: 5 current + 3 remembered
+    assert mask.all() and kept == 5
     assert (points[:5, 2] == 0).all() and (points[5:, 2] == 1).all()
     assert points[0, 0] == 0 and points[4, 0] == 9                     # thinned evenly, ends kept
-    points, mask = pack_cloud(current[:2], remembered, 8, reserve=3)   # a small current cloud leaves room
+    points, mask, kept = pack_cloud(current[:2], remembered, 8, reserve=3)   # a small current cloud leaves room
     assert mask.sum() == 8 and (points[2:, 2] == 1).all()
-    points, mask = pack_cloud(current, remembered[:0], 8, reserve=3)   # nothing remembered: current fills
+    points, mask, kept = pack_cloud(current, remembered[:0], 8, reserve=3)   # nothing remembered: current fills
     assert mask.all() and (points[:, 2] == 0).all()
 
 
