@@ -167,6 +167,12 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
         inf = benchmark_inference(encoder, n_points=n_points)
         out[f"{encoder}_infer_ms_p50"], out[f"{encoder}_infer_ms_p99"] = inf["p50_ms"], inf["p99_ms"]
     out["infer_ms_p50"] = out["recal_infer_ms_p50"]
+    from recal.digit.cloud_memory import CloudMemoryConfig
+
+    # a RECAL student with the cloud memory, on a walking view of a static scene
+    mem = benchmark_inference("recal", n_points=n_points, memory=CloudMemoryConfig())
+    out["recal_memory_infer_ms_p50"], out["recal_memory_infer_ms_p99"] = mem["p50_ms"], mem["p99_ms"]
+    out["recal_memory_mean_remembered"] = mem["mean_remembered"]
     for encoder in ("recal", "pointnet", "voxel"):
         for pts in (None, train_points):
             tr = benchmark_training(encoder, n_points=n_points, train_points=pts)

@@ -94,6 +94,10 @@ def test_recal_student_reports_its_attention(make_command):
 def test_benchmark_reports_percentiles():
     r = benchmark_inference("voxel", n_points=64, iterations=5, warmup=1)
     assert r["p99_ms"] >= r["p50_ms"] > 0 and r["n_points"] == 64 and r["threads"] == 1
+    from recal.digit.cloud_memory import CloudMemoryConfig
+
+    m = benchmark_inference("voxel", n_points=64, iterations=30, warmup=10, memory=CloudMemoryConfig(reserve=16))
+    assert m["memory"] and 0 < m["mean_remembered"] <= 16     # the walking view leaves points behind
 
 
 def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
