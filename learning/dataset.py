@@ -233,12 +233,20 @@ def load_manifest(data_dir: str | Sequence[str]) -> dict:
                 raise ValueError(f"episode {e['id']!r}: written by two writers ({seen[e['id']]}, {m['writer']})")
             seen[e["id"]] = m["writer"]
             merged["episodes"].append(e)
+    _set_cloud_memory(merged, manifests, f"the writers of {data_dir!r}")
+    return _summarised(merged)
+
+
+def _set_cloud_memory(target: dict, manifests: list[dict], where: str) -> None:
+    """Put the ``cloud_memory`` all ``manifests`` share into ``target``; ValueError if they
+    differ (a student trains on one kind of cloud). Without one the key stays absent, so the
+    hashes of data recorded before the memory existed do not change."""
     memories = {json.dumps(m.get("cloud_memory"), sort_keys=True) for m in manifests}
     if len(memories) > 1:
-        raise ValueError(f"cloud_memory: writers of {data_dir!r} recorded with different cloud memories {sorted(memories)}")
-    if manifests[0].get("cloud_memory") is not None:  # absent (not None) without one: old hashes stay
-        merged["cloud_memory"] = manifests[0]["cloud_memory"]
-    return _summarised(merged)
+        raise ValueError(f"cloud_memory: {where} were recorded with different cloud memories "
+                         f"({', '.join(sorted(memories))}); a student trains on one kind of cloud")
+    if manifests[0].get("cloud_memory") is not None:
+        target["cloud_memory"] = manifests[0]["cloud_memory"]
 
 
 def _summarised(manifest: dict) -> dict:
@@ -256,15 +264,10 @@ def _join_manifests(dirs: list[str]) -> dict:
     chunk_len = {p.get("chunk_len") for p in parts} - {None}
     if len(n_points) > 1 or len(chunk_len) > 1:
         raise ValueError(f"data_dir: folders disagree on n_points {sorted(n_points)} or chunk_len {sorted(chunk_len)}")
-    memories = {json.dumps(p.get("cloud_memory"), sort_keys=True) for p in parts}
-    if len(memories) > 1:
-        raise ValueError(f"cloud_memory: the folders {dirs} were recorded with different cloud memories "
-                         f"({', '.join(sorted(memories))}); a student trains on one kind of cloud")
     joined: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "sources": dirs, "writers": [],
                               "shards": [], "episodes": [], "n_points": next(iter(n_points), None),
                               "chunk_len": next(iter(chunk_len), None)}
-    if parts[0].get("cloud_memory") is not None:
-        joined["cloud_memory"] = parts[0]["cloud_memory"]
+    _set_cloud_memory(joined, parts, f"the folders {dirs}")
     seen: dict[str, str] = {}
     for d, m in zip(dirs, parts):
         joined["writers"].extend(dict(w, dir=d) for w in m["writers"])
