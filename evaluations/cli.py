@@ -153,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="run methods x tasks x levels and write results.json and table.md")
     ev.add_argument("--methods", default="blind,teacher",
                     help="comma-separated: blind, teacher, teacher-mpc (predictive locomotion teacher), teacher-rl (reach tasks; $RECAL_RL_TEACHER or the package's "
-                         "teachers/checkpoints/reach_rl.pt), recal, pointnet, voxel, recal+shield, or all; students "
+                         "teachers/checkpoints/reach_rl.pt), recal, pointnet, voxel, recal+shield, blind+shield (the shield alone on the blind command), or all; students "
                          "load <dir>/<encoder>.pt, dir = $RECAL_CHECKPOINT_DIR or the package's learning/checkpoints")
     ev.add_argument("--tasks", default="all")
     ev.add_argument("--levels", default="all")

@@ -13,6 +13,9 @@
 - ``recal+shield``: the RECAL student behind ``digit.shield.ShieldedAdapter``: the base
   CBF filter on the perceived point cloud, and on the reach tasks (base still, arms moving)
   also the end-effector filter on the arm targets.
+- ``blind+shield``: the blind command behind the same shield, no learning anywhere: the
+  runtime fallback alone, on the perceived cloud. Beside ``recal+shield`` it tells what the
+  student adds to the shield, and beside ``teacher`` what perception costs the filters.
 - ``<student>@<s>`` (e.g. ``recal@1``, ``recal+shield@1``): the student of training seed s,
   loaded from ``<checkpoint dir>/<encoder>-s<s>.pt``. The table averages a student's seeds
   (mean and spread over seeds) and says which teachers labelled its data.
@@ -35,7 +38,8 @@ from pathlib import Path
 from recal.digit import DigitKinematics
 
 STUDENTS = {"recal": "recal", "pointnet": "pointnet", "voxel": "voxel", "recal+shield": "recal"}
-METHODS = ("blind", "teacher", "teacher-mpc", "teacher-rl", "recal", "pointnet", "voxel", "recal+shield")
+METHODS = ("blind", "teacher", "teacher-mpc", "teacher-rl", "recal", "pointnet", "voxel", "recal+shield",
+           "blind+shield")
 CHECKPOINT_ENV = "RECAL_CHECKPOINT_DIR"
 RL_TEACHER_ENV = "RECAL_RL_TEACHER"
 
@@ -61,7 +65,7 @@ def is_student(method: str) -> bool:
 
 def needs_perception(method: str) -> bool:
     """Whether ``method`` reads the point cloud (the simulator must run the depth sensors)."""
-    return is_student(method)
+    return is_student(method) or parse_method(method)[0] == "blind+shield"
 
 
 def checkpoint_dir() -> Path:
@@ -134,14 +138,29 @@ def check_available(method: str) -> None:
                              f"`recal distill --export`, or point {CHECKPOINT_ENV} at a folder with {path.name})")
 
 
+def shielded(inner, task: str, kin: DigitKinematics):
+    """``inner`` behind the shield as ``recal eval`` runs it (``*+shield`` methods)."""
+    from recal.digit.shield import ShieldConfig, ShieldedAdapter
+    from recal.safety import EndEffectorFilterConfig
+
+    from .episodes import REACH_TASKS
+
+    # Reach: the base stands still and the arms are what moves, so the arm filter is on.
+    # Locomotion: base only. On Hard adaptive-arm the arm filter as well removed 4 of the
+    # 5 failures of the base-only shield but added 4 others (hands and forearms held
+    # against bars its cloud missed) and one on Medium: CF 0.90 either way.
+    arms = EndEffectorFilterConfig() if task in REACH_TASKS else None
+    return ShieldedAdapter(inner, ShieldConfig(arms=arms), kin=kin)
+
+
 def make_adapter(method: str, task: str, kin: DigitKinematics):
     """A fresh ``CommandAdapter`` for ``method`` on ``task``."""
     from .episodes import LOCOMOTION_TASKS
 
-    if method == "blind":
+    if method in ("blind", "blind+shield"):
         from recal.teachers.blind import Blind
 
-        return Blind(kin)
+        return Blind(kin) if method == "blind" else shielded(Blind(kin), task, kin)
     if method == "teacher":
         if task in LOCOMOTION_TASKS:
             from recal.teachers.locomotion import LocomotionTeacher
@@ -181,16 +200,6 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         torch.set_num_threads(1)
         student = StudentAdapter.load(str(path), return_attention=False, kin=kin)
         if parse_method(method)[0] == "recal+shield":
-            from recal.digit.shield import ShieldConfig, ShieldedAdapter
-            from recal.safety import EndEffectorFilterConfig
-
-            from .episodes import REACH_TASKS
-
-            # Reach: the base stands still and the arms are what moves, so the arm filter is on.
-            # Locomotion: base only. On Hard adaptive-arm the arm filter as well removed 4 of the
-            # 5 failures of the base-only shield but added 4 others (hands and forearms held
-            # against bars its cloud missed) and one on Medium: CF 0.90 either way.
-            arms = EndEffectorFilterConfig() if task in REACH_TASKS else None
-            return ShieldedAdapter(student, ShieldConfig(arms=arms), kin=kin)
+            return shielded(student, task, kin)
         return student
     raise ValueError(f"method: unknown {method!r} (expected one of {', '.join(METHODS)})")

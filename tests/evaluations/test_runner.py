@@ -35,3 +35,18 @@ def test_a_reach_only_method_is_skipped_on_locomotion_cells():
     assert all(applies(m, t) for m in METHODS if m != "teacher-rl" for t in LOCOMOTION_TASKS + REACH_TASKS)
     assert all(applies("teacher-rl", t) for t in REACH_TASKS)
     assert not any(applies("teacher-rl", t) for t in LOCOMOTION_TASKS)
+
+
+def test_the_shield_alone_keeps_the_blind_command_off_what_the_cameras_see():
+    from recal.evaluations.methods import make_adapter, needs_perception
+    from recal.evaluations.runner import run_episode
+
+    assert needs_perception("blind+shield") and not needs_perception("blind")
+    # Easy frozen-arm seed 5: the blind command drives into an obstacle in front of the cameras
+    blind = run_episode("frozen-arm", "easy", 5, "blind")
+    shielded = run_episode("frozen-arm", "easy", 5, "blind+shield")
+    assert blind["cf"] == 0 and blind["time_in_contact_s"] > 0.0
+    assert shielded["cf"] == 1 and shielded["min_distance"] > 0.0
+    assert shielded["progress"] > 0.9  # it went round, not stopped in front
+    arms = {task: make_adapter("blind+shield", task, None).config.arms is not None for task in ("reach", "carrying")}
+    assert arms == {"reach": True, "carrying": False}
