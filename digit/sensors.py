@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
 import mujoco
@@ -192,6 +192,39 @@ class SensorConfig:
     @property
     def rays_per_camera(self) -> int:
         return self.width * self.height
+
+    def to_dict(self) -> dict:
+        """Plain JSON data (a data manifest's and a checkpoint's ``sensors``); the mounts as
+        ``[name, [x, y, z], pitch_down]``."""
+        out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k != "mounts"}
+        out["mounts"] = [[m.name, list(m.position), m.pitch_down] for m in self.mounts]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict | None) -> "SensorConfig":
+        """The inverse of :meth:`to_dict`. A dict without ``mounts`` (manifests recorded before
+        the mounts were written down) means the default mounts, which all such data used."""
+        data = dict(data or {})
+        mounts = data.pop("mounts", None)
+        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in cls.__dataclass_fields__}
+        if mounts is not None:
+            fields["mounts"] = tuple(CameraMount(str(n), tuple(pos), float(pitch)) for n, pos, pitch in mounts)
+        return cls(**fields)
+
+    def with_chest_pitch(self, degrees: float) -> "SensorConfig":
+        """The same sensors with the ``chest`` camera tilted ``degrees`` down (ValueError naming
+        ``chest_pitch`` when there is no chest camera or the tilt is out of range)."""
+        if not _finite(degrees) or not 0.0 <= degrees <= 90.0:
+            raise ValueError(f"chest_pitch: expected a tilt in [0, 90] degrees down, got {degrees!r}")
+        if not any(m.name == "chest" for m in self.mounts):
+            raise ValueError("chest_pitch: these sensors have no camera named 'chest'")
+        mounts = tuple(replace(m, pitch_down=math.radians(degrees)) if m.name == "chest" else m for m in self.mounts)
+        return replace(self, mounts=mounts)
+
+    @property
+    def chest_pitch(self) -> float | None:
+        """The chest camera's tilt [deg down], None without one."""
+        return next((math.degrees(m.pitch_down) for m in self.mounts if m.name == "chest"), None)
 
 
 class PointCloud(NamedTuple):

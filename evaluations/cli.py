@@ -25,7 +25,7 @@ def _cmd_eval(args) -> int:
     from recal.evaluations.table import format_table
 
     records = run_eval(args.methods, args.tasks, args.levels, args.episodes, args.seed, args.workers, Path(args.out),
-                       wbc=args.wbc)
+                       wbc=args.wbc, chest_pitch=args.chest_pitch)
     table = format_table(records, "recal " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     (Path(args.out) / "table.md").write_text(table)
     print(table)
@@ -37,7 +37,7 @@ def _cmd_collect(args) -> int:
 
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
                            student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
-                           loco_teacher=args.loco_teacher, memory=args.memory)
+                           loco_teacher=args.loco_teacher, memory=args.memory, chest_pitch=args.chest_pitch)
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -164,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                     help="the blind WBC: the servoed stand-in, or the learned legged policy "
                          "(assets from $RECAL_LEGGED_ASSETS)")
+    ev.add_argument("--chest-pitch", type=float, default=None, metavar="DEG",
+                    help="the chest camera DEG down for the methods that perceive without a checkpoint "
+                         "(blind+shield; default 20); students always get the cameras of their data, and "
+                         "a different DEG for one is refused")
     ev.set_defaults(func=_cmd_eval)
 
     col = sub.add_parser("collect", help="DAgger-style distillation data: teacher labels, teacher or student acts")
@@ -184,6 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="record remembered clouds: the current points plus the last seconds' (CloudMemory), "
                           "for students that keep what the forward cameras saw before (a memory student's DAgger "
                           "data always has its memory)")
+    col.add_argument("--chest-pitch", type=float, default=None, metavar="DEG",
+                     help="tilt the chest camera DEG down (default 20; recorded in the manifest, and students "
+                          "distilled on the data get the same cameras in recal eval); a student that acts brings "
+                          "its own cameras")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")
     col.set_defaults(func=_cmd_collect)
 

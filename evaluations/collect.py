@@ -21,6 +21,12 @@ that must keep in view what the forward cameras saw before. The config goes into
 (``cloud_memory``); a student distilled on the data rebuilds it. With a ``student`` trained
 on remembered clouds, the data is recorded with its memory (``memory`` may be left False).
 
+Cameras (``chest_pitch``, ``recal collect --chest-pitch DEG``): the default ``SensorConfig`` with
+the chest camera tilted DEG down. Every writer's manifest holds its ``sensors``
+(``SensorConfig.to_dict``); a student distilled on the data carries them in its checkpoint and
+``recal eval`` gives it the same cameras. A student that acts brings its own cameras (another
+``chest_pitch`` is refused), and a folder is resumed only with the cameras it was recorded with.
+
 Seeds: episode k of a run with ``--seed S`` plays the scene of seed
 ``TRAINING_SEED_OFFSET + S * 10000 + k``. ``recal eval`` plays ``S * 10000 + k``, so for any
 S below 1000 training scenes never repeat evaluation scenes. The rule is written into every
@@ -111,7 +117,8 @@ def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sen
 
 
 def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report,
-                  reach_teacher: str = "teacher", loco_teacher: str = "teacher", memory: dict | None = None) -> None:
+                  reach_teacher: str = "teacher", loco_teacher: str = "teacher", memory: dict | None = None,
+                  sensors: dict | None = None) -> None:
     """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
     import torch
 
@@ -126,12 +133,11 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
     torch.set_num_threads(1)  # batch-1 inference; workers are the parallelism
     kin = DigitKinematics()
-    sensors = SensorConfig()
+    sensors = SensorConfig.from_dict(sensors)
     writer = ShardWriter(out, shard_episodes=SHARD_EPISODES, max_shard_steps=MAX_SHARD_STEPS,
                          writer_id=f"w{index}", teacher="teacher")
     writer.manifest["seed_rule"] = SEED_RULE
-    writer.manifest["sensors"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(sensors).items()
-                                  if k != "mounts"}
+    writer.manifest["sensors"] = sensors.to_dict()
     if memory is not None:
         writer.manifest["cloud_memory"] = memory
     # the collector remembers for the student (it knows which command was executed)
@@ -155,9 +161,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     report(("exit", index, None))
 
 
-def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None) -> None:
+def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None,
+                  sensors=None) -> None:
     try:
-        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory)
+        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
 
@@ -181,12 +188,32 @@ def _memory_for(student: str | None, memory: bool) -> dict | None:
     return None if config is None else asdict(config)
 
 
+def _sensors_for(student: str | None, chest_pitch: float | None) -> dict:
+    """The depth sensors to record with (as ``SensorConfig.to_dict``): the student's if one
+    acts (its inputs must be its training clouds), else the default ``SensorConfig`` with the
+    chest camera at ``chest_pitch`` degrees down if given. A ``chest_pitch`` other than the
+    student's is refused."""
+    from recal.digit.sensors import SensorConfig
+
+    if student is not None:
+        from recal.learning.student import sensor_config
+
+        config = sensor_config(student)
+        if chest_pitch is not None and (config.chest_pitch is None or abs(config.chest_pitch - chest_pitch) > 1e-6):
+            raise ValueError(f"chest_pitch: the student {student} was trained with the chest camera at "
+                             f"{config.chest_pitch:g} deg, not {chest_pitch:g}; its DAgger data needs its own cameras")
+        return config.to_dict()
+    config = SensorConfig()
+    return (config if chest_pitch is None else config.with_chest_pitch(chest_pitch)).to_dict()
+
+
 def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed: int = 0, workers: int = 1,
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
                 progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
-                loco_teacher: str = "teacher", memory: bool = False) -> dict:
+                loco_teacher: str = "teacher", memory: bool = False, chest_pitch: float | None = None) -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
-    (also written to ``out/manifest.json`` with a ``collection`` record)."""
+    (also written to ``out/manifest.json`` with a ``collection`` record). ``chest_pitch``
+    [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``)."""
     from recal.learning import load_manifest
     from tqdm import tqdm
 
@@ -210,16 +237,25 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
 
     check_available(reach_teacher)
     memory_dict = _memory_for(student, memory)
+    sensors_dict = _sensors_for(student, chest_pitch)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)]
     done = done_episodes(out)
+    from recal.digit.sensors import SensorConfig
+
     for path in glob.glob(os.path.join(out, "manifest-*.json")):
         with open(path) as fh:
-            recorded = json.load(fh).get("cloud_memory")
+            written = json.load(fh)
+        recorded = written.get("cloud_memory")
         if recorded != memory_dict:
             raise ValueError(f"memory: {out} holds data recorded with cloud_memory={recorded}, this run would record "
                              f"cloud_memory={memory_dict}; use another --out")
+        cameras = SensorConfig.from_dict(written.get("sensors"))
+        if cameras.to_dict() != sensors_dict:
+            raise ValueError(f"chest_pitch: {out} holds data recorded with other sensors (chest camera at "
+                             f"{cameras.chest_pitch:g} deg) than this run's "
+                             f"({SensorConfig.from_dict(sensors_dict).chest_pitch:g} deg); use another --out")
     todo = [j for j in jobs if episode_id(*j) not in done]
     workers = min(workers, max(len(todo), 1))
     shares = [todo[i::workers] for i in range(workers)]
@@ -239,12 +275,13 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 print(f"collect: episode {episode_id(*job)} failed:\n{detail}", file=sys.stderr)
 
         if todo and workers == 1:
-            _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict)
+            _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict,
+                          sensors_dict)
         elif todo:
             q = mp.get_context("fork").Queue()
             procs = [mp.get_context("fork").Process(target=_process_main,
                                                     args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher,
-                                                          memory_dict))
+                                                          memory_dict, sensors_dict))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()
@@ -272,7 +309,8 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     record = {"command": "recal collect", "tasks": task_list, "levels": level_list, "episodes": episodes,
               "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,
               "acting": "student" if student else "teacher", "reach_teacher": reach_teacher,
-              "loco_teacher": loco_teacher, "cloud_memory": memory_dict, "seed_rule": SEED_RULE,
+              "loco_teacher": loco_teacher, "cloud_memory": memory_dict, "chest_pitch": chest_pitch,
+              "seed_rule": SEED_RULE,
               "collected_episodes": len(todo) - len(failures), "collected_steps": steps,
               "failed": [episode_id(*j) if j[0] != "worker" else f"worker {j[1]}" for j, _ in failures],
               "wall_s": time.perf_counter() - t0,

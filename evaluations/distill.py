@@ -32,7 +32,7 @@ def _data_summary(manifest: dict) -> dict:
         by_task[key] = by_task.get(key, 0) + 1
     return {"counts": manifest["counts"], "n_points": manifest.get("n_points"), "teachers": manifest["teachers"],
             "episodes_by_task_level": by_task, "seed_min": min(manifest["seeds"]), "seed_max": max(manifest["seeds"]),
-            "cloud_memory": manifest.get("cloud_memory")}
+            "cloud_memory": manifest.get("cloud_memory"), "sensors": manifest.get("sensors")}
 
 
 def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) -> str:

@@ -65,7 +65,9 @@ def attention_trace(checkpoint: str, task: str = "adaptive-arm", level: str = "h
 
     kin = DigitKinematics()
     episode = make_episode(task, level, seed, kin)
-    sim = make_simulator(episode, "recal", seed)
+    from recal.learning.student import sensor_config
+
+    sim = make_simulator(episode, "recal", seed, sensors=sensor_config(checkpoint))  # the cameras of its data
     student = StudentAdapter.load(checkpoint, return_attention=True)
     if not student.return_attention:
         raise ValueError(f"checkpoint: {checkpoint} is not a RECAL-encoder student (no attention)")

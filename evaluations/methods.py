@@ -32,6 +32,7 @@ runner turns the depth sensors on (about 1 ms per step); blind and teacher runs 
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -66,6 +67,31 @@ def is_student(method: str) -> bool:
 def needs_perception(method: str) -> bool:
     """Whether ``method`` reads the point cloud (the simulator must run the depth sensors)."""
     return is_student(method) or parse_method(method)[0] == "blind+shield"
+
+
+def sensors_for(method: str, chest_pitch: float | None = None):
+    """The depth sensors an episode of ``method`` runs with (None: it perceives nothing). A
+    student gets the cameras its data was recorded with (``learning.student.sensor_config``);
+    a ``chest_pitch`` [deg down] other than its own is refused. The other perceiving methods
+    get the default ``SensorConfig``, with the chest camera at ``chest_pitch`` if given."""
+    from recal.digit.sensors import SensorConfig
+
+    if not needs_perception(method):
+        return None
+    if is_student(method):
+        config = _student_sensors(str(student_checkpoint(method)))
+        if chest_pitch is not None and (config.chest_pitch is None or abs(config.chest_pitch - chest_pitch) > 1e-6):
+            raise ValueError(f"chest_pitch: {method!r} was trained with the chest camera at {config.chest_pitch:g} deg, "
+                             f"not {chest_pitch:g}; a student sees through the cameras of its data")
+        return config
+    return SensorConfig() if chest_pitch is None else SensorConfig().with_chest_pitch(chest_pitch)
+
+
+@functools.lru_cache(maxsize=16)
+def _student_sensors(path: str):
+    from recal.learning.student import sensor_config
+
+    return sensor_config(path)
 
 
 def checkpoint_dir() -> Path:

@@ -17,12 +17,11 @@ from tqdm import tqdm
 
 from recal.digit import DigitKinematics, DigitSimulator, SimConfig
 from recal.digit.collision import WorldObstacles, protected_geometry
-from recal.digit.sensors import SensorConfig
 from recal.safety.distances import compute_distances
 
 from .episodes import LOCOMOTION_TASKS, TASKS, make_episode
 from .locomotion_scenes import LEVELS
-from .methods import is_student, make_adapter, needs_perception, student_provenance
+from .methods import is_student, make_adapter, sensors_for, student_provenance
 from .metrics import SAFE_CLEARANCE, EpisodeMetrics, locomotion_deviation, reach_deviation
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
@@ -48,11 +47,14 @@ class ClearanceMonitor:
 WBCS = ("servo", "legged")
 
 
-def make_simulator(episode, method: str, seed: int, wbc: str = "servo"):
+def make_simulator(episode, method: str, seed: int, wbc: str = "servo", chest_pitch: float | None = None,
+                   sensors=None):
     """The simulator for an episode: the servoed stand-in (``servo``) or the learned legged
     WBC on the full Digit model (``legged``, assets from ``$RECAL_LEGGED_ASSETS``). Depth
-    sensing only for methods that read the cloud (students): about 1 ms per step."""
-    sensors = SensorConfig() if needs_perception(method) else None
+    sensing only for methods that read the cloud (students, the shield): about 1 ms per step,
+    with the cameras of ``methods.sensors_for`` (a student's own; ``chest_pitch`` for the
+    others), or ``sensors`` (a ``SensorConfig``) when given."""
+    sensors = sensors if sensors is not None else sensors_for(method, chest_pitch)
     if wbc == "servo":
         sim = DigitSimulator(episode.scene, episode.held, config=SimConfig(sensors=sensors), seed=seed)
         sim.reset(episode.start_pose, episode.start_q)
@@ -86,12 +88,13 @@ def play(episode, sim, adapter):
 
 
 def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinematics | None = None,
-                wbc: str = "servo") -> dict:
+                wbc: str = "servo", chest_pitch: float | None = None) -> dict:
     """Play one episode and return its record (see ``metrics``). A fall (legged WBC) ends the
-    episode and counts as not collision-free."""
+    episode and counts as not collision-free. ``chest_pitch``: the chest camera's tilt [deg
+    down] for a perceiving method without a checkpoint (``methods.sensors_for``)."""
     kin = kin or DigitKinematics()
     episode = make_episode(task, level, seed, kin)
-    sim = make_simulator(episode, method, seed, wbc)
+    sim = make_simulator(episode, method, seed, wbc, chest_pitch)
     adapter = make_adapter(method, task, kin)
     monitor = ClearanceMonitor(sim)
     metrics = EpisodeMetrics(sim.config.control_dt, SAFE_CLEARANCE[episode.kind])
@@ -113,6 +116,8 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
         if fell:
             metrics.collided = True
     record = {"task": task, "level": level, "method": method, "seed": seed, "wbc": wbc}
+    if chest_pitch is not None:
+        record["chest_pitch"] = chest_pitch
     record.update(metrics.record())
     record["fell"] = fell
     record["progress"] = float(episode.progress()) if episode.kind == "locomotion" else None
@@ -126,11 +131,13 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
 
 
 def _job_key(job) -> str:
-    return "/".join(str(x) for x in job)
+    """task/level/method/seed/wbc, and the chest camera's tilt when one was asked for."""
+    key = "/".join(str(x) for x in job[:5])
+    return key if len(job) < 6 or job[5] is None else f"{key}/chest{job[5]:g}"
 
 
 def _record_key(r: dict) -> str:
-    return _job_key((r["task"], r["level"], r["method"], r["seed"], r.get("wbc", "servo")))
+    return _job_key((r["task"], r["level"], r["method"], r["seed"], r.get("wbc", "servo"), r.get("chest_pitch")))
 
 
 def _worker(job):
@@ -140,8 +147,8 @@ def _worker(job):
     # networks (legged WBC, students) gain nothing from more; on shared cores a second,
     # spinning OpenMP thread slowed legged episodes about tenfold.
     torch.set_num_threads(1)
-    task, level, method, seed, wbc = job
-    return run_episode(task, level, seed, method, wbc=wbc)
+    task, level, method, seed, wbc, chest_pitch = job
+    return run_episode(task, level, seed, method, wbc=wbc, chest_pitch=chest_pitch)
 
 
 def _expand(names: str, allowed: tuple[str, ...], field: str, check=None) -> list[str]:
@@ -156,13 +163,16 @@ def _expand(names: str, allowed: tuple[str, ...], field: str, check=None) -> lis
 
 
 def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path,
-             wbc: str = "servo") -> list[dict]:
-    """Run the grid, resuming from ``out/results.jsonl``; write results.json and table.md."""
+             wbc: str = "servo", chest_pitch: float | None = None) -> list[dict]:
+    """Run the grid, resuming from ``out/results.jsonl``; write results.json and table.md.
+    ``chest_pitch`` [deg down]: the chest camera of the perceiving methods without a
+    checkpoint (a student with other cameras is refused before any episode runs)."""
     from .methods import METHODS, applies, check_available, parse_method
 
     method_list = _expand(methods, METHODS, "methods", check=parse_method)
     for m in method_list:
         check_available(m)
+        sensors_for(m, chest_pitch)  # a chest_pitch a student was not trained with: refused now
     task_list = _expand(tasks, TASKS, "tasks")
     level_list = _expand(levels, LEVELS, "levels")
     out = Path(out)
@@ -176,7 +186,7 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
                 done[_record_key(r)] = r
     if wbc not in WBCS:
         raise ValueError(f"wbc: expected one of {WBCS}, got {wbc!r}")
-    jobs = [(t, l, m, seed * 10000 + k, wbc) for m in method_list for t in task_list for l in level_list
+    jobs = [(t, l, m, seed * 10000 + k, wbc, chest_pitch) for m in method_list for t in task_list for l in level_list
             for k in range(episodes) if applies(m, t)]
     if not jobs:
         raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")

@@ -234,6 +234,7 @@ def load_manifest(data_dir: str | Sequence[str]) -> dict:
             seen[e["id"]] = m["writer"]
             merged["episodes"].append(e)
     _set_cloud_memory(merged, manifests, f"the writers of {data_dir!r}")
+    _set_sensors(merged, manifests, f"the writers of {data_dir!r}")
     return _summarised(merged)
 
 
@@ -247,6 +248,23 @@ def _set_cloud_memory(target: dict, manifests: list[dict], where: str) -> None:
                          f"({', '.join(sorted(memories))}); a student trains on one kind of cloud")
     if manifests[0].get("cloud_memory") is not None:
         target["cloud_memory"] = manifests[0]["cloud_memory"]
+
+
+def _set_sensors(target: dict, manifests: list[dict], where: str) -> None:
+    """Put the depth sensors all ``manifests`` were recorded with into ``target`` (as
+    ``SensorConfig.to_dict``) when they are not the default ``SensorConfig``; ValueError if
+    they differ (a student is trained for one camera rig). Writers that predate the mounts
+    in their ``sensors`` recorded the default rig; the key stays absent for it, so those
+    hashes do not change."""
+    from recal.digit.sensors import SensorConfig
+
+    configs = {json.dumps(SensorConfig.from_dict(m.get("sensors")).to_dict(), sort_keys=True) for m in manifests}
+    if len(configs) > 1:
+        raise ValueError(f"sensors: {where} were recorded with different depth sensors ({' vs '.join(sorted(configs))}); "
+                         "a student trains on one camera rig")
+    config = json.loads(configs.pop())
+    if config != SensorConfig().to_dict():
+        target["sensors"] = config
 
 
 def _summarised(manifest: dict) -> dict:
@@ -268,6 +286,7 @@ def _join_manifests(dirs: list[str]) -> dict:
                               "shards": [], "episodes": [], "n_points": next(iter(n_points), None),
                               "chunk_len": next(iter(chunk_len), None)}
     _set_cloud_memory(joined, parts, f"the folders {dirs}")
+    _set_sensors(joined, parts, f"the folders {dirs}")
     seen: dict[str, str] = {}
     for d, m in zip(dirs, parts):
         joined["writers"].extend(dict(w, dir=d) for w in m["writers"])

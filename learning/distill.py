@@ -262,6 +262,9 @@ class DistillationTrainer:
             # the cloud memory the data was recorded with (None: current clouds); the student
             # adapter rebuilds it (``student.memory_config``)
             "cloud_memory": self.dataset.manifest.get("cloud_memory"),
+            # the depth sensors the data was recorded with (None: the default rig); the
+            # evaluation gives the student the same cameras (``student.sensor_config``)
+            "sensors": self.dataset.manifest.get("sensors"),
         }
 
     def save(self, path: str) -> str:

@@ -27,6 +27,10 @@ Remembered cloud: a student distilled on data collected with a cloud memory (the
 the remembered ones in the same N slots, carried by the odometry of the commands it sent.
 Behind a filter that changes its command, the filter tells it what the WBC received
 (``executed``; the shield does), so the odometry follows the executed motion.
+
+Cameras: the checkpoint's ``sensors`` (from the data manifest; absent for the default rig)
+say which depth sensors made its clouds; :func:`sensor_config` returns them, and ``recal eval``
+runs a student's episodes with them.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import numpy as np
 import torch
 
 from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
+from recal.digit.sensors import SensorConfig
 from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, joint_limits
 from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedScene, WBCCommand
@@ -170,6 +175,13 @@ def memory_config(checkpoint: dict | str) -> CloudMemoryConfig | None:
     ckpt = load_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
     config = ckpt.get("cloud_memory")
     return None if config is None else CloudMemoryConfig(**config)
+
+
+def sensor_config(checkpoint: dict | str) -> SensorConfig:
+    """The depth sensors a student checkpoint (dict or path) was trained with (its data's
+    ``sensors``; the default ``SensorConfig`` when it has none)."""
+    ckpt = load_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
+    return SensorConfig.from_dict(ckpt.get("sensors"))
 
 
 def synthetic_observation(n_points: int = 1024, rng: np.random.Generator | None = None,

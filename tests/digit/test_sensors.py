@@ -327,3 +327,21 @@ def test_benchmark_reports_percentiles():
     assert 0.0 < result["sense_ms_p50"] <= result["sense_ms_p99"]
     assert result["n_rays"] == 2 * 48 * 32
     assert result["n_valid_mean"] > 0
+
+
+def test_a_chest_camera_tilted_30_deg_closes_the_band_at_a_shelf_front():
+    # A shelf board edge 0.38 m ahead, 4 cm tall at +0.05 m in the base frame: between the
+    # chest camera's lower edge (49 deg down at 20 deg tilt) and the pelvis camera's upper one.
+    board = ((0.40, 0.0, 0.05), (0.02, 0.3, 0.02))
+    config = SensorConfig(height=128, n_points=100000)
+    seen = {pitch: len(valid_points(sense(config.with_chest_pitch(pitch), obstacles=(board,), robot=False, held=False)))
+            for pitch in (20.0, 30.0)}
+    assert seen[20.0] == 0 and seen[30.0] > 50
+    assert config.with_chest_pitch(30.0).chest_pitch == pytest.approx(30.0)
+    assert SensorConfig.from_dict(config.with_chest_pitch(30.0).to_dict()) == config.with_chest_pitch(30.0)
+    legacy = {k: v for k, v in SensorConfig().to_dict().items() if k != "mounts"}  # manifests before the mounts
+    assert SensorConfig.from_dict(legacy) == SensorConfig()
+    with pytest.raises(ValueError, match="chest_pitch"):
+        SensorConfig().with_chest_pitch(float("nan"))
+    with pytest.raises(ValueError, match="chest_pitch"):
+        SensorConfig(mounts=(PELVIS_CAMERA,)).with_chest_pitch(30.0)
