@@ -226,6 +226,10 @@ class SensorConfig:
         """The chest camera's tilt [deg down], None without one."""
         return next((math.degrees(m.pitch_down) for m in self.mounts if m.name == "chest"), None)
 
+    def has_chest_pitch(self, degrees: float | None) -> bool:
+        """Whether the chest camera is tilted ``degrees`` down (None: any rig matches)."""
+        return degrees is None or (self.chest_pitch is not None and abs(self.chest_pitch - degrees) <= 1e-6)
+
 
 class PointCloud(NamedTuple):
     """The egocentric cloud P_t.

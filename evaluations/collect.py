@@ -199,7 +199,7 @@ def _sensors_for(student: str | None, chest_pitch: float | None) -> dict:
         from recal.learning.student import sensor_config
 
         config = sensor_config(student)
-        if chest_pitch is not None and (config.chest_pitch is None or abs(config.chest_pitch - chest_pitch) > 1e-6):
+        if not config.has_chest_pitch(chest_pitch):
             raise ValueError(f"chest_pitch: the student {student} was trained with the chest camera at "
                              f"{config.chest_pitch:g} deg, not {chest_pitch:g}; its DAgger data needs its own cameras")
         return config.to_dict()

@@ -80,7 +80,7 @@ def sensors_for(method: str, chest_pitch: float | None = None):
         return None
     if is_student(method):
         config = _student_sensors(str(student_checkpoint(method)))
-        if chest_pitch is not None and (config.chest_pitch is None or abs(config.chest_pitch - chest_pitch) > 1e-6):
+        if not config.has_chest_pitch(chest_pitch):
             raise ValueError(f"chest_pitch: {method!r} was trained with the chest camera at {config.chest_pitch:g} deg, "
                              f"not {chest_pitch:g}; a student sees through the cameras of its data")
         return config
