@@ -211,9 +211,12 @@ class SensorConfig:
             fields["mounts"] = tuple(CameraMount(str(n), tuple(pos), float(pitch)) for n, pos, pitch in mounts)
         return cls(**fields)
 
-    def with_chest_pitch(self, degrees: float) -> "SensorConfig":
-        """The same sensors with the ``chest`` camera tilted ``degrees`` down (ValueError naming
-        ``chest_pitch`` when there is no chest camera or the tilt is out of range)."""
+    def with_chest_pitch(self, degrees: float | None) -> "SensorConfig":
+        """The same sensors with the ``chest`` camera tilted ``degrees`` down (None: these
+        sensors unchanged; ValueError naming ``chest_pitch`` when there is no chest camera or
+        the tilt is out of range)."""
+        if degrees is None:
+            return self
         if not _finite(degrees) or not 0.0 <= degrees <= 90.0:
             raise ValueError(f"chest_pitch: expected a tilt in [0, 90] degrees down, got {degrees!r}")
         if not any(m.name == "chest" for m in self.mounts):

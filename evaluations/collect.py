@@ -194,17 +194,10 @@ def _sensors_for(student: str | None, chest_pitch: float | None) -> dict:
     chest camera at ``chest_pitch`` degrees down if given. A ``chest_pitch`` other than the
     student's is refused."""
     from recal.digit.sensors import SensorConfig
+    from recal.learning.student import sensor_config
 
-    if student is not None:
-        from recal.learning.student import sensor_config
-
-        config = sensor_config(student)
-        if not config.has_chest_pitch(chest_pitch):
-            raise ValueError(f"chest_pitch: the student {student} was trained with the chest camera at "
-                             f"{config.chest_pitch:g} deg, not {chest_pitch:g}; its DAgger data needs its own cameras")
-        return config.to_dict()
-    config = SensorConfig()
-    return (config if chest_pitch is None else config.with_chest_pitch(chest_pitch)).to_dict()
+    config = sensor_config(student, chest_pitch) if student is not None else SensorConfig().with_chest_pitch(chest_pitch)
+    return config.to_dict()
 
 
 def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed: int = 0, workers: int = 1,

@@ -79,19 +79,16 @@ def sensors_for(method: str, chest_pitch: float | None = None):
     if not needs_perception(method):
         return None
     if is_student(method):
-        config = _student_sensors(str(student_checkpoint(method)))
-        if not config.has_chest_pitch(chest_pitch):
-            raise ValueError(f"chest_pitch: {method!r} was trained with the chest camera at {config.chest_pitch:g} deg, "
-                             f"not {chest_pitch:g}; a student sees through the cameras of its data")
-        return config
-    return SensorConfig() if chest_pitch is None else SensorConfig().with_chest_pitch(chest_pitch)
+        return _student_sensors(str(student_checkpoint(method)), chest_pitch)
+    return SensorConfig().with_chest_pitch(chest_pitch)
 
 
 @functools.lru_cache(maxsize=16)
-def _student_sensors(path: str):
+def _student_sensors(path: str, chest_pitch: float | None):
+    """``learning.student.sensor_config``, read once per checkpoint (every episode asks)."""
     from recal.learning.student import sensor_config
 
-    return sensor_config(path)
+    return sensor_config(path, chest_pitch)
 
 
 def checkpoint_dir() -> Path:

@@ -177,11 +177,18 @@ def memory_config(checkpoint: dict | str) -> CloudMemoryConfig | None:
     return None if config is None else CloudMemoryConfig(**config)
 
 
-def sensor_config(checkpoint: dict | str) -> SensorConfig:
+def sensor_config(checkpoint: dict | str, chest_pitch: float | None = None) -> SensorConfig:
     """The depth sensors a student checkpoint (dict or path) was trained with (its data's
-    ``sensors``; the default ``SensorConfig`` when it has none)."""
+    ``sensors``; the default ``SensorConfig`` when it has none). A ``chest_pitch`` [deg down]
+    other than its chest camera's raises ValueError naming ``chest_pitch``: a student sees
+    through the cameras of its data (in evaluation and in its DAgger data alike)."""
     ckpt = load_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
-    return SensorConfig.from_dict(ckpt.get("sensors"))
+    config = SensorConfig.from_dict(ckpt.get("sensors"))
+    if not config.has_chest_pitch(chest_pitch):
+        where = f" {checkpoint}" if isinstance(checkpoint, str) else ""
+        raise ValueError(f"chest_pitch: the student{where} was trained with the chest camera at {config.chest_pitch:g} "
+                         f"deg, not {chest_pitch:g}; a student sees through the cameras of its data")
+    return config
 
 
 def synthetic_observation(n_points: int = 1024, rng: np.random.Generator | None = None,
