@@ -1,4 +1,4 @@
-"""The ``recal`` command: demo, eval, collect, distill, figures and bench."""
+"""The ``recal`` command: demo, eval, table, collect, distill, figures and bench."""
 
 from __future__ import annotations
 
@@ -28,6 +28,31 @@ def _cmd_eval(args) -> int:
                        wbc=args.wbc, chest_pitch=args.chest_pitch)
     table = format_table(records, "recal " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     (Path(args.out) / "table.md").write_text(table)
+    print(table)
+    return 0
+
+
+def _cmd_table(args) -> int:
+    from recal.evaluations.table import format_table, load_records, merge_records, select_methods
+
+    rename = {}
+    for item in filter(None, (x.strip() for x in args.rename.split(","))):
+        old, eq, new = item.partition("=")
+        if not eq or not old.strip() or not new.strip():
+            raise ValueError(f"rename: expected OLD=NEW, got {item!r}")
+        rename[old.strip()] = new.strip()
+    paths = [p.strip() for p in args.results.split(",") if p.strip()]
+    if not paths:
+        raise ValueError("results: expected at least one results file or folder")
+    records = merge_records([load_records(p) for p in paths], rename)
+    if args.methods:
+        records = select_methods(records, [m.strip() for m in args.methods.split(",") if m.strip()])
+    header = Path(args.header).read_text().rstrip() + "\n\n" if args.header else ""
+    table = header + format_table(records, "recal " + " ".join(shlex.quote(a) for a in args.argv))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(records))
+    (out / "table.md").write_text(table)
     print(table)
     return 0
 
@@ -169,6 +194,18 @@ def build_parser() -> argparse.ArgumentParser:
                          "(blind+shield; default 20); students always get the cameras of their data, and "
                          "a different DEG for one is refused")
     ev.set_defaults(func=_cmd_eval)
+
+    tab = sub.add_parser("table", help="merge the results of several evaluations into one results.json and table.md")
+    tab.add_argument("--results", required=True,
+                     help="comma-separated results.json / results.jsonl files or recal eval folders, merged in order; "
+                          "an episode met twice is kept once (refused if its results differ)")
+    tab.add_argument("--rename", default="",
+                     help="comma-separated OLD=NEW method names (a base name renames its seeds: recal=recal-c30)")
+    tab.add_argument("--methods", default=None,
+                     help="comma-separated rows to keep, in this order (a base name keeps its seeds); default: all")
+    tab.add_argument("--header", default=None, help="a markdown file written above the table")
+    tab.add_argument("--out", required=True)
+    tab.set_defaults(func=_cmd_table)
 
     col = sub.add_parser("collect", help="DAgger-style distillation data: teacher labels, teacher or student acts")
     col.add_argument("--tasks", default="all")

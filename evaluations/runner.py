@@ -136,7 +136,8 @@ def _job_key(job) -> str:
     return key if len(job) < 6 or job[5] is None else f"{key}/chest{job[5]:g}"
 
 
-def _record_key(r: dict) -> str:
+def record_key(r: dict) -> str:
+    """The episode a record is of (the resume key of ``recal eval``, the merge key of ``recal table``)."""
     return _job_key((r["task"], r["level"], r["method"], r["seed"], r.get("wbc", "servo"), r.get("chest_pitch")))
 
 
@@ -183,7 +184,7 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
         for line in log.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                done[_record_key(r)] = r
+                done[record_key(r)] = r
     if wbc not in WBCS:
         raise ValueError(f"wbc: expected one of {WBCS}, got {wbc!r}")
     jobs = [(t, l, m, seed * 10000 + k, wbc, chest_pitch) for m in method_list for t in task_list for l in level_list
@@ -195,7 +196,7 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
         if workers > 1 and todo:
             with mp.get_context("fork").Pool(workers) as pool:
                 for record in pool.imap_unordered(_worker, todo, chunksize=1):
-                    done[_record_key(record)] = record
+                    done[record_key(record)] = record
                     fh.write(json.dumps(record) + "\n")
                     fh.flush()
                     bar.update()

@@ -9,7 +9,9 @@ and the teachers that labelled its data."""
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +21,78 @@ from .metrics import STALL_PROGRESS, stalled
 
 TASK_TITLES = {"adaptive-arm": "Adaptive-arm loco.", "frozen-arm": "Frozen-arm loco.", "carrying": "Object carrying",
                "reach": "Stationary reach", "reach-held": "Reach w/ held obj."}
+
+
+#: record fields that differ between two runs of one episode when the episode itself does not
+VOLATILE_FIELDS = ("wall_s",)
+
+
+def load_records(path: str | Path) -> list[dict]:
+    """The records of ``recal eval``: a results.json (a list), a results.jsonl (one per line), or
+    a folder holding either (results.json preferred)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json" if (path / "results.json").exists() else path / "results.jsonl"
+    if not path.exists():
+        raise ValueError(f"results: {path} does not exist")
+    text = path.read_text()
+    records = ([json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl"
+               else json.loads(text))
+    if not isinstance(records, list) or not all(isinstance(r, dict) and "method" in r for r in records):
+        raise ValueError(f"results: {path} is not a list of evaluation records")
+    return records
+
+
+def renamed(method: str, rename: dict[str, str]) -> str:
+    """``method`` under ``rename`` (old -> new): an exact entry first; else an entry for its
+    base name renames every training seed (``recal`` -> ``recal-c30`` makes ``recal@1``
+    ``recal-c30@1``)."""
+    if method in rename:
+        return rename[method]
+    base, at, seed = method.partition("@")
+    return f"{rename[base]}@{seed}" if at and base in rename else method
+
+
+def merge_records(record_lists: list[list[dict]], rename: dict[str, str] | None = None) -> list[dict]:
+    """One list with each episode once (first-seen order), methods renamed by ``rename``.
+
+    The same episode (:func:`recal.evaluations.runner.record_key`: task, level, method, seed,
+    WBC, chest camera) met again is dropped when its result is the same (the fields in
+    ``VOLATILE_FIELDS`` aside) and refused, ``ValueError`` naming the episode, when it differs:
+    two students under one name must be renamed apart first.
+    """
+    from .runner import record_key
+
+    rename = rename or {}
+    merged: dict[str, dict] = {}
+    for records in record_lists:
+        for r in records:
+            r = dict(r, method=renamed(r["method"], rename))
+            key = record_key(r)
+            seen = merged.get(key)
+            if seen is None:
+                merged[key] = r
+            elif _result(seen) != _result(r):
+                raise ValueError(f"results: episode {key} appears twice with different results "
+                                 "(rename one of the methods with --rename OLD=NEW)")
+    return list(merged.values())
+
+
+def _result(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k not in VOLATILE_FIELDS}
+
+
+def select_methods(records: list[dict], methods: list[str]) -> list[dict]:
+    """The records of ``methods`` (a base name selects its seeds: ``recal`` takes ``recal``,
+    ``recal@0``, ``recal@1``...), ordered as ``methods`` (rows come in first-seen order);
+    ``ValueError`` naming a method with no record."""
+    out = []
+    for m in methods:
+        mine = [r for r in records if r["method"] == m or r["method"].partition("@")[0] == m and "@" in r["method"]]
+        if not mine:
+            raise ValueError(f"methods: no record of {m!r}")
+        out += mine
+    return out
 
 
 def cell_statistics(records: list[dict]) -> dict:
