@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from typing import NamedTuple
 
+import numba as nb
 import numpy as np
 
 _INF = 1e30
@@ -117,11 +118,14 @@ def solve_qp_lazy(
     if m < full_below:
         return solve_qp(H, g, A, b, lb, ub, solver)
     # first rows: those the clipped unconstrained minimiser violates (a guess; the loop checks)
-    lo = -_INF if lb is None else lb
-    hi = _INF if ub is None else ub
+    n = len(g)
+    lo = np.full(n, -_INF) if lb is None else np.asarray(lb, float)
+    hi = np.full(n, _INF) if ub is None else np.asarray(ub, float)
+    c = np.ascontiguousarray
     try:
-        use = A @ np.clip(np.linalg.solve(H, -np.asarray(g, float)), lo, hi) > b
-    except np.linalg.LinAlgError:  # not positive definite: the full solve
+        use = _violated_by_clipped_minimiser(c(H, dtype=float), c(g, dtype=float), c(A, dtype=float), c(b, dtype=float),
+                                             c(lo), c(hi))
+    except np.linalg.LinAlgError:  # singular: the full solve
         return solve_qp(H, g, A, b, lb, ub, solver)
     if x_guess is not None and x_guess.shape == g.shape:
         use |= A @ x_guess > b
@@ -137,6 +141,16 @@ def solve_qp_lazy(
         use |= violated
     sol = solve_qp(H, g, A, b, lb, ub, solver)
     return sol._replace(solve_ms=_ms(t0))
+
+
+@nb.njit(cache=True)
+def _violated_by_clipped_minimiser(H, g, A, b, lo, hi):
+    """``A clip(-H^-1 g, lo, hi) > b`` (one compiled pass: numpy's solve costs ~15 us of
+    overhead at the filters' sizes)."""
+    x = np.linalg.solve(H, -g)
+    for i in range(x.shape[0]):
+        x[i] = min(max(x[i], lo[i]), hi[i])
+    return A @ x > b
 
 
 def _ms(t0: float) -> float:
