@@ -100,10 +100,15 @@ class RecalEncoder(nn.Module):
         points = torch.where(pmask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype))
         queries = torch.where(qmask.unsqueeze(-1), queries, torch.zeros((), dtype=queries.dtype))
 
-        e = self.point_mlp(points)                                        # (B, N, d)
+        # the point MLP's last layer and the key/value projection are two linear maps in a row:
+        # one product of their weights (e = MLP_p(p) itself is never needed)
+        first, last = self.point_mlp[0], self.point_mlp[2]
+        kv_weight = self.kv_proj.weight @ last.weight
+        kv_bias = torch.addmv(self.kv_proj.bias, self.kv_proj.weight, last.bias)
+        hidden = F.elu(F.linear(points, first.weight, first.bias))        # (B, N, d)
         q = self.query_mlp(queries) + self.query_identity                 # (B, M, d)
         split = (self.heads * self.key_dim, self.d_model)
-        k, v = F.linear(e, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
+        k, v = F.linear(hidden, kv_weight, kv_bias).split(split, dim=-1)
         sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
         k = torch.cat([k, sink_k.expand(b, 1, -1)], dim=1)                # (B, N+1, d)
         v = torch.cat([v, sink_v.expand(b, 1, -1)], dim=1)
