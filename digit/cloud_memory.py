@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numba as nb
 import numpy as np
 
 from .odometry import CommandOdometry
@@ -82,28 +83,66 @@ class CloudMemory:
         dx, dy, dyaw = motion[:3]
         dz = motion[3] if len(motion) == 4 else 0.0
         c = self.config
-        old, age = self.points, self.age + c.dt
-        if len(old):
-            cos, sin = np.cos(dyaw), np.sin(dyaw)
-            x, y = old[:, 0] - dx, old[:, 1] - dy
-            old = np.column_stack([cos * x + sin * y, -sin * x + cos * y, old[:, 2] - dz])
-            keep = (age <= c.horizon) & (old[:, 0] ** 2 + old[:, 1] ** 2 <= c.radius ** 2)
-            old, age = old[keep], age[keep]
-        # newest first: the thinning keeps each cell's first point
-        stacked = np.concatenate([points, old]) if len(old) else points
-        ages = np.concatenate([np.zeros(len(points)), age])
-        near = stacked[:, 0] ** 2 + stacked[:, 1] ** 2 <= c.radius ** 2
-        stacked, ages = stacked[near], ages[near]
-        if len(stacked):
-            cells = np.floor(stacked / c.voxel).astype(np.int64)
-            cells -= cells.min(axis=0)
-            span = cells.max(axis=0) + 1
-            key = cells[:, 0] + span[0] * (cells[:, 1] + span[1] * cells[:, 2])
-            _, first = np.unique(key, return_index=True)
-            stacked, ages = stacked[first], ages[first]
+        stacked, ages = _remember(points, self.points, self.age, float(dx), float(dy), float(np.cos(dyaw)),
+                                  float(np.sin(dyaw)), float(dz), c.dt, c.horizon, c.radius, c.voxel)
         self.points, self.age = stacked, ages
         remembered = self.points[self.age > 0.0]
         return np.concatenate([points, remembered]) if len(remembered) else points
+
+
+@nb.njit(cache=True)
+def _remember(points, old, old_age, dx, dy, cos, sin, dz, dt, horizon, radius, voxel):
+    """One memory step (:meth:`CloudMemory.update`) as one compiled pass: the remembered points
+    moved by the motion (rotation by -dyaw about z of the point less (dx, dy), z less dz), aged
+    by dt, those older than ``horizon`` or farther than ``radius`` dropped; then the new points
+    first, every point beyond ``radius`` dropped, and one point per ``voxel`` cell kept (the
+    first in that order, so a current point where there is one), ordered by cell (z, then y,
+    then x cell index): what ``np.unique(key, return_index=True)`` gave, bit for bit."""
+    n, m = points.shape[0], old.shape[0]
+    stacked = np.empty((n + m, 3))
+    ages = np.empty(n + m)
+    r2 = radius * radius
+    k = 0
+    for i in range(n):
+        if points[i, 0] ** 2 + points[i, 1] ** 2 <= r2:
+            stacked[k, 0], stacked[k, 1], stacked[k, 2] = points[i, 0], points[i, 1], points[i, 2]
+            ages[k] = 0.0
+            k += 1
+    for i in range(m):
+        age = old_age[i] + dt
+        x, y = old[i, 0] - dx, old[i, 1] - dy
+        px, py = cos * x + sin * y, -sin * x + cos * y
+        if age <= horizon and px ** 2 + py ** 2 <= r2:
+            stacked[k, 0], stacked[k, 1], stacked[k, 2] = px, py, old[i, 2] - dz
+            ages[k] = age
+            k += 1
+    if k == 0:
+        return stacked[:0], ages[:0]
+    cells = np.empty((k, 3), dtype=np.int64)
+    for i in range(k):
+        for a in range(3):
+            cells[i, a] = np.int64(np.floor(stacked[i, a] / voxel))
+    lo = cells[0].copy()
+    hi = cells[0].copy()
+    for i in range(1, k):
+        for a in range(3):
+            lo[a] = min(lo[a], cells[i, a])
+            hi[a] = max(hi[a], cells[i, a])
+    sx, sy = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1
+    key = np.empty(k, dtype=np.int64)
+    for i in range(k):
+        key[i] = (cells[i, 0] - lo[0]) + sx * ((cells[i, 1] - lo[1]) + sy * (cells[i, 2] - lo[2]))
+    order = np.argsort(key, kind="mergesort")  # stable: each cell's first point leads its run
+    out = np.empty((k, 3))
+    out_age = np.empty(k)
+    j, prev = 0, -1
+    for i in order:
+        if j == 0 or key[i] != prev:
+            out[j, 0], out[j, 1], out[j, 2] = stacked[i, 0], stacked[i, 1], stacked[i, 2]
+            out_age[j] = ages[i]
+            prev = key[i]
+            j += 1
+    return out[:j].copy(), out_age[:j].copy()
 
 
 def _evenly(points: np.ndarray, k: int) -> np.ndarray:

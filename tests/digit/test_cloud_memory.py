@@ -161,3 +161,35 @@ def test_a_remembered_cloud_keeps_a_point_out_of_view_where_the_executed_command
     assert x < 0.7                                    # it did move
     remembered.reset()
     assert remembered.observe(_sized_observation(np.zeros((0, 3)))).points_mask.sum() == 0
+
+
+def test_one_point_per_cell_the_newest_ordered_by_cell():
+    """The thinning the students were trained on: per voxel cell one point, a current one where
+    the current cloud has one (its first), cells in (z, y, x) order, nothing beyond the radius or
+    the horizon."""
+    c = CloudMemoryConfig(voxel=0.05, radius=1.0, horizon=0.2)
+    memory = CloudMemory(c)
+    rng = np.random.default_rng(3)
+    for step in range(40):
+        current = rng.uniform([-1.2, -1.2, -0.5], [1.2, 1.2, 0.5], (300, 3))
+        motion = (rng.normal(0.01, 0.01), rng.normal(0.0, 0.01), rng.normal(0.0, 0.05), rng.normal(0.0, 0.002))
+        out = memory.update(current, motion)
+        np.testing.assert_array_equal(out[: len(current)], current)
+        cells = np.floor(memory.points / c.voxel).astype(np.int64)
+        order = np.lexsort((cells[:, 0], cells[:, 1], cells[:, 2]))
+        np.testing.assert_array_equal(order, np.arange(len(cells)))  # sorted by (z, y, x) cell
+        assert len(np.unique(cells, axis=0)) == len(cells)  # one point per cell
+        assert np.all(np.hypot(memory.points[:, 0], memory.points[:, 1]) <= c.radius)
+        assert np.all(memory.age <= c.horizon + 1e-12)
+        # every current point inside the radius is kept unless an earlier current point shares its cell
+        inside = current[np.hypot(current[:, 0], current[:, 1]) <= c.radius]
+        _, first = np.unique(np.floor(inside / c.voxel).astype(np.int64), axis=0, return_index=True)
+        kept_now = memory.points[memory.age == 0.0]
+        assert len(kept_now) == len(first)
+        np.testing.assert_array_equal(np.sort(kept_now, axis=0), np.sort(inside[first], axis=0))
+        # a remembered point survives only in a cell no current point took
+        taken = {tuple(x) for x in np.floor(kept_now / c.voxel).astype(np.int64)}
+        remembered = np.floor(memory.points[memory.age > 0.0] / c.voxel).astype(np.int64)
+        assert not taken & {tuple(x) for x in remembered}
+        if step > 5:
+            assert len(remembered) > 0
