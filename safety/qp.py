@@ -100,11 +100,12 @@ def solve_qp_lazy(
     full_below: int = 128,
     max_rounds: int = 6,
     x_guess: np.ndarray | None = None,
+    guess_margin: float = 0.0,
 ) -> QPSolution:
     """:func:`solve_qp` for many rows of which few bind: solve with the rows that the clipped
-    unconstrained minimiser violates (and those ``x_guess`` violates, e.g. the previous control
-    step's solution), then add every row the iterate violates (``A x > b``) and solve again,
-    until none is violated.
+    unconstrained minimiser violates (and those ``x_guess`` violates or comes within
+    ``guess_margin`` of, e.g. the previous control step's solution: rows about to bind), then
+    add every row the iterate violates (``A x > b``) and solve again, until none is violated.
 
     H must be positive definite: the QP then has one minimiser, and an iterate that meets
     every row minimises the full problem too (it minimises a relaxation and is feasible), so
@@ -128,7 +129,7 @@ def solve_qp_lazy(
     except np.linalg.LinAlgError:  # singular: the full solve
         return solve_qp(H, g, A, b, lb, ub, solver)
     if x_guess is not None and x_guess.shape == g.shape:
-        use |= A @ x_guess > b
+        use |= A @ x_guess > b - guess_margin
     for _ in range(max_rounds):
         idx = use.nonzero()[0]
         sol = solve_qp(H, g, A.take(idx, axis=0), b.take(idx), lb, ub, solver)

@@ -23,10 +23,12 @@ def test_rows_on_demand_match_the_full_solve():
         full, lazy = solve_qp(H, g, A, b, lb, ub), solve_qp_lazy(H, g, A, b, lb, ub)
         # a first guess (here a random point of the box) changes which rows go first, not the answer
         guessed = solve_qp_lazy(H, g, A, b, lb, ub, x_guess=rng.uniform(-1.0, 1.0, n))
-        assert full.success == lazy.success == guessed.success, trial
+        near = solve_qp_lazy(H, g, A, b, lb, ub, x_guess=rng.uniform(-1.0, 1.0, n), guess_margin=0.3)
+        assert full.success == lazy.success == guessed.success == near.success, trial
         if full.success:
             np.testing.assert_allclose(lazy.x, full.x, atol=1e-8)
             np.testing.assert_allclose(guessed.x, full.x, atol=1e-8)
+            np.testing.assert_allclose(near.x, full.x, atol=1e-8)
             assert np.all(A @ lazy.x <= b + 1e-9)
         else:
             n_infeasible += 1
