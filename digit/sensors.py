@@ -45,6 +45,7 @@ import numpy as np
 
 __all__ = [
     "CHEST_CAMERA",
+    "LEGACY_MOUNTS",
     "PELVIS_CAMERA",
     "CameraMount",
     "EgocentricSensors",
@@ -100,20 +101,25 @@ class CameraMount:
 
 
 # Default mounts. The pelvis ("base") origin stands about 1.0 m above the floor (Digit V3), so
-# the chest camera's optical centre is at about 1.45 m and the pelvis camera's at 1.05 m. The
-# target was to see, 0.5 to 2 m ahead, everything from the floor up to about 1.8 m. With a
-# 58 degree vertical field of view (+-29 deg) no pair of tilts covers all of it:
-# - 1.8 m at 2 m ahead needs the chest camera's upper edge at >= +10.5 deg, so a tilt <= 19 deg;
-# - the floor at 0.5 m ahead needs the pelvis camera's lower edge at >= 70 deg down, so a
-#   tilt >= 41 deg.
-# 20 and 45 deg sit at those two limits. The pelvis camera sees the floor from 0.42 m ahead and
-# the legs' swept volume; the chest camera covers torso and arm height (the hands' workspace)
-# and reaches 1.75 m at 2 m. What is left out: above 1.5 m closer than 0.6 m (overhead, as the
-# paper's limitations note) and, between the two fields of view, a band 5 cm tall at 0.94 m
-# height 0.5 m ahead, closed by 0.6 m (measured with a post of points, 48 x 256 rays). The cameras sit just in front of the torso shell
-# (whose front face is at x = 0.106 m); the rays pass through the robot's own geoms anyway.
-CHEST_CAMERA = CameraMount("chest", (0.10, 0.0, 0.45), math.radians(20.0))
+# the chest camera's optical centre is at about 1.45 m and the pelvis camera's at 1.05 m; each
+# sees +-29 deg vertically (58 deg field of view). The pelvis camera, 45 deg down, sees the floor
+# from 0.42 m ahead and the legs' swept volume. The chest camera was first tilted 20 deg down,
+# the most that keeps 1.8 m in view 2 m ahead; between its lower edge (49 deg down) and the
+# pelvis camera's upper one (16 deg down) that left a band of base heights unseen at a piece of
+# furniture's front 0.36 to 0.46 m ahead (at 0.38 m: -0.02 to +0.13 m), where the reach targets
+# and shelf boards are: the shield on the blind command reached 0.86 / 0.74 / 0.64 of the
+# Easy / Medium / Hard reaches with it, 1.00 / 0.92 / 0.96 with the chest camera at 30 deg, and
+# Hard locomotion 0.80 / 0.90 / 1.00 against 0.94 / 0.96 / 1.00 (50 episodes per cell). At
+# 30 deg the chest camera's upper edge is 1 deg down: 2 m ahead it sees up to 1.4 m, and
+# nothing in the scenes but shelves standing on the floor is higher than 1.25 m. What is left
+# out: above the chest camera's horizon (overhead, as the paper's limitations note). The cameras
+# sit just in front of the torso shell (whose front face is at x = 0.106 m); the rays pass
+# through the robot's own geoms anyway.
+CHEST_CAMERA = CameraMount("chest", (0.10, 0.0, 0.45), math.radians(30.0))
 PELVIS_CAMERA = CameraMount("pelvis", (0.12, 0.0, 0.05), math.radians(45.0))
+#: the first rig, chest camera 20 deg down: what every manifest and checkpoint whose ``sensors``
+#: name no mounts (or that have no ``sensors``) was recorded with
+LEGACY_MOUNTS = (CameraMount("chest", (0.10, 0.0, 0.45), math.radians(20.0)), PELVIS_CAMERA)
 
 
 @dataclass(frozen=True)
@@ -202,14 +208,20 @@ class SensorConfig:
 
     @classmethod
     def from_dict(cls, data: dict | None) -> "SensorConfig":
-        """The inverse of :meth:`to_dict`. A dict without ``mounts`` (manifests recorded before
-        the mounts were written down) means the default mounts, which all such data used."""
+        """The inverse of :meth:`to_dict`. None, or a dict without ``mounts`` (manifests and
+        checkpoints recorded before the mounts were written down), means :data:`LEGACY_MOUNTS`,
+        the rig all such data used."""
         data = dict(data or {})
         mounts = data.pop("mounts", None)
         fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in cls.__dataclass_fields__}
-        if mounts is not None:
-            fields["mounts"] = tuple(CameraMount(str(n), tuple(pos), float(pitch)) for n, pos, pitch in mounts)
+        fields["mounts"] = (LEGACY_MOUNTS if mounts is None else
+                            tuple(CameraMount(str(n), tuple(pos), float(pitch)) for n, pos, pitch in mounts))
         return cls(**fields)
+
+    @classmethod
+    def legacy(cls) -> "SensorConfig":
+        """The sensors of data and checkpoints that name none (:data:`LEGACY_MOUNTS`)."""
+        return cls(mounts=LEGACY_MOUNTS)
 
     def with_chest_pitch(self, degrees: float | None) -> "SensorConfig":
         """The same sensors with the ``chest`` camera tilted ``degrees`` down (None: these

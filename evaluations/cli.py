@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(assets from $RECAL_LEGGED_ASSETS)")
     ev.add_argument("--chest-pitch", type=float, default=None, metavar="DEG",
                     help="the chest camera DEG down for the methods that perceive without a checkpoint "
-                         "(blind+shield; default 20); students always get the cameras of their data, and "
+                         "(blind+shield; default 30); students always get the cameras of their data, and "
                          "a different DEG for one is refused")
     ev.set_defaults(func=_cmd_eval)
 
@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "for students that keep what the forward cameras saw before (a memory student's DAgger "
                           "data always has its memory)")
     col.add_argument("--chest-pitch", type=float, default=None, metavar="DEG",
-                     help="tilt the chest camera DEG down (default 20; recorded in the manifest, and students "
+                     help="tilt the chest camera DEG down (default 30; recorded in the manifest, and students "
                           "distilled on the data get the same cameras in recal eval); a student that acts brings "
                           "its own cameras")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")

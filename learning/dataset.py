@@ -252,10 +252,10 @@ def _set_cloud_memory(target: dict, manifests: list[dict], where: str) -> None:
 
 def _set_sensors(target: dict, manifests: list[dict], where: str) -> None:
     """Put the depth sensors all ``manifests`` were recorded with into ``target`` (as
-    ``SensorConfig.to_dict``) when they are not the default ``SensorConfig``; ValueError if
-    they differ (a student is trained for one camera rig). Writers that predate the mounts
-    in their ``sensors`` recorded the default rig; the key stays absent for it, so those
-    hashes do not change."""
+    ``SensorConfig.to_dict``) unless they are the legacy rig (``SensorConfig.legacy()``, chest
+    camera 20 deg down); ValueError if they differ (a student is trained for one camera rig).
+    Writers that predate the mounts in their ``sensors`` recorded the legacy rig; the key stays
+    absent for it, so those hashes do not change."""
     from recal.digit.sensors import SensorConfig
 
     configs = {json.dumps(SensorConfig.from_dict(m.get("sensors")).to_dict(), sort_keys=True) for m in manifests}
@@ -263,7 +263,7 @@ def _set_sensors(target: dict, manifests: list[dict], where: str) -> None:
         raise ValueError(f"sensors: {where} were recorded with different depth sensors ({' vs '.join(sorted(configs))}); "
                          "a student trains on one camera rig")
     config = json.loads(configs.pop())
-    if config != SensorConfig().to_dict():
+    if config != SensorConfig.legacy().to_dict():
         target["sensors"] = config
 
 

@@ -28,7 +28,7 @@ the remembered ones in the same N slots, carried by the odometry of the commands
 Behind a filter that changes its command, the filter tells it what the WBC received
 (``executed``; the shield does), so the odometry follows the executed motion.
 
-Cameras: the checkpoint's ``sensors`` (from the data manifest; absent for the default rig)
+Cameras: the checkpoint's ``sensors`` (from the data manifest; absent for the legacy 20 deg rig)
 say which depth sensors made its clouds; :func:`sensor_config` returns them, and ``recal eval``
 runs a student's episodes with them.
 """
@@ -179,8 +179,8 @@ def memory_config(checkpoint: dict | str) -> CloudMemoryConfig | None:
 
 def sensor_config(checkpoint: dict | str, chest_pitch: float | None = None) -> SensorConfig:
     """The depth sensors a student checkpoint (dict or path) was trained with (its data's
-    ``sensors``; the default ``SensorConfig`` when it has none). A ``chest_pitch`` [deg down]
-    other than its chest camera's raises ValueError naming ``chest_pitch``: a student sees
+    ``sensors``; ``SensorConfig.legacy()``, the chest camera 20 deg down, when it has none). A
+    ``chest_pitch`` [deg down] other than its chest camera's raises ValueError naming ``chest_pitch``: a student sees
     through the cameras of its data (in evaluation and in its DAgger data alike)."""
     ckpt = load_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
     config = SensorConfig.from_dict(ckpt.get("sensors"))

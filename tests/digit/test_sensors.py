@@ -9,6 +9,7 @@ through the base pose, so one relative scene can be built at any base pose.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -253,12 +254,15 @@ def test_hits_outside_the_range_limits_are_dropped():
     assert cloud.n_valid == 0
 
 
-def test_default_mounts_see_from_floor_to_head_height_two_metres_ahead():
-    # A thin post 2 m ahead, sampled with a tall image to resolve the vertical coverage.
+@pytest.mark.parametrize(("config", "top"), [(SensorConfig(height=256, n_points=100000), 1.38),
+                                              (replace(SensorConfig.legacy(), height=256, n_points=100000), 1.7)])
+def test_the_mounts_see_from_the_floor_up_two_metres_ahead(config, top):
+    # A thin post 2 m ahead, sampled with a tall image to resolve the vertical coverage: from the
+    # floor to 1.38 m with the chest camera 30 deg down (nothing in the scenes but shelves standing
+    # on the floor is higher than 1.25 m), to 1.7 m with the legacy rig's 20 deg.
     post = ((2.05, 0.0, 0.0), (0.05, 0.05, 1.0))  # world z 0 .. 2
-    config = SensorConfig(height=256, n_points=100000)
     z_world = np.sort(valid_points(sense(config, obstacles=(post,), robot=False, held=False))[:, 2] + 1.0)
-    assert z_world[0] < 0.05 and z_world[-1] > 1.7
+    assert z_world[0] < 0.05 and top < z_world[-1] < top + 0.1
     assert np.diff(z_world).max() < 0.03  # the two fields of view overlap: no gap
 
 
@@ -339,8 +343,11 @@ def test_a_chest_camera_tilted_30_deg_closes_the_band_at_a_shelf_front():
     assert seen[20.0] == 0 and seen[30.0] > 50
     assert config.with_chest_pitch(30.0).chest_pitch == pytest.approx(30.0)
     assert SensorConfig.from_dict(config.with_chest_pitch(30.0).to_dict()) == config.with_chest_pitch(30.0)
+    assert SensorConfig().chest_pitch == pytest.approx(30.0)  # the default rig
     legacy = {k: v for k, v in SensorConfig().to_dict().items() if k != "mounts"}  # manifests before the mounts
-    assert SensorConfig.from_dict(legacy) == SensorConfig()
+    assert SensorConfig.from_dict(legacy) == SensorConfig.legacy() == SensorConfig().with_chest_pitch(20.0)
+    assert SensorConfig.from_dict(None).chest_pitch == pytest.approx(20.0)  # a checkpoint without sensors
+    assert SensorConfig.from_dict(SensorConfig.legacy().to_dict()) == SensorConfig.legacy()
     with pytest.raises(ValueError, match="chest_pitch"):
         SensorConfig().with_chest_pitch(float("nan"))
     with pytest.raises(ValueError, match="chest_pitch"):

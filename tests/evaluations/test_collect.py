@@ -174,33 +174,35 @@ def test_a_student_keeps_the_cameras_of_its_data_from_collection_to_evaluation(d
     from recal.learning.student import sensor_config
 
     out, _ = data
-    tilted = tmp_path / "tilted"
+    assert {name: pitch for name, _, pitch in load_manifest(str(out))["sensors"]["mounts"]}["chest"] == pytest.approx(
+        np.radians(30.0))                                      # the default rig, named in the manifest
+    legacy = tmp_path / "legacy"
     assert main(["collect", "--tasks", "reach", "--levels", "easy", "--episodes", "1", "--seed", "7",
-                 "--chest-pitch", "30", "--out", str(tilted)]) == 0
-    manifest = load_manifest(str(tilted))
-    chest = {name: pitch for name, _, pitch in manifest["sensors"]["mounts"]}["chest"]
-    assert chest == pytest.approx(np.radians(30.0))
-    assert "sensors" not in load_manifest(str(out))            # default cameras: no key, the old hashes hold
+                 "--chest-pitch", "20", "--out", str(legacy)]) == 0
+    written = json.loads(next(legacy.glob("manifest-w*.json")).read_text())
+    chest = {name: pitch for name, _, pitch in written["sensors"]["mounts"]}["chest"]
+    assert chest == pytest.approx(np.radians(20.0))
+    assert "sensors" not in load_manifest(str(legacy))         # the legacy rig: no key, the old hashes hold
     with pytest.raises(ValueError, match="chest_pitch"):       # resuming with the default camera
-        run_collect("reach", "easy", 2, seed=7, out=tilted, progress=False)
+        run_collect("reach", "easy", 2, seed=7, out=legacy, progress=False)
     with pytest.raises(ValueError, match="sensors"):           # one student, one camera rig
-        load_manifest([str(out), str(tilted)])
+        load_manifest([str(out), str(legacy)])
     run, export = tmp_path / "run", tmp_path / "ckpts" / "recal.pt"
-    assert main(["distill", "--data", str(tilted), "--out", str(run), "--iterations", "2", "--batch-size", "2",
+    assert main(["distill", "--data", str(legacy), "--out", str(run), "--iterations", "2", "--batch-size", "2",
                  "--export", str(export)]) == 0
-    assert sensor_config(str(export)).chest_pitch == pytest.approx(30.0)
-    assert sensor_config(str(distilled[1])).chest_pitch == pytest.approx(20.0)  # no key: the default rig
+    assert sensor_config(str(export)).chest_pitch == pytest.approx(20.0)  # no key: the legacy rig
+    assert sensor_config(str(distilled[1])).chest_pitch == pytest.approx(30.0)
     # DAgger data with that student: its cameras, and no other
-    assert _sensors_for(str(export), None) == manifest["sensors"]
+    assert _sensors_for(str(export), None) == written["sensors"]
     with pytest.raises(ValueError, match="chest_pitch"):
-        _sensors_for(str(export), 20.0)
+        _sensors_for(str(export), 30.0)
     # the evaluation gives it its cameras, and refuses to give it others
     monkeypatch.setenv(methods.CHECKPOINT_ENV, str(export.parent))
     methods._student_sensors.cache_clear()
-    assert methods.sensors_for("recal").chest_pitch == pytest.approx(30.0)
-    assert methods.sensors_for("blind+shield").chest_pitch == pytest.approx(20.0)
-    assert methods.sensors_for("blind+shield", 30.0).chest_pitch == pytest.approx(30.0)
-    assert methods.sensors_for("teacher", 30.0) is None
+    assert methods.sensors_for("recal").chest_pitch == pytest.approx(20.0)
+    assert methods.sensors_for("blind+shield").chest_pitch == pytest.approx(30.0)
+    assert methods.sensors_for("blind+shield", 20.0).chest_pitch == pytest.approx(20.0)
+    assert methods.sensors_for("teacher", 20.0) is None
     with pytest.raises(ValueError, match="chest_pitch"):
-        methods.sensors_for("recal", 20.0)
+        methods.sensors_for("recal", 30.0)
     methods._student_sensors.cache_clear()
