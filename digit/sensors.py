@@ -119,7 +119,7 @@ CHEST_CAMERA = CameraMount("chest", (0.10, 0.0, 0.45), math.radians(30.0))
 PELVIS_CAMERA = CameraMount("pelvis", (0.12, 0.0, 0.05), math.radians(45.0))
 #: the first rig, chest camera 20 deg down: what every manifest and checkpoint whose ``sensors``
 #: name no mounts (or that have no ``sensors``) was recorded with
-LEGACY_MOUNTS = (CameraMount("chest", (0.10, 0.0, 0.45), math.radians(20.0)), PELVIS_CAMERA)
+LEGACY_MOUNTS = (replace(CHEST_CAMERA, pitch_down=math.radians(20.0)), PELVIS_CAMERA)
 
 
 @dataclass(frozen=True)

@@ -180,8 +180,9 @@ def memory_config(checkpoint: dict | str) -> CloudMemoryConfig | None:
 def sensor_config(checkpoint: dict | str, chest_pitch: float | None = None) -> SensorConfig:
     """The depth sensors a student checkpoint (dict or path) was trained with (its data's
     ``sensors``; ``SensorConfig.legacy()``, the chest camera 20 deg down, when it has none). A
-    ``chest_pitch`` [deg down] other than its chest camera's raises ValueError naming ``chest_pitch``: a student sees
-    through the cameras of its data (in evaluation and in its DAgger data alike)."""
+    ``chest_pitch`` [deg down] other than its chest camera's raises ValueError naming
+    ``chest_pitch``: a student sees through the cameras of its data (in evaluation and in its
+    DAgger data alike)."""
     ckpt = load_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
     config = SensorConfig.from_dict(ckpt.get("sensors"))
     if not config.has_chest_pitch(chest_pitch):
