@@ -62,7 +62,8 @@ def _cmd_collect(args) -> int:
 
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
                            student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
-                           loco_teacher=args.loco_teacher, memory=args.memory, chest_pitch=args.chest_pitch)
+                           loco_teacher=args.loco_teacher, memory=args.memory, chest_pitch=args.chest_pitch,
+                           label_margin=args.label_margin)
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -221,6 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="who labels the reach tasks: the analytic reach teacher or the RL one (as in the paper)")
     col.add_argument("--loco-teacher", choices=["teacher", "teacher-mpc"], default="teacher",
                      help="who labels the locomotion tasks: the one-step teacher or the predictive one")
+    col.add_argument("--label-margin", type=float, default=0.0, metavar="M",
+                     help="the analytic teachers label keeping M metres more clearance than in recal eval (every "
+                          "d_min, detection range and push distance grows by M): a student's imitation error then "
+                          "spends the margin instead of grazing the obstacle; recorded in the teacher names")
     col.add_argument("--memory", action="store_true",
                      help="record remembered clouds: the current points plus the last seconds' (CloudMemory), "
                           "for students that keep what the forward cameras saw before (a memory student's DAgger "

@@ -61,6 +61,7 @@ SEED_RULE = (f"episode seed = {TRAINING_SEED_OFFSET} + seed * 10000 + k for k = 
 #: Shards: few episodes each, so a stopped run loses little (a locomotion episode is up to
 #: 1500 steps of about 14 kB with 1024 points).
 SHARD_EPISODES = 4
+MAX_LABEL_MARGIN = 0.1  # [m]: more than this and the Hard doorways close for the teachers
 MAX_SHARD_STEPS = 4096
 
 
@@ -118,7 +119,7 @@ def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sen
 
 def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report,
                   reach_teacher: str = "teacher", loco_teacher: str = "teacher", memory: dict | None = None,
-                  sensors: dict | None = None) -> None:
+                  sensors: dict | None = None, label_margin: float = 0.0) -> None:
     """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
     import torch
 
@@ -129,7 +130,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     from recal.teachers.blind import Blind
 
     from .episodes import REACH_TASKS
-    from .methods import make_adapter
+    from .methods import make_adapter, make_teacher
 
     torch.set_num_threads(1)  # batch-1 inference; workers are the parallelism
     kin = DigitKinematics()
@@ -138,6 +139,8 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
                          writer_id=f"w{index}", teacher="teacher")
     writer.manifest["seed_rule"] = SEED_RULE
     writer.manifest["sensors"] = sensors.to_dict()
+    if label_margin:
+        writer.manifest["label_margin"] = label_margin
     if memory is not None:
         writer.manifest["cloud_memory"] = memory
     # the collector remembers for the student (it knows which command was executed)
@@ -145,8 +148,9 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     blind = Blind(kin)
     try:
         for task, level, seed in jobs:
-            teacher = make_adapter(reach_teacher if task in REACH_TASKS else loco_teacher, task, kin)
-            writer.teacher = type(teacher).__name__
+            name = reach_teacher if task in REACH_TASKS else loco_teacher
+            teacher = make_teacher(task, kin, label_margin) if name == "teacher" else make_adapter(name, task, kin)
+            writer.teacher = type(teacher).__name__ + (f"+{label_margin:g}m" if label_margin else "")
             collector = DAggerCollector(teacher, writer, student_adapter, beta=beta,
                                         blind_fn=lambda o, c: blind.adapt(o, c)[0],
                                         rng=np.random.default_rng([seed, 17]),
@@ -162,9 +166,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
 
 def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None,
-                  sensors=None) -> None:
+                  sensors=None, label_margin=0.0) -> None:
     try:
-        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors)
+        _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors,
+                      label_margin)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
 
@@ -203,10 +208,13 @@ def _sensors_for(student: str | None, chest_pitch: float | None) -> dict:
 def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed: int = 0, workers: int = 1,
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
                 progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
-                loco_teacher: str = "teacher", memory: bool = False, chest_pitch: float | None = None) -> dict:
+                loco_teacher: str = "teacher", memory: bool = False, chest_pitch: float | None = None,
+                label_margin: float = 0.0) -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
     (also written to ``out/manifest.json`` with a ``collection`` record). ``chest_pitch``
-    [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``)."""
+    [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``).
+    ``label_margin`` [m]: the analytic teachers label keeping that much more clearance
+    (recorded in the manifests and the teacher names, e.g. ``LocomotionTeacher+0.03m``)."""
     from recal.learning import load_manifest
     from tqdm import tqdm
 
@@ -226,6 +234,11 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
         raise ValueError(f"reach_teacher: expected 'teacher' or 'teacher-rl', got {reach_teacher!r}")
     if loco_teacher not in ("teacher", "teacher-mpc"):
         raise ValueError(f"loco_teacher: expected 'teacher' or 'teacher-mpc', got {loco_teacher!r}")
+    if not (np.isfinite(label_margin) and 0.0 <= label_margin <= MAX_LABEL_MARGIN):
+        raise ValueError(f"label_margin: expected a clearance in [0, {MAX_LABEL_MARGIN}] m, got {label_margin}")
+    if label_margin and "teacher" not in (reach_teacher, loco_teacher):
+        raise ValueError("label_margin: only the analytic teachers take a margin (reach_teacher or loco_teacher "
+                         "must be 'teacher')")
     from .methods import check_available
 
     check_available(reach_teacher)
@@ -244,6 +257,9 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
         if recorded != memory_dict:
             raise ValueError(f"memory: {out} holds data recorded with cloud_memory={recorded}, this run would record "
                              f"cloud_memory={memory_dict}; use another --out")
+        if written.get("label_margin", 0.0) != label_margin:
+            raise ValueError(f"label_margin: {out} holds data labelled with label_margin="
+                             f"{written.get('label_margin', 0.0)}, this run would label with {label_margin}; use another --out")
         cameras = SensorConfig.from_dict(written.get("sensors"))
         if cameras.to_dict() != sensors_dict:
             raise ValueError(f"chest_pitch: {out} holds data recorded with other sensors (chest camera at "
@@ -269,12 +285,12 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
 
         if todo and workers == 1:
             _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict,
-                          sensors_dict)
+                          sensors_dict, label_margin)
         elif todo:
             q = mp.get_context("fork").Queue()
             procs = [mp.get_context("fork").Process(target=_process_main,
                                                     args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher,
-                                                          memory_dict, sensors_dict))
+                                                          memory_dict, sensors_dict, label_margin))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()
@@ -303,7 +319,7 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
               "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,
               "acting": "student" if student else "teacher", "reach_teacher": reach_teacher,
               "loco_teacher": loco_teacher, "cloud_memory": memory_dict, "chest_pitch": chest_pitch,
-              "seed_rule": SEED_RULE,
+              "label_margin": label_margin, "seed_rule": SEED_RULE,
               "collected_episodes": len(todo) - len(failures), "collected_steps": steps,
               "failed": [episode_id(*j) if j[0] != "worker" else f"worker {j[1]}" for j, _ in failures],
               "wall_s": time.perf_counter() - t0,

@@ -176,6 +176,21 @@ def shielded(inner, task: str, kin: DigitKinematics):
     return ShieldedAdapter(inner, ShieldConfig(arms=arms), kin=kin)
 
 
+def make_teacher(task: str, kin: DigitKinematics, margin: float = 0.0):
+    """The task's analytic teacher (``teacher``), keeping ``margin`` [m] more clearance than its
+    default config (``recal collect --label-margin``)."""
+    from .episodes import LOCOMOTION_TASKS
+
+    if task in LOCOMOTION_TASKS:
+        from recal.teachers.locomotion import LocomotionTeacher, LocomotionTeacherConfig
+
+        return LocomotionTeacher(kin, frozen_arms=task != "adaptive-arm",
+                                 config=LocomotionTeacherConfig().with_margin(margin))
+    from recal.teachers.reach import AnalyticReachTeacher, ReachTeacherConfig
+
+    return AnalyticReachTeacher(kin, ReachTeacherConfig().with_margin(margin))
+
+
 def make_adapter(method: str, task: str, kin: DigitKinematics):
     """A fresh ``CommandAdapter`` for ``method`` on ``task``."""
     from .episodes import LOCOMOTION_TASKS
@@ -185,13 +200,7 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
 
         return Blind(kin) if method == "blind" else shielded(Blind(kin), task, kin)
     if method == "teacher":
-        if task in LOCOMOTION_TASKS:
-            from recal.teachers.locomotion import LocomotionTeacher
-
-            return LocomotionTeacher(kin, frozen_arms=task != "adaptive-arm")
-        from recal.teachers.reach import AnalyticReachTeacher
-
-        return AnalyticReachTeacher(kin)
+        return make_teacher(task, kin)
     if method == "teacher-mpc":
         if task in LOCOMOTION_TASKS:
             from recal.teachers.predictive import PredictiveLocomotionTeacher

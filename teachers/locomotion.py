@@ -17,7 +17,7 @@ is filtered.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig
 
-from .privileged import PrivilegedCache
+from .privileged import PrivilegedCache, grown_clearance
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,14 @@ class LocomotionTeacherConfig:
     base_turn_max: float = 0.6
     held_inflation: float = 0.03
     resync: float = 0.35  # [rad]
+
+    def with_margin(self, margin: float) -> LocomotionTeacherConfig:
+        """The same teacher keeping ``margin`` [m] more clearance: every d_min, detection range
+        and push distance grows by it (labels for a student whose imitation error would
+        otherwise graze the teacher's margin)."""
+        return replace(self, base=grown_clearance(self.base, margin), arms=grown_clearance(self.arms, margin),
+                       push_distance=self.push_distance + margin,
+                       base_push_distance=self.base_push_distance + margin)
 
 
 class LocomotionTeacher:

@@ -1,6 +1,10 @@
-"""What a teacher keeps from the privileged scene between steps."""
+"""What a teacher keeps from the privileged scene between steps, and its clearance."""
 
 from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
 
 from recal.digit import PrivilegedScene
 from recal.digit.collision import WorldObstacles
@@ -28,3 +32,12 @@ class PrivilegedCache:
         if self._world is None or self._world.source != privileged.obstacles:
             self._world = WorldObstacles(privileged.obstacles)
         return self._world
+
+
+def grown_clearance(filter_config, margin: float):
+    """A copy of a safety filter's config keeping ``margin`` [m] more clearance: its d_min and
+    detection range grow by it. ValueError names ``margin`` unless it is finite and >= 0."""
+    if not (np.isfinite(margin) and margin >= 0.0):
+        raise ValueError(f"margin: expected a finite clearance >= 0 m, got {margin}")
+    return replace(filter_config, d_min=filter_config.d_min + margin,
+                   detection_range=filter_config.detection_range + margin)

@@ -7,7 +7,7 @@ hand and held box against the furniture allow.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -16,7 +16,7 @@ from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
 
-from .privileged import PrivilegedCache
+from .privileged import PrivilegedCache, grown_clearance
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,11 @@ class ReachTeacherConfig:
         height_weight=1.0, height_velocity=0.2, height_range=(0.82, 1.04)))
     held_inflation: float = 0.01
     resync: float = 0.35  # [rad]: re-plan from the measured arm when it lags the plan by more
+
+    def with_margin(self, margin: float) -> ReachTeacherConfig:
+        """The same teacher keeping ``margin`` [m] more clearance (its d_min and detection range
+        grow by it); see ``LocomotionTeacherConfig.with_margin``."""
+        return replace(self, filter=grown_clearance(self.filter, margin))
 
 
 class AnalyticReachTeacher:

@@ -206,3 +206,18 @@ def test_a_student_keeps_the_cameras_of_its_data_from_collection_to_evaluation(d
     with pytest.raises(ValueError, match="chest_pitch"):
         methods.sensors_for("recal", 30.0)
     methods._student_sensors.cache_clear()
+
+
+def test_a_label_margin_is_recorded_in_the_teacher_names_and_a_resume_must_keep_it(tmp_path):
+    manifest = run_collect("reach", "easy", 1, seed=5, workers=1, out=tmp_path, progress=False, label_margin=0.03)
+    assert manifest["teachers"] == ["AnalyticReachTeacher+0.03m"]
+    assert json.loads((tmp_path / "manifest-w0.json").read_text())["label_margin"] == 0.03
+    assert json.loads((tmp_path / "collect_runs.jsonl").read_text().splitlines()[-1])["label_margin"] == 0.03
+    with pytest.raises(ValueError, match="label_margin"):
+        run_collect("reach", "easy", 2, seed=5, workers=1, out=tmp_path, progress=False)
+    for bad in (-0.01, float("nan"), 0.5):
+        with pytest.raises(ValueError, match="label_margin"):
+            run_collect("reach", "easy", 1, seed=5, out=tmp_path / "x", progress=False, label_margin=bad)
+    with pytest.raises(ValueError, match="label_margin"):
+        run_collect("reach", "easy", 1, seed=5, out=tmp_path / "x", progress=False, label_margin=0.03,
+                    reach_teacher="teacher-rl", loco_teacher="teacher-mpc")

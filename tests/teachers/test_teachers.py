@@ -9,9 +9,9 @@ from recal.digit import Command, DigitKinematics, DigitSimulator, Scene
 from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
 from recal.evaluations.runner import run_episode
 from recal.teachers.blind import Blind
-from recal.teachers.locomotion import LocomotionTeacher
+from recal.teachers.locomotion import LocomotionTeacher, LocomotionTeacherConfig
 from recal.teachers.predictive import PredictiveLocomotionTeacher, PredictiveTeacherConfig
-from recal.teachers.reach import AnalyticReachTeacher
+from recal.teachers.reach import AnalyticReachTeacher, ReachTeacherConfig
 
 
 @pytest.fixture(scope="module")
@@ -84,3 +84,33 @@ def test_reach_teacher_is_collision_free_where_blind_reaching_collides(kin):
         assert r["cf"] == 1
         assert r["dev"] is not None and r["dev"] < 0.2
         assert r["base_drift_m"] < 0.02  # the teacher commands no base motion (the servo base sways ~5 mm)
+
+
+def test_a_teacher_with_a_label_margin_keeps_that_much_more_clearance(kin):
+    command = Command((0.8, 0.0), 0.0, 1.0, NOMINAL_RIGHT, NOMINAL_LEFT, frozen=True)
+    stops = []
+    for margin in (0.0, 0.03):
+        sim = _wall_sim()
+        teacher = LocomotionTeacher(kin, frozen_arms=True, config=LocomotionTeacherConfig().with_margin(margin))
+        assert not _walk(sim, teacher, command, 250)
+        stops.append(sim.state().base_pose[0])
+    assert 0.02 < stops[0] - stops[1] < 0.04          # stopped ~3 cm further from the wall
+    grown = ReachTeacherConfig().with_margin(0.03).filter
+    assert grown.d_min == pytest.approx(ReachTeacherConfig().filter.d_min + 0.03)
+    with pytest.raises(ValueError, match="margin"):
+        LocomotionTeacherConfig().with_margin(-0.01)
+    with pytest.raises(ValueError, match="margin"):
+        ReachTeacherConfig().with_margin(float("nan"))
+
+
+def test_the_reach_teacher_with_a_label_margin_reaches_less_close_to_the_shelf(kin, monkeypatch):
+    import recal.evaluations.runner as runner
+    from recal.evaluations.methods import make_teacher
+
+    clearance = {}
+    for margin in (0.0, 0.03):
+        monkeypatch.setattr(runner, "make_adapter", lambda method, task, kin, m=margin: make_teacher(task, kin, m))
+        r = run_episode("reach-held", "hard", 0, "teacher", kin)
+        assert r["cf"] == 1
+        clearance[margin] = r["min_distance"]
+    assert clearance[0.03] > clearance[0.0] + 0.02
