@@ -43,12 +43,13 @@ def attach_held(geometry: ProtectedGeometry, held: HeldObjects | np.ndarray, inf
 
 
 def protected_geometry(held: HeldObjects | np.ndarray | None = None, names: tuple[str, ...] = ALL_GEOMETRY,
-                       model_and_geometry=None) -> ProtectedGeometry:
-    """The Digit primitives ``names`` plus the held boxes, ready for the safety filters."""
+                       model_and_geometry=None, held_inflation: float = 0.0) -> ProtectedGeometry:
+    """The Digit primitives ``names`` plus the held boxes (grown by ``held_inflation`` [m]),
+    ready for the safety filters."""
     model, geom = model_and_geometry or load_pinocchio()
     geometry = ProtectedGeometry(model, geom, list(names))
     if held is not None:
-        attach_held(geometry, held)
+        attach_held(geometry, held, held_inflation)
     return geometry
 
 

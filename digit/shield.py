@@ -87,6 +87,9 @@ class ShieldConfig:
     seen only before it reached them.
     wbc: the tracking model used to estimate the executed base velocity (lag margin).
     protected: the Digit primitives that get barrier rows (held boxes are always added).
+    held_inflation: growth of the held boxes' protected volume [m], the reach teacher's: the box's
+    far corners are the points farthest out along the arm, where the arm servo's lag behind its
+    joint targets moves them most.
     """
 
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
@@ -99,6 +102,7 @@ class ShieldConfig:
     protected: tuple[str, ...] = ALL_GEOMETRY
     resync: float = 0.35  # [rad]: re-plan the arms from the measured joints when they lag more
     start_height: float = STANDING_HEIGHT  # [m]: the pelvis height estimate at reset
+    held_inflation: float = 0.01  # [m]
 
 
 class ShieldedAdapter:
@@ -148,12 +152,13 @@ class ShieldedAdapter:
         base = self.config.base
         if self.config.arms is not None:  # one clearance for both filters (see ShieldConfig.arms)
             base = replace(base, d_min=min(base.d_min, self.config.arms.d_min))
-        self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair), base)
+        grown = self.config.held_inflation
+        self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair, grown), base)
         self.arm_filter = None
         if self.config.arms is not None:
             w = self.config.wbc
             arms = replace(self.config.arms, height_velocity=w.height_rate, height_range=(w.min_height, w.max_height))
-            self.arm_filter = EndEffectorFilter(protected_geometry(held, self.config.protected, pair),
+            self.arm_filter = EndEffectorFilter(protected_geometry(held, self.config.protected, pair, grown),
                                                 list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
                                                 config=arms, use_height=True,
                                                 posture=standing_configuration()[12:])

@@ -158,3 +158,18 @@ def test_arm_filter_stops_a_crouch_above_a_table_under_the_hands():
     assert min(barriers) > -1e-3                         # ... and nothing came closer than d_min
     assert min(barriers) < 0.01                          # (it got there: the barrier was binding)
     assert drop < 0.2 - 1e-3                             # the full 0.2 m the WBC could do was not taken
+
+
+def test_held_boxes_are_protected_grown_by_the_held_inflation():
+    from recal.digit.held_objects import HeldBox, HeldObjects
+
+    held = HeldObjects().attach("right", HeldBox.in_hand((0.05, 0.04, 0.03), reach=0.05)).array()
+    obs = observation(wall(1.0))
+    obs = Observation(*[held if f == "held_objects" else getattr(obs, f) for f in obs.__dataclass_fields__])
+    for inflation in (0.0, 0.01):
+        config = ShieldConfig(arms=EndEffectorFilterConfig(), held_inflation=inflation)
+        shield = ShieldedAdapter(Constant(), config)
+        shield.reset(obs)
+        for geometry in (shield.base_filter.geometry, shield.arm_filter.geometry):
+            (box,) = [s for s in geometry.specs if s.held]
+            np.testing.assert_allclose(box.size, np.array([0.05, 0.04, 0.03]) + inflation)
