@@ -87,9 +87,11 @@ class ShieldConfig:
     seen only before it reached them.
     wbc: the tracking model used to estimate the executed base velocity (lag margin).
     protected: the Digit primitives that get barrier rows (held boxes are always added).
-    held_inflation: growth of the held boxes' protected volume [m], the reach teacher's: the box's
-    far corners are the points farthest out along the arm, where the arm servo's lag behind its
-    joint targets moves them most.
+    held_inflation: growth of the held boxes' protected volume [m]. The box's far corners are
+    the points farthest out along the arm (the arm servo's lag moves them most), and they meet
+    the thin board edges a depth cloud samples worst: in the Easy held-box reach of seed 28 the
+    edge the box touched lay 3 cm inside its nearest cloud point, and 2 cm turned that episode
+    collision-free (1 cm, the reach teacher's on exact geometry, did not).
     """
 
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
@@ -102,7 +104,7 @@ class ShieldConfig:
     protected: tuple[str, ...] = ALL_GEOMETRY
     resync: float = 0.35  # [rad]: re-plan the arms from the measured joints when they lag more
     start_height: float = STANDING_HEIGHT  # [m]: the pelvis height estimate at reset
-    held_inflation: float = 0.01  # [m]
+    held_inflation: float = 0.02  # [m]
 
 
 class ShieldedAdapter:
