@@ -61,8 +61,10 @@ SEED_RULE = (f"episode seed = {TRAINING_SEED_OFFSET} + seed * 10000 + k for k = 
 #: Shards: few episodes each, so a stopped run loses little (a locomotion episode is up to
 #: 1500 steps of about 14 kB with 1024 points).
 SHARD_EPISODES = 4
-MAX_LABEL_MARGIN = 0.1  # [m]: more than this and the Hard doorways close for the teachers
 MAX_SHARD_STEPS = 4096
+#: [m]: the largest ``label_margin`` taken. Probed up to 0.08 (12 Hard episodes per task: CF 1.00,
+#: Hard carrying then stalls in 2 of 12 where the default teacher stalls in none).
+MAX_LABEL_MARGIN = 0.1
 
 
 def training_seed(seed: int, k: int) -> int:

@@ -1,5 +1,7 @@
 """ShieldedAdapter: a command into a perceived wall is slowed before it; no cloud, no change."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -164,8 +166,7 @@ def test_held_boxes_are_protected_grown_by_the_held_inflation():
     from recal.digit.held_objects import HeldBox, HeldObjects
 
     held = HeldObjects().attach("right", HeldBox.in_hand((0.05, 0.04, 0.03), reach=0.05)).array()
-    obs = observation(wall(1.0))
-    obs = Observation(*[held if f == "held_objects" else getattr(obs, f) for f in obs.__dataclass_fields__])
+    obs = replace(observation(wall(1.0)), held_objects=held)
     for inflation in (0.0, 0.01):
         config = ShieldConfig(arms=EndEffectorFilterConfig(), held_inflation=inflation)
         shield = ShieldedAdapter(Constant(), config)
