@@ -62,7 +62,6 @@ from .geometry import MAX_VERTICES, ProtectedGeometry
 from .row_kernel import barrier_levels, vertex_rows
 
 _BASE_MAP = np.zeros((0, MAX_VERTICES, 3, 3))  # vertex_rows: the base velocity map
-_ZEROS = np.zeros(())
 
 
 def discrete_gamma(alpha: float, dt: float) -> float:
@@ -181,7 +180,7 @@ def barrier_rows(
     if compiled and not callable(second_order) and not callable(max_displacement):
         # the same rows from one compiled pass (row_kernel.vertex_rows)
         maps = _BASE_MAP if vertex_maps is None else vertex_maps
-        E = _ZEROS if second_order is None else second_order
+        E = _zero_remainder(per_vertex) if second_order is None else second_order
         c = np.ascontiguousarray
         return BarrierRows(*vertex_rows(
             c(geometry.vertices), c(geometry.vertex_mask), c(pairs.geometry), c(pairs.obstacle), c(pairs.distance),
@@ -233,6 +232,19 @@ def barrier_rows(
         A = point_map(g.take(pi), pts)
         G = -np.einsum("qi,qij->qj", n_q, A)
     return BarrierRows(G, rhs, pi, pts, vflat)
+
+
+_ZERO_REMAINDERS: dict[tuple, np.ndarray] = {}
+
+
+def _zero_remainder(shape: tuple) -> np.ndarray:
+    """A zero remainder bound per core vertex of ``shape``, shared (cached: the kernel wants an
+    array, and a fresh broadcast costs more than the rows; writable only because numba compiles
+    read-only arrays apart: never written)."""
+    out = _ZERO_REMAINDERS.get(shape)
+    if out is None:
+        out = _ZERO_REMAINDERS[shape] = np.zeros(shape)
+    return out
 
 
 def _filled(x, shape) -> np.ndarray:

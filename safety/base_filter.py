@@ -24,6 +24,7 @@ barrier gradients, away from the obstacles), and among those the slowest (brake)
 from __future__ import annotations
 
 import time
+from functools import partial
 from dataclasses import dataclass
 
 import numpy as np
@@ -265,7 +266,7 @@ class BaseVelocityFilter:
         return FilterResult(
             command=u,
             feasible=feasible,
-            active_pairs=_active_pairs(self.geometry, pairs, rows, u, prims, cloud, slack),
+            name_active_pairs=partial(_active_pairs, tuple(self.geometry.names), pairs, rows, u.copy(), prims, cloud, slack),
             min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
@@ -318,13 +319,15 @@ def safest_command(rows, W, lb, ub, solver="daqp"):
     return sol.x[:n], float(sol.x[n]), sol.solve_ms
 
 
-def _active_pairs(geometry, pairs, rows, x, prims, cloud, slack, tol=1e-7):
+def _active_pairs(names, pairs, rows, x, prims, cloud, slack, tol=1e-7):
+    """(primitive name, obstacle name) of the rows binding at x (names: the primitives' names
+    when the step was filtered)."""
     if rows.inactive:
         return []
     h = rows.h
     active = rows.G @ x >= h + slack - tol * (1.0 + np.abs(h))  # the binding rows
     binding = sorted(set(rows.pair[active].tolist()))  # pair indices (a handful: a set beats np.unique)
-    names, out, seen = geometry.names, [], set()
+    out, seen = [], set()
     if not binding:
         return out
     for g, o, k in zip(pairs.geometry.take(binding).tolist(), pairs.obstacle.take(binding).tolist(),

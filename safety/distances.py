@@ -57,6 +57,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import coal
+import numba as nb
 import numpy as np
 
 from .cloud_kernel import cloud_pairs
@@ -157,46 +158,59 @@ def primitive_distances(
     """Coal distances between every protected primitive and every obstacle primitive in range."""
     if obstacles is None or len(obstacles) == 0:
         return _empty()
-    gap = geometry.positions[:, None, :] - obstacles.positions[None, :, :]
-    # bounding spheres within the range: |c_g - c_o| <= range + r_g + r_o (squared)
-    reach = detection_range + geometry.bounding_radii[:, None] + obstacles.bounding_radii[None, :]
-    near = np.einsum("goi,goi->go", gap, gap) <= reach * reach
-    if geometry_mask is not None:
-        near &= geometry_mask[:, None]
-    gi, oi = np.nonzero(near)
+    # a lower bound on every distance (the primitive's bounding sphere against the obstacle's
+    # oriented bounds) within the range: Coal runs only on pairs that can be in range
+    gi, oi = obstacles.bounds.near_pairs(geometry.positions, detection_range + geometry.bounding_radii, geometry_mask)
     if len(gi) == 0:
         return _empty()
     shapes, tfs = geometry.shapes, geometry.transforms
     oshapes, otfs = obstacles.shapes, obstacles.transforms
     res = coal.DistanceResult()
-    n_near = len(gi)
-    d = np.empty(n_near)
-    w = np.empty((n_near, 3, 3))  # per pair: nearest point on the robot, on the obstacle, Coal's normal
-    keep = np.zeros(n_near, dtype=bool)
+    kept, d, w = [], [], []  # per pair in range: index, distance, (robot point, obstacle point, Coal's normal)
     for k, (g, o) in enumerate(zip(gi.tolist(), oi.tolist())):
         res.clear()
         dk = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
         if dk <= detection_range:
-            # normal is a view of res, which the next pair reuses: copied by the assignment
-            d[k], keep[k] = dk, True
-            w[k, 0], w[k, 1], w[k, 2] = res.getNearestPoint1(), res.getNearestPoint2(), res.normal
-    if not keep.any():
+            kept.append(k)
+            d.append(dk)
+            w.append((res.getNearestPoint1(), res.getNearestPoint2(), res.normal.copy()))  # normal: a view of res
+    if not kept:
         return _empty()
-    if not keep.all():
-        gi, oi, d, w = gi[keep], oi[keep], d[keep], w[keep]
-    g, o = gi.astype(np.int64, copy=False), oi.astype(np.int64, copy=False)
-    p1, p2, n = w[:, 0], w[:, 1], -w[:, 2]
-    norm = np.sqrt(np.einsum("pi,pi->p", n, n))
-    # Coal's normal is unit; recompute from witnesses if it is degenerate
-    bad = norm < 0.5
-    if bad.any():
-        diff = p1[bad] - p2[bad]
-        dn = np.linalg.norm(diff, axis=1, keepdims=True)
-        n[bad] = np.where(dn > 1e-12, diff / np.maximum(dn, 1e-12) * np.sign(d[bad])[:, None], [1.0, 0, 0])
-        norm = np.linalg.norm(n, axis=1)
-    n /= norm[:, None]
-    core = p1 + geometry.radii[g][:, None] * n
+    g, o = gi.take(kept).astype(np.int64, copy=False), oi.take(kept).astype(np.int64, copy=False)
+    d = np.array(d)
+    p1, p2, n, core = _witnesses(np.array(w), d, geometry.radii.take(g))
     return PairDistances(g, o, np.full(len(g), -1, dtype=np.int64), d, p1, p2, n, core)
+
+
+@nb.njit(cache=True)
+def _witnesses(w, d, radii):
+    """(robot points, obstacle points, unit normals obstacle -> robot, core points) (P, 3) from
+    Coal's (nearest point 1, nearest point 2, normal) per pair (P, 3, 3); a degenerate normal is
+    rebuilt from the witnesses (sign of the distance), or (1, 0, 0) when they coincide."""
+    m = w.shape[0]
+    p1, p2, n, core = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
+    for k in range(m):
+        norm = 0.0
+        for i in range(3):
+            p1[k, i], p2[k, i], n[k, i] = w[k, 0, i], w[k, 1, i], -w[k, 2, i]
+            norm += n[k, i] * n[k, i]
+        norm = np.sqrt(norm)
+        if norm < 0.5:  # Coal's normal is unit unless degenerate
+            diff = 0.0
+            for i in range(3):
+                diff += (p1[k, i] - p2[k, i]) ** 2
+            diff = np.sqrt(diff)
+            if diff > 1e-12:
+                sign = 1.0 if d[k] >= 0.0 else -1.0
+                for i in range(3):
+                    n[k, i] = (p1[k, i] - p2[k, i]) / diff * sign
+            else:
+                n[k, 0], n[k, 1], n[k, 2] = 1.0, 0.0, 0.0
+            norm = 1.0
+        for i in range(3):
+            n[k, i] /= norm
+            core[k, i] = p1[k, i] + radii[k] * n[k, i]
+    return p1, p2, n, core
 
 
 def _band_array(geometry: ProtectedGeometry, band) -> np.ndarray:

@@ -36,6 +36,7 @@ Legs are not protected by this filter (by default only arm links, hands and held
 from __future__ import annotations
 
 import time
+from functools import partial
 from dataclasses import dataclass
 
 import coal
@@ -214,7 +215,7 @@ class EndEffectorFilter:
                     best = length
                 length += float(np.linalg.norm(model.jointPlacements[j].translation))
             lever[i] = best
-        self._moves, self._lever = moves, lever
+        self._moves, self._lever = moves.astype(float), lever
 
     # ------------------------------------------------------------------ maths
     def point_map(self):
@@ -306,10 +307,10 @@ class EndEffectorFilter:
         np.minimum(lb, ub, out=lb)
         return lb, ub
 
-    def _remainder(self, x_abs: np.ndarray) -> np.ndarray:
-        """E per primitive [m]: ``R/2 (sum of |dq_i| over the arm joints moving it)^2``."""
-        s = self._moves @ x_abs[: self.n_arm]
-        return 0.5 * self._lever * s * s
+    def _remainder(self, x: np.ndarray) -> np.ndarray:
+        """E per primitive [m]: ``R/2 (sum of |dq_i| over the arm joints moving it)^2`` for the
+        step x (or its magnitudes)."""
+        return row_kernel.remainder_bounds(self._moves, self._lever, x)
 
     def _hand_constants(self):
         """Per hand frame: (frame id, whether data.J is exact for it, its supporting decision
@@ -372,18 +373,10 @@ class EndEffectorFilter:
     def _cost(self, q, z, hand_targets, z_nom):
         c = self.config
         pos, Jx = self._hand_jacobians()
-        e = pos - hand_targets
-        Jf = Jx.reshape(-1, self.nx)
-        H = Jf.T @ Jf
-        H *= c.hand_weight
-        H += self._cost_constant()
-        g = Jf.T @ e.reshape(-1)
-        g *= c.hand_weight
-        n = self.n_arm
-        g[:n] += c.posture_weight * (q.take(self.arm_q) - self.posture)
-        if self.use_height:
-            g[n] += c.height_weight * (z - z_nom)
-        return H, g
+        height_gradient = c.height_weight * (z - z_nom) if self.use_height else 0.0
+        return row_kernel.tracking_cost(np.ascontiguousarray(Jx), pos, hand_targets, float(c.hand_weight),
+                                        self._cost_constant(), q.take(self.arm_q) - self.posture,
+                                        float(c.posture_weight), float(height_gradient))
 
     def _hand_positions(self, q, dz_virtual=0.0):
         m, d = self.model, self.data
@@ -487,7 +480,7 @@ class EndEffectorFilter:
         return EndEffectorResult(
             command=x,
             feasible=bool(feasible),
-            active_pairs=_active_pairs(geo, pairs, solved, x, prims, cloud, slack),
+            name_active_pairs=partial(_active_pairs, tuple(geo.names), pairs, solved, x.copy(), prims, cloud, slack),
             min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
@@ -514,7 +507,7 @@ class EndEffectorFilter:
         h = rows.h
         if e_rows is not None and len(h):
             # tightened by at most the row's own right side: x = 0 stays feasible from h >= 0
-            h = h - np.clip(h, 0.0, e_rows.take(pairs.geometry.take(rows.pair)))
+            h = row_kernel.tightened(h, e_rows, rows.pair, pairs.geometry)
         # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
         # needs gives the full solution
         if c.damping > 0.0:
@@ -539,7 +532,7 @@ class EndEffectorFilter:
     def _moved(self, x: np.ndarray, A: np.ndarray) -> np.ndarray:
         """Per primitive, the most any core vertex moves over the step x: ``|A(v) x| + E(x)``
         (exact, with the remainder bound)."""
-        return row_kernel.vertex_motion(A, self._mask_index, x) + self._remainder(np.abs(x))
+        return row_kernel.vertex_motion(A, self._mask_index, x) + self._remainder(x)
 
     def _band_covers(self, moved: np.ndarray, band: np.ndarray, pairs: PairDistances) -> bool:
         """Whether the cloud points beyond ``band`` (per primitive) cannot bind at a step that
@@ -560,7 +553,7 @@ class EndEffectorFilter:
             return True  # every row was dropped with E_max included
         c = np.ascontiguousarray
         return bool(row_kernel.rows_hold_with_slack(c(rows.G), c(rows.h), c(x), c(rows.pair), c(pairs.geometry),
-                                                    self._remainder(np.abs(x))))
+                                                    self._remainder(x)))
 
     def _lower_bounds_at(self, q_next, dz_virtual, pairs: PairDistances, prims) -> np.ndarray:
         """Lower bound on the exact h_next + d_min of every pair (supporting planes at the exact

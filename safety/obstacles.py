@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import coal
+import numba as nb
 import numpy as np
 import pinocchio as pin
 
@@ -66,12 +67,125 @@ class PrimitiveObstacles:
     def __len__(self) -> int:
         return len(self.shapes)
 
+    @property
+    def bounds(self) -> "ObstacleBounds":
+        """The oriented bounds of every obstacle (built on first use), for culling."""
+        if getattr(self, "_bounds", None) is None:
+            self._bounds = ObstacleBounds(self)
+        return self._bounds
+
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "PrimitiveObstacles":
         """The same obstacles seen from another frame: ``x' = R x + t`` applied to each pose."""
-        T = coal.Transform3s(np.asarray(rotation, float), np.asarray(translation, float))
-        return PrimitiveObstacles(
-            self.shapes, [T * tf for tf in self.transforms], self.names
-        )
+        R, t = np.asarray(rotation, float), np.asarray(translation, float)
+        T = coal.Transform3s(R, t)
+        out = PrimitiveObstacles(self.shapes, [T * tf for tf in self.transforms], self.names)
+        out._bounds = self.bounds.moved(R, t, out.transforms)  # built once per scene, moved per step
+        return out
+
+
+class ObstacleBounds:
+    """Oriented bounding boxes (plus a radius) of primitive obstacles, for a vectorised cull.
+
+    Every obstacle lies within ``radius`` of the box ``|R^T (x - c)| <= half``: box (its
+    half-sides, radius 0), cylinder (r, r, h/2), capsule (0, 0, h/2) and radius r, sphere
+    (0, 0, 0) and r, anything else its bounding sphere. ``index`` selects obstacles.
+    """
+
+    def __init__(self, obstacles: PrimitiveObstacles, index=None) -> None:
+        self.index = np.arange(len(obstacles)) if index is None else np.asarray(index, dtype=np.int64)
+        self.shapes = [obstacles.shapes[i] for i in self.index]
+        self.transforms = [obstacles.transforms[i] for i in self.index]
+        n = len(self.index)
+        self.rotations = np.zeros((n, 3, 3))
+        self.centres = np.zeros((n, 3))
+        self.half = np.zeros((n, 3))
+        self.radius = np.zeros(n)
+        for k, (s, tf) in enumerate(zip(self.shapes, self.transforms)):
+            self.rotations[k] = tf.getRotation()
+            self.centres[k] = tf.getTranslation()
+            if isinstance(s, coal.Box):
+                self.half[k] = np.asarray(s.halfSide)
+            elif isinstance(s, coal.Cylinder):
+                self.half[k] = (s.radius, s.radius, s.halfLength)
+            elif isinstance(s, coal.Capsule):
+                self.half[k] = (0.0, 0.0, s.halfLength)
+                self.radius[k] = s.radius
+            elif isinstance(s, coal.Sphere):
+                self.radius[k] = s.radius
+            else:
+                self.rotations[k] = np.eye(3)
+                self.radius[k] = obstacles.bounding_radii[self.index[k]]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def moved(self, rotation: np.ndarray, translation: np.ndarray, transforms: list) -> "ObstacleBounds":
+        """The same bounds seen from another frame (``x' = R x + t``), for the obstacles moved
+        likewise (``transforms``: all their poses, as :class:`PrimitiveObstacles` holds them)."""
+        out = object.__new__(ObstacleBounds)
+        out.index, out.shapes, out.half, out.radius = self.index, self.shapes, self.half, self.radius
+        out.transforms = [transforms[i] for i in self.index.tolist()]
+        out.rotations = np.ascontiguousarray(np.matmul(rotation, self.rotations))
+        out.centres = self.centres @ rotation.T + translation
+        return out
+
+    def lower_bounds(self, points: np.ndarray) -> np.ndarray:
+        """(..., O) lower bound on the distance from points (..., 3) to each obstacle [m]."""
+        points = np.asarray(points, dtype=float)
+        flat = np.ascontiguousarray(points.reshape(-1, 3))
+        out = oriented_box_distances(flat, self.centres, self.rotations, self.half, self.radius)
+        return out.reshape(points.shape[:-1] + (len(self.index),))
+
+    def near_pairs(self, points: np.ndarray, limits: np.ndarray, mask: np.ndarray | None = None):
+        """(point index, obstacle index) int64 arrays of the pairs whose lower bound is at most
+        the point's limit (points (N, 3), limits (N,); ``mask`` (N,) bool keeps only some
+        points). Indices into ``index``'s obstacles."""
+        keep = np.ones(len(points), dtype=np.bool_) if mask is None else np.asarray(mask, dtype=np.bool_)
+        return near_oriented_boxes(np.ascontiguousarray(points, dtype=float), np.asarray(limits, dtype=float), keep,
+                                   self.centres, self.rotations, self.half, self.radius)
+
+
+@nb.njit(cache=True)
+def near_oriented_boxes(points, limits, keep, centres, rotations, half, radius):
+    """The (point, box) pairs of :func:`oriented_box_distances` at most ``limits[point]``,
+    for the points with ``keep``, point-major."""
+    d = oriented_box_distances(points, centres, rotations, half, radius)
+    n, m = d.shape
+    count = 0
+    for i in range(n):
+        if keep[i]:
+            for o in range(m):
+                if d[i, o] <= limits[i]:
+                    count += 1
+    pi, oi = np.empty(count, dtype=np.int64), np.empty(count, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if keep[i]:
+            for o in range(m):
+                if d[i, o] <= limits[i]:
+                    pi[k], oi[k] = i, o
+                    k += 1
+    return pi, oi
+
+
+@nb.njit(cache=True)
+def oriented_box_distances(points, centres, rotations, half, radius):
+    """(N, O): distance from each point (N, 3) to each box ``|R^T (x - c)| <= half`` (O, ...)
+    less its radius [m] (compiled: the cull runs every control step)."""
+    n, m = points.shape[0], centres.shape[0]
+    out = np.empty((n, m))
+    for i in range(n):
+        for o in range(m):
+            acc = 0.0
+            for j in range(3):
+                local = 0.0
+                for k in range(3):
+                    local += (points[i, k] - centres[o, k]) * rotations[o, k, j]
+                e = abs(local) - half[o, j]
+                if e > 0.0:
+                    acc += e * e
+            out[i, o] = np.sqrt(acc) - radius[o]
+    return out
 
 
 class CloudCells(NamedTuple):

@@ -78,7 +78,7 @@ import numpy as np
 
 from .base_filter import BaseFilterConfig, BaseVelocityFilter, _vector
 from .geometry import ProtectedGeometry
-from .obstacles import PrimitiveObstacles
+from .obstacles import ObstacleBounds, PrimitiveObstacles
 from .result import FilterResult
 
 
@@ -216,50 +216,6 @@ class _Plan(NamedTuple):
 
 # ---------------------------------------------------------------------------- distances
 _REQUEST = coal.DistanceRequest()
-
-
-class ObstacleBounds:
-    """Oriented bounding boxes (plus a radius) of primitive obstacles, for a vectorised cull.
-
-    Every obstacle lies within ``radius`` of the box ``|R^T (x - c)| <= half``: box (its
-    half-sides, radius 0), cylinder (r, r, h/2), capsule (0, 0, h/2) and radius r, sphere
-    (0, 0, 0) and r, anything else its bounding sphere. ``index`` selects obstacles.
-    """
-
-    def __init__(self, obstacles: PrimitiveObstacles, index=None) -> None:
-        self.index = np.arange(len(obstacles)) if index is None else np.asarray(index, dtype=np.int64)
-        self.shapes = [obstacles.shapes[i] for i in self.index]
-        self.transforms = [obstacles.transforms[i] for i in self.index]
-        n = len(self.index)
-        self.rotations = np.zeros((n, 3, 3))
-        self.centres = np.zeros((n, 3))
-        self.half = np.zeros((n, 3))
-        self.radius = np.zeros(n)
-        for k, (s, tf) in enumerate(zip(self.shapes, self.transforms)):
-            self.rotations[k] = tf.getRotation()
-            self.centres[k] = tf.getTranslation()
-            if isinstance(s, coal.Box):
-                self.half[k] = np.asarray(s.halfSide)
-            elif isinstance(s, coal.Cylinder):
-                self.half[k] = (s.radius, s.radius, s.halfLength)
-            elif isinstance(s, coal.Capsule):
-                self.half[k] = (0.0, 0.0, s.halfLength)
-                self.radius[k] = s.radius
-            elif isinstance(s, coal.Sphere):
-                self.radius[k] = s.radius
-            else:
-                self.rotations[k] = np.eye(3)
-                self.radius[k] = obstacles.bounding_radii[self.index[k]]
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def lower_bounds(self, points: np.ndarray) -> np.ndarray:
-        """(..., O) lower bound on the distance from points (..., 3) to each obstacle [m]."""
-        rel = points[..., None, :] - self.centres  # (..., O, 3)
-        local = np.einsum("...oi,oij->...oj", rel, self.rotations)
-        excess = np.maximum(np.abs(local) - self.half, 0.0)
-        return np.sqrt(np.einsum("...i,...i->...", excess, excess)) - self.radius
 
 
 def _yaw_rotations(theta: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from typing import NamedTuple
 
+import daqp
 import numba as nb
 import numpy as np
 
@@ -49,14 +50,9 @@ def solve_qp(
     if (lb > ub).any():
         return QPSolution(None, False, "infeasible bounds", 0.0)
     if solver == "daqp":
-        import daqp
-
         m = len(b)
-        bupper = np.empty(n + m)
-        bupper[:n] = ub
-        bupper[n:] = b
-        blower = np.full(n + m, -_INF)
-        blower[:n] = lb
+        bupper = np.concatenate((ub, b))
+        blower = np.concatenate((lb, _no_lower(m)))
         try:
             x, _, exitflag, _ = daqp.solve(
                 np.ascontiguousarray(H, float),
@@ -64,13 +60,13 @@ def solve_qp(
                 np.ascontiguousarray(A, float),
                 bupper,
                 blower,
-                np.zeros(n + m, dtype=np.int32),
+                np.zeros(n + m, dtype=np.int32),  # DAQP keeps its working set here: a fresh one per call
             )
         except Exception as exc:  # pragma: no cover - defensive
             return QPSolution(None, False, f"daqp error: {exc}", _ms(t0))
         ok = exitflag in (1, 2)
         x = np.asarray(x, float)
-        if ok and not np.isfinite(x).all():
+        if ok and not np.isfinite(x.sum()):  # one reduction: a NaN or inf entry makes the sum so
             ok = False
         return QPSolution(x if ok else None, ok, _DAQP_STATUS.get(exitflag, f"exitflag {exitflag}"), _ms(t0))
     import qpsolvers
@@ -152,6 +148,20 @@ def _violated_by_clipped_minimiser(H, g, A, b, lo, hi):
     for i in range(x.shape[0]):
         x[i] = min(max(x[i], lo[i]), hi[i])
     return A @ x > b
+
+
+_NO_LOWER: dict[int, np.ndarray] = {}
+
+
+def _no_lower(m: int) -> np.ndarray:
+    """The rows' lower bounds for DAQP (none: -1e30), cached per row count (read-only)."""
+    out = _NO_LOWER.get(m)
+    if out is None:
+        out = np.full(m, -_INF)
+        out.flags.writeable = False
+        if len(_NO_LOWER) < 512:
+            _NO_LOWER[m] = out
+    return out
 
 
 def _ms(t0: float) -> float:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable
 
 import numpy as np
 
@@ -15,7 +17,8 @@ class FilterResult:
         filter: the decision displacement (dq_arm, dz) [rad, m]).
     feasible: False when no command satisfied every barrier row; ``command`` is then the safest
         one found (brake, back off along the barrier gradients), always finite.
-    active_pairs: (geometry name, obstacle name) of the barrier rows binding at the solution.
+    active_pairs: (geometry name, obstacle name) of the barrier rows binding at the solution
+        (named on first access, by ``name_active_pairs``: the control loop never pays for it).
     min_barrier: smallest h = d - d_min over the pairs in range [m] (+inf if none).
     slack: uniform relaxation of the barrier rows needed [m] (0 when feasible).
     n_ignored_points: cloud points dropped as NaN / inf.
@@ -24,7 +27,6 @@ class FilterResult:
 
     command: np.ndarray
     feasible: bool
-    active_pairs: list
     min_barrier: float
     slack: float
     n_ignored_points: int
@@ -32,6 +34,11 @@ class FilterResult:
     qp_ms: float
     total_ms: float
     n_rows: int = 0
+    name_active_pairs: Callable[[], list] = field(default=list, repr=False, compare=False)
+
+    @cached_property
+    def active_pairs(self) -> list:
+        return self.name_active_pairs()
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,8 @@ import numpy as np
 
 from .chain_kernel import frame_points
 from .geometry import MAX_VERTICES, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
+from .distances import _witnesses
+from .obstacles import near_oriented_boxes, oriented_box_distances
 
 
 @nb.njit(cache=True)
@@ -194,6 +196,59 @@ def frame_point_maps(joint_poses, joints, local_points, support, jacobian, nx):
 
 
 @nb.njit(cache=True)
+def remainder_bounds(moves, lever, x):
+    """E per primitive [m]: ``lever/2 (sum_i moves[g, i] |x_i|)^2`` over the arm columns
+    (``moves`` (G, n) 0/1, the columns that move each primitive; x (>= n,), the step)."""
+    G, n = moves.shape
+    out = np.empty(G)
+    for g in range(G):
+        s = 0.0
+        for i in range(n):
+            if moves[g, i] != 0.0:
+                s += abs(x[i])
+        out[g] = 0.5 * lever[g] * s * s
+    return out
+
+
+@nb.njit(cache=True)
+def tracking_cost(J, pos, targets, hand_weight, H0, arm_offset, posture_weight, height_gradient):
+    """Hessian and gradient of the hand-tracking least squares ``hand_weight |pos + J x -
+    targets|^2`` (J (H, 3, nx)) plus the constant part ``H0`` (nx, nx), the posture term's
+    gradient ``posture_weight * arm_offset`` (n,) and the height term's (the last column, when
+    nx > n)."""
+    nh, _, nx = J.shape
+    H = H0.copy()
+    g = np.zeros(nx)
+    for k in range(nh):
+        for r in range(3):
+            e = pos[k, r] - targets[k, r]
+            for i in range(nx):
+                a = J[k, r, i]
+                if a == 0.0:
+                    continue
+                g[i] += hand_weight * a * e
+                for j in range(nx):
+                    H[i, j] += hand_weight * a * J[k, r, j]
+    n = arm_offset.shape[0]
+    for i in range(n):
+        g[i] += posture_weight * arm_offset[i]
+    if nx > n:
+        g[n] += height_gradient
+    return H, g
+
+
+@nb.njit(cache=True)
+def tightened(h, remainder, pair, pair_geometry):
+    """Right sides lowered by their primitive's remainder bound, but never below 0 from a side
+    >= 0 (x = 0 stays feasible): ``h - clip(h, 0, remainder[pair_geometry[pair]])``."""
+    out = np.empty_like(h)
+    for r in range(h.shape[0]):
+        e = remainder[pair_geometry[pair[r]]]
+        out[r] = h[r] - min(max(h[r], 0.0), e)
+    return out
+
+
+@nb.njit(cache=True)
 def rows_hold_with_slack(G, h, x, pair, pair_geometry, slack):
     """Whether every row holds at x with at least its primitive's ``slack`` to spare:
     ``h_r - G_r x >= slack[pair_geometry[pair[r]]] + 1e-12`` for all r."""
@@ -225,3 +280,9 @@ def warm_up() -> None:
     vertex_motion(np.zeros((1, MAX_VERTICES, 3, 2)), i1, np.zeros(2))
     frame_point_maps(np.eye(4)[None], i1, f3, np.ones((1, 1)), np.zeros((6, 1)), 2)
     rows_hold_with_slack(np.zeros((1, 2)), f1, np.zeros(2), i1, i1, f1)
+    oriented_box_distances(f3, f3, np.eye(3)[None], f3, f1)
+    near_oriented_boxes(f3, f1, np.ones(1, dtype=np.bool_), f3, np.eye(3)[None], f3, f1)
+    _witnesses(np.zeros((1, 3, 3)), f1, f1)
+    remainder_bounds(np.ones((1, 1)), f1, f1)
+    tightened(f1, f1, i1, i1)
+    tracking_cost(np.zeros((1, 3, 2)), f3, f3, 1.0, np.eye(2), f1, 1.0, 0.0)

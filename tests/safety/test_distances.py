@@ -123,3 +123,29 @@ def test_vertices_of_a_subset_of_primitives_equal_the_full_pass():
     subset = np.arange(geo.size)[1::2]
     np.testing.assert_array_equal(geo.vertices_at(q, data, 0.05, subset)[subset], full[subset])
     np.testing.assert_array_equal(geo.vertices_at(q, data, 0.05), full)
+
+
+def test_obstacle_bounds_of_moved_obstacles_match_bounds_built_in_the_new_frame():
+    """The cull's bounds carried through ``transformed`` equal those built from scratch, and
+    never exceed a Coal distance (a lower bound)."""
+    rng = np.random.default_rng(3)
+    shapes = [coal.Box(0.2, 0.4, 0.6), coal.Sphere(0.1), coal.Capsule(0.05, 0.3), coal.Cylinder(0.1, 0.2)]
+    places = []
+    for _ in shapes:
+        R = pin.rpy.rpyToMatrix(*rng.uniform(-np.pi, np.pi, 3))
+        places.append(pin.SE3(R, rng.uniform(-1, 1, 3)))
+    world = PrimitiveObstacles(shapes, places)
+    R = pin.rpy.rpyToMatrix(0.3, -0.2, 1.1)
+    t = np.array([0.4, -0.3, 0.2])
+    moved = world.transformed(R, t)
+    fresh = PrimitiveObstacles(shapes, [pin.SE3(R, t) * p for p in places])
+    points = rng.uniform(-2, 2, (50, 3))
+    np.testing.assert_allclose(moved.bounds.lower_bounds(points), fresh.bounds.lower_bounds(points), atol=1e-12)
+    sphere = coal.Sphere(1e-9)
+    for p in points[:10]:
+        for k, (s, tf) in enumerate(zip(moved.shapes, moved.transforms)):
+            d = coal.distance(sphere, coal.Transform3s(np.eye(3), p), s, tf, coal.DistanceRequest(), coal.DistanceResult())
+            assert moved.bounds.lower_bounds(p[None])[0, k] <= d + 1e-8  # the probe sphere: 1e-9
+    gi, oi = moved.bounds.near_pairs(points, np.full(len(points), 0.3))
+    expect = np.argwhere(moved.bounds.lower_bounds(points) <= 0.3)
+    np.testing.assert_array_equal(np.stack([gi, oi], 1), expect)
