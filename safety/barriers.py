@@ -184,7 +184,8 @@ def barrier_rows(
         c = np.ascontiguousarray
         return BarrierRows(*vertex_rows(
             c(geometry.vertices), c(geometry.vertex_mask), c(pairs.geometry), c(pairs.obstacle), c(pairs.distance),
-            c(pairs.normal), c(pairs.core_point), c(pairs.offsets), _filled(margin, (len(pairs),)), float(d_min), float(gamma),
+            c(pairs.normal), c(pairs.core_point), _NO_OFFSET if pairs.offset is None else c(pairs.offset),
+            _per_pair(margin, len(pairs)), float(d_min), float(gamma),
             _filled(E, per_vertex), _filled(max_displacement, per_vertex), maps,
             float(getattr(point_map, "dt", 0.0) or 0.0)))
     g = pairs.geometry
@@ -245,6 +246,16 @@ def _zero_remainder(shape: tuple) -> np.ndarray:
     if out is None:
         out = _ZERO_REMAINDERS[shape] = np.zeros(shape)
     return out
+
+
+_NO_OFFSET = np.zeros(1)  # vertex_rows: one offset 0 for every pair
+
+
+def _per_pair(x, n: int) -> np.ndarray:
+    """A per-pair value for :func:`vertex_rows`: (n,) C-contiguous, or a scalar as (1,)."""
+    if np.ndim(x) == 0:
+        return np.array([float(x)])
+    return _filled(x, (n,))
 
 
 def _filled(x, shape) -> np.ndarray:

@@ -80,9 +80,13 @@ def _se2_remainder(rxy, speed: float, dt: float, phi: float, phi_lin: float):
 
 
 def _as_obstacle_lists(obstacles):
-    prims, clouds = [], []
     if obstacles is None:
         return None, None
+    if isinstance(obstacles, PrimitiveObstacles):
+        return obstacles, None
+    if isinstance(obstacles, PointCloudObstacles):
+        return None, obstacles
+    prims, clouds = [], []
     items = obstacles if isinstance(obstacles, (list, tuple)) else [obstacles]
     for o in items:
         if isinstance(o, PrimitiveObstacles):

@@ -47,7 +47,7 @@ from .barriers import barrier_rows, discrete_gamma, reference_barrier
 from .base_filter import _active_pairs, _as_obstacle_lists, safest_command
 from . import cloud_kernel, row_kernel
 from .distances import CLOUD, PairDistances, compute_distances
-from .geometry import ProtectedGeometry
+from .geometry import ProtectedGeometry, all_finite
 from .qp import solve_qp, solve_qp_lazy
 from .result import EndEffectorResult
 from .row_kernel import joint_vertex_maps
@@ -216,6 +216,7 @@ class EndEffectorFilter:
                 length += float(np.linalg.norm(model.jointPlacements[j].translation))
             lever[i] = best
         self._moves, self._lever = moves.astype(float), lever
+        self._no_cap = np.full(self.nx, np.inf)
 
     # ------------------------------------------------------------------ maths
     def point_map(self):
@@ -296,21 +297,19 @@ class EndEffectorFilter:
         return cache[1]
 
     def _bounds(self, q: np.ndarray, z: float):
-        vstep, neg_vstep, q_lo, q_hi = self._bound_constants()
+        """(lb, ub, umax) of the step x at (q, z) (see :func:`row_kernel.step_bounds`)."""
+        vstep, _, q_lo, q_hi = self._bound_constants()
         pos = q.take(self.arm_q)
         if self.use_height:
             pos = np.append(pos, z)
-        lb = np.maximum(neg_vstep, q_lo - pos)
-        ub = np.minimum(vstep, q_hi - pos)
-        # outside a limit: allow moving back in, never further out
-        lb = np.minimum(lb, np.maximum(ub, -np.abs(lb)))
-        np.minimum(lb, ub, out=lb)
-        return lb, ub
+        return row_kernel.step_bounds(pos, vstep, q_lo, q_hi)
 
-    def _remainder(self, x: np.ndarray) -> np.ndarray:
-        """E per primitive [m]: ``R/2 (sum of |dq_i| over the arm joints moving it)^2`` for the
-        step x (or its magnitudes)."""
-        return row_kernel.remainder_bounds(self._moves, self._lever, x)
+    def _remainder(self, x: np.ndarray, growth: float = 1.0, pad: float = 0.0, cap: np.ndarray | None = None) -> np.ndarray:
+        """E per primitive [m]: ``R/2 (sum of s_i over the arm joints moving it)^2`` with
+        ``s_i = min(growth |x_i| + pad, cap_i)`` (by default the step x's magnitudes)."""
+        if cap is None:
+            cap = self._no_cap
+        return row_kernel.remainder_bounds(self._moves, self._lever, x, float(growth), float(pad), cap)
 
     def _hand_constants(self):
         """Per hand frame: (frame id, whether data.J is exact for it, its supporting decision
@@ -413,17 +412,17 @@ class EndEffectorFilter:
         """
         t0 = time.perf_counter()
         c = self.config
-        q = np.asarray(q, dtype=float)
+        q = np.ascontiguousarray(q, dtype=float)
         if q.shape != (self.model.nq,):
             raise ValueError(f"q: expected shape ({self.model.nq},), got {q.shape}")
-        if not np.isfinite(q).all():
+        if not all_finite(q):
             raise ValueError("q: contains NaN or infinite values")
-        targets = np.asarray(hand_targets, dtype=float)
+        targets = np.ascontiguousarray(hand_targets, dtype=float)
         if targets.shape != (len(self.hand_frames), 3):
             raise ValueError(
                 f"hand_targets: expected shape ({len(self.hand_frames)}, 3), got {targets.shape}"
             )
-        if not np.isfinite(targets).all():
+        if not all_finite(targets):
             raise ValueError("hand_targets: contains NaN or infinite values")
         z = float(q[self.height_q]) if self.height_q is not None else float(current_height)
         if height is not None and not np.isfinite(height):
@@ -434,8 +433,7 @@ class EndEffectorFilter:
 
         geo = self.geometry
         geo.update(q, jacobians=True)
-        lb, ub = self._bounds(q, z)
-        umax = np.maximum(np.abs(lb), np.abs(ub))
+        lb, ub, umax = self._bounds(q, z)
         idx = self._mask_index
         has_cloud = cloud is not None and len(cloud) > 0
         have_obstacles = (prims is not None and len(prims) > 0) or has_cloud
@@ -449,7 +447,7 @@ class EndEffectorFilter:
         e_rows = None  # per primitive, the remainder bound the rows are tightened by
         if (have_obstacles and c.remainder_growth is not None and self._remainder_bound_valid
                 and self._last_step is not None and self._last_step.shape == umax.shape):
-            e_rows = self._remainder(np.minimum(c.remainder_growth * np.abs(self._last_step) + 1e-3, umax))
+            e_rows = self._remainder(self._last_step, c.remainder_growth, 1e-3, umax)
         thin = band
         if (band is not None and c.lazy_band is not None and has_cloud
                 and self._remainder_bound_valid and self._last_moved is not None
@@ -476,7 +474,6 @@ class EndEffectorFilter:
         dz = x[self.n_arm] if self.use_height else 0.0
         if self.height_q is not None:
             q_next[self.height_q] += dz
-        hands = self._hand_positions(q_next)
         return EndEffectorResult(
             command=x,
             feasible=bool(feasible),
@@ -490,7 +487,7 @@ class EndEffectorFilter:
             n_rows=len(rows.h),
             arm_joint_targets=q_next[self.arm_q],
             height_target=(z + dz) if self.use_height else None,
-            hand_positions=hands,
+            reach_hands=partial(self._hand_positions, q_next),
         )
 
     def _solve(self, H, g, lb, ub, prims, cloud, mask, band, smax, A, e_rows=None):
@@ -525,7 +522,7 @@ class EndEffectorFilter:
         else:
             x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
             qp_ms += ms
-        if not np.isfinite(x).all():
+        if not all_finite(x):
             x = np.where(np.isfinite(x), x, 0.0)
         return pairs, rows, solved, x, feasible, slack, qp_ms, t_dist
 

@@ -231,10 +231,10 @@ class ProtectedGeometry:
         compiled chain applies (:mod:`recal.safety.chain_kernel`), else None.
         ``z_offset`` [m] lifts every pose (a base-height change without a height joint).
         """
-        q = np.asarray(q, dtype=float)
+        q = np.ascontiguousarray(q, dtype=float)
         if q.shape != (self.model.nq,):
             raise ValueError(f"q: expected shape ({self.model.nq},), got {q.shape}")
-        if not np.isfinite(q).all():
+        if not all_finite(q):
             raise ValueError("q: contains NaN or infinite values")
         self._q = q.copy()
         model, data = self.model, self.data
@@ -451,6 +451,15 @@ def _velocity_jacobian(J_ext: np.ndarray, nv: int, cols) -> np.ndarray:
     out = np.zeros((6, nv))
     out[:, cols[1]] = J_ext[:, cols[0]]
     return out
+
+
+@nb.njit(cache=True)
+def all_finite(a):
+    """Whether every entry of the contiguous float array ``a`` is finite."""
+    for v in a.ravel():
+        if not np.isfinite(v):
+            return False
+    return True
 
 
 @nb.njit(cache=True)

@@ -47,9 +47,14 @@ class EndEffectorResult(FilterResult):
 
     arm_joint_targets: arm joint positions q_arm + dq [rad], in the filter's joint order.
     height_target: base height after the step [m] (None if the filter has no height).
-    hand_positions: hand positions reached by the targets (H, 3), base frame [m].
+    hand_positions: hand positions reached by the targets (H, 3), base frame [m] (forward
+        kinematics on first access, by ``reach_hands``).
     """
 
     arm_joint_targets: np.ndarray = None
     height_target: float | None = None
-    hand_positions: np.ndarray = None
+    reach_hands: Callable[[], np.ndarray] | None = field(default=None, repr=False, compare=False)
+
+    @cached_property
+    def hand_positions(self) -> np.ndarray | None:
+        return None if self.reach_hands is None else self.reach_hands()

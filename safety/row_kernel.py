@@ -22,7 +22,7 @@ import numba as nb
 import numpy as np
 
 from .chain_kernel import frame_points
-from .geometry import MAX_VERTICES, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
+from .geometry import MAX_VERTICES, all_finite, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
 from .distances import _witnesses
 from .obstacles import near_oriented_boxes, oriented_box_distances
 
@@ -49,7 +49,7 @@ def vertex_rows(vertices, vertex_mask, g, obstacle, distance, normal, core, offs
 
     vertices (G, 8, 3), vertex_mask (G, 8); per pair (P,): primitive g, obstacle (-1: the
     cloud, whose pairs share one reference barrier H per primitive), distance, normal (P, 3),
-    core point (P, 3), offset tau, margin; second_order E and max_displacement per core vertex
+    core point (P, 3), offset tau and margin (or one value (1,) for every pair); second_order E and max_displacement per core vertex
     (G, 8); maps: A per core vertex (G, 8, 3, nx), or an empty (0, 8, 3, 3) array for the base
     velocity map with period ``dt`` (``A(p) = dt [[1, 0, -p_y], [0, 1, p_x], [0, 0, 0]]``).
 
@@ -59,8 +59,9 @@ def vertex_rows(vertices, vertex_mask, g, obstacle, distance, normal, core, offs
     base_map = maps.shape[0] == 0
     nx = 3 if base_map else maps.shape[3]
     h = np.empty(n_pairs)
+    per_pair_margin, per_pair_offset = margin.shape[0] == n_pairs, offset.shape[0] == n_pairs
     for p in range(n_pairs):
-        h[p] = distance[p] - d_min - margin[p]
+        h[p] = distance[p] - d_min - margin[p if per_pair_margin else 0]
     levels = barrier_levels(g, obstacle, h, vertices.shape[0])
     cap = n_pairs * MAX_VERTICES
     G = np.empty((cap, nx))
@@ -72,7 +73,7 @@ def vertex_rows(vertices, vertex_mask, g, obstacle, distance, normal, core, offs
     for p in range(n_pairs):
         gp = g[p]
         n0, n1, n2 = normal[p, 0], normal[p, 1], normal[p, 2]
-        base = h[p] - (1.0 - gamma) * levels[p] - offset[p]
+        base = h[p] - (1.0 - gamma) * levels[p] - offset[p if per_pair_offset else 0]
         cn = core[p, 0] * n0 + core[p, 1] * n1 + core[p, 2] * n2
         for k in range(MAX_VERTICES):
             if not vertex_mask[gp, k]:
@@ -196,18 +197,38 @@ def frame_point_maps(joint_poses, joints, local_points, support, jacobian, nx):
 
 
 @nb.njit(cache=True)
-def remainder_bounds(moves, lever, x):
-    """E per primitive [m]: ``lever/2 (sum_i moves[g, i] |x_i|)^2`` over the arm columns
-    (``moves`` (G, n) 0/1, the columns that move each primitive; x (>= n,), the step)."""
+def remainder_bounds(moves, lever, x, growth, pad, cap):
+    """E per primitive [m]: ``lever/2 (sum_i moves[g, i] s_i)^2`` over the arm columns, with
+    the step magnitudes ``s_i = min(growth |x_i| + pad, cap_i)`` (``moves`` (G, n) 0/1, the
+    columns that move each primitive; x and cap (>= n,))."""
     G, n = moves.shape
+    s = np.empty(n)
+    for i in range(n):
+        s[i] = min(growth * abs(x[i]) + pad, cap[i])
     out = np.empty(G)
     for g in range(G):
-        s = 0.0
+        total = 0.0
         for i in range(n):
             if moves[g, i] != 0.0:
-                s += abs(x[i])
-        out[g] = 0.5 * lever[g] * s * s
+                total += s[i]
+        out[g] = 0.5 * lever[g] * total * total
     return out
+
+
+@nb.njit(cache=True)
+def step_bounds(position, vstep, lower, upper):
+    """Per-step box (lb, ub, umax = max(|lb|, |ub|)) of a displacement from ``position``
+    within the speed bound ``vstep`` and the position limits; outside a limit, moving back
+    in is allowed and moving further out is not."""
+    n = position.shape[0]
+    lb, ub, umax = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        lo = max(-vstep[i], lower[i] - position[i])
+        hi = min(vstep[i], upper[i] - position[i])
+        lo = min(lo, max(hi, -abs(lo)))
+        lo = min(lo, hi)
+        lb[i], ub[i], umax[i] = lo, hi, max(abs(lo), abs(hi))
+    return lb, ub, umax
 
 
 @nb.njit(cache=True)
@@ -283,6 +304,9 @@ def warm_up() -> None:
     oriented_box_distances(f3, f3, np.eye(3)[None], f3, f1)
     near_oriented_boxes(f3, f1, np.ones(1, dtype=np.bool_), f3, np.eye(3)[None], f3, f1)
     _witnesses(np.zeros((1, 3, 3)), f1, f1)
-    remainder_bounds(np.ones((1, 1)), f1, f1)
+    remainder_bounds(np.ones((1, 1)), f1, f1, 1.0, 0.0, f1)
+    step_bounds(f1, f1, f1, f1)
+    all_finite(f1)
+    all_finite(f3)
     tightened(f1, f1, i1, i1)
     tracking_cost(np.zeros((1, 3, 2)), f3, f3, 1.0, np.eye(2), f1, 1.0, 0.0)

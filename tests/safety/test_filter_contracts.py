@@ -74,6 +74,23 @@ def test_minimal_intervention_without_obstacles_in_range():
     assert np.array_equal(free.arm_joint_targets, far_res.arm_joint_targets)
 
 
+def test_results_named_and_reached_on_access_describe_their_own_step():
+    """active_pairs and hand_positions are computed when first read: a result read after
+    later steps still describes its own step (the binding wall, the hands at its targets)."""
+    model, gmodel = planar_arm(3, link_length=0.25, radius=0.04)
+    ee = EndEffectorFilter(ProtectedGeometry(model, gmodel), ["joint1", "joint2", "joint3"], ["hand"], use_height=False,
+                           config=EndEffectorFilterConfig(d_min=0.02, detection_range=0.3))
+    wall = PrimitiveObstacles([coal.Box(0.1, 2.0, 2.0)], [np.array([0.62, 0.0, 0.0])], ["wall"])
+    q = np.array([0.3, -0.2, 0.1])
+    first = ee.filter(q, None, np.array([[1.0, 0.0, 0.0]]), wall)  # pulled into the wall: it binds
+    for k in range(5):  # later steps elsewhere, away from the wall
+        ee.filter(np.array([2.0, 1.0, 0.5]) - 0.1 * k, None, np.array([[-0.3, 0.4, 0.0]]), None)
+    assert first.active_pairs and all(obstacle == "wall" for _, obstacle in first.active_pairs)
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, first.arm_joint_targets)
+    np.testing.assert_allclose(first.hand_positions[0], data.oMf[model.getFrameId("hand")].translation, atol=1e-12)
+
+
 def test_obstacles_that_do_not_bind_leave_the_command_unchanged():
     model, gmodel = single_primitive("sphere", (0.1,))
     geo = ProtectedGeometry(model, gmodel)
