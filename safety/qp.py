@@ -17,6 +17,8 @@ import daqp
 import numba as nb
 import numpy as np
 
+from .geometry import all_finite
+
 _INF = 1e30
 
 
@@ -47,12 +49,12 @@ def solve_qp(
     lb = np.full(n, -_INF) if lb is None else np.asarray(lb, float)
     ub = np.full(n, _INF) if ub is None else np.asarray(ub, float)
     t0 = time.perf_counter()
-    if (lb > ub).any():
-        return QPSolution(None, False, "infeasible bounds", 0.0)
     if solver == "daqp":
+        bupper, blower, ordered = _daqp_bounds(np.ascontiguousarray(lb), np.ascontiguousarray(ub),
+                                               np.ascontiguousarray(b, dtype=float))
+        if not ordered:
+            return QPSolution(None, False, "infeasible bounds", 0.0)
         m = len(b)
-        bupper = np.concatenate((ub, b))
-        blower = np.concatenate((lb, _no_lower(m)))
         try:
             x, _, exitflag, _ = daqp.solve(
                 np.ascontiguousarray(H, float),
@@ -66,9 +68,11 @@ def solve_qp(
             return QPSolution(None, False, f"daqp error: {exc}", _ms(t0))
         ok = exitflag in (1, 2)
         x = np.asarray(x, float)
-        if ok and not np.isfinite(x.sum()):  # one reduction: a NaN or inf entry makes the sum so
+        if ok and not all_finite(x):
             ok = False
         return QPSolution(x if ok else None, ok, _DAQP_STATUS.get(exitflag, f"exitflag {exitflag}"), _ms(t0))
+    if (lb > ub).any():
+        return QPSolution(None, False, "infeasible bounds", 0.0)
     import qpsolvers
 
     try:
@@ -150,19 +154,28 @@ def _violated_by_clipped_minimiser(H, g, A, b, lo, hi):
     return A @ x > b
 
 
-_NO_LOWER: dict[int, np.ndarray] = {}
-
-
-def _no_lower(m: int) -> np.ndarray:
-    """The rows' lower bounds for DAQP (none: -1e30), cached per row count (read-only)."""
-    out = _NO_LOWER.get(m)
-    if out is None:
-        out = np.full(m, -_INF)
-        out.flags.writeable = False
-        if len(_NO_LOWER) < 512:
-            _NO_LOWER[m] = out
-    return out
+@nb.njit(cache=True)
+def _daqp_bounds(lb, ub, b):
+    """DAQP's upper (ub, then b) and lower (lb, then none: -1e30) bounds, and whether
+    lb <= ub everywhere."""
+    n, m = lb.shape[0], b.shape[0]
+    upper, lower = np.empty(n + m), np.empty(n + m)
+    ordered = True
+    for i in range(n):
+        upper[i], lower[i] = ub[i], lb[i]
+        if lb[i] > ub[i]:
+            ordered = False
+    for i in range(m):
+        upper[n + i], lower[n + i] = b[i], -_INF
+    return upper, lower, ordered
 
 
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
+
+
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) the kernels above for the filters' types."""
+    f1, f11 = np.zeros(1), np.eye(1)
+    _daqp_bounds(f1, f1, f1)
+    _violated_by_clipped_minimiser(f11, f1, f11, f1, f1, f1)
