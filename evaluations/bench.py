@@ -173,6 +173,10 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     mem = benchmark_inference("recal", n_points=n_points, memory=CloudMemoryConfig())
     out["recal_memory_infer_ms_p50"], out["recal_memory_infer_ms_p99"] = mem["p50_ms"], mem["p99_ms"]
     out["recal_memory_mean_remembered"] = mem["mean_remembered"]
+    # the same students as frozen TorchScript graphs (StudentAdapter(trace=True))
+    for memory, key in ((None, "recal_traced"), (CloudMemoryConfig(), "recal_memory_traced")):
+        traced = benchmark_inference("recal", n_points=n_points, memory=memory, trace=True)
+        out[f"{key}_infer_ms_p50"], out[f"{key}_infer_ms_p99"] = traced["p50_ms"], traced["p99_ms"]
     for encoder in ("recal", "pointnet", "voxel"):
         for pts in (None, train_points):
             tr = benchmark_training(encoder, n_points=n_points, train_points=pts)

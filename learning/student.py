@@ -51,7 +51,7 @@ from recal.digit.wbc import ServoWBCConfig
 
 from .distill import load_checkpoint
 from .features import ARM_SLICE, step_features
-from .policy import RecurrentPolicy
+from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
 
 
@@ -79,21 +79,25 @@ class StudentAdapter:
 
     return_attention: put the RECAL attention into ``info`` (``attention`` (37, N) head-averaged
     weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
-    softmax instead of the fused kernel. kin: kinematics for the blind IK (students with
+    softmax instead of the fused kernel (off by default: the control loop's path). kin: kinematics for the blind IK (students with
     ``blind_input``; a new ``DigitKinematics`` when None). still_base: keep a stand-still base
     command (see the module docstring). memory: the cloud memory the student was trained with
-    (None: the current cloud only; ``load`` reads it from the checkpoint).
+    (None: the current cloud only; ``load`` reads it from the checkpoint). trace: run the
+    network as a frozen TorchScript graph (:class:`recal.learning.policy.FrozenStep`, traced at
+    the first step with the weights then): the same outputs to float32 rounding, 0.3 ms less per
+    step; off by default, so evaluations reproduce the committed tables bit for bit.
     """
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
-                 return_attention: bool = True, kin: DigitKinematics | None = None, still_base: bool = True,
-                 memory: CloudMemoryConfig | None = None):
+                 return_attention: bool = False, kin: DigitKinematics | None = None, still_base: bool = True,
+                 memory: CloudMemoryConfig | None = None, trace: bool = False):
         self.policy = policy.eval()
         self.remembered = RememberedCloud(memory) if memory is not None else None
         self._sent: WBCCommand | None = None
         self.limits = limits
         self.blind_ik = HandIK(kin) if policy.blind_input else None
         self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
+        self.frozen_step = FrozenStep(self.policy) if trace and not self.return_attention else None
         self.still_base = bool(still_base)
         self.hidden = None
         self.last_eta: float | None = None
@@ -154,6 +158,8 @@ class StudentAdapter:
                 w = attn[0].mean(dim=0).numpy()                      # (37, N + 1)
                 w = w * observation.query_mask[:, None]
                 info["attention"], info["sink"] = w[:, :-1], w[:, -1]
+            elif self.frozen_step is not None:
+                out, hidden = self.frozen_step(features, self.hidden)
             else:
                 out, hidden = self.policy.step(features, self.hidden)
         raw = out[0].double().numpy()
@@ -241,19 +247,21 @@ def walking_observations(n_points: int = 1024, steps: int = 64, speed: float = 0
 
 def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 200, warmup: int = 20,
                         return_attention: bool = False, threads: int | None = 1,
-                        memory: CloudMemoryConfig | None = None) -> dict[str, Any]:
+                        memory: CloudMemoryConfig | None = None, trace: bool = False) -> dict[str, Any]:
     """p50 / p99 / mean [ms] of one batch-1 ``StudentAdapter.adapt`` on CPU (features, network,
     clipping) for an untrained policy with ``encoder``. threads: torch intra-op threads for the
     measurement (restored after; default 1, the deployment setting: batch-1 ops are too small
     to split, and a descheduled second OpenMP thread stalls every op); None keeps the current one.
     memory: a student with this cloud memory, fed ``walking_observations`` (the memory's cost
-    included; ``mean_remembered`` says how many remembered points it packed)."""
+    included; ``mean_remembered`` says how many remembered points it packed). trace: the
+    adapter's frozen graph (traced during the warm-up)."""
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
         torch.manual_seed(0)
-        adapter = StudentAdapter(RecurrentPolicy(encoder), return_attention=return_attention, memory=memory)
+        adapter = StudentAdapter(RecurrentPolicy(encoder), return_attention=return_attention, memory=memory,
+                                 trace=trace)
         observations = (walking_observations(n_points, steps=warmup + iterations) if memory is not None
                         else [synthetic_observation(n_points, np.random.default_rng(0))] * (warmup + iterations))
         cmd = Command((0.5, 0.0), 0.2, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
@@ -270,7 +278,7 @@ def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 20
         ms = times * 1e3
         return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
                 "threads": torch.get_num_threads(), "return_attention": return_attention,
-                "memory": memory is not None, "mean_remembered": float(remembered.mean()),
+                "memory": memory is not None, "trace": adapter.frozen_step is not None, "mean_remembered": float(remembered.mean()),
                 "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
                 "mean_ms": float(ms.mean())}
     finally:

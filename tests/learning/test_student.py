@@ -83,12 +83,12 @@ def test_privileged_scene_is_ignored(make_command):
 
 def test_recal_student_reports_its_attention(make_command):
     obs = synthetic_observation(50)
-    _, info = small_adapter().adapt(obs, make_command())
+    _, info = small_adapter(return_attention=True).adapt(obs, make_command())
     assert info["attention"].shape == (37, 50) and info["sink"].shape == (37,)
     total = info["attention"].sum(1) + info["sink"]
     np.testing.assert_allclose(total[obs.query_mask], 1.0, rtol=1e-5)
     assert np.all(total[~obs.query_mask] == 0) and np.all(info["attention"][:, ~obs.points_mask] == 0)
-    assert "attention" not in small_adapter(return_attention=False).adapt(obs, make_command())[1]
+    assert "attention" not in small_adapter().adapt(obs, make_command())[1]  # off by default: the fused kernel
 
 
 def test_benchmark_reports_percentiles():
@@ -154,3 +154,35 @@ def test_a_memory_student_sees_a_point_out_of_view_carried_by_the_command_the_wb
         seen[told] = info["points"][info["points_mask"]][0]
     np.testing.assert_allclose(seen[True][:2], [0.9, 0.2], atol=1e-6)       # stopped: the point stays
     assert abs(seen[False][0] - 0.9) > 0.01                                  # its own command moved it
+
+
+@pytest.mark.parametrize("encoder", ("recal", "pointnet", "voxel"))
+def test_traced_student_matches_the_eager_one_step_by_step(encoder, make_command):
+    """trace=True runs frozen TorchScript graphs: the same commands (float32 rounding) over an
+    episode with its recurrent state, and a second point count gets its own graph."""
+    eager = small_adapter(encoder)
+    traced = small_adapter(encoder, trace=True)
+    traced.policy.load_state_dict(eager.policy.state_dict())
+    rng = np.random.default_rng(4)
+    for n in (60, 60, 60, 90, 60):  # a new N mid-episode: another graph, the same state
+        obs = synthetic_observation(n, rng)
+        a = eager.adapt(obs, make_command())[1]["raw"]
+        b = traced.adapt(obs, make_command())[1]["raw"]
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    assert len(traced.frozen_step.graphs) == 2 and not traced.frozen_step.failed
+    for h_eager, h_traced in zip(eager.hidden, traced.hidden):
+        torch.testing.assert_close(h_traced, h_eager, rtol=1e-5, atol=1e-6)
+
+
+def test_a_student_whose_tracing_fails_runs_eagerly(make_command, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("no TorchScript here")
+
+    monkeypatch.setattr(torch.jit, "trace", broken)
+    eager, traced = small_adapter(), small_adapter(trace=True)
+    traced.policy.load_state_dict(eager.policy.state_dict())
+    obs = synthetic_observation(40)
+    with pytest.warns(UserWarning, match="tracing failed"):
+        b = traced.adapt(obs, make_command())[1]["raw"]
+    np.testing.assert_array_equal(b, eager.adapt(obs, make_command())[1]["raw"])
+    assert traced.frozen_step.failed
