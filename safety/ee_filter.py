@@ -36,8 +36,8 @@ Legs are not protected by this filter (by default only arm links, hands and held
 from __future__ import annotations
 
 import time
-from functools import partial
 from dataclasses import dataclass
+from functools import partial
 
 import coal
 import numpy as np
@@ -292,13 +292,13 @@ class EndEffectorFilter:
                 else:
                     z_lo, z_hi = c.height_range
                 q_lo, q_hi = np.append(q_lo, z_lo), np.append(q_hi, z_hi)
-            cache = (c, (vstep, -vstep, q_lo, q_hi))
+            cache = (c, (vstep, q_lo, q_hi))
             self._bound_cache = cache
         return cache[1]
 
     def _bounds(self, q: np.ndarray, z: float):
         """(lb, ub, umax) of the step x at (q, z) (see :func:`row_kernel.step_bounds`)."""
-        vstep, _, q_lo, q_hi = self._bound_constants()
+        vstep, q_lo, q_hi = self._bound_constants()
         pos = q.take(self.arm_q)
         if self.use_height:
             pos = np.append(pos, z)
