@@ -24,8 +24,8 @@ barrier gradients, away from the obstacles), and among those the slowest (brake)
 from __future__ import annotations
 
 import time
-from functools import partial
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
