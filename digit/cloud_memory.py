@@ -83,10 +83,9 @@ class CloudMemory:
         dx, dy, dyaw = motion[:3]
         dz = motion[3] if len(motion) == 4 else 0.0
         c = self.config
-        stacked, ages = _remember(points, self.points, self.age, float(dx), float(dy), float(np.cos(dyaw)),
-                                  float(np.sin(dyaw)), float(dz), c.dt, c.horizon, c.radius, c.voxel)
-        self.points, self.age = stacked, ages
-        remembered = self.points[self.age > 0.0]
+        self.points, self.age, remembered = _remember(points, self.points, self.age, float(dx), float(dy),
+                                                      float(np.cos(dyaw)), float(np.sin(dyaw)), float(dz), c.dt,
+                                                      c.horizon, c.radius, c.voxel)
         return np.concatenate([points, remembered]) if len(remembered) else points
 
 
@@ -97,7 +96,8 @@ def _remember(points, old, old_age, dx, dy, cos, sin, dz, dt, horizon, radius, v
     by dt, those older than ``horizon`` or farther than ``radius`` dropped; then the new points
     first, every point beyond ``radius`` dropped, and one point per ``voxel`` cell kept (the
     first in that order, so a current point where there is one), ordered by cell (z, then y,
-    then x cell index): what ``np.unique(key, return_index=True)`` gave, bit for bit."""
+    then x cell index): what ``np.unique(key, return_index=True)`` gave, bit for bit. Returns
+    (points, ages, the remembered ones among the points: age > 0)."""
     n, m = points.shape[0], old.shape[0]
     stacked = np.empty((n + m, 3))
     ages = np.empty(n + m)
@@ -117,7 +117,7 @@ def _remember(points, old, old_age, dx, dy, cos, sin, dz, dt, horizon, radius, v
             ages[k] = age
             k += 1
     if k == 0:
-        return stacked[:0], ages[:0]
+        return stacked[:0], ages[:0], stacked[:0]
     cells = np.empty((k, 3), dtype=np.int64)
     for i in range(k):
         for a in range(3):
@@ -132,7 +132,7 @@ def _remember(points, old, old_age, dx, dy, cos, sin, dz, dt, horizon, radius, v
     key = np.empty(k, dtype=np.int64)
     for i in range(k):
         key[i] = (cells[i, 0] - lo[0]) + sx * ((cells[i, 1] - lo[1]) + sy * (cells[i, 2] - lo[2]))
-    order = np.argsort(key, kind="mergesort")  # stable: each cell's first point leads its run
+    order = _stable_argsort(key)  # stable: each cell's first point leads its run
     out = np.empty((k, 3))
     out_age = np.empty(k)
     j, prev = 0, -1
@@ -142,7 +142,46 @@ def _remember(points, old, old_age, dx, dy, cos, sin, dz, dt, horizon, radius, v
             out_age[j] = ages[i]
             prev = key[i]
             j += 1
-    return out[:j].copy(), out_age[:j].copy()
+    n_old = 0
+    for i in range(j):
+        if out_age[i] > 0.0:
+            n_old += 1
+    remembered = np.empty((n_old, 3))
+    r = 0
+    for i in range(j):
+        if out_age[i] > 0.0:
+            remembered[r, 0], remembered[r, 1], remembered[r, 2] = out[i, 0], out[i, 1], out[i, 2]
+            r += 1
+    return out[:j].copy(), out_age[:j].copy(), remembered
+
+
+@nb.njit(cache=True)
+def _stable_argsort(key):
+    """``np.argsort(key, kind="stable")`` for non-negative int64 keys: an LSD radix sort, 11
+    bits a pass (a few passes for the memory's cell keys, where the merge sort cost 4 x)."""
+    n = key.shape[0]
+    order = np.arange(n)
+    if n < 2:
+        return order
+    top = 0
+    for i in range(n):
+        top = max(top, key[i])
+    buffer = np.empty(n, dtype=np.int64)
+    count = np.empty(2049, dtype=np.int64)
+    shift = 0
+    while shift < 63 and (top >> shift) > 0:
+        count[:] = 0
+        for i in range(n):
+            count[((key[order[i]] >> shift) & 2047) + 1] += 1
+        for b in range(1, 2049):
+            count[b] += count[b - 1]
+        for i in range(n):
+            digit = (key[order[i]] >> shift) & 2047
+            buffer[count[digit]] = order[i]
+            count[digit] += 1
+        order, buffer = buffer, order
+        shift += 11
+    return order
 
 
 def _evenly(points: np.ndarray, k: int) -> np.ndarray:

@@ -193,3 +193,14 @@ def test_one_point_per_cell_the_newest_ordered_by_cell():
         assert not taken & {tuple(x) for x in remembered}
         if step > 5:
             assert len(remembered) > 0
+
+
+def test_the_memory_radix_sort_is_numpys_stable_argsort():
+    """The cell order (hence every packed cloud) is the stable sort's, for key ranges from
+    one value to 62 bits (several radix passes)."""
+    from recal.digit.cloud_memory import _stable_argsort
+
+    rng = np.random.default_rng(0)
+    for n, top in [(0, 1), (1, 5), (2, 1), (10, 3), (1000, 10), (6639, 400_000), (5000, 2**40), (3000, 2**62)]:
+        key = rng.integers(0, top, n, dtype=np.int64)
+        np.testing.assert_array_equal(_stable_argsort(key), np.argsort(key, kind="stable"))
