@@ -20,16 +20,18 @@ met every barrier row (the robot is already too close, or boxed in) and the comm
 safest one (brake, back off along the barrier gradients). This is the infeasibility signal
 the paper lists as missing; a caller can hand control back to a human or a teacher on it.
 
-Limits, honestly: the shield protects only against what the cameras see (the sensors'
-field of view is forward; what is beside or behind the robot is not in the cloud). With
+Limits, honestly: the shield protects only against what the cameras see (the sensors' field of
+view is forward; what is beside or behind the robot is not in the cloud). With
 ``ShieldConfig.memory`` the clouds of the last seconds are kept too (:class:`CloudMemory`),
 carried along by odometry (the yaw change of ``observation.base_quat`` and the translation of
 the executed-velocity estimate below), so an obstacle the robot walks past stays in the cloud
-while it is beside the arms; remembered points are only as good as that odometry. The
-observation carries no base linear velocity, so the lag margin of the filter uses an
-estimate: the reference WBC's own tracking model (first-order lag ``tau``, acceleration
-limits) run on the commands the shield sent since ``reset``. Swapped in while the robot is
-moving, the estimate starts at rest.
+while it is beside the arms; remembered points are only as good as that odometry. With
+``ShieldConfig.columns`` the cloud is also read with one prior, that what is seen stands on
+the floor (:class:`FloorColumns`: points at leg height below what is seen up to 1.3 m), for
+the faces the forward cameras never see. The observation carries no base linear velocity, so
+the lag margin of the filter uses an estimate: the reference WBC's own tracking model
+(first-order lag ``tau``, acceleration limits) run on the commands the shield sent since ``reset``.
+Swapped in while the robot is moving, the estimate starts at rest.
 
 Arms (``ShieldConfig.arms``, off by default): the end-effector filter on the same cloud
 moves the inner adapter's arm targets (as hand targets by forward kinematics) and its pelvis
@@ -69,6 +71,49 @@ _WBC = ServoWBCConfig()
 
 
 @dataclass(frozen=True)
+class FloorColumns:
+    """The prior that what the cameras see stands on the floor: below every perceived point
+    whose height above the floor is in ``source`` [m], points at the heights ``levels`` [m]
+    are added, one column per ``cell`` [m] square of the floor plane.
+
+    A crate's side face parallel to the walking direction is never in the forward cameras'
+    view (they see its top and its front); walking past it, the feet met that face while the
+    nearest perceived point, on its top edge, was 0.28 to 0.37 m away (Hard frozen-arm seeds
+    31 and 42 of the shielded student). The columns put points where such a face is. They stop
+    at the legs' heights, so what hangs in the air at arm height (bars, table tops) only keeps
+    the feet out of its footprint, which the scenes' feasible tracks keep clear anyway."""
+
+    source: tuple[float, float] = (0.3, 1.3)
+    levels: tuple[float, ...] = (0.05, 0.15, 0.25)
+    cell: float = 0.05
+
+    def __post_init__(self):
+        lo, hi = self.source
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 <= lo < hi):
+            raise ValueError(f"source: expected 0 <= low < high, got {self.source}")
+        if not (len(self.levels) > 0 and all(np.isfinite(z) and z >= 0.0 for z in self.levels)):
+            raise ValueError(f"levels: expected non-negative finite heights, got {self.levels}")
+        if not (np.isfinite(self.cell) and self.cell > 0.0):
+            raise ValueError(f"cell: expected a positive finite size, got {self.cell}")
+
+    def __call__(self, points: np.ndarray, floor_z: float) -> np.ndarray:
+        """``points`` (N, 3) in the base frame, the floor at base-frame height ``floor_z``:
+        the points and, after them, the columns' points."""
+        above = points[:, 2] - floor_z
+        source = points[(above > self.source[0]) & (above <= self.source[1]), :2]
+        if len(source) == 0:
+            return points
+        cells = np.floor(source / self.cell).astype(np.int64)
+        key = (cells[:, 0] - cells[:, 0].min()) * (cells[:, 1].max() - cells[:, 1].min() + 1) + cells[:, 1] - cells[:, 1].min()
+        _, first = np.unique(key, return_index=True)
+        levels = np.asarray(self.levels, dtype=float) + floor_z
+        columns = np.empty((len(first), len(levels), 3))
+        columns[:, :, :2] = source[first, None, :]
+        columns[:, :, 2] = levels
+        return np.concatenate([points, columns.reshape(-1, 3)])
+
+
+@dataclass(frozen=True)
 class ShieldConfig:
     """base: the base filter's config. Defaults follow the locomotion teacher's (8 /s decay,
     6 cm clearance, 0.6 m range, a turn costs twice a velocity change) with two differences
@@ -84,9 +129,15 @@ class ShieldConfig:
     memory: remember the clouds of the last seconds (:class:`CloudMemory`; None: the current
     cloud only). On Hard locomotion (recal student, 8 episodes each) it raised the shielded
     CF from 0.625 to 0.875 (adaptive-arm); the obstacles the arms hit are beside the robot,
-    seen only before it reached them.
+    seen only before it reached them. The shield's memory keeps 12 s (a student's keeps what
+    its data had, 6 s): a robot the shield slows in front of a crate stands there for seconds,
+    the crate's near face below the pelvis camera's view leaves the memory after 6 s, and the
+    next step put a foot into it (Hard frozen-arm seed 42: collision-free with 12 s). Walking,
+    the memory's radius drops points long before either horizon.
     wbc: the tracking model used to estimate the executed base velocity (lag margin).
     protected: the Digit primitives that get barrier rows (held boxes are always added).
+    columns: the floor-column prior on the cloud (:class:`FloorColumns`; None: the cloud as
+    perceived).
     held_inflation: growth of the held boxes' protected volume [m]. The box's far corners are
     the points farthest out along the arm (the arm servo's lag moves them most), and they meet
     the thin board edges a depth cloud samples worst: in the Easy held-box reach of seed 28 the
@@ -99,12 +150,13 @@ class ShieldConfig:
         v_max=(_WBC.max_forward, _WBC.max_lateral, _WBC.max_turn), a_max=None, weights=(1.0, 1.0, 2.0),
         tracking_lag=_WBC.tau))
     arms: EndEffectorFilterConfig | None = None
-    memory: CloudMemoryConfig | None = field(default_factory=CloudMemoryConfig)
+    memory: CloudMemoryConfig | None = field(default_factory=lambda: CloudMemoryConfig(horizon=12.0))
     wbc: ServoWBCConfig = ServoWBCConfig()
     protected: tuple[str, ...] = ALL_GEOMETRY
     resync: float = 0.35  # [rad]: re-plan the arms from the measured joints when they lag more
     start_height: float = STANDING_HEIGHT  # [m]: the pelvis height estimate at reset
     held_inflation: float = 0.02  # [m]
+    columns: FloorColumns | None = field(default_factory=FloorColumns)
 
 
 class ShieldedAdapter:
@@ -187,6 +239,13 @@ class ShieldedAdapter:
         object.__setattr__(remembered, "n_ignored", cloud.n_ignored)
         return remembered
 
+    def _with_columns(self, cloud: PointCloudObstacles) -> PointCloudObstacles:
+        """The cloud with the floor columns below it (the floor at minus the height estimate)."""
+        points = self.config.columns(cloud.valid_points, -self.height)
+        out = PointCloudObstacles(points, name=cloud.name)
+        object.__setattr__(out, "n_ignored", cloud.n_ignored)
+        return out
+
     def shield(self, command: WBCCommand, joint_pos: np.ndarray, points: np.ndarray, points_mask: np.ndarray | None,
                held_objects: np.ndarray, base_quat: np.ndarray | None = None) -> tuple[WBCCommand, dict[str, Any]]:
         """Filter one ``WBCCommand`` against a cloud (N, 3) in the base frame (rows with
@@ -197,6 +256,8 @@ class ShieldedAdapter:
         cloud = PointCloudObstacles(np.asarray(points, dtype=float), points_mask)
         if self.memory is not None:
             cloud = self._remembered(cloud, base_quat)
+        if self.config.columns is not None and len(cloud):
+            cloud = self._with_columns(cloud)
         q = np.array(joint_pos, dtype=float)
         info: dict[str, Any] = {}
         u, eta = command.u, command.eta

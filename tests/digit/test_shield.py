@@ -174,3 +174,62 @@ def test_held_boxes_are_protected_grown_by_the_held_inflation():
         for geometry in (shield.base_filter.geometry, shield.arm_filter.geometry):
             (box,) = [s for s in geometry.specs if s.held]
             np.testing.assert_allclose(box.size, np.array([0.05, 0.04, 0.03]) + inflation)
+
+
+def test_floor_columns_stand_below_what_is_seen_at_leg_height_only():
+    from recal.digit.shield import FloorColumns
+
+    columns = FloorColumns(source=(0.3, 1.3), levels=(0.05, 0.15), cell=0.05)
+    floor = -1.0                                              # pelvis 1 m above the floor
+    points = np.array([[0.51, 0.01, -0.5],                    # a crate top, 0.5 m up ...
+                       [0.52, 0.02, -0.5],                    # ... the same 5 cm cell: one column
+                       [0.61, 0.01, -0.5],                    # the next cell: a second column
+                       [0.40, 0.30, 0.5],                     # 1.5 m up: above the source band
+                       [0.40, -0.3, -0.8]])                   # 0.2 m up: already at leg height
+    out = columns(points, floor)
+    np.testing.assert_array_equal(out[:5], points)            # the cloud itself is kept, first
+    added = out[5:]
+    assert len(added) == 2 * 2                                # two cells x two levels
+    np.testing.assert_allclose(np.sort(np.unique(added[:, 2])), [floor + 0.05, floor + 0.15])
+    np.testing.assert_allclose(np.unique(added[:, 0]), [0.51, 0.61])
+    assert np.all(np.abs(added[:, 1] - 0.01) < 1e-12)
+    assert len(columns(points[3:], floor)) == 2               # nothing in the band: nothing added
+    with pytest.raises(ValueError, match="source"):
+        FloorColumns(source=(0.5, 0.2))
+    with pytest.raises(ValueError, match="levels"):
+        FloorColumns(levels=(np.nan,))
+
+
+@pytest.mark.parametrize("columns", [True, False])
+def test_a_crate_seen_only_from_above_keeps_the_feet_out_of_it_with_the_columns(columns):
+    import coal
+
+    from recal.digit import DigitKinematics
+    from recal.digit.collision import protected_geometry
+    from recal.digit.shield import FloorColumns
+    from recal.safety import PrimitiveObstacles, compute_distances
+
+    # a crate 0.4 m high, its front face 0.45 m ahead: only its top is in the cloud (a forward
+    # camera above it sees the top; the face toward the robot is the floor camera's blind band)
+    front, depth, half_width, top = 0.45, 0.4, 0.3, 0.4
+    xs, ys = np.meshgrid(np.arange(front, front + depth + 1e-9, 0.02), np.arange(-half_width, half_width + 1e-9, 0.02))
+    lid = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, top - 1.0)], axis=1)
+    config = ShieldConfig(columns=FloorColumns() if columns else None, memory=None)
+    shield = ShieldedAdapter(Constant(vx=0.5), config)
+    shield.reset(observation(lid.astype(np.float32)))
+    kin = DigitKinematics()
+    geometry = protected_geometry(None, model_and_geometry=(kin.model, kin.geometry))
+    geometry.update(kin.to_pinocchio(Q0), jacobians=False)
+    travelled, clearance = 0.0, []
+    for _ in range(150):
+        crate = PrimitiveObstacles([coal.Box(depth, 2 * half_width, top)],
+                                   [np.array([front + 0.5 * depth - travelled, 0.0, 0.5 * top - 1.0])])
+        pairs = compute_distances(geometry, crate, None, 1.0)
+        clearance.append(pairs.distance.min() if len(pairs) else 1.0)
+        out, info = shield.adapt(observation((lid - [travelled, 0.0, 0.0]).astype(np.float32)), None, None)
+        travelled += shield.velocity[0] * 0.02
+    if columns:
+        assert min(clearance) > 0.0                           # the feet never reached the unseen face
+        assert min(clearance) < 0.1                           # (it walked up to it)
+    else:
+        assert min(clearance) < 0.0                           # the lid alone lets the toes into it
