@@ -166,7 +166,8 @@ class ShieldedAdapter:
     info: ``inner`` (the inner adapter's info), ``proposed`` (its ``WBCCommand``), ``feasible``,
     ``base_result`` (a ``FilterResult``; None when no point was perceived, and the command
     passed unchanged), ``arm_result`` (with arms), ``n_ignored_points`` (non-finite rows
-    dropped), ``shield_ms`` (filter time this step).
+    dropped), ``n_points`` (the cloud the base filter saw: current, remembered and columns),
+    ``shield_ms`` (filter time this step).
 
     Cost, measured (``ShieldedAdapter.shield`` on the 1024-point sensor cloud of a Hard
     adaptive-arm / reach episode, 200 steps, one core of a busy 2-core machine): base filter
@@ -256,8 +257,6 @@ class ShieldedAdapter:
         cloud = PointCloudObstacles(np.asarray(points, dtype=float), points_mask)
         if self.memory is not None:
             cloud = self._remembered(cloud, base_quat)
-        if self.config.columns is not None and len(cloud):
-            cloud = self._with_columns(cloud)
         q = np.array(joint_pos, dtype=float)
         info: dict[str, Any] = {}
         u, eta = command.u, command.eta
@@ -286,6 +285,10 @@ class ShieldedAdapter:
         else:
             # the base is filtered at the pose the arm filter planned: its arm targets and its
             # height (the world, fixed, moves by -dz in the base frame)
+            # (the floor columns are for the base filter only: they stand at leg height, where
+            # the arm filter moves nothing but the height, and there they only cost time)
+            if self.config.columns is not None:
+                cloud = self._with_columns(cloud)
             seen = cloud if dz == 0.0 else cloud.transformed(np.eye(3), (0.0, 0.0, -dz))
             base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, seen, current_velocity=self.velocity)
             base_cmd, omega = base.command[:2], float(base.command[2])
@@ -293,6 +296,7 @@ class ShieldedAdapter:
         info["base_result"] = base
         info["feasible"] = (base is None or base.feasible) and ("arm_result" not in info or info["arm_result"].feasible)
         info["n_ignored_points"] = cloud.n_ignored
+        info["n_points"] = len(cloud)
         info["shield_ms"] = (time.perf_counter() - t0) * 1e3
         return WBCCommand(base_cmd, omega, eta, u), info
 

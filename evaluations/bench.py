@@ -151,6 +151,40 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
             "mpc_fallback_rate": fallbacks / len(total), "mpc_calls": len(total)}
 
 
+def bench_shield(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "reach", "reach-held"), seed: int = 0) -> dict:
+    """Time per step [ms] of ``ShieldedAdapter.shield`` (the ``*+shield`` methods' runtime
+    fallback: memory, floor columns, base filter; on the reaches the arm filter too) in front
+    of the blind command, over one Hard episode of each task in the simulator, on the sensors'
+    1024-point cloud.
+
+    ``shield_base_ms_p50/p99``: the locomotion tasks (base filter only);
+    ``shield_arms_ms_p50/p99``: the reach tasks (both filters); ``shield_points_mean/max``:
+    the cloud the filters saw (current + remembered + columns)."""
+    from recal.digit import DigitKinematics
+    from recal.evaluations.episodes import LOCOMOTION_TASKS, make_episode
+    from recal.evaluations.methods import make_adapter
+    from recal.evaluations.runner import make_simulator, play
+
+    kin = DigitKinematics()
+    times: dict[str, list[float]] = {"base": [], "arms": []}
+    points = []
+    for task in tasks:
+        episode = make_episode(task, "hard", seed, kin)
+        sim = make_simulator(episode, "blind+shield", seed)
+        adapter = make_adapter("blind+shield", task, kin)
+        for _, _, _, info, _, _ in play(episode, sim, adapter):
+            times["base" if task in LOCOMOTION_TASKS else "arms"].append(info["shield_ms"])
+            points.append(info["n_points"])
+    out = {}
+    for kind, samples in times.items():
+        if samples:
+            out[f"shield_{kind}_ms_p50"] = float(np.percentile(samples, 50))
+            out[f"shield_{kind}_ms_p99"] = float(np.percentile(samples, 99))
+    out.update(shield_points_mean=float(np.mean(points)), shield_points_max=int(np.max(points)),
+               shield_steps=len(points))
+    return out
+
+
 def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     """``recal bench student``: batch-1 inference of each student (one thread, the deployed
     point count, one process) and distillation throughput (default-size student, batch 16

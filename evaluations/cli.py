@@ -153,6 +153,10 @@ def _cmd_bench(args) -> int:
         from recal.evaluations.bench import bench_eval
 
         result = bench_eval()
+    elif args.target == "shield":
+        from recal.evaluations.bench import bench_shield
+
+        result = bench_shield()
     elif args.target == "student":
         from recal.evaluations.bench import bench_student
 
@@ -303,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     rt.set_defaults(func=_cmd_train)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as one JSON object")
-    bench.add_argument("target", choices=["sim", "safety", "eval", "student", "reach-env"])
+    bench.add_argument("target", choices=["sim", "safety", "eval", "student", "shield", "reach-env"])
     bench.add_argument("--json", action="store_true", help="compact single-line JSON")
     bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                        help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")
