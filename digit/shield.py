@@ -173,8 +173,11 @@ class ShieldedAdapter:
     adaptive-arm / reach episode, 200 steps, one core of a busy 2-core machine): base filter
     p50 0.65 / 1.7 ms; with the arm filter p50 1.1 / 2.6 ms. With the cloud memory (a Hard
     adaptive-arm episode: about 300 remembered points, at most 1300) the base shield took p50
-    0.83 ms, p99 5.2 ms with both cores busy. Fast enough for 50 Hz either way;
-    the arm filter stays opt-in because it is not minimal intervention (see module docstring).
+    0.83 ms, p99 5.2 ms with both cores busy. ``recal bench shield`` (the shield behind the
+    blind command, one Hard episode per task, memory and floor columns, quiet machine): base
+    only p50 0.70 ms, p99 1.0 ms; with the arm filter p50 2.0 ms, p99 2.6 ms. Fast enough for
+    50 Hz either way; the arm filter stays opt-in because it is not minimal intervention (see
+    module docstring).
     """
 
     name = "shield"
