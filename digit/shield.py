@@ -30,8 +30,8 @@ while it is beside the arms; remembered points are only as good as that odometry
 the floor (:class:`FloorColumns`: points at leg height below what is seen up to 1.3 m), for
 the faces the forward cameras never see. The observation carries no base linear velocity, so
 the lag margin of the filter uses an estimate: the reference WBC's own tracking model
-(first-order lag ``tau``, acceleration limits) run on the commands the shield sent since ``reset``.
-Swapped in while the robot is moving, the estimate starts at rest.
+(first-order lag ``tau``, acceleration limits) run on the commands the shield sent since
+``reset``. Swapped in while the robot is moving, the estimate starts at rest.
 
 Arms (``ShieldConfig.arms``, off by default): the end-effector filter on the same cloud
 moves the inner adapter's arm targets (as hand targets by forward kinematics) and its pelvis
@@ -104,7 +104,8 @@ class FloorColumns:
         if len(source) == 0:
             return points
         cells = np.floor(source / self.cell).astype(np.int64)
-        key = (cells[:, 0] - cells[:, 0].min()) * (cells[:, 1].max() - cells[:, 1].min() + 1) + cells[:, 1] - cells[:, 1].min()
+        cells -= cells.min(axis=0)
+        key = cells[:, 0] * (cells[:, 1].max() + 1) + cells[:, 1]  # one integer per floor cell
         _, first = np.unique(key, return_index=True)
         levels = np.asarray(self.levels, dtype=float) + floor_z
         columns = np.empty((len(first), len(levels), 3))
@@ -157,6 +158,14 @@ class ShieldConfig:
     start_height: float = STANDING_HEIGHT  # [m]: the pelvis height estimate at reset
     held_inflation: float = 0.02  # [m]
     columns: FloorColumns | None = field(default_factory=FloorColumns)
+
+
+def _with_points(cloud: PointCloudObstacles, points: np.ndarray) -> PointCloudObstacles:
+    """A cloud of ``points`` (finite, all valid) that keeps ``cloud``'s name and its count of
+    ignored rows (what the shield reports)."""
+    out = PointCloudObstacles(points, name=cloud.name)
+    object.__setattr__(out, "n_ignored", cloud.n_ignored)
+    return out
 
 
 class ShieldedAdapter:
@@ -238,17 +247,11 @@ class ShieldedAdapter:
     def _remembered(self, cloud: PointCloudObstacles, base_quat: np.ndarray | None) -> PointCloudObstacles:
         """The current cloud plus the memory, moved by the odometry of the last step
         (``CommandOdometry.motion``)."""
-        points = self.memory.update(cloud.valid_points, self.odometry.motion(base_quat))
-        remembered = PointCloudObstacles(points, name=cloud.name)
-        object.__setattr__(remembered, "n_ignored", cloud.n_ignored)
-        return remembered
+        return _with_points(cloud, self.memory.update(cloud.valid_points, self.odometry.motion(base_quat)))
 
     def _with_columns(self, cloud: PointCloudObstacles) -> PointCloudObstacles:
         """The cloud with the floor columns below it (the floor at minus the height estimate)."""
-        points = self.config.columns(cloud.valid_points, -self.height)
-        out = PointCloudObstacles(points, name=cloud.name)
-        object.__setattr__(out, "n_ignored", cloud.n_ignored)
-        return out
+        return _with_points(cloud, self.config.columns(cloud.valid_points, -self.height))
 
     def shield(self, command: WBCCommand, joint_pos: np.ndarray, points: np.ndarray, points_mask: np.ndarray | None,
                held_objects: np.ndarray, base_quat: np.ndarray | None = None) -> tuple[WBCCommand, dict[str, Any]]:

@@ -79,10 +79,11 @@ class StudentAdapter:
 
     return_attention: put the RECAL attention into ``info`` (``attention`` (37, N) head-averaged
     weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
-    softmax instead of the fused kernel (off by default: the control loop's path). kin: kinematics for the blind IK (students with
-    ``blind_input``; a new ``DigitKinematics`` when None). still_base: keep a stand-still base
-    command (see the module docstring). memory: the cloud memory the student was trained with
-    (None: the current cloud only; ``load`` reads it from the checkpoint). trace: run the
+    softmax instead of the fused kernel (off by default: the control loop's path). kin:
+    kinematics for the blind IK (students with ``blind_input``; a new ``DigitKinematics`` when
+    None). still_base: keep a stand-still base command (see the module docstring). memory: the
+    cloud memory the student was trained with (None: the current cloud only; ``load`` reads it
+    from the checkpoint). trace: run the
     network as a frozen TorchScript graph (:class:`recal.learning.policy.FrozenStep`, traced at
     the first step with the weights then): the same outputs to float32 rounding, 0.3 ms less per
     step; off by default, so evaluations reproduce the committed tables bit for bit.
@@ -278,7 +279,8 @@ def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 20
         ms = times * 1e3
         return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
                 "threads": torch.get_num_threads(), "return_attention": return_attention,
-                "memory": memory is not None, "trace": adapter.frozen_step is not None, "mean_remembered": float(remembered.mean()),
+                "memory": memory is not None, "trace": adapter.frozen_step is not None,
+                "mean_remembered": float(remembered.mean()),
                 "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
                 "mean_ms": float(ms.mean())}
     finally:
