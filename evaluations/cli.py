@@ -63,7 +63,7 @@ def _cmd_collect(args) -> int:
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
                            student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
                            loco_teacher=args.loco_teacher, memory=args.memory, chest_pitch=args.chest_pitch,
-                           label_margin=args.label_margin)
+                           label_margin=args.label_margin, barrier_rows=args.barrier_rows)
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -77,7 +77,8 @@ def _cmd_distill(args) -> int:
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
                          train_points=args.train_points, blind_input=args.blind_input, init=args.init,
-                         distance_bias=args.distance_bias, stationary_base_weight=args.stationary_base_weight)
+                         distance_bias=args.distance_bias, stationary_base_weight=args.stationary_base_weight,
+                         barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
@@ -230,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the analytic teachers label keeping M metres more clearance than in recal eval (every "
                           "d_min, detection range and push distance grows by M): a student's imitation error then "
                           "spends the margin instead of grazing the obstacle; recorded in the teacher names")
+    col.add_argument("--barrier-rows", type=int, default=16, metavar="K",
+                     help="record the K barrier rows of the base teacher's filter with the least slack at each step "
+                          "(the constraints its command met; recal distill --barrier-weight trains on them; 0: none)")
     col.add_argument("--memory", action="store_true",
                      help="record remembered clouds: the current points plus the last seconds' (CloudMemory), "
                           "for students that keep what the forward cameras saw before (a memory student's DAgger "
@@ -266,6 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--stationary-base-weight", type=float, default=10.0,
                       help="factor on the base velocity's loss weight on steps whose command stands the base still "
                            "(the stationary reaches; default 10; 1: the first students' weighting)")
+    dist.add_argument("--barrier-weight", type=float, default=0.0,
+                      help="weight of the barrier term: the Huber of how far the student's base command lies "
+                           "outside each recorded teacher barrier row (data from recal collect --barrier-rows; "
+                           "default 0: the imitation loss alone)")
+    dist.add_argument("--barrier-margin", type=float, default=0.0,
+                      help="with --barrier-weight: rows count as violated this far inside already (command units)")
     dist.add_argument("--init", default=None,
                       help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
                            "schedule), e.g. the previous DAgger round's student")

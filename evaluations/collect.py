@@ -65,6 +65,8 @@ MAX_SHARD_STEPS = 4096
 #: [m]: the largest ``label_margin`` taken. Probed up to 0.08 (12 Hard episodes per task: CF 1.00,
 #: Hard carrying then stalls in 2 of 12 where the default teacher stalls in none).
 MAX_LABEL_MARGIN = 0.1
+#: Base barrier rows recorded per step (``ShardWriter.barrier_rows``).
+DEFAULT_BARRIER_ROWS = 16
 
 
 def training_seed(seed: int, k: int) -> int:
@@ -121,7 +123,7 @@ def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sen
 
 def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report,
                   reach_teacher: str = "teacher", loco_teacher: str = "teacher", memory: dict | None = None,
-                  sensors: dict | None = None, label_margin: float = 0.0) -> None:
+                  sensors: dict | None = None, label_margin: float = 0.0, barrier_rows: int = 0) -> None:
     """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
     import torch
 
@@ -138,7 +140,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     kin = DigitKinematics()
     sensors = SensorConfig.from_dict(sensors)
     writer = ShardWriter(out, shard_episodes=SHARD_EPISODES, max_shard_steps=MAX_SHARD_STEPS,
-                         writer_id=f"w{index}", teacher="teacher")
+                         writer_id=f"w{index}", teacher="teacher", barrier_rows=barrier_rows)
     writer.manifest["seed_rule"] = SEED_RULE
     writer.manifest["sensors"] = sensors.to_dict()
     if label_margin:
@@ -168,10 +170,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
 
 def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None,
-                  sensors=None, label_margin=0.0) -> None:
+                  sensors=None, label_margin=0.0, barrier_rows=0) -> None:
     try:
         _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors,
-                      label_margin)
+                      label_margin, barrier_rows)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
 
@@ -211,12 +213,14 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
                 progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
                 loco_teacher: str = "teacher", memory: bool = False, chest_pitch: float | None = None,
-                label_margin: float = 0.0) -> dict:
+                label_margin: float = 0.0, barrier_rows: int = DEFAULT_BARRIER_ROWS) -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
     (also written to ``out/manifest.json`` with a ``collection`` record). ``chest_pitch``
     [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``).
     ``label_margin`` [m]: the analytic teachers label keeping that much more clearance
-    (recorded in the manifests and the teacher names, e.g. ``LocomotionTeacher+0.03m``)."""
+    (recorded in the manifests and the teacher names, e.g. ``LocomotionTeacher+0.03m``).
+    ``barrier_rows``: how many of the base teacher's barrier rows each step records (the least
+    slack first; ``recal distill --barrier-weight`` trains on them; 0: none)."""
     from recal.learning import load_manifest
     from tqdm import tqdm
 
@@ -238,6 +242,8 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
         raise ValueError(f"loco_teacher: expected 'teacher' or 'teacher-mpc', got {loco_teacher!r}")
     if not (np.isfinite(label_margin) and 0.0 <= label_margin <= MAX_LABEL_MARGIN):
         raise ValueError(f"label_margin: expected a clearance in [0, {MAX_LABEL_MARGIN}] m, got {label_margin}")
+    if not isinstance(barrier_rows, (int, np.integer)) or not 0 <= barrier_rows <= 256:
+        raise ValueError(f"barrier_rows: expected an integer in [0, 256], got {barrier_rows!r}")
     if label_margin and "teacher" not in (reach_teacher, loco_teacher):
         raise ValueError("label_margin: only the analytic teachers take a margin (reach_teacher or loco_teacher "
                          "must be 'teacher')")
@@ -262,6 +268,9 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
         if written.get("label_margin", 0.0) != label_margin:
             raise ValueError(f"label_margin: {out} holds data labelled with label_margin="
                              f"{written.get('label_margin', 0.0)}, this run would label with {label_margin}; use another --out")
+        if int(written.get("barrier_rows", 0)) != barrier_rows:
+            raise ValueError(f"barrier_rows: {out} holds data with {written.get('barrier_rows', 0)} barrier rows per "
+                             f"step, this run would record {barrier_rows}; use another --out")
         cameras = SensorConfig.from_dict(written.get("sensors"))
         if cameras.to_dict() != sensors_dict:
             raise ValueError(f"chest_pitch: {out} holds data recorded with other sensors (chest camera at "
@@ -287,12 +296,12 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
 
         if todo and workers == 1:
             _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict,
-                          sensors_dict, label_margin)
+                          sensors_dict, label_margin, barrier_rows)
         elif todo:
             q = mp.get_context("fork").Queue()
             procs = [mp.get_context("fork").Process(target=_process_main,
                                                     args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher,
-                                                          memory_dict, sensors_dict, label_margin))
+                                                          memory_dict, sensors_dict, label_margin, barrier_rows))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()
@@ -321,7 +330,7 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
               "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,
               "acting": "student" if student else "teacher", "reach_teacher": reach_teacher,
               "loco_teacher": loco_teacher, "cloud_memory": memory_dict, "chest_pitch": chest_pitch,
-              "label_margin": label_margin, "seed_rule": SEED_RULE,
+              "label_margin": label_margin, "barrier_rows": barrier_rows, "seed_rule": SEED_RULE,
               "collected_episodes": len(todo) - len(failures), "collected_steps": steps,
               "failed": [episode_id(*j) if j[0] != "worker" else f"worker {j[1]}" for j, _ in failures],
               "wall_s": time.perf_counter() - t0,

@@ -56,13 +56,15 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
                 argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
-                init: str | None = None, distance_bias: bool = True, stationary_base_weight: float = 10.0) -> dict:
+                init: str | None = None, distance_bias: bool = True, stationary_base_weight: float = 10.0,
+                barrier_weight: float = 0.0, barrier_margin: float = 0.0) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
     blind_input: the student reads the blind IK command (``RecurrentPolicy``); init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
     distance_bias: the RECAL encoder's attention locality bias (``RecalEncoder``; ignored by the
-    other encoders); stationary_base_weight: ``DistillConfig.stationary_base_weight``.
+    other encoders); stationary_base_weight, barrier_weight, barrier_margin: the
+    ``DistillConfig`` fields of those names.
     """
     import torch
 
@@ -75,6 +77,9 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         raise ValueError(f"iterations: must be at least 1, got {iterations}")
     if not math.isfinite(stationary_base_weight) or stationary_base_weight < 0:
         raise ValueError(f"stationary_base_weight: must be finite and >= 0, got {stationary_base_weight}")
+    for name, value in (("barrier_weight", barrier_weight), ("barrier_margin", barrier_margin)):
+        if not math.isfinite(value) or value < 0:
+            raise ValueError(f"{name}: must be finite and >= 0, got {value}")
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -82,6 +87,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "checkpoint.pt"
     dataset = ChunkDataset(data.split(","))
+    if barrier_weight > 0 and not dataset.barrier_rows:
+        raise ValueError(f"barrier_weight: {data} has no barrier rows (collect with recal collect --barrier-rows K)")
     t0 = time.perf_counter()
     if path.exists():
         if not resume:
@@ -93,7 +100,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     else:
         config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
-                               train_points=train_points, stationary_base_weight=stationary_base_weight)
+                               train_points=train_points, stationary_base_weight=stationary_base_weight,
+                               barrier_weight=barrier_weight, barrier_margin=barrier_margin)
         if init:
             ckpt = load_checkpoint(init)
             policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])

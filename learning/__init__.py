@@ -10,8 +10,8 @@ Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandA
 """
 
 from .dagger import DAggerCollector, hold_arms_blind
-from .dataset import ChunkDataset, ShardWriter, load_manifest, manifest_hash, merge_manifests
-from .distill import DistillConfig, DistillationTrainer, cosine_lr, label_weight, load_checkpoint
+from .dataset import ChunkDataset, ShardWriter, barrier_record, load_manifest, manifest_hash, merge_manifests
+from .distill import DistillConfig, DistillationTrainer, barrier_loss, cosine_lr, label_weight, load_checkpoint
 from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
                        observation_arrays, step_features)
 from .pointnet_encoder import PointNetEncoder
@@ -34,6 +34,8 @@ __all__ = [
     "ShardWriter",
     "StudentAdapter",
     "VoxelEncoder",
+    "barrier_loss",
+    "barrier_record",
     "batch_observations",
     "benchmark_inference",
     "collate_features",

@@ -6,6 +6,7 @@ with what the simulator gave it. Each step
     label  = teacher.adapt(observation, command, privileged)      the teacher's c^tea
     blind  = blind_fn(observation, command)                        the IK-only command
     weight = label_weight(blind, label)                            emphasis on corrections
+    barrier = barrier_record(info["base_result"].rows, label, K)  with a writer's barrier_rows K
     act    = teacher's c^tea with probability beta, else the student's c^
 
 so the data covers the states the student itself visits (beta = 1: plain behaviour cloning
@@ -35,7 +36,7 @@ from recal.digit.adapters import CommandAdapter
 from recal.digit.cloud_memory import RememberedCloud
 from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
 
-from .dataset import ShardWriter
+from .dataset import ShardWriter, barrier_record
 from .distill import label_weight
 from .features import ARM_SLICE
 
@@ -84,14 +85,18 @@ class DAggerCollector:
         if self._executed_student is not None and hasattr(self.teacher, "sync"):
             self.teacher.sync(observation, self._executed_student, privileged)
         self._executed_student = None
-        label, _ = self.teacher.adapt(observation, command, privileged)
+        label, info = self.teacher.adapt(observation, command, privileged)
         blind = self.blind_fn(observation, command).as_vector()
+        barrier = None
+        if self.writer.barrier_rows:
+            rows = getattr(info.get("base_result"), "rows", None)
+            barrier = barrier_record(rows, label.as_vector(), self.writer.barrier_rows)
         seen = observation
         if self.remember is not None:
             if self._executed is not None:
                 self.remember.executed(self._executed)
             seen = self.remember.observe(observation)
-        self.writer.add(seen, command, label.as_vector(), label_weight(blind, label.as_vector()), blind)
+        self.writer.add(seen, command, label.as_vector(), label_weight(blind, label.as_vector()), blind, barrier)
         if self.student is None or self.rng.random() < self.beta:
             if self.student is not None:
                 self.student.adapt(seen, command, None)   # keep its recurrent state in step

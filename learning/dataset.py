@@ -41,8 +41,33 @@ FORMAT = "recal-distill-shards"
 FORMAT_VERSION = 1
 #: Per-step tensors of a shard (besides the feature dict): teacher label c^tea (12), the
 #: per-component loss weight (12), the blind (IK-only) command (12, NaN when not given), and
-#: the shard-local episode index of the step.
+#: the shard-local episode index of the step. Writers with ``barrier_rows`` K > 0 also store
+#: ``barrier`` (K, 4): the teacher's base barrier rows (see ``barrier_record``).
 LABEL_KEYS = ("label", "weight", "blind")
+#: An unused barrier slot: 0 . u <= 1, met by every command.
+INACTIVE_ROW = (0.0, 0.0, 0.0, 1.0)
+
+
+def barrier_record(rows, command, k: int) -> np.ndarray:
+    """(k, 4) float32 rows ``[g, h]``, ``g . (v_x, v_y, omega) <= h``: the ``k`` rows of a
+    base filter step's ``BarrierRows`` (None: none) with the least slack at ``command`` (the
+    teacher's base command), each scaled to a unit ``g``, so ``g . u - h`` is how far a
+    command ``u`` lies outside the row's half-space in command units. Unused slots hold
+    ``INACTIVE_ROW``; rows with a zero or non-finite gradient are dropped."""
+    out = np.tile(np.asarray(INACTIVE_ROW, np.float32), (k, 1))
+    if rows is None or k == 0 or len(rows.h) == 0:
+        return out
+    G, h = np.asarray(rows.G, float), np.asarray(rows.h, float)
+    norm = np.linalg.norm(G, axis=1)
+    ok = (norm > 1e-9) & np.isfinite(h) & np.isfinite(G).all(axis=1)
+    if not ok.any():
+        return out
+    G, h = G[ok] / norm[ok, None], h[ok] / norm[ok]
+    u = np.asarray(command, float)[:3]
+    order = np.argsort(h - G @ u, kind="stable")[:k]
+    out[: len(order), :3] = G[order]
+    out[: len(order), 3] = h[order]
+    return out
 
 
 def _atomic_write_bytes(path: str, write) -> None:
@@ -78,11 +103,13 @@ class ShardWriter:
     """
 
     def __init__(self, out_dir: str, chunk_len: int = 64, shard_episodes: int = 32, max_shard_steps: int = 8192,
-                 writer_id: str = "w0", teacher: str = "", version: str = "1"):
+                 writer_id: str = "w0", teacher: str = "", version: str = "1", barrier_rows: int = 0):
         if not writer_id or any(c in writer_id for c in "/\\ "):
             raise ValueError(f"writer_id: must be a non-empty name without '/', '\\' or spaces, got {writer_id!r}")
         if chunk_len < 1 or shard_episodes < 1 or max_shard_steps < 1:
             raise ValueError("chunk_len, shard_episodes, max_shard_steps: must be positive")
+        if barrier_rows < 0:
+            raise ValueError(f"barrier_rows: must be >= 0, got {barrier_rows}")
         os.makedirs(out_dir, exist_ok=True)
         self.out_dir, self.writer_id = out_dir, writer_id
         self.chunk_len, self.shard_episodes, self.max_shard_steps = chunk_len, shard_episodes, max_shard_steps
@@ -95,6 +122,11 @@ class ShardWriter:
             self.manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "writer": writer_id,
                              "chunk_len": chunk_len, "teacher": teacher, "version": version,
                              "n_points": None, "shards": [], "episodes": []}
+        self.barrier_rows = int(self.manifest.get("barrier_rows", barrier_rows))
+        if self.barrier_rows != barrier_rows:
+            raise ValueError(f"barrier_rows: {self.manifest_path} was written with {self.barrier_rows}, got {barrier_rows}")
+        if self.barrier_rows:
+            self.manifest["barrier_rows"] = self.barrier_rows
         self._done = {e["id"] for e in self.manifest["episodes"]}
         self._pending: list[_Episode] = []
         self._current: _Episode | None = None
@@ -117,9 +149,11 @@ class ShardWriter:
             raise ValueError(f"episode_id: {eid!r} is already written")
         self._current = _Episode(eid, str(task), str(level), int(seed), self.teacher if teacher is None else teacher, [])
 
-    def add(self, observation: Observation, command: Command, label, weight=1.0, blind=None) -> None:
+    def add(self, observation: Observation, command: Command, label, weight=1.0, blind=None, barrier=None) -> None:
         """One step: the student's observation and command, the teacher's WBC command vector
-        ``label`` (12,), a loss weight (scalar or (12,)) and optionally the blind command (12,)."""
+        ``label`` (12,), a loss weight (scalar or (12,)), optionally the blind command (12,) and,
+        for a writer with ``barrier_rows`` K, the step's barrier rows (K, 4) (``barrier_record``;
+        None: no row binds this step)."""
         if self._current is None:
             raise RuntimeError("add: no episode begun (call begin_episode)")
         rec = observation_arrays(observation, command)
@@ -138,6 +172,14 @@ class ShardWriter:
         elif rec["points"].shape[0] != n:
             raise ValueError(f"points: this data set has N = {n} points per step, got {rec['points'].shape[0]}")
         rec.update(label=label, weight=weight, blind=blind)
+        if self.barrier_rows:
+            k = self.barrier_rows
+            barrier = barrier_record(None, label, k) if barrier is None else np.asarray(barrier, dtype=np.float32)
+            if barrier.shape != (k, 4) or not np.all(np.isfinite(barrier)):
+                raise ValueError(f"barrier: expected finite ({k}, 4) rows, got shape {barrier.shape}")
+            rec["barrier"] = barrier
+        elif barrier is not None:
+            raise ValueError("barrier: this writer records no barrier rows (barrier_rows=0)")
         self._current.steps.append(rec)
 
     def end_episode(self) -> None:
@@ -235,7 +277,16 @@ def load_manifest(data_dir: str | Sequence[str]) -> dict:
             merged["episodes"].append(e)
     _set_cloud_memory(merged, manifests, f"the writers of {data_dir!r}")
     _set_sensors(merged, manifests, f"the writers of {data_dir!r}")
+    _set_barrier_rows(merged, manifests)
     return _summarised(merged)
+
+
+def _set_barrier_rows(target: dict, manifests: list[dict]) -> None:
+    """``barrier_rows``: the most any of ``manifests`` recorded (a ``ChunkDataset`` gives the
+    others' steps inactive rows up to it); absent when none did, so older hashes stay."""
+    k = max((int(m.get("barrier_rows", 0)) for m in manifests), default=0)
+    if k:
+        target["barrier_rows"] = k
 
 
 def _set_cloud_memory(target: dict, manifests: list[dict], where: str) -> None:
@@ -287,6 +338,7 @@ def _join_manifests(dirs: list[str]) -> dict:
                               "chunk_len": next(iter(chunk_len), None)}
     _set_cloud_memory(joined, parts, f"the folders {dirs}")
     _set_sensors(joined, parts, f"the folders {dirs}")
+    _set_barrier_rows(joined, parts)
     seen: dict[str, str] = {}
     for d, m in zip(dirs, parts):
         joined["writers"].extend(dict(w, dir=d) for w in m["writers"])
@@ -320,7 +372,8 @@ class ChunkDataset(Dataset):
 
     Keys: the feature dict, ``label`` (T, 12), ``weight`` (T, 12), ``blind`` (T, 12), ``mask``
     (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
-    ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh).
+    ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh), and
+    ``barrier`` (T, K, 4) when any folder recorded K barrier rows (steps without: inactive rows).
     data_dir: a folder or a list of folders (``load_manifest``); max_open_shards bounds how
     many memory-mapped shards stay open.
     """
@@ -331,6 +384,7 @@ class ChunkDataset(Dataset):
         self.data_dir, self.chunk_len, self.max_open_shards = data_dir, int(chunk_len), int(max_open_shards)
         self.manifest = load_manifest(data_dir)
         self.episodes = self.manifest["episodes"]
+        self.barrier_rows = int(self.manifest.get("barrier_rows", 0))
         # (episode index, chunk position, first step in shard, steps in chunk)
         self.index: list[tuple[int, int, int, int]] = []
         self.episode_chunks: list[list[int]] = []
@@ -374,6 +428,12 @@ class ChunkDataset(Dataset):
             else:
                 piece = piece.clone()
             out[key] = piece
+        k_rows = self.barrier_rows
+        if k_rows and out.get("barrier", torch.empty(0, 0)).shape[1] != k_rows:
+            rows = torch.tensor(INACTIVE_ROW, dtype=torch.float32).repeat(t, k_rows, 1)
+            if "barrier" in out:
+                rows[:, : out["barrier"].shape[1]] = out["barrier"]
+            out["barrier"] = rows
         mask = torch.zeros(t, dtype=torch.bool)
         mask[:n] = True
         out["mask"] = mask

@@ -18,6 +18,18 @@ one episode's chunks in order. The LSTM state is carried (detached) from one chu
 next of the same episode and zeroed when a lane starts a new episode. The learning rate
 follows a cosine from ``lr`` to ``lr_min`` over ``total_iterations`` (then stays at lr_min);
 it is a function of the iteration alone, so a resumed run continues the same schedule.
+
+Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imitation loss
+prices an error toward an obstacle as it prices one away from it, and the teacher's command
+sits on its binding barrier rows, so a student that imitates it well still crosses them about
+half the time: its failed episodes are grazing contacts. The rows the teacher's base filter
+met at each step (``barrier_record``: unit ``g``, ``g . u <= h`` in command units) add
+
+    L_b = barrier_weight sum_{t,r} m_t Huber_beta(relu(g_tr . u^_t - h_tr + barrier_margin), 0) / sum_t m_t
+
+on the student's base command u^ = (v_x, v_y, omega): nothing while it keeps inside every
+row by ``barrier_margin``, a push inward otherwise: the control barrier function's own
+condition taught as a constraint, where the Huber term teaches the command.
 """
 
 from __future__ import annotations
@@ -89,6 +101,18 @@ def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Ge
     return out
 
 
+def barrier_loss(base: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor, margin: float = 0.0,
+                 beta: float = 0.1) -> torch.Tensor:
+    """Mean over valid steps of the summed Huber of each row's violation.
+
+    base: (..., 3) commands (v_x, v_y, omega); rows: (..., K, 4) ``[g, h]`` with
+    ``g . u <= h`` (``barrier_record``); mask: (...) bool, False on padding."""
+    excess = torch.relu(torch.einsum("...kj,...j->...k", rows[..., :3], base) - rows[..., 3] + margin)
+    per = F.smooth_l1_loss(excess, torch.zeros_like(excess), reduction="none", beta=beta).sum(-1)
+    m = mask.to(per.dtype)
+    return (per * m).sum() / m.sum().clamp_min(1.0)
+
+
 def cosine_lr(iteration: int, total: int, lr: float, lr_min: float) -> float:
     """lr_min + (lr - lr_min) (1 + cos(pi min(i / total, 1))) / 2."""
     x = min(iteration / max(total, 1), 1.0)
@@ -104,7 +128,8 @@ class DistillConfig:
     first), a cheaper step and a point-dropout augmentation (every encoder is invariant to
     the points' order and count, so the student still deploys on the full cloud);
     stationary_base_weight: factor on the base components' loss weights on steps whose command
-    has v = omega = 0 (1: the paper's weighting alone)."""
+    has v = omega = 0 (1: the paper's weighting alone); barrier_weight, barrier_margin: the
+    barrier term (module docstring; weight 0: the paper's loss alone)."""
 
     batch_size: int = 16
     chunk_len: int = 64
@@ -122,6 +147,8 @@ class DistillConfig:
     device: str = "cpu"
     train_points: int | None = None
     stationary_base_weight: float = 10.0
+    barrier_weight: float = 0.0
+    barrier_margin: float = 0.0
 
 
 class _CsvLog:
@@ -151,6 +178,8 @@ class DistillationTrainer:
                  log_dir: str | None = None):
         if len(dataset) == 0:
             raise ValueError("dataset: empty")
+        if config.barrier_weight > 0 and not getattr(dataset, "barrier_rows", 0):
+            raise ValueError("barrier_weight: the data has no barrier rows (collect it with recal collect --barrier-rows K)")
         self.policy = policy.to(config.device)
         self.dataset, self.config, self.log_dir = dataset, config, log_dir
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -205,6 +234,12 @@ class DistillationTrainer:
         per = F.smooth_l1_loss(pred, batch["label"], reduction="none", beta=self.config.huber_beta)
         weight = stationary_weighting(batch["weight"], batch["command"], self.config.stationary_base_weight)
         loss = (per * weight * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1.0)
+        if self.config.barrier_weight > 0.0:
+            if "barrier" not in batch:
+                raise ValueError("barrier_weight: the data has no barrier rows (collect it with recal collect "
+                                 "--barrier-rows K)")
+            loss = loss + self.config.barrier_weight * barrier_loss(
+                pred[..., :3], batch["barrier"], batch["mask"], self.config.barrier_margin, self.config.huber_beta)
         return loss, hidden
 
     def learn(self, num_iterations: int) -> dict[str, float]:

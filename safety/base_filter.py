@@ -278,6 +278,7 @@ class BaseVelocityFilter:
             qp_ms=qp_ms,
             total_ms=(time.perf_counter() - t0) * 1e3,
             n_rows=len(rows.h),
+            rows=rows,
         )
 
     def _passes(self, rows, u: np.ndarray) -> bool:

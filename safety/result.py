@@ -23,6 +23,9 @@ class FilterResult:
     slack: uniform relaxation of the barrier rows needed [m] (0 when feasible).
     n_ignored_points: cloud points dropped as NaN / inf.
     distance_ms, qp_ms, total_ms: timings of the step.
+    rows: the barrier rows ``G x <= h`` the step was filtered against (a ``BarrierRows``;
+        None where the filter does not expose them), e.g. to label a student with the
+        constraints its command should meet.
     """
 
     command: np.ndarray
@@ -34,6 +37,7 @@ class FilterResult:
     qp_ms: float
     total_ms: float
     n_rows: int = 0
+    rows: object | None = field(default=None, repr=False, compare=False)
     name_active_pairs: Callable[[], list] = field(default=list, repr=False, compare=False)
 
     @cached_property

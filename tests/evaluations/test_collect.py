@@ -221,3 +221,19 @@ def test_a_label_margin_is_recorded_in_the_teacher_names_and_a_resume_must_keep_
     with pytest.raises(ValueError, match="label_margin"):
         run_collect("reach", "easy", 1, seed=5, out=tmp_path / "x", progress=False, label_margin=0.03,
                     reach_teacher="teacher-rl", loco_teacher="teacher-mpc")
+
+
+def test_locomotion_data_records_the_teachers_barrier_rows_and_its_labels_meet_them(tmp_path):
+    manifest = run_collect("adaptive-arm", "hard", 1, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=8)
+    assert manifest["barrier_rows"] == 8
+    data = ChunkDataset(str(tmp_path))
+    items = [data[k] for k in data.episode_chunks[0]]
+    rows = torch.cat([it["barrier"][it["mask"]] for it in items])
+    labels = torch.cat([it["label"][it["mask"]] for it in items])
+    active = rows[..., 3] < 1.0  # INACTIVE_ROW has h = 1
+    assert active.any(dim=1).float().mean() > 0.05            # the Hard scene brings obstacles in range
+    slack = rows[..., 3] - torch.einsum("tkj,tj->tk", rows[..., :3], labels[:, :3])
+    assert slack[active].min() > -1e-4                        # the teacher's command met every row it recorded
+    assert (slack[active] < 1e-3).any()                       # and some bound it
+    with pytest.raises(ValueError, match="barrier_rows"):
+        run_collect("adaptive-arm", "hard", 2, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=0)

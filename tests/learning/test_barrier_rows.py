@@ -1,0 +1,170 @@
+"""Barrier rows in the data: recorded from the teacher's base filter, carried by the shards,
+and the distillation term that keeps the student's base command inside them."""
+
+import coal
+import numpy as np
+import pytest
+import torch
+
+from recal.digit import WBCCommand
+from recal.learning import (ChunkDataset, DAggerCollector, DistillConfig, DistillationTrainer, RecurrentPolicy,
+                            ShardWriter, barrier_loss, barrier_record, synthetic_observation)
+from recal.learning.dataset import INACTIVE_ROW
+from recal.safety import BaseFilterConfig, BaseVelocityFilter, PrimitiveObstacles, ProtectedGeometry
+from recal.safety.barriers import BarrierRows
+from recal.safety.toy_models import single_primitive
+
+
+def rows_of(G, h):
+    G, h = np.asarray(G, float), np.asarray(h, float)
+    return BarrierRows(G, h, np.zeros(len(h), int), np.zeros((len(h), 3)))
+
+
+def test_barrier_record_keeps_the_least_slack_rows_with_unit_gradients():
+    rows = rows_of([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -3.0, 0.0], [0.0, 0.0, 1.0]], [1.0, 5.0, 0.3, 4.0])
+    out = barrier_record(rows, [0.4, 0.0, 0.0], 3)
+    assert out.shape == (3, 4) and out.dtype == np.float32
+    # slacks at u: row 0 (0.5 - 0.4 = 0.1), row 2 (0.1 - 0), row 3 (4); the zero row is dropped
+    np.testing.assert_allclose(out[0], [1.0, 0.0, 0.0, 0.5])
+    np.testing.assert_allclose(out[1], [0.0, -1.0, 0.0, 0.1])
+    np.testing.assert_allclose(out[2], [0.0, 0.0, 1.0, 4.0])
+    padded = barrier_record(rows, [0.4, 0.0, 0.0], 6)
+    np.testing.assert_array_equal(padded[3:], np.tile(INACTIVE_ROW, (3, 1)))
+    np.testing.assert_array_equal(barrier_record(None, np.zeros(3), 2), np.tile(INACTIVE_ROW, (2, 1)))
+
+
+def test_the_base_filters_command_meets_its_recorded_rows():
+    model, gmodel = single_primitive("sphere", (0.1,))
+    flt = BaseVelocityFilter(ProtectedGeometry(model, gmodel), BaseFilterConfig(dt=0.02, a_max=None, d_min=0.05))
+    wall = PrimitiveObstacles([coal.Box(0.2, 4.0, 4.0)], [np.array([0.35, 0.0, 0.0])], ["wall"])
+    res = flt.filter(np.zeros(0), [1.0, 0.3, 0.0], wall)
+    assert res.rows is not None and len(res.rows.h) > 0
+    record = barrier_record(res.rows, res.command, 8)
+    slack = record[:, 3] - record[:, :3] @ res.command
+    assert slack.min() >= -1e-6 and slack.min() < 1e-4      # it brakes onto its binding row, not past it
+    assert barrier_record(res.rows, [1.0, 0.3, 0.0], 8)[0, :3] @ [1.0, 0.3, 0.0] > barrier_record(
+        res.rows, [1.0, 0.3, 0.0], 8)[0, 3]                   # the nominal lay outside it
+
+
+def test_barrier_loss_is_zero_inside_and_pushes_a_violating_command_back():
+    rows = torch.tensor([[[1.0, 0.0, 0.0, 0.3], [0.0, 1.0, 0.0, 0.1]]])
+    mask = torch.ones(1, dtype=torch.bool)
+    assert barrier_loss(torch.tensor([[0.2, 0.0, 0.0]]), rows, mask).item() == 0.0
+    assert barrier_loss(torch.tensor([[0.2, 0.0, 0.0]]), rows, mask, margin=0.15).item() > 0.0
+    assert barrier_loss(torch.tensor([[0.5, 0.0, 0.0]]), rows, ~mask).item() == 0.0   # padding counts nothing
+    u = torch.tensor([[0.8, 0.4, 0.2]], requires_grad=True)
+    opt = torch.optim.SGD([u], lr=0.5)
+    for _ in range(200):
+        opt.zero_grad()
+        barrier_loss(u, rows, mask, margin=0.01).backward()
+        opt.step()
+    g_u = (rows[0, :, :3] @ u[0]).detach()
+    assert (g_u <= rows[0, :, 3] + 1e-6).all()
+    assert u[0, 2].item() == pytest.approx(0.2, abs=1e-6)    # a component no row constrains stays
+
+
+def _write(writer, n_steps, make_command, barrier=None, seed=0):
+    rng = np.random.default_rng(seed)
+    writer.begin_episode(f"e{seed}", task="adaptive-arm", level="hard", seed=seed)
+    for _ in range(n_steps):
+        writer.add(synthetic_observation(8, rng), make_command(vx=0.5), rng.normal(size=12), barrier=barrier)
+    writer.end_episode()
+
+
+def test_shards_carry_rows_and_folders_without_them_get_inactive_rows(tmp_path, make_command):
+    with_rows, without = tmp_path / "rows", tmp_path / "plain"
+    record = barrier_record(rows_of([[1.0, 0.0, 0.0]], [0.2]), np.zeros(3), 4)
+    with ShardWriter(str(with_rows), barrier_rows=4) as w:
+        _write(w, 10, make_command, record, seed=1)
+        _write(w, 5, make_command, None, seed=2)           # a step without rows: all inactive
+    with ShardWriter(str(without)) as w:
+        _write(w, 7, make_command, seed=3)
+        with pytest.raises(ValueError, match="barrier"):
+            w.begin_episode("x")
+            w.add(synthetic_observation(8), make_command(), np.zeros(12), barrier=record)
+    with pytest.raises(ValueError, match="barrier_rows"):
+        ShardWriter(str(with_rows), barrier_rows=8)         # resuming with another count is refused
+    w = ShardWriter(str(tmp_path / "bad"), barrier_rows=4)
+    w.begin_episode("y")
+    with pytest.raises(ValueError, match="barrier"):
+        w.add(synthetic_observation(8), make_command(), np.zeros(12), barrier=np.zeros((3, 4)))
+
+    assert ChunkDataset(str(without)).barrier_rows == 0 and "barrier" not in ChunkDataset(str(without))[0]
+    data = ChunkDataset([str(with_rows), str(without)])
+    assert data.barrier_rows == 4 and data.manifest["barrier_rows"] == 4
+    by_seed = {e["seed"]: i for i, e in enumerate(data.episodes)}
+    first = data[data.episode_chunks[by_seed[1]][0]]
+    assert first["barrier"].shape == (64, 4, 4)
+    np.testing.assert_array_equal(first["barrier"][:10].numpy(), np.broadcast_to(record, (10, 4, 4)))
+    for seed in (2, 3):
+        item = data[data.episode_chunks[by_seed[seed]][0]]
+        n = int(item["mask"].sum())
+        np.testing.assert_array_equal(item["barrier"][:n].numpy(), np.broadcast_to(INACTIVE_ROW, (n, 4, 4)))
+
+
+class RowTeacher:
+    """Brakes to 0.2 m/s and reports the barrier row it braked onto, as the base filter does."""
+
+    rows = rows_of([[0.02, 0.0, 0.0], [0.0, 0.02, 0.0]], [0.004, 0.01])
+
+    def reset(self, observation):
+        pass
+
+    def adapt(self, observation, command, privileged):
+        class Result:
+            rows = RowTeacher.rows
+        return WBCCommand((0.2, 0.0), 0.0, command.eta, observation.joint_pos[12:20]), {"base_result": Result()}
+
+
+def test_the_collector_records_the_teachers_rows_at_its_label(tmp_path, make_command):
+    writer = ShardWriter(str(tmp_path), barrier_rows=3)
+    dagger = DAggerCollector(RowTeacher(), writer)
+    obs = synthetic_observation(8)
+    dagger.begin_episode(obs, "ep")
+    for _ in range(4):
+        dagger.step(obs, make_command(vx=0.8), privileged=None)
+    dagger.end_episode()
+    writer.close()
+    item = ChunkDataset(str(tmp_path))[0]
+    expected = barrier_record(RowTeacher.rows, [0.2, 0.0, 0.0], 3)
+    np.testing.assert_allclose(item["barrier"][:4].numpy(), np.broadcast_to(expected, (4, 3, 4)))
+    np.testing.assert_allclose(expected[0], [1.0, 0.0, 0.0, 0.2])   # binding at the label: zero slack
+
+
+def test_the_barrier_term_trains_the_student_inside_rows_its_labels_cross(tmp_path, make_command):
+    """Labels at v_x = 0.5 against a row v_x <= 0.3: imitation alone learns 0.5; with the
+    barrier term the student's v_x ends near or inside the row."""
+    record = barrier_record(rows_of([[1.0, 0.0, 0.0]], [0.3]), np.zeros(3), 2)
+    rng = np.random.default_rng(0)
+    with ShardWriter(str(tmp_path), barrier_rows=2) as w:
+        for ep in range(6):
+            w.begin_episode(ep, task="adaptive-arm", level="hard", seed=ep)
+            for _ in range(40):
+                obs = synthetic_observation(8, rng)
+                label = np.concatenate([[0.5, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
+                w.add(obs, make_command(vx=0.5), label, blind=label, barrier=record)
+            w.end_episode()
+    data = ChunkDataset(str(tmp_path))
+    means = {}
+    for weight in (0.0, 5.0):
+        torch.manual_seed(0)
+        policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
+        config = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=120, normalizer_chunks=8,
+                               log_every=0, checkpoint_every=0, progress=False, barrier_weight=weight)
+        trainer = DistillationTrainer(policy, data, config)
+        trainer.learn(120)
+        batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
+        with torch.no_grad():
+            pred, _ = policy({k: batch[k] for k in policy.feature_keys}, reset=batch["chunk"] == 0)
+        means[weight] = float(pred[..., 0][batch["mask"]].mean())
+    assert abs(means[0.0] - 0.5) < 0.05
+    assert means[5.0] < 0.36 and means[5.0] < means[0.0] - 0.12
+
+
+def test_a_barrier_weight_on_data_without_rows_is_refused(tmp_path, make_command):
+    with ShardWriter(str(tmp_path)) as w:
+        _write(w, 5, make_command)
+    data = ChunkDataset(str(tmp_path))
+    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
+    with pytest.raises(ValueError, match="barrier_weight"):
+        DistillationTrainer(policy, data, DistillConfig(batch_size=2, progress=False, barrier_weight=1.0))
