@@ -9,7 +9,7 @@
 Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandAdapter``.
 """
 
-from .dagger import DAggerCollector, hold_arms_blind
+from .dagger import DAggerCollector, hold_arms_blind, teacher_rows
 from .dataset import ChunkDataset, ShardWriter, barrier_record, load_manifest, manifest_hash, merge_manifests
 from .distill import DistillConfig, DistillationTrainer, barrier_loss, cosine_lr, label_weight, load_checkpoint
 from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
@@ -51,4 +51,5 @@ __all__ = [
     "observation_arrays",
     "step_features",
     "synthetic_observation",
+    "teacher_rows",
 ]

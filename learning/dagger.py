@@ -6,7 +6,7 @@ with what the simulator gave it. Each step
     label  = teacher.adapt(observation, command, privileged)      the teacher's c^tea
     blind  = blind_fn(observation, command)                        the IK-only command
     weight = label_weight(blind, label)                            emphasis on corrections
-    barrier = barrier_record(info["base_result"].rows, label, K)  with a writer's barrier_rows K
+    barrier = barrier_record(*teacher_rows(info), label, K)     with a writer's barrier_rows K
     act    = teacher's c^tea with probability beta, else the student's c^
 
 so the data covers the states the student itself visits (beta = 1: plain behaviour cloning
@@ -38,7 +38,47 @@ from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
 
 from .dataset import ShardWriter, barrier_record
 from .distill import label_weight
-from .features import ARM_SLICE
+from .features import ARM_SLICE, WBC_DIM
+
+
+def teacher_rows(info: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The barrier rows a teacher's filters met this step, on the 12-d WBC command vector:
+    ``G c <= h`` with G (m, 12), or (None, None) without any.
+
+    From ``info`` (what ``adapt`` returned): ``base_result`` (a base filter's ``FilterResult``,
+    rows on (v_x, v_y, omega)) and ``arm_result`` / ``result`` (an end-effector filter's
+    ``EndEffectorResult``, rows on its decision x = (dq, dz) in ``ARM_JOINT_NAMES`` order). The
+    arm rows are moved from displacements to the command's absolute targets, the arm joints
+    (u) and the height (eta): ``g . (c - c_plan) <= h`` with ``c_plan`` the targets less x,
+    i.e. the configuration the filter linearised at."""
+    Gs, hs = [], []
+    base = info.get("base_result")
+    rows = getattr(base, "rows", None)
+    if rows is not None and len(rows.h):
+        G = np.zeros((len(rows.h), WBC_DIM))
+        G[:, 0:3] = rows.G
+        Gs.append(G)
+        hs.append(np.asarray(rows.h, float))
+    for key in ("arm_result", "result"):
+        arm = info.get(key)
+        rows = getattr(arm, "rows", None)
+        if rows is None or not len(rows.h) or getattr(arm, "arm_joint_targets", None) is None:
+            continue
+        x = np.asarray(arm.command, float)
+        targets = np.asarray(arm.arm_joint_targets, float)
+        n = len(targets)
+        if n != WBC_DIM - 4 or x.shape[0] not in (n, n + 1) or rows.G.shape[1] != x.shape[0]:
+            continue  # not the WBC's arm: no rows on this command
+        absolute = targets if x.shape[0] == n else np.append(targets, arm.height_target)
+        G = np.zeros((len(rows.h), WBC_DIM))
+        G[:, 4:] = rows.G[:, :n]
+        if x.shape[0] == n + 1:
+            G[:, 3] = rows.G[:, n]
+        Gs.append(G)
+        hs.append(np.asarray(rows.h, float) + rows.G @ (absolute - x))
+    if not Gs:
+        return None, None
+    return np.concatenate(Gs), np.concatenate(hs)
 
 
 def hold_arms_blind(observation: Observation, command: Command) -> WBCCommand:
@@ -89,8 +129,8 @@ class DAggerCollector:
         blind = self.blind_fn(observation, command).as_vector()
         barrier = None
         if self.writer.barrier_rows:
-            rows = getattr(info.get("base_result"), "rows", None)
-            barrier = barrier_record(rows, label.as_vector(), self.writer.barrier_rows)
+            G, h = teacher_rows(info)
+            barrier = barrier_record(G, h, label.as_vector(), self.writer.barrier_rows)
         seen = observation
         if self.remember is not None:
             if self._executed is not None:

@@ -42,31 +42,36 @@ FORMAT_VERSION = 1
 #: Per-step tensors of a shard (besides the feature dict): teacher label c^tea (12), the
 #: per-component loss weight (12), the blind (IK-only) command (12, NaN when not given), and
 #: the shard-local episode index of the step. Writers with ``barrier_rows`` K > 0 also store
-#: ``barrier`` (K, 4): the teacher's base barrier rows (see ``barrier_record``).
+#: ``barrier`` (K, 13): the teacher's barrier rows on the command (see ``barrier_record``).
 LABEL_KEYS = ("label", "weight", "blind")
-#: An unused barrier slot: 0 . u <= 1, met by every command.
-INACTIVE_ROW = (0.0, 0.0, 0.0, 1.0)
+#: An unused barrier slot: 0 . c <= 1, met by every command.
+INACTIVE_ROW = (0.0,) * WBC_DIM + (1.0,)
+BARRIER_WIDTH = WBC_DIM + 1
 
 
-def barrier_record(rows, command, k: int) -> np.ndarray:
-    """(k, 4) float32 rows ``[g, h]``, ``g . (v_x, v_y, omega) <= h``: the ``k`` rows of a
-    base filter step's ``BarrierRows`` (None: none) with the least slack at ``command`` (the
-    teacher's base command), each scaled to a unit ``g``, so ``g . u - h`` is how far a
-    command ``u`` lies outside the row's half-space in command units. Unused slots hold
+def barrier_record(G, h, command, k: int) -> np.ndarray:
+    """(k, 13) float32 rows ``[g, h]``, ``g . c <= h`` on the 12-d WBC command vector ``c``:
+    the ``k`` rows of ``G c <= h`` (G (m, 12), or narrower for the leading components, e.g. a
+    base filter's (m, 3) rows on (v_x, v_y, omega); None: none) with the least slack at
+    ``command`` (the teacher's), each scaled to a unit ``g``, so ``g . c - h`` is how far a
+    command lies outside the row's half-space in command units. Unused slots hold
     ``INACTIVE_ROW``; rows with a zero or non-finite gradient are dropped."""
     out = np.tile(np.asarray(INACTIVE_ROW, np.float32), (k, 1))
-    if rows is None or k == 0 or len(rows.h) == 0:
+    if G is None or k == 0 or len(h) == 0:
         return out
-    G, h = np.asarray(rows.G, float), np.asarray(rows.h, float)
+    G = np.asarray(G, float)
+    if G.ndim != 2 or G.shape[1] > WBC_DIM:
+        raise ValueError(f"G: expected (m, <= {WBC_DIM}) rows, got shape {G.shape}")
+    G = np.pad(G, ((0, 0), (0, WBC_DIM - G.shape[1])))
+    h = np.asarray(h, float)
     norm = np.linalg.norm(G, axis=1)
     ok = (norm > 1e-9) & np.isfinite(h) & np.isfinite(G).all(axis=1)
     if not ok.any():
         return out
     G, h = G[ok] / norm[ok, None], h[ok] / norm[ok]
-    u = np.asarray(command, float)[:3]
-    order = np.argsort(h - G @ u, kind="stable")[:k]
-    out[: len(order), :3] = G[order]
-    out[: len(order), 3] = h[order]
+    order = np.argsort(h - G @ np.asarray(command, float), kind="stable")[:k]
+    out[: len(order), :WBC_DIM] = G[order]
+    out[: len(order), WBC_DIM] = h[order]
     return out
 
 
@@ -152,8 +157,8 @@ class ShardWriter:
     def add(self, observation: Observation, command: Command, label, weight=1.0, blind=None, barrier=None) -> None:
         """One step: the student's observation and command, the teacher's WBC command vector
         ``label`` (12,), a loss weight (scalar or (12,)), optionally the blind command (12,) and,
-        for a writer with ``barrier_rows`` K, the step's barrier rows (K, 4) (``barrier_record``;
-        None: no row binds this step)."""
+        for a writer with ``barrier_rows`` K, the step's barrier rows (K, 13) (``barrier_record``;
+        None: no row this step)."""
         if self._current is None:
             raise RuntimeError("add: no episode begun (call begin_episode)")
         rec = observation_arrays(observation, command)
@@ -174,9 +179,9 @@ class ShardWriter:
         rec.update(label=label, weight=weight, blind=blind)
         if self.barrier_rows:
             k = self.barrier_rows
-            barrier = barrier_record(None, label, k) if barrier is None else np.asarray(barrier, dtype=np.float32)
-            if barrier.shape != (k, 4) or not np.all(np.isfinite(barrier)):
-                raise ValueError(f"barrier: expected finite ({k}, 4) rows, got shape {barrier.shape}")
+            barrier = barrier_record(None, None, label, k) if barrier is None else np.asarray(barrier, dtype=np.float32)
+            if barrier.shape != (k, BARRIER_WIDTH) or not np.all(np.isfinite(barrier)):
+                raise ValueError(f"barrier: expected finite ({k}, {BARRIER_WIDTH}) rows, got shape {barrier.shape}")
             rec["barrier"] = barrier
         elif barrier is not None:
             raise ValueError("barrier: this writer records no barrier rows (barrier_rows=0)")
@@ -373,7 +378,7 @@ class ChunkDataset(Dataset):
     Keys: the feature dict, ``label`` (T, 12), ``weight`` (T, 12), ``blind`` (T, 12), ``mask``
     (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
     ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh), and
-    ``barrier`` (T, K, 4) when any folder recorded K barrier rows (steps without: inactive rows).
+    ``barrier`` (T, K, 13) when any folder recorded K barrier rows (steps without: inactive rows).
     data_dir: a folder or a list of folders (``load_manifest``); max_open_shards bounds how
     many memory-mapped shards stay open.
     """

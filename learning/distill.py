@@ -22,14 +22,16 @@ it is a function of the iteration alone, so a resumed run continues the same sch
 Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imitation loss
 prices an error toward an obstacle as it prices one away from it, and the teacher's command
 sits on its binding barrier rows, so a student that imitates it well still crosses them about
-half the time: its failed episodes are grazing contacts. The rows the teacher's base filter
-met at each step (``barrier_record``: unit ``g``, ``g . u <= h`` in command units) add
+half the time: its failed episodes are grazing contacts. The rows the teacher's filters met
+at each step (``teacher_rows``, ``barrier_record``: unit ``g``, ``g . c <= h`` on the command
+in command units; the base filter's on (v_x, v_y, omega), the end-effector filter's on the
+arm targets and height) add
 
-    L_b = barrier_weight sum_{t,r} m_t Huber_beta(relu(g_tr . u^_t - h_tr + barrier_margin), 0) / sum_t m_t
+    L_b = barrier_weight sum_{t,r} m_t Huber_beta(relu(g_tr . c^_t - h_tr + barrier_margin), 0) / sum_t m_t
 
-on the student's base command u^ = (v_x, v_y, omega): nothing while it keeps inside every
-row by ``barrier_margin``, a push inward otherwise: the control barrier function's own
-condition taught as a constraint, where the Huber term teaches the command.
+on the student's command c^: nothing while it keeps inside every row by ``barrier_margin``,
+a push inward otherwise: the control barrier function's own condition taught as a
+constraint, where the Huber term teaches the command.
 """
 
 from __future__ import annotations
@@ -101,13 +103,13 @@ def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Ge
     return out
 
 
-def barrier_loss(base: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor, margin: float = 0.0,
+def barrier_loss(command: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor, margin: float = 0.0,
                  beta: float = 0.1) -> torch.Tensor:
     """Mean over valid steps of the summed Huber of each row's violation.
 
-    base: (..., 3) commands (v_x, v_y, omega); rows: (..., K, 4) ``[g, h]`` with
-    ``g . u <= h`` (``barrier_record``); mask: (...) bool, False on padding."""
-    excess = torch.relu(torch.einsum("...kj,...j->...k", rows[..., :3], base) - rows[..., 3] + margin)
+    command: (..., 12) WBC command vectors; rows: (..., K, 13) ``[g, h]`` with ``g . c <= h``
+    (``barrier_record``); mask: (...) bool, False on padding."""
+    excess = torch.relu(torch.einsum("...kj,...j->...k", rows[..., :-1], command) - rows[..., -1] + margin)
     per = F.smooth_l1_loss(excess, torch.zeros_like(excess), reduction="none", beta=beta).sum(-1)
     m = mask.to(per.dtype)
     return (per * m).sum() / m.sum().clamp_min(1.0)
@@ -190,6 +192,7 @@ class DistillationTrainer:
         self._queue: list[int] = []
         self._lanes: list[list[int]] = [[] for _ in range(config.batch_size)]
         self._hidden = None
+        self.last_barrier_loss = 0.0
         self._csv = self._tb = None
         if log_dir is not None:
             os.makedirs(log_dir, exist_ok=True)
@@ -238,8 +241,10 @@ class DistillationTrainer:
             if "barrier" not in batch:
                 raise ValueError("barrier_weight: the data has no barrier rows (collect it with recal collect "
                                  "--barrier-rows K)")
-            loss = loss + self.config.barrier_weight * barrier_loss(
-                pred[..., :3], batch["barrier"], batch["mask"], self.config.barrier_margin, self.config.huber_beta)
+            term = barrier_loss(pred, batch["barrier"], batch["mask"], self.config.barrier_margin,
+                                self.config.huber_beta)
+            self.last_barrier_loss = float(term.detach())
+            loss = loss + self.config.barrier_weight * term
         return loss, hidden
 
     def learn(self, num_iterations: int) -> dict[str, float]:
@@ -266,6 +271,8 @@ class DistillationTrainer:
             self.iteration = it + 1
             metrics = {"iteration": self.iteration, "loss": loss.item(), "lr": lr, "grad_norm": float(grad_norm),
                        "steps": int(batch["mask"].sum()), "seconds": time.perf_counter() - t0}
+            if c.barrier_weight > 0.0:
+                metrics["barrier_loss"] = self.last_barrier_loss  # unweighted; inside "loss" times the weight
             if c.progress:
                 bar.set_postfix(loss=f"{metrics['loss']:.4f}")
             if c.log_every and self.iteration % c.log_every == 0:
@@ -280,7 +287,9 @@ class DistillationTrainer:
         if self._csv is not None:
             self._csv.write(metrics)
         if self._tb is not None:
-            for k in ("loss", "lr", "grad_norm"):
+            for k in ("loss", "lr", "grad_norm", "barrier_loss"):
+                if k not in metrics:
+                    continue
                 self._tb.add_scalar(f"distill/{k}", metrics[k], metrics["iteration"])
 
     # -- checkpoints ------------------------------------------------------------------------

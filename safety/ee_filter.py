@@ -485,6 +485,7 @@ class EndEffectorFilter:
             qp_ms=qp_ms,
             total_ms=(time.perf_counter() - t0) * 1e3,
             n_rows=len(rows.h),
+            rows=rows,
             arm_joint_targets=q_next[self.arm_q],
             height_target=(z + dz) if self.use_height else None,
             reach_hands=partial(self._hand_positions, q_next),

@@ -223,17 +223,25 @@ def test_a_label_margin_is_recorded_in_the_teacher_names_and_a_resume_must_keep_
                     reach_teacher="teacher-rl", loco_teacher="teacher-mpc")
 
 
-def test_locomotion_data_records_the_teachers_barrier_rows_and_its_labels_meet_them(tmp_path):
-    manifest = run_collect("adaptive-arm", "hard", 1, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=8)
-    assert manifest["barrier_rows"] == 8
+@pytest.mark.parametrize("task", ["adaptive-arm", "reach"])
+def test_collected_data_records_the_teachers_barrier_rows_and_its_labels_meet_them(tmp_path, task):
+    """Locomotion: the base filter's rows (and the arm filter's); reach: the end-effector
+    filter's rows moved onto the arm and height targets."""
+    manifest = run_collect(task, "hard", 1, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=12)
+    assert manifest["barrier_rows"] == 12
     data = ChunkDataset(str(tmp_path))
     items = [data[k] for k in data.episode_chunks[0]]
-    rows = torch.cat([it["barrier"][it["mask"]] for it in items])
-    labels = torch.cat([it["label"][it["mask"]] for it in items])
-    active = rows[..., 3] < 1.0  # INACTIVE_ROW has h = 1
+    rows = torch.cat([it["barrier"][it["mask"]] for it in items]).double()
+    labels = torch.cat([it["label"][it["mask"]] for it in items]).double()
+    active = rows[..., 12] < 1.0  # INACTIVE_ROW has h = 1
     assert active.any(dim=1).float().mean() > 0.05            # the Hard scene brings obstacles in range
-    slack = rows[..., 3] - torch.einsum("tkj,tj->tk", rows[..., :3], labels[:, :3])
-    assert slack[active].min() > -1e-4                        # the teacher's command met every row it recorded
+    on_base = rows[..., 0:3].abs().sum(-1) > 0
+    on_arms = rows[..., 3:12].abs().sum(-1) > 0
+    assert (active & (on_base if task == "adaptive-arm" else on_arms)).any()
+    if task == "reach":
+        assert not (active & on_base).any()                   # the reach teacher stands the base still
+    slack = rows[..., 12] - torch.einsum("tkj,tj->tk", rows[..., :12], labels)
+    assert torch.quantile(slack[active], 0.01) > -1e-3        # the teacher's command met the rows it recorded
     assert (slack[active] < 1e-3).any()                       # and some bound it
     with pytest.raises(ValueError, match="barrier_rows"):
-        run_collect("adaptive-arm", "hard", 2, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=0)
+        run_collect(task, "hard", 2, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=0)

@@ -8,7 +8,7 @@ import torch
 
 from recal.digit import WBCCommand
 from recal.learning import (ChunkDataset, DAggerCollector, DistillConfig, DistillationTrainer, RecurrentPolicy,
-                            ShardWriter, barrier_loss, barrier_record, synthetic_observation)
+                            ShardWriter, barrier_loss, barrier_record, synthetic_observation, teacher_rows)
 from recal.learning.dataset import INACTIVE_ROW
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, PrimitiveObstacles, ProtectedGeometry
 from recal.safety.barriers import BarrierRows
@@ -20,17 +20,28 @@ def rows_of(G, h):
     return BarrierRows(G, h, np.zeros(len(h), int), np.zeros((len(h), 3)))
 
 
+def cmd(*base):
+    """A 12-d command with these leading components."""
+    return np.concatenate([base, np.zeros(12 - len(base))])
+
+
+def row(g, h):
+    return np.concatenate([np.pad(np.asarray(g, float), (0, 12 - len(g))), [h]])
+
+
 def test_barrier_record_keeps_the_least_slack_rows_with_unit_gradients():
-    rows = rows_of([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -3.0, 0.0], [0.0, 0.0, 1.0]], [1.0, 5.0, 0.3, 4.0])
-    out = barrier_record(rows, [0.4, 0.0, 0.0], 3)
-    assert out.shape == (3, 4) and out.dtype == np.float32
+    G = [[2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -3.0, 0.0], [0.0, 0.0, 1.0]]
+    out = barrier_record(G, [1.0, 5.0, 0.3, 4.0], cmd(0.4), 3)
+    assert out.shape == (3, 13) and out.dtype == np.float32
     # slacks at u: row 0 (0.5 - 0.4 = 0.1), row 2 (0.1 - 0), row 3 (4); the zero row is dropped
-    np.testing.assert_allclose(out[0], [1.0, 0.0, 0.0, 0.5])
-    np.testing.assert_allclose(out[1], [0.0, -1.0, 0.0, 0.1])
-    np.testing.assert_allclose(out[2], [0.0, 0.0, 1.0, 4.0])
-    padded = barrier_record(rows, [0.4, 0.0, 0.0], 6)
+    np.testing.assert_allclose(out[0], row([1.0], 0.5))
+    np.testing.assert_allclose(out[1], row([0.0, -1.0], 0.1))
+    np.testing.assert_allclose(out[2], row([0.0, 0.0, 1.0], 4.0))
+    padded = barrier_record(G, [1.0, 5.0, 0.3, 4.0], cmd(0.4), 6)
     np.testing.assert_array_equal(padded[3:], np.tile(INACTIVE_ROW, (3, 1)))
-    np.testing.assert_array_equal(barrier_record(None, np.zeros(3), 2), np.tile(INACTIVE_ROW, (2, 1)))
+    np.testing.assert_array_equal(barrier_record(None, None, cmd(), 2), np.tile(INACTIVE_ROW, (2, 1)))
+    with pytest.raises(ValueError, match="G"):
+        barrier_record(np.ones((2, 13)), [0.0, 0.0], cmd(), 2)
 
 
 def test_the_base_filters_command_meets_its_recorded_rows():
@@ -39,27 +50,29 @@ def test_the_base_filters_command_meets_its_recorded_rows():
     wall = PrimitiveObstacles([coal.Box(0.2, 4.0, 4.0)], [np.array([0.35, 0.0, 0.0])], ["wall"])
     res = flt.filter(np.zeros(0), [1.0, 0.3, 0.0], wall)
     assert res.rows is not None and len(res.rows.h) > 0
-    record = barrier_record(res.rows, res.command, 8)
-    slack = record[:, 3] - record[:, :3] @ res.command
+    G, h = teacher_rows({"base_result": res})
+    record = barrier_record(G, h, cmd(*res.command), 8)
+    slack = record[:, 12] - record[:, :12] @ cmd(*res.command)
     assert slack.min() >= -1e-6 and slack.min() < 1e-4      # it brakes onto its binding row, not past it
-    assert barrier_record(res.rows, [1.0, 0.3, 0.0], 8)[0, :3] @ [1.0, 0.3, 0.0] > barrier_record(
-        res.rows, [1.0, 0.3, 0.0], 8)[0, 3]                   # the nominal lay outside it
+    nominal = barrier_record(G, h, cmd(1.0, 0.3), 8)[0]
+    assert nominal[:12] @ cmd(1.0, 0.3) > nominal[12]       # the nominal lay outside it
 
 
 def test_barrier_loss_is_zero_inside_and_pushes_a_violating_command_back():
-    rows = torch.tensor([[[1.0, 0.0, 0.0, 0.3], [0.0, 1.0, 0.0, 0.1]]])
+    rows = torch.tensor(np.array([[row([1.0], 0.3), row([0.0, 1.0], 0.1)]]), dtype=torch.float32)
     mask = torch.ones(1, dtype=torch.bool)
-    assert barrier_loss(torch.tensor([[0.2, 0.0, 0.0]]), rows, mask).item() == 0.0
-    assert barrier_loss(torch.tensor([[0.2, 0.0, 0.0]]), rows, mask, margin=0.15).item() > 0.0
-    assert barrier_loss(torch.tensor([[0.5, 0.0, 0.0]]), rows, ~mask).item() == 0.0   # padding counts nothing
-    u = torch.tensor([[0.8, 0.4, 0.2]], requires_grad=True)
+    inside = torch.tensor(cmd(0.2), dtype=torch.float32)[None]
+    assert barrier_loss(inside, rows, mask).item() == 0.0
+    assert barrier_loss(inside, rows, mask, margin=0.15).item() > 0.0
+    assert barrier_loss(torch.tensor(cmd(0.5), dtype=torch.float32)[None], rows, ~mask).item() == 0.0  # padding
+    u = torch.tensor(cmd(0.8, 0.4, 0.2), dtype=torch.float32)[None].requires_grad_(True)
     opt = torch.optim.SGD([u], lr=0.5)
     for _ in range(200):
         opt.zero_grad()
         barrier_loss(u, rows, mask, margin=0.01).backward()
         opt.step()
-    g_u = (rows[0, :, :3] @ u[0]).detach()
-    assert (g_u <= rows[0, :, 3] + 1e-6).all()
+    g_u = (rows[0, :, :12] @ u[0]).detach()
+    assert (g_u <= rows[0, :, 12] + 1e-6).all()
     assert u[0, 2].item() == pytest.approx(0.2, abs=1e-6)    # a component no row constrains stays
 
 
@@ -73,7 +86,7 @@ def _write(writer, n_steps, make_command, barrier=None, seed=0):
 
 def test_shards_carry_rows_and_folders_without_them_get_inactive_rows(tmp_path, make_command):
     with_rows, without = tmp_path / "rows", tmp_path / "plain"
-    record = barrier_record(rows_of([[1.0, 0.0, 0.0]], [0.2]), np.zeros(3), 4)
+    record = barrier_record([[1.0, 0.0, 0.0]], [0.2], cmd(), 4)
     with ShardWriter(str(with_rows), barrier_rows=4) as w:
         _write(w, 10, make_command, record, seed=1)
         _write(w, 5, make_command, None, seed=2)           # a step without rows: all inactive
@@ -87,19 +100,19 @@ def test_shards_carry_rows_and_folders_without_them_get_inactive_rows(tmp_path, 
     w = ShardWriter(str(tmp_path / "bad"), barrier_rows=4)
     w.begin_episode("y")
     with pytest.raises(ValueError, match="barrier"):
-        w.add(synthetic_observation(8), make_command(), np.zeros(12), barrier=np.zeros((3, 4)))
+        w.add(synthetic_observation(8), make_command(), np.zeros(12), barrier=np.zeros((4, 4)))
 
     assert ChunkDataset(str(without)).barrier_rows == 0 and "barrier" not in ChunkDataset(str(without))[0]
     data = ChunkDataset([str(with_rows), str(without)])
     assert data.barrier_rows == 4 and data.manifest["barrier_rows"] == 4
     by_seed = {e["seed"]: i for i, e in enumerate(data.episodes)}
     first = data[data.episode_chunks[by_seed[1]][0]]
-    assert first["barrier"].shape == (64, 4, 4)
-    np.testing.assert_array_equal(first["barrier"][:10].numpy(), np.broadcast_to(record, (10, 4, 4)))
+    assert first["barrier"].shape == (64, 4, 13)
+    np.testing.assert_array_equal(first["barrier"][:10].numpy(), np.broadcast_to(record, (10, 4, 13)))
     for seed in (2, 3):
         item = data[data.episode_chunks[by_seed[seed]][0]]
         n = int(item["mask"].sum())
-        np.testing.assert_array_equal(item["barrier"][:n].numpy(), np.broadcast_to(INACTIVE_ROW, (n, 4, 4)))
+        np.testing.assert_array_equal(item["barrier"][:n].numpy(), np.broadcast_to(INACTIVE_ROW, (n, 4, 13)))
 
 
 class RowTeacher:
@@ -126,15 +139,16 @@ def test_the_collector_records_the_teachers_rows_at_its_label(tmp_path, make_com
     dagger.end_episode()
     writer.close()
     item = ChunkDataset(str(tmp_path))[0]
-    expected = barrier_record(RowTeacher.rows, [0.2, 0.0, 0.0], 3)
-    np.testing.assert_allclose(item["barrier"][:4].numpy(), np.broadcast_to(expected, (4, 3, 4)))
-    np.testing.assert_allclose(expected[0], [1.0, 0.0, 0.0, 0.2])   # binding at the label: zero slack
+    label = np.concatenate([[0.2, 0.0, 0.0], item["label"][0, 3:].numpy()])
+    expected = barrier_record(RowTeacher.rows.G, RowTeacher.rows.h, label, 3)
+    np.testing.assert_allclose(item["barrier"][:4].numpy(), np.broadcast_to(expected, (4, 3, 13)))
+    np.testing.assert_allclose(expected[0], row([1.0], 0.2))   # binding at the label: zero slack
 
 
 def test_the_barrier_term_trains_the_student_inside_rows_its_labels_cross(tmp_path, make_command):
     """Labels at v_x = 0.5 against a row v_x <= 0.3: imitation alone learns 0.5; with the
     barrier term the student's v_x ends near or inside the row."""
-    record = barrier_record(rows_of([[1.0, 0.0, 0.0]], [0.3]), np.zeros(3), 2)
+    record = barrier_record([[1.0]], [0.3], cmd(), 2)
     rng = np.random.default_rng(0)
     with ShardWriter(str(tmp_path), barrier_rows=2) as w:
         for ep in range(6):
