@@ -231,9 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the analytic teachers label keeping M metres more clearance than in recal eval (every "
                           "d_min, detection range and push distance grows by M): a student's imitation error then "
                           "spends the margin instead of grazing the obstacle; recorded in the teacher names")
-    col.add_argument("--barrier-rows", type=int, default=16, metavar="K",
-                     help="record the K barrier rows of the base teacher's filter with the least slack at each step "
-                          "(the constraints its command met; recal distill --barrier-weight trains on them; 0: none)")
+    col.add_argument("--barrier-rows", type=int, default=48, metavar="K",
+                     help="record at each step the K barrier rows of the teacher's filters (base velocity, arms and "
+                          "height) with the least slack at its command: the constraints it met, on the WBC command "
+                          "(recal distill --barrier-weight trains on them; 0: none)")
     col.add_argument("--memory", action="store_true",
                      help="record remembered clouds: the current points plus the last seconds' (CloudMemory), "
                           "for students that keep what the forward cameras saw before (a memory student's DAgger "

@@ -65,8 +65,9 @@ MAX_SHARD_STEPS = 4096
 #: [m]: the largest ``label_margin`` taken. Probed up to 0.08 (12 Hard episodes per task: CF 1.00,
 #: Hard carrying then stalls in 2 of 12 where the default teacher stalls in none).
 MAX_LABEL_MARGIN = 0.1
-#: Base barrier rows recorded per step (``ShardWriter.barrier_rows``).
-DEFAULT_BARRIER_ROWS = 16
+#: Teacher barrier rows recorded per step (``ShardWriter.barrier_rows``; a Hard held-box reach
+#: has some 45 within 0.05 of binding).
+DEFAULT_BARRIER_ROWS = 48
 
 
 def training_seed(seed: int, k: int) -> int:
@@ -219,8 +220,9 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``).
     ``label_margin`` [m]: the analytic teachers label keeping that much more clearance
     (recorded in the manifests and the teacher names, e.g. ``LocomotionTeacher+0.03m``).
-    ``barrier_rows``: how many of the base teacher's barrier rows each step records (the least
-    slack first; ``recal distill --barrier-weight`` trains on them; 0: none)."""
+    ``barrier_rows``: how many of the teacher's barrier rows (base and arm filters,
+    ``teacher_rows``) each step records, the least slack first (``recal distill
+    --barrier-weight`` trains on them; 0: none)."""
     from recal.learning import load_manifest
     from tqdm import tqdm
 
