@@ -21,8 +21,9 @@ it is a function of the iteration alone, so a resumed run continues the same sch
 
 Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imitation loss
 prices an error toward an obstacle as it prices one away from it, and the teacher's command
-sits on its binding barrier rows, so a student that imitates it well still crosses them about
-half the time: its failed episodes are grazing contacts. The rows the teacher's filters met
+sits on its binding barrier rows, so a close imitation still crosses them (the shipped student
+on the teacher's own Hard locomotion steps: 10 to 24 % of the base rows in range). The rows
+the teacher's filters met
 at each step (``teacher_rows``, ``barrier_record``: unit ``g``, ``g . c <= h`` on the command
 in command units; the base filter's on (v_x, v_y, omega), the end-effector filter's on the
 arm targets and height) add
@@ -31,7 +32,9 @@ arm targets and height) add
 
 on the student's command c^: nothing while it keeps inside every row by ``barrier_margin``,
 a push inward otherwise: the control barrier function's own condition taught as a
-constraint, where the Huber term teaches the command.
+constraint, where the Huber term teaches the command. Measured (README, students table):
+it cuts those crossings on the teacher's states, but the students it trained hold back
+(stalls, hands short of their targets) rather than become collision-free alone.
 """
 
 from __future__ import annotations
