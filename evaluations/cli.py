@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the analytic teachers label keeping M metres more clearance than in recal eval (every "
                           "d_min, detection range and push distance grows by M): a student's imitation error then "
                           "spends the margin instead of grazing the obstacle; recorded in the teacher names")
-    col.add_argument("--barrier-rows", type=int, default=48, metavar="K",
+    col.add_argument("--barrier-rows", type=int, default=48, metavar="K",  # collect.DEFAULT_BARRIER_ROWS
                      help="record at each step the K barrier rows of the teacher's filters (base velocity, arms and "
                           "height) with the least slack at its command: the constraints it met, on the WBC command "
                           "(recal distill --barrier-weight trains on them; 0: none)")
@@ -272,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="factor on the base velocity's loss weight on steps whose command stands the base still "
                            "(the stationary reaches; default 10; 1: the first students' weighting)")
     dist.add_argument("--barrier-weight", type=float, default=0.0,
-                      help="weight of the barrier term: the Huber of how far the student's base command lies "
+                      help="weight of the barrier term: the Huber of how far the student's command lies "
                            "outside each recorded teacher barrier row (data from recal collect --barrier-rows; "
                            "default 0: the imitation loss alone)")
     dist.add_argument("--barrier-margin", type=float, default=0.0,

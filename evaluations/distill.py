@@ -87,8 +87,6 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "checkpoint.pt"
     dataset = ChunkDataset(data.split(","))
-    if barrier_weight > 0 and not dataset.barrier_rows:
-        raise ValueError(f"barrier_weight: {data} has no barrier rows (collect with recal collect --barrier-rows K)")
     t0 = time.perf_counter()
     if path.exists():
         if not resume:

@@ -23,10 +23,9 @@ Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imit
 prices an error toward an obstacle as it prices one away from it, and the teacher's command
 sits on its binding barrier rows, so a close imitation still crosses them (the shipped student
 on the teacher's own Hard locomotion steps: 10 to 24 % of the base rows in range). The rows
-the teacher's filters met
-at each step (``teacher_rows``, ``barrier_record``: unit ``g``, ``g . c <= h`` on the command
-in command units; the base filter's on (v_x, v_y, omega), the end-effector filter's on the
-arm targets and height) add
+the teacher's filters met at each step (``teacher_rows``, ``barrier_record``: unit ``g``,
+``g . c <= h`` on the command in command units; the base filter's on (v_x, v_y, omega), the
+end-effector filter's on the arm targets and height) add
 
     L_b = barrier_weight sum_{t,r} m_t Huber_beta(relu(g_tr . c^_t - h_tr + barrier_margin), 0) / sum_t m_t
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from recal.evaluations.cli import main
-from recal.evaluations.collect import TRAINING_SEED_OFFSET, run_collect, training_seed
+from recal.evaluations.cli import build_parser, main
+from recal.evaluations.collect import DEFAULT_BARRIER_ROWS, TRAINING_SEED_OFFSET, run_collect, training_seed
 from recal.learning import ChunkDataset, StudentAdapter, load_manifest
 
 
@@ -245,3 +245,7 @@ def test_collected_data_records_the_teachers_barrier_rows_and_its_labels_meet_th
     assert (slack[active] < 1e-3).any()                       # and some bound it
     with pytest.raises(ValueError, match="barrier_rows"):
         run_collect(task, "hard", 2, seed=2, workers=1, out=tmp_path, progress=False, barrier_rows=0)
+
+
+def test_the_cli_records_as_many_barrier_rows_as_run_collect_by_default():
+    assert build_parser().parse_args(["collect", "--out", "x"]).barrier_rows == DEFAULT_BARRIER_ROWS

@@ -1,5 +1,5 @@
-"""Barrier rows in the data: recorded from the teacher's base filter, carried by the shards,
-and the distillation term that keeps the student's base command inside them."""
+"""Barrier rows in the data: recorded from the teacher's filters, carried by the shards, and
+the distillation term that keeps the student's command inside them."""
 
 import coal
 import numpy as np
