@@ -45,14 +45,15 @@ CRITIC = {"hidden_dims": [128, 128], "activation": "elu", "obs_normalization": T
           "rnn_hidden_dim": 128, "rnn_num_layers": 1}
 
 
-def train_config(num_steps_per_env: int = 64, save_interval: int = 50) -> dict:
-    """The rsl-rl runner configuration."""
+def train_config(num_steps_per_env: int = 64, save_interval: int = 50, num_envs: int = 24) -> dict:
+    """The rsl-rl runner configuration. The recurrent policy's mini-batches split the rollout by
+    environment, so there are at most ``num_envs`` of them (rsl-rl-lib >= 5.5.2 refuses more)."""
     return {
         "num_steps_per_env": num_steps_per_env,
         "save_interval": save_interval,
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
         "logger": "tensorboard",
-        "algorithm": {"class_name": "PPO", "num_learning_epochs": 5, "num_mini_batches": 4, "clip_param": 0.2,
+        "algorithm": {"class_name": "PPO", "num_learning_epochs": 5, "num_mini_batches": min(4, num_envs), "clip_param": 0.2,
                       "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.002,
                       "learning_rate": 5e-4, "max_grad_norm": 1.0, "schedule": "adaptive", "desired_kl": 0.01},
         "actor": {"class_name": "RNNModel", **ACTOR},
@@ -106,7 +107,7 @@ def run_train(episodes: Callable, steps: int, seed: int, out: str, num_envs: int
     torch.manual_seed(seed + start)
     # A resumed run draws fresh episodes (seeded by the iteration), not the first ones again.
     env = ReachEnv(episodes, num_envs, env_config, seed=seed * 100_003 + start, episode_log=out_dir / "episodes.jsonl")
-    cfg = train_config(num_steps_per_env)
+    cfg = train_config(num_steps_per_env, num_envs=num_envs)
     runner = OnPolicyRunner(env, cfg, log_dir=str(out_dir), device="cpu")
     runner.logger.git_status_repos = []  # no git calls from the logger (the venv may sit in a checkout)
     if checkpoint is None:
