@@ -211,6 +211,11 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     for memory, key in ((None, "recal_traced"), (CloudMemoryConfig(), "recal_memory_traced")):
         traced = benchmark_inference("recal", n_points=n_points, memory=memory, trace=True)
         out[f"{key}_infer_ms_p50"], out[f"{key}_infer_ms_p99"] = traced["p50_ms"], traced["p99_ms"]
+    # the RECAL student reading train_points of the cloud per step, as it was distilled
+    # (StudentAdapter(points=...), a checkpoint's deploy_points)
+    sub = benchmark_inference("recal", n_points=n_points, points=train_points)
+    out[f"recal_{train_points}pts_infer_ms_p50"] = sub["p50_ms"]
+    out[f"recal_{train_points}pts_infer_ms_p99"] = sub["p99_ms"]
     for encoder in ("recal", "pointnet", "voxel"):
         for pts in (None, train_points):
             tr = benchmark_training(encoder, n_points=n_points, train_points=pts)

@@ -35,6 +35,7 @@ runs a student's episodes with them.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -87,12 +88,20 @@ class StudentAdapter:
     network as a frozen TorchScript graph (:class:`recal.learning.policy.FrozenStep`, traced at
     the first step with the weights then): the same outputs to float32 rounding, 0.3 ms less per
     step; off by default, so evaluations reproduce the committed tables bit for bit.
+    points: read at most this many cloud points per step, drawn as in distillation
+    (``recal.learning.distill.subsample_points``: valid points first, at random; the generator
+    restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
+    it from the checkpoint's ``deploy_points`` (absent: None).
     """
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
                  return_attention: bool = False, kin: DigitKinematics | None = None, still_base: bool = True,
-                 memory: CloudMemoryConfig | None = None, trace: bool = False):
+                 memory: CloudMemoryConfig | None = None, trace: bool = False, points: int | None = None):
+        if points is not None and int(points) < 1:
+            raise ValueError(f"points: must be at least 1 or None, got {points}")
         self.policy = policy.eval()
+        self.points = None if points is None else int(points)
+        self._point_rng = np.random.default_rng(0)
         self.remembered = RememberedCloud(memory) if memory is not None else None
         self._sent: WBCCommand | None = None
         self.limits = limits
@@ -111,6 +120,7 @@ class StudentAdapter:
         ckpt = load_checkpoint(path)
         policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
         policy.load_state_dict(ckpt["model"])
+        kwargs.setdefault("points", ckpt.get("deploy_points"))
         adapter = cls(policy, memory=memory_config(ckpt) if remember else None, **kwargs)
         adapter.checkpoint_info = {"iteration": ckpt["iteration"], "data_manifest_hash": ckpt["data_manifest_hash"]}
         return adapter
@@ -119,6 +129,7 @@ class StudentAdapter:
         self.hidden = None
         self.last_eta = None
         self._sent = None
+        self._point_rng = np.random.default_rng(0)
         if self.remembered is not None:
             self.remembered.reset()
         if self.blind_ik is not None:
@@ -139,7 +150,8 @@ class StudentAdapter:
             observation = self.remembered.observe(observation)
         out, info = self._adapt(observation, command)
         if self.remembered is not None:
-            info["points"], info["points_mask"] = observation.points, observation.points_mask  # what it saw
+            info.setdefault("points", observation.points)  # what it saw
+            info.setdefault("points_mask", observation.points_mask)
             info["n_remembered"] = self.remembered.n_remembered
         self._sent = out
         return out, info
@@ -149,10 +161,23 @@ class StudentAdapter:
         (the odometry of the cloud memory follows it)."""
         self._sent = command
 
+    def _subsample(self, observation: Observation) -> Observation:
+        """At most ``self.points`` of the cloud, valid points first, at random."""
+        n = observation.points.shape[0]
+        if self.points is None or n <= self.points:
+            return observation
+        score = self._point_rng.random(n) + observation.points_mask
+        idx = np.argpartition(-score, self.points - 1)[: self.points]
+        return dataclasses.replace(observation, points=observation.points[idx], points_mask=observation.points_mask[idx])
+
     def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, dict[str, Any]]:
+        info: dict[str, Any] = {"fallback": False}
+        read = self._subsample(observation)
+        if read is not observation:
+            observation = read
+            info["points"], info["points_mask"] = read.points, read.points_mask  # what it read
         blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
         features = step_features(observation, command, blind)
-        info: dict[str, Any] = {"fallback": False}
         with torch.inference_mode():
             if self.return_attention:
                 out, hidden, attn = self.policy.step(features, self.hidden, return_attention=True)
@@ -248,21 +273,23 @@ def walking_observations(n_points: int = 1024, steps: int = 64, speed: float = 0
 
 def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 200, warmup: int = 20,
                         return_attention: bool = False, threads: int | None = 1,
-                        memory: CloudMemoryConfig | None = None, trace: bool = False) -> dict[str, Any]:
+                        memory: CloudMemoryConfig | None = None, trace: bool = False,
+                        points: int | None = None) -> dict[str, Any]:
     """p50 / p99 / mean [ms] of one batch-1 ``StudentAdapter.adapt`` on CPU (features, network,
     clipping) for an untrained policy with ``encoder``. threads: torch intra-op threads for the
     measurement (restored after; default 1, the deployment setting: batch-1 ops are too small
     to split, and a descheduled second OpenMP thread stalls every op); None keeps the current one.
     memory: a student with this cloud memory, fed ``walking_observations`` (the memory's cost
     included; ``mean_remembered`` says how many remembered points it packed). trace: the
-    adapter's frozen graph (traced during the warm-up)."""
+    adapter's frozen graph (traced during the warm-up). points: the adapter reads that many of
+    the ``n_points`` per step (``StudentAdapter(points=...)``; the draw included)."""
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
         torch.manual_seed(0)
         adapter = StudentAdapter(RecurrentPolicy(encoder), return_attention=return_attention, memory=memory,
-                                 trace=trace)
+                                 trace=trace, points=points)
         observations = (walking_observations(n_points, steps=warmup + iterations) if memory is not None
                         else [synthetic_observation(n_points, np.random.default_rng(0))] * (warmup + iterations))
         cmd = Command((0.5, 0.0), 0.2, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
@@ -279,7 +306,7 @@ def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 20
         ms = times * 1e3
         return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
                 "threads": torch.get_num_threads(), "return_attention": return_attention,
-                "memory": memory is not None, "trace": adapter.frozen_step is not None,
+                "memory": memory is not None, "trace": adapter.frozen_step is not None, "points": points,
                 "mean_remembered": float(remembered.mean()),
                 "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
                 "mean_ms": float(ms.mean())}

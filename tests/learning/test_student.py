@@ -98,6 +98,8 @@ def test_benchmark_reports_percentiles():
 
     m = benchmark_inference("voxel", n_points=64, iterations=30, warmup=10, memory=CloudMemoryConfig(reserve=16))
     assert m["memory"] and 0 < m["mean_remembered"] <= 16     # the walking view leaves points behind
+    s = benchmark_inference("voxel", n_points=64, iterations=5, warmup=1, points=16)
+    assert s["points"] == 16 and s["n_points"] == 64
 
 
 def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
@@ -186,3 +188,46 @@ def test_a_student_whose_tracing_fails_runs_eagerly(make_command, monkeypatch):
         b = traced.adapt(obs, make_command())[1]["raw"]
     np.testing.assert_array_equal(b, eager.adapt(obs, make_command())[1]["raw"])
     assert traced.frozen_step.failed
+
+
+def test_a_student_with_deploy_points_reads_that_many_valid_points_and_replays_after_reset(make_command):
+    """points=K: K cloud points per step, valid ones first (as in distillation), the draw
+    restarting at reset; a cloud of K points or fewer is read whole."""
+    adapter = small_adapter(points=32)
+    obs = synthetic_observation(100, np.random.default_rng(2), valid_fraction=0.5)
+    adapter.reset(obs)
+    infos = [adapter.adapt(obs, make_command())[1] for _ in range(3)]
+    for info in infos:
+        assert info["points"].shape == (32, 3) and info["points_mask"].all()
+        rows = {tuple(p) for p in obs.points[obs.points_mask]}
+        assert all(tuple(p) in rows for p in info["points"])
+    assert not np.array_equal(infos[0]["points"], infos[1]["points"])  # a fresh draw per step
+    adapter.reset(obs)
+    again = adapter.adapt(obs, make_command())[1]
+    np.testing.assert_array_equal(again["points"], infos[0]["points"])
+    np.testing.assert_array_equal(again["raw"], infos[0]["raw"])
+    # the same network on exactly those points gives the same command
+    whole = small_adapter()
+    whole.policy.load_state_dict(adapter.policy.state_dict())
+    seen = dataclasses.replace(obs, points=infos[0]["points"], points_mask=infos[0]["points_mask"])
+    whole.reset(seen)
+    np.testing.assert_allclose(whole.adapt(seen, make_command())[1]["raw"], infos[0]["raw"], rtol=1e-6, atol=1e-7)
+    small = synthetic_observation(20)
+    assert "points" not in small_adapter(points=32).adapt(small, make_command())[1]
+    with pytest.raises(ValueError, match="points"):
+        small_adapter(points=0)
+
+
+def test_load_takes_deploy_points_from_the_checkpoint(tmp_path):
+    from recal.learning.distill import CHECKPOINT_FORMAT, load_checkpoint
+
+    adapter = small_adapter()
+    ckpt = {"format": CHECKPOINT_FORMAT, "model": adapter.policy.state_dict(), "policy_spec": adapter.policy.spec(),
+            "iteration": 0, "data_manifest_hash": "x", "deploy_points": 48}
+    torch.save(ckpt, tmp_path / "s.pt")
+    assert load_checkpoint(str(tmp_path / "s.pt"))["deploy_points"] == 48
+    assert StudentAdapter.load(str(tmp_path / "s.pt")).points == 48
+    assert StudentAdapter.load(str(tmp_path / "s.pt"), points=None).points is None
+    del ckpt["deploy_points"]
+    torch.save(ckpt, tmp_path / "s.pt")
+    assert StudentAdapter.load(str(tmp_path / "s.pt")).points is None
