@@ -231,3 +231,27 @@ def test_load_takes_deploy_points_from_the_checkpoint(tmp_path):
     del ckpt["deploy_points"]
     torch.save(ckpt, tmp_path / "s.pt")
     assert StudentAdapter.load(str(tmp_path / "s.pt")).points is None
+
+
+def test_the_committed_dagger_checkpoint_loads_with_the_commands_that_made_it(make_command):
+    """learning/checkpoints/dagger/: a student left for the next DAgger round, with its commands;
+    it sees the remembered cloud on the 30 deg rig, as its data did."""
+    import json
+    from pathlib import Path
+
+    import recal.learning
+    from recal.learning.student import sensor_config
+
+    path = Path(recal.learning.__file__).parent / "checkpoints" / "dagger" / "recal-c30-mixed4.pt"
+    if not path.is_file():
+        pytest.skip("the DAgger checkpoint is not in this checkout")
+    commands = json.loads(path.with_suffix(".json").read_text())["commands"]
+    assert sum(c.startswith("recal collect") and "--student" in c for c in commands) >= 12
+    assert commands[-1].startswith("recal distill") and "--init runs/ckpt-m3/recal.pt" in commands[-1]
+    adapter = StudentAdapter.load(str(path))
+    assert adapter.remembered is not None and adapter.points is None
+    assert sensor_config(str(path)).has_chest_pitch(30.0)
+    obs = synthetic_observation(1024)
+    adapter.reset(obs)
+    out, info = adapter.adapt(obs, make_command())
+    assert np.all(np.isfinite(out.as_vector())) and not info["fallback"]
