@@ -90,18 +90,19 @@ def stationary_weighting(weight: torch.Tensor, command: torch.Tensor, factor: fl
 
 def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Generator | None = None
                      ) -> dict[str, torch.Tensor]:
-    """``batch`` with ``points`` / ``points_mask`` (B, T, N, ...) cut to n random points per
-    step, valid points drawn before invalid ones (unchanged if N <= n)."""
+    """``batch`` with ``points`` (..., N, 3) / ``points_mask`` (..., N) cut to n random points
+    per step, valid points drawn before invalid ones (unchanged if N <= n). Training draws on
+    (B, T, N) chunks; a deployed student (``StudentAdapter(points=n)``) on its (1, N) step."""
     points, mask = batch["points"], batch["points_mask"]
     if n < 1:
         raise ValueError(f"train_points: must be at least 1, got {n}")
-    if points.shape[2] <= n:
+    if mask.shape[-1] <= n:
         return batch
     score = torch.rand(mask.shape, generator=generator) + mask.to(torch.float32)
-    idx = score.topk(n, dim=-1, sorted=False).indices                      # (B, T, n)
+    idx = score.topk(n, dim=-1, sorted=False).indices                      # (..., n)
     out = dict(batch)
-    out["points"] = points.gather(2, idx.unsqueeze(-1).expand(*idx.shape, points.shape[-1]))
-    out["points_mask"] = mask.gather(2, idx)
+    out["points"] = points.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, points.shape[-1]))
+    out["points_mask"] = mask.gather(-1, idx)
     return out
 
 

@@ -35,7 +35,6 @@ runs a student's episodes with them.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -50,7 +49,7 @@ from recal.digit.kinematics import DigitKinematics, joint_limits
 from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedScene, WBCCommand
 from recal.digit.wbc import ServoWBCConfig
 
-from .distill import load_checkpoint
+from .distill import load_checkpoint, subsample_points
 from .features import ARM_SLICE, step_features
 from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
@@ -88,9 +87,9 @@ class StudentAdapter:
     network as a frozen TorchScript graph (:class:`recal.learning.policy.FrozenStep`, traced at
     the first step with the weights then): the same outputs to float32 rounding, 0.3 ms less per
     step; off by default, so evaluations reproduce the committed tables bit for bit.
-    points: read at most this many cloud points per step, drawn as in distillation
-    (``recal.learning.distill.subsample_points``: valid points first, at random; the generator
-    restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
+    points: read at most this many cloud points per step, drawn by the function distillation
+    draws with (``recal.learning.distill.subsample_points``: valid points first, at random; the
+    adapter's torch generator restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
     it from the checkpoint's ``deploy_points`` (absent: None).
     """
 
@@ -101,7 +100,7 @@ class StudentAdapter:
             raise ValueError(f"points: must be at least 1 or None, got {points}")
         self.policy = policy.eval()
         self.points = None if points is None else int(points)
-        self._point_rng = np.random.default_rng(0)
+        self._point_rng = torch.Generator().manual_seed(0)
         self.remembered = RememberedCloud(memory) if memory is not None else None
         self._sent: WBCCommand | None = None
         self.limits = limits
@@ -129,7 +128,7 @@ class StudentAdapter:
         self.hidden = None
         self.last_eta = None
         self._sent = None
-        self._point_rng = np.random.default_rng(0)
+        self._point_rng = torch.Generator().manual_seed(0)
         if self.remembered is not None:
             self.remembered.reset()
         if self.blind_ik is not None:
@@ -161,23 +160,14 @@ class StudentAdapter:
         (the odometry of the cloud memory follows it)."""
         self._sent = command
 
-    def _subsample(self, observation: Observation) -> Observation:
-        """At most ``self.points`` of the cloud, valid points first, at random."""
-        n = observation.points.shape[0]
-        if self.points is None or n <= self.points:
-            return observation
-        score = self._point_rng.random(n) + observation.points_mask
-        idx = np.argpartition(-score, self.points - 1)[: self.points]
-        return dataclasses.replace(observation, points=observation.points[idx], points_mask=observation.points_mask[idx])
-
     def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, dict[str, Any]]:
         info: dict[str, Any] = {"fallback": False}
-        read = self._subsample(observation)
-        if read is not observation:
-            observation = read
-            info["points"], info["points_mask"] = read.points, read.points_mask  # what it read
         blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
         features = step_features(observation, command, blind)
+        if self.points is not None and features["points"].shape[1] > self.points:
+            features = subsample_points(features, self.points, self._point_rng)
+            info["points"] = features["points"][0].numpy()  # what it read
+            info["points_mask"] = features["points_mask"][0].numpy()
         with torch.inference_mode():
             if self.return_attention:
                 out, hidden, attn = self.policy.step(features, self.hidden, return_attention=True)

@@ -40,3 +40,14 @@ def test_no_op_when_the_cloud_is_small_and_bad_n_raises():
     assert subsample_points(batch, 16) is batch
     with pytest.raises(ValueError, match="train_points"):
         subsample_points(batch, 0)
+
+
+def test_a_single_step_draws_what_a_one_step_sequence_draws():
+    """The deployed student's (1, N) step and a (1, 1, N) training chunk take the same points
+    from the same generator state: one rule for training and deployment."""
+    seq = _batch(b=1, t=1, n=50, valid=35)
+    step = {k: v[:, 0] for k, v in seq.items()}
+    a = subsample_points(seq, 16, torch.Generator().manual_seed(3))
+    b = subsample_points(step, 16, torch.Generator().manual_seed(3))
+    assert b["points"].shape == (1, 16, 3) and b["points_mask"].shape == (1, 16)
+    assert torch.equal(a["points"][:, 0], b["points"]) and torch.equal(a["points_mask"][:, 0], b["points_mask"])
