@@ -77,7 +77,8 @@ def _cmd_distill(args) -> int:
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
                          train_points=args.train_points, blind_input=args.blind_input, init=args.init,
-                         distance_bias=args.distance_bias, stationary_base_weight=args.stationary_base_weight,
+                         distance_bias=args.distance_bias, relative_values=args.relative_values,
+                         stationary_base_weight=args.stationary_base_weight,
                          barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
@@ -268,6 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--distance-bias", action=argparse.BooleanOptionalAction, default=True,
                       help="recal encoder: each attention head adds a learned -s |p - x|^2 locality bias "
                            "(default; --no-distance-bias: the first RECAL students' plain dot-product attention)")
+    dist.add_argument("--relative-values", action=argparse.BooleanOptionalAction, default=False,
+                      help="recal encoder: each head's value also carries [p, 1], so it returns the offset from "
+                           "the query to the points it attends to (RecalEncoder(relative_values=True); default off)")
     dist.add_argument("--stationary-base-weight", type=float, default=10.0,
                       help="factor on the base velocity's loss weight on steps whose command stands the base still "
                            "(the stationary reaches; default 10; 1: the first students' weighting)")

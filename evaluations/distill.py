@@ -56,20 +56,22 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
                 argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
-                init: str | None = None, distance_bias: bool = True, stationary_base_weight: float = 10.0,
+                init: str | None = None, distance_bias: bool = True, relative_values: bool = False,
+                stationary_base_weight: float = 10.0,
                 barrier_weight: float = 0.0, barrier_margin: float = 0.0) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
     blind_input: the student reads the blind IK command (``RecurrentPolicy``); init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
-    distance_bias: the RECAL encoder's attention locality bias (``RecalEncoder``; ignored by the
-    other encoders); stationary_base_weight, barrier_weight, barrier_margin: the
+    distance_bias, relative_values: the RECAL encoder's attention locality bias and offset values
+    (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin: the
     ``DistillConfig`` fields of those names.
     """
     import torch
 
     from recal.learning import ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, load_checkpoint
     from recal.learning.policy import ENCODERS
+    from recal.learning.recal_encoder import add_relative_values
 
     if encoder not in ENCODERS:
         raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {encoder!r}")
@@ -102,12 +104,19 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                                barrier_weight=barrier_weight, barrier_margin=barrier_margin)
         if init:
             ckpt = load_checkpoint(init)
-            policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
-            if policy.encoder.name != encoder:
-                raise ValueError(f"init: {init} holds a {policy.encoder.name!r} student, not {encoder!r}")
-            policy.load_state_dict(ckpt["model"])
+            spec, state = ckpt["policy_spec"], ckpt["model"]
+            if spec["encoder"] != encoder:
+                raise ValueError(f"init: {init} holds a {spec['encoder']!r} student, not {encoder!r}")
+            if relative_values and encoder == "recal" and not spec["encoder_kwargs"].get("relative_values"):
+                # a plain RECAL student grown into one with offset values (add_relative_values)
+                spec = RecurrentPolicy.from_spec(spec).spec()
+                state = add_relative_values(state, spec["encoder_kwargs"], prefix="encoder.")
+                spec["encoder_kwargs"]["relative_values"] = True
+            policy = RecurrentPolicy.from_spec(spec)
+            policy.load_state_dict(state)
         else:
-            kwargs = {"distance_bias": bool(distance_bias)} if encoder == "recal" else None
+            kwargs = ({"distance_bias": bool(distance_bias), "relative_values": bool(relative_values)}
+                      if encoder == "recal" else None)
             policy = RecurrentPolicy(encoder, blind_input=blind_input, encoder_kwargs=kwargs)
         trainer = DistillationTrainer(policy, dataset, config, log_dir=str(out_dir))
     start = trainer.iteration

@@ -12,6 +12,14 @@ is near which robot point", which absolute-position dot products must otherwise 
 data; a head can still widen (s_h -> 0) to look at distant geometry along the motion. The
 sink gets no bias.
 
+With ``relative_values`` each head's value also carries ``[p_j, 1]`` (its last 4 dimensions,
+the sink's 0): the head returns the weighted centroid of the points it attends to and the
+weight on real points w_ih, so ``r_ih = sum_j a_ij p_j - w_ih x_i = sum_j a_ij (p_j - x_i)``,
+the offset from the query to what that head looks at, enters ``z_i`` as (r_ih, w_ih) in place
+of 4 learned value dimensions. A plain value is a function of the point's absolute position
+only; the offset is the robot-to-obstacle geometry a collision correction depends on, which
+the FFN must otherwise rebuild from the sum of absolute embeddings and ``q_i``.
+
 The sink is a learned key/value pair that is always valid: a query with nothing relevant
 nearby can put its attention there, so the weights over real points may sum to less than 1,
 and a query still gets a finite feature when every point is masked. Masked points get zero
@@ -35,6 +43,7 @@ from recal.digit.types import N_QUERIES
 
 
 GEOMETRY = 5  # query/key dimensions per head that carry the distance bias
+OFFSET = 4    # value dimensions per head that carry [p, 1] with relative_values
 
 
 def mlp(sizes: list[int], activate_last: bool = False) -> nn.Sequential:
@@ -57,14 +66,19 @@ class RecalEncoder(nn.Module):
     name = "recal"
 
     def __init__(self, d_model: int = 64, heads: int = 4, query_dim: int = 16, out_dim: int = 128,
-                 n_queries: int = N_QUERIES, distance_bias: bool = True):
+                 n_queries: int = N_QUERIES, distance_bias: bool = True, relative_values: bool = False):
         super().__init__()
         if d_model % heads:
             raise ValueError(f"d_model: {d_model} is not divisible by heads={heads}")
         self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries,
-                           distance_bias=bool(distance_bias))
+                           distance_bias=bool(distance_bias), relative_values=bool(relative_values))
         self.distance_bias = bool(distance_bias)
+        self.relative_values = bool(relative_values)
         head_dim = d_model // heads
+        # with relative_values, OFFSET of each head's value dimensions are [p, 1] (see forward)
+        self.value_dim = head_dim - (OFFSET if self.relative_values else 0)
+        if self.value_dim < 1:
+            raise ValueError(f"d_model: {d_model} / heads={heads} leaves no learned value dimension with relative_values")
         # with the distance bias, GEOMETRY of each head's query/key dimensions are the fixed
         # [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1] (see forward) and the learned part is narrower
         self.key_dim = head_dim - (GEOMETRY if self.distance_bias else 0)
@@ -78,7 +92,7 @@ class RecalEncoder(nn.Module):
         self.query_identity = nn.Parameter(torch.randn(n_queries, d_model) * 0.1)
         # One fused projection for K and V of the points; Q from the queries.
         self.q_proj = nn.Linear(d_model, heads * self.key_dim)
-        self.kv_proj = nn.Linear(d_model, heads * self.key_dim + d_model)
+        self.kv_proj = nn.Linear(d_model, heads * (self.key_dim + self.value_dim))
         self.out_proj = nn.Linear(d_model, d_model)
         self.sink = nn.Parameter(torch.randn(1, d_model) * 0.1)
         self.ffn = mlp([d_model, 2 * d_model, d_model])
@@ -107,13 +121,17 @@ class RecalEncoder(nn.Module):
         kv_bias = torch.addmv(self.kv_proj.bias, self.kv_proj.weight, last.bias)
         hidden = F.elu(F.linear(points, first.weight, first.bias))        # (B, N, d)
         q = self.query_mlp(queries) + self.query_identity                 # (B, M, d)
-        split = (self.heads * self.key_dim, self.d_model)
+        split = (self.heads * self.key_dim, self.heads * self.value_dim)
         k, v = F.linear(hidden, kv_weight, kv_bias).split(split, dim=-1)
         sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
-        k = torch.cat([k, sink_k.expand(b, 1, -1)], dim=1)                # (B, N+1, d)
+        k = torch.cat([k, sink_k.expand(b, 1, -1)], dim=1)                # (B, N+1, H * key_dim)
         v = torch.cat([v, sink_v.expand(b, 1, -1)], dim=1)
         qh = self._heads(F.linear(q, self.q_proj.weight, self.q_proj.bias))
         kh, vh = self._heads(k), self._heads(v)
+        if self.relative_values:  # [p, 1] per head; the sink's [0, 0, 0, 0] (masked points get no weight)
+            pa = torch.cat([points, torch.ones_like(points[..., :1])], -1)
+            pa = torch.cat([pa, pa.new_zeros(b, 1, OFFSET)], dim=1)           # (B, N+1, OFFSET)
+            vh = torch.cat([vh, pa.unsqueeze(1).expand(-1, self.heads, -1, -1)], -1)
         valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
         attn_mask = valid[:, None, None, :]                               # (B, 1, 1, N+1)
         scale = None
@@ -138,8 +156,12 @@ class RecalEncoder(nn.Module):
             ctx = weights @ vh
         else:
             ctx = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask, scale=scale)
+        if self.relative_values:  # (centroid, w) -> (centroid - w x_i, w): the offset to what each head sees
+            centroid, w = ctx[..., -OFFSET:-1], ctx[..., -1:]
+            offset = centroid - w * queries.unsqueeze(1)
+            ctx = torch.cat([ctx[..., :-OFFSET], offset, w], -1)
         ctx = ctx.transpose(1, 2).reshape(b, self.n_queries, self.d_model)
-        z = q + F.linear(ctx, self.out_proj.weight, self.out_proj.bias)
+        z = q + self.out_proj(ctx)
         z = z + self.ffn(self.norm(z))
         z = self.compress_query(z) * qmask.unsqueeze(-1)                  # masked queries -> 0
         flat = torch.cat([z, qmask.unsqueeze(-1).to(z.dtype)], dim=-1).reshape(b, -1)
@@ -154,3 +176,26 @@ class RecalEncoder(nn.Module):
         Rows of masked queries are zero."""
         _, w = self.forward(points, points_mask, queries, query_mask, return_attention=True)
         return w.mean(dim=1) * query_mask.bool().unsqueeze(-1)
+
+
+def add_relative_values(state: dict[str, torch.Tensor], config: dict, prefix: str = "") -> dict[str, torch.Tensor]:
+    """The weights of an encoder without ``relative_values`` (``state``, its ``config``) for one
+    with them: each head keeps its first learned value dimensions, and the output projection's
+    columns that will read the offsets start at zero, so the new encoder starts as the old one
+    less 4 value dimensions per head and learns from there what the offsets add. prefix: the
+    encoder's key prefix in a policy's state dict (``"encoder."``)."""
+    if config.get("relative_values"):
+        raise ValueError("config: this encoder already has relative_values")
+    heads, d_model = int(config["heads"]), int(config["d_model"])
+    head_dim = d_model // heads
+    key_rows = heads * (head_dim - (GEOMETRY if config.get("distance_bias", False) else 0))
+    keep = torch.ones(d_model, dtype=torch.bool).view(heads, head_dim)
+    keep[:, head_dim - OFFSET:] = False
+    out = dict(state)
+    rows = torch.cat([torch.ones(key_rows, dtype=torch.bool), keep.flatten()])
+    for name in ("kv_proj.weight", "kv_proj.bias"):
+        out[prefix + name] = state[prefix + name][rows].clone()
+    weight = state[prefix + "out_proj.weight"].clone()
+    weight[:, ~keep.flatten()] = 0.0
+    out[prefix + "out_proj.weight"] = weight
+    return out

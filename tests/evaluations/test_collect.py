@@ -109,6 +109,20 @@ def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, dist
     torch.testing.assert_close(StudentAdapter.load(str(tuned)).policy.normalizer.mean, start)   # kept from init
 
 
+def test_init_with_relative_values_grows_a_plain_student(data, distilled, tmp_path):
+    """--init a plain RECAL student --relative-values: the new student has the offset values
+    and starts from the plain one's weights (its point MLP copied)."""
+    out, _ = data
+    _, export = distilled
+    run, grown = tmp_path / "rel", tmp_path / "rel.pt"
+    assert main(["distill", "--data", str(out), "--init", str(export), "--relative-values", "--out", str(run),
+                 "--iterations", "1", "--batch-size", "2", "--lr", "1e-9", "--lr-min", "1e-9",
+                 "--export", str(grown)]) == 0
+    plain, rel = StudentAdapter.load(str(export)).policy, StudentAdapter.load(str(grown)).policy
+    assert rel.encoder.relative_values and not plain.encoder.relative_values
+    torch.testing.assert_close(rel.encoder.point_mlp[0].weight, plain.encoder.point_mlp[0].weight, atol=1e-6, rtol=0)
+
+
 def test_workers_write_their_own_shards_and_a_resume_with_other_workers_skips_done_episodes(tmp_path):
     run_collect("reach", "easy", 2, seed=4, workers=2, out=tmp_path, progress=False)
     manifest = load_manifest(str(tmp_path))
