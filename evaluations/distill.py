@@ -57,11 +57,13 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
                 argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
                 init: str | None = None, distance_bias: bool = True, relative_values: bool = False,
+                previous_input: bool = False,
                 stationary_base_weight: float = 10.0,
                 barrier_weight: float = 0.0, barrier_margin: float = 0.0) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
-    blind_input: the student reads the blind IK command (``RecurrentPolicy``); init: a student
+    blind_input, previous_input: the student reads the blind IK command, the previous executed
+    command (``RecurrentPolicy``); init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
     distance_bias, relative_values: the RECAL encoder's attention locality bias and offset values
     (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin: the
@@ -117,7 +119,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         else:
             kwargs = ({"distance_bias": bool(distance_bias), "relative_values": bool(relative_values)}
                       if encoder == "recal" else None)
-            policy = RecurrentPolicy(encoder, blind_input=blind_input, encoder_kwargs=kwargs)
+            policy = RecurrentPolicy(encoder, blind_input=blind_input, encoder_kwargs=kwargs,
+                                     previous_input=previous_input)
         trainer = DistillationTrainer(policy, dataset, config, log_dir=str(out_dir))
     start = trainer.iteration
     metrics = trainer.learn(iterations - start) if iterations > start else {}

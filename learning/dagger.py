@@ -8,6 +8,7 @@ with what the simulator gave it. Each step
     weight = label_weight(blind, label)                            emphasis on corrections
     barrier = barrier_record(*teacher_rows(info), label, K)     with a writer's barrier_rows K
     act    = teacher's c^tea with probability beta, else the student's c^
+    record   the step, with the executed command (``act``)
 
 so the data covers the states the student itself visits (beta = 1: plain behaviour cloning
 of the teacher; anneal beta toward 0 over collection rounds). Both adapters are reset at
@@ -136,15 +137,18 @@ class DAggerCollector:
             if self._executed is not None:
                 self.remember.executed(self._executed)
             seen = self.remember.observe(observation)
-        self.writer.add(seen, command, label.as_vector(), label_weight(blind, label.as_vector()), blind, barrier)
         if self.student is None or self.rng.random() < self.beta:
             if self.student is not None:
                 self.student.adapt(seen, command, None)   # keep its recurrent state in step
+                if hasattr(self.student, "executed"):
+                    self.student.executed(label)          # ... and its previous command the one executed
             self._executed = label
-            return label
-        self._executed_student = self.student.adapt(seen, command, None)[0]
-        self._executed = self._executed_student
-        return self._executed_student
+        else:
+            self._executed_student = self.student.adapt(seen, command, None)[0]
+            self._executed = self._executed_student
+        self.writer.add(seen, command, label.as_vector(), label_weight(blind, label.as_vector()), blind, barrier,
+                        executed=self._executed.as_vector())
+        return self._executed
 
     def end_episode(self) -> None:
         self.writer.end_episode()

@@ -35,15 +35,16 @@ from torch.utils.data import Dataset
 
 from recal.digit.types import Command, Observation
 
-from .features import WBC_DIM, observation_arrays
+from .features import PREVIOUS_KEY, WBC_DIM, hold_vector, observation_arrays
 
 FORMAT = "recal-distill-shards"
 FORMAT_VERSION = 1
 #: Per-step tensors of a shard (besides the feature dict): teacher label c^tea (12), the
-#: per-component loss weight (12), the blind (IK-only) command (12, NaN when not given), and
-#: the shard-local episode index of the step. Writers with ``barrier_rows`` K > 0 also store
+#: per-component loss weight (12), the blind (IK-only) command (12, NaN when not given), the
+#: command executed at the step (12, NaN when not given; shards from before it lack the key),
+#: and the shard-local episode index of the step. Writers with ``barrier_rows`` K > 0 also store
 #: ``barrier`` (K, 13): the teacher's barrier rows on the command (see ``barrier_record``).
-LABEL_KEYS = ("label", "weight", "blind")
+LABEL_KEYS = ("label", "weight", "blind", "executed")
 #: An unused barrier slot: 0 . c <= 1, met by every command.
 INACTIVE_ROW = (0.0,) * WBC_DIM + (1.0,)
 BARRIER_WIDTH = WBC_DIM + 1
@@ -154,11 +155,12 @@ class ShardWriter:
             raise ValueError(f"episode_id: {eid!r} is already written")
         self._current = _Episode(eid, str(task), str(level), int(seed), self.teacher if teacher is None else teacher, [])
 
-    def add(self, observation: Observation, command: Command, label, weight=1.0, blind=None, barrier=None) -> None:
+    def add(self, observation: Observation, command: Command, label, weight=1.0, blind=None, barrier=None,
+            executed=None) -> None:
         """One step: the student's observation and command, the teacher's WBC command vector
-        ``label`` (12,), a loss weight (scalar or (12,)), optionally the blind command (12,) and,
-        for a writer with ``barrier_rows`` K, the step's barrier rows (K, 13) (``barrier_record``;
-        None: no row this step)."""
+        ``label`` (12,), a loss weight (scalar or (12,)), optionally the blind command (12,),
+        for a writer with ``barrier_rows`` K the step's barrier rows (K, 13) (``barrier_record``;
+        None: no row this step), and the command executed at this step (12,)."""
         if self._current is None:
             raise RuntimeError("add: no episode begun (call begin_episode)")
         rec = observation_arrays(observation, command)
@@ -176,7 +178,10 @@ class ShardWriter:
             self.manifest["n_points"] = rec["points"].shape[0]
         elif rec["points"].shape[0] != n:
             raise ValueError(f"points: this data set has N = {n} points per step, got {rec['points'].shape[0]}")
-        rec.update(label=label, weight=weight, blind=blind)
+        executed = np.full(WBC_DIM, np.nan, np.float32) if executed is None else np.asarray(executed, np.float32)
+        if executed.shape != (WBC_DIM,):
+            raise ValueError(f"executed: expected shape ({WBC_DIM},), got {executed.shape}")
+        rec.update(label=label, weight=weight, blind=blind, executed=executed)
         if self.barrier_rows:
             k = self.barrier_rows
             barrier = barrier_record(None, None, label, k) if barrier is None else np.asarray(barrier, dtype=np.float32)
@@ -378,7 +383,10 @@ class ChunkDataset(Dataset):
     Keys: the feature dict, ``label`` (T, 12), ``weight`` (T, 12), ``blind`` (T, 12), ``mask``
     (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
     ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh), and
-    ``barrier`` (T, K, 13) when any folder recorded K barrier rows (steps without: inactive rows).
+    ``barrier`` (T, K, 13) when any folder recorded K barrier rows (steps without: inactive rows),
+    and ``previous`` (T, 12): the command executed at the step before (an episode's first step:
+    ``hold_vector``), from the shard's ``executed`` rows, or from its labels where the folder's
+    ``manifest.json`` says the teacher acted in every collection (NaN where neither says).
     data_dir: a folder or a list of folders (``load_manifest``); max_open_shards bounds how
     many memory-mapped shards stay open.
     """
@@ -400,6 +408,7 @@ class ChunkDataset(Dataset):
                 self.index.append((ei, c, e["start"] + s, min(self.chunk_len, e["length"] - s)))
             self.episode_chunks.append(chunks)
         self._open: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
+        self._teacher_acted: dict[str, bool] = {}
 
     def manifest_hash(self) -> str:
         return manifest_hash(self.manifest)
@@ -442,6 +451,35 @@ class ChunkDataset(Dataset):
         mask = torch.zeros(t, dtype=torch.bool)
         mask[:n] = True
         out["mask"] = mask
+        out.pop("executed", None)
+        out[PREVIOUS_KEY] = self._previous(shard, self.episodes[ei], c, start, n, t)
         out["episode"] = torch.tensor(ei)
         out["chunk"] = torch.tensor(c)
+        return out
+
+    def _acted_by_teacher(self, folder: str) -> bool:
+        """Whether every collection of ``folder`` had the teacher act (its labels are then the
+        executed commands)."""
+        if folder not in self._teacher_acted:
+            try:
+                with open(os.path.join(folder, "manifest.json")) as fh:
+                    runs = json.load(fh).get("collection") or []
+            except (OSError, ValueError):
+                runs = []
+            self._teacher_acted[folder] = bool(runs) and all(r.get("acting") == "teacher" for r in runs)
+        return self._teacher_acted[folder]
+
+    def _previous(self, shard: dict, episode: dict, c: int, start: int, n: int, t: int) -> torch.Tensor:
+        """(t, 12): the executed command of the step before each of the chunk's n steps."""
+        executed = shard.get("executed")
+        if executed is None or not torch.isfinite(executed[start - (c > 0): start + n - 1]).all():
+            executed = shard["label"] if self._acted_by_teacher(episode.get("dir", self.data_dir)) else None
+        if executed is None:
+            return torch.full((t, WBC_DIM), float("nan"))
+        out = torch.zeros(t, WBC_DIM)                # padding rows: zeros (masked in the loss)
+        if c == 0:
+            out[0] = torch.from_numpy(hold_vector(shard["proprio"][start].numpy(), float(shard["command"][start][3])))
+            out[1:n] = executed[start: start + n - 1]
+        else:
+            out[:n] = executed[start - 1: start + n - 1]
         return out

@@ -10,7 +10,10 @@ commanded (v, omega, eta), and for the arms either the blind pipeline's IK solut
 joints (``blind_input=False``, the first students: the head then has to learn the IK of the
 hand targets too). In free space the teacher passes the blind command through, so the head
 only learns the corrections. The head starts near zero, so an untrained student behaves like
-the blind pipeline. ``residual=False`` predicts c^_t directly.
+the blind pipeline. ``residual=False`` predicts c^_t directly. With ``previous_input=True`` the
+command executed at the previous step is an input too and the base of the height and the arms:
+the analytic teachers integrate a plan (each label is their last command plus one safe step),
+which a student without it must infer from how the servoed arm lags.
 
 The three encoders share this wrapper; only ``encoder`` changes (paper, Baselines).
 """
@@ -23,7 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import BLIND_KEY, FEATURE_KEYS, FLAT_DIM, WBC_DIM, RunningNormalizer, blind_equivalent, flat_vector
+from .features import (BLIND_KEY, FEATURE_KEYS, FLAT_DIM, PREVIOUS_KEY, WBC_DIM, RunningNormalizer, blind_equivalent,
+                       flat_vector)
 from .pointnet_encoder import PointNetEncoder
 from .recal_encoder import RecalEncoder
 from .voxel_encoder import VoxelEncoder
@@ -49,18 +53,21 @@ class RecurrentPolicy(nn.Module):
 
     encoder: an encoder module (with ``name``, ``config``, ``out_dim``) or its name;
     proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM; blind_input:
-    read the blind WBC command (feature ``BLIND_KEY``) and add the head to its arm joints.
+    read the blind WBC command (feature ``BLIND_KEY``) and add the head to its arm joints;
+    previous_input: read the previous executed command (``PREVIOUS_KEY``) and add the head's
+    height and arms to it.
     """
 
     def __init__(self, encoder: nn.Module | str = "recal", proj_dim: int = 256, hidden_size: int = 256,
                  num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None,
-                 blind_input: bool = True):
+                 blind_input: bool = True, previous_input: bool = False):
         super().__init__()
         if isinstance(encoder, str):
             encoder = make_encoder(encoder, **(encoder_kwargs or {}))
         self.encoder = encoder
         self.blind_input = bool(blind_input)
-        flat_dim = FLAT_DIM + (8 if self.blind_input else 0)
+        self.previous_input = bool(previous_input)
+        flat_dim = FLAT_DIM + (8 if self.blind_input else 0) + (WBC_DIM if self.previous_input else 0)
         self.normalizer = RunningNormalizer(flat_dim)
         self.proj = nn.Linear(encoder.out_dim + flat_dim, proj_dim)
         self.lstm = nn.LSTM(proj_dim, hidden_size, num_layers=num_layers, batch_first=True)
@@ -69,7 +76,7 @@ class RecurrentPolicy(nn.Module):
         self.hidden_size, self.num_layers = hidden_size, num_layers
         self._spec = dict(encoder=encoder.name, encoder_kwargs=dict(encoder.config), proj_dim=proj_dim,
                           hidden_size=hidden_size, num_layers=num_layers, residual=self.residual,
-                          blind_input=self.blind_input)
+                          blind_input=self.blind_input, previous_input=self.previous_input)
         # Small head: an untrained residual student starts at the blind-equivalent command.
         nn.init.normal_(self.head.weight, std=0.01)
         nn.init.zeros_(self.head.bias)
@@ -89,11 +96,11 @@ class RecurrentPolicy(nn.Module):
     @property
     def feature_keys(self) -> tuple[str, ...]:
         """The feature-dict keys this policy reads."""
-        return FEATURE_KEYS + ((BLIND_KEY,) if self.blind_input else ())
+        return FEATURE_KEYS + ((BLIND_KEY,) if self.blind_input else ()) + ((PREVIOUS_KEY,) if self.previous_input else ())
 
     def flat_inputs(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The un-normalised flat vector (..., normaliser dim) this policy reads."""
-        return flat_vector(batch, self.blind_input)
+        return flat_vector(batch, self.blind_input, self.previous_input)
 
     def initial_hidden(self, batch_size: int, device=None) -> Hidden:
         shape = (self.num_layers, batch_size, self.hidden_size)
@@ -121,7 +128,7 @@ class RecurrentPolicy(nn.Module):
 
     def _output(self, y: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         out = self.head(y)
-        return out + blind_equivalent(batch, self.blind_input) if self.residual else out
+        return out + blind_equivalent(batch, self.blind_input, self.previous_input) if self.residual else out
 
     def forward(self, batch: dict[str, torch.Tensor], hidden: Hidden | None = None,
                 reset: torch.Tensor | None = None, return_attention: bool = False):

@@ -50,7 +50,7 @@ from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedS
 from recal.digit.wbc import ServoWBCConfig
 
 from .distill import load_checkpoint, subsample_points
-from .features import ARM_SLICE, step_features
+from .features import ARM_SLICE, hold_vector, step_features
 from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
 
@@ -163,7 +163,11 @@ class StudentAdapter:
     def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, dict[str, Any]]:
         info: dict[str, Any] = {"fallback": False}
         blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
-        features = step_features(observation, command, blind)
+        previous = None
+        if self.policy.previous_input:
+            previous = (self._sent.as_vector() if self._sent is not None
+                        else hold_vector(observation.joint_pos, command.eta))
+        features = step_features(observation, command, blind, previous)
         if self.points is not None and features["points"].shape[1] > self.points:
             features = subsample_points(features, self.points, self._point_rng)
             info["points"] = features["points"][0].numpy()  # what it read

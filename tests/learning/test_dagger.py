@@ -156,3 +156,29 @@ def test_with_a_cloud_memory_the_data_and_the_student_see_the_points_the_execute
     np.testing.assert_allclose(recorded, [[x, 0.2, z]], atol=1e-5)
     assert z > 0.12
     np.testing.assert_allclose(student.clouds[5], recorded)                 # the student saw the same cloud
+
+
+class RecordingStudent(SpyStudent):
+    """A student that is told what was executed (as ``StudentAdapter.executed``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.told = []
+
+    def executed(self, command):
+        self.told.append(float(command.v[0]))
+
+
+def test_the_executed_command_is_recorded_and_a_student_is_told_the_teachers(tmp_path, make_command):
+    student = RecordingStudent()
+    dagger = DAggerCollector(BrakingTeacher(), ShardWriter(str(tmp_path)), student, beta=0.5,
+                             rng=np.random.default_rng(3))
+    obs = synthetic_observation(16)
+    dagger.begin_episode(obs, "ep")
+    acts = [dagger.step(obs, make_command(vx=0.8), privileged=None).as_vector() for _ in range(12)]
+    dagger.end_episode()
+    dagger.writer.close()
+    item = ChunkDataset(str(tmp_path))[0]
+    np.testing.assert_allclose(item["previous"][1:12].numpy(), np.array(acts[:11]), rtol=1e-6)
+    teacher_steps = [k for k, a in enumerate(acts) if abs(a[0] - 0.4) < 1e-9]
+    assert 0 < len(teacher_steps) < 12 and student.told == [0.4] * len(teacher_steps)

@@ -81,6 +81,31 @@ def test_the_blind_input_student_adds_its_arm_head_to_the_blind_ik_solution(make
         policy.step(nan)
 
 
+def test_the_previous_input_student_adds_its_height_and_arm_head_to_the_previous_command(make_batch):
+    """previous_input: the executed command of the step before is read and is the residual's
+    base for the height and the arms (the base velocity stays on the upstream command)."""
+    batch = make_batch(b=2, n=30)
+    batch["previous"] = torch.randn(2, 12)
+    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=32, heads=4),
+                             previous_input=True).eval()
+    assert policy.feature_keys[-1] == "previous" and policy.normalizer.dim == small_policy().normalizer.dim + 12
+    torch.nn.init.zeros_(policy.head.weight)
+    with torch.no_grad():
+        out, _ = policy.step(batch)
+        torch.testing.assert_close(out[:, 3:], batch["previous"][:, 3:])
+        torch.testing.assert_close(out[:, :3], batch["command"][:, :3])
+        changed = dict(batch, previous=batch["previous"] + 1.0)
+        torch.nn.init.normal_(policy.head.weight, std=0.01)   # it is an input too, not only the base:
+        a, b = policy.step(batch)[0], policy.step(changed)[0]
+        assert not torch.allclose(a[:, :3], b[:, :3], atol=1e-6)
+    assert RecurrentPolicy.from_spec(policy.spec()).previous_input
+    assert not RecurrentPolicy.from_spec({k: v for k, v in policy.spec().items() if k != "previous_input"}).previous_input
+    with pytest.raises(ValueError, match="previous"):
+        policy.step({k: v for k, v in batch.items() if k != "previous"})
+    with pytest.raises(ValueError, match="previous"):
+        policy.step(dict(batch, previous=torch.full_like(batch["previous"], float("nan"))))
+
+
 def test_command_vector_layout():
     cmd = Command((0.4, -0.1), 0.2, 0.95, (0.3, -0.2, 0.1), (0.3, 0.2, -0.1), True)
     np.testing.assert_allclose(command_vector(cmd), [0.4, -0.1, 0.2, 0.95, 0.3, -0.2, 0.1, 0.3, 0.2, -0.1, 1.0], rtol=1e-6)

@@ -255,3 +255,28 @@ def test_the_committed_dagger_checkpoint_loads_with_the_commands_that_made_it(ma
     adapter.reset(obs)
     out, info = adapter.adapt(obs, make_command())
     assert np.all(np.isfinite(out.as_vector())) and not info["fallback"]
+
+
+def test_a_previous_input_student_reads_the_hold_command_first_then_what_was_executed(make_command, monkeypatch):
+    from recal.learning import student as student_module
+    from recal.learning.features import hold_vector
+
+    adapter = StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, previous_input=True,
+                                             encoder_kwargs=dict(d_model=32, heads=4)))
+    seen = []
+    real = student_module.step_features
+    monkeypatch.setattr(student_module, "step_features",
+                        lambda *a: seen.append(a[3]) or real(*a))
+    obs = synthetic_observation(20)
+    adapter.reset(obs)
+    first, _ = adapter.adapt(obs, make_command())
+    np.testing.assert_array_equal(seen[0], hold_vector(obs.joint_pos, make_command().eta))
+    adapter.adapt(obs, make_command())
+    np.testing.assert_allclose(seen[1], first.as_vector())
+    shielded = WBCCommand((0.0, 0.0), 0.0, 0.9, obs.joint_pos[12:20])
+    adapter.executed(shielded)                        # a filter changed the command
+    adapter.adapt(obs, make_command())
+    np.testing.assert_allclose(seen[2], shielded.as_vector())
+    adapter.reset(obs)
+    adapter.adapt(obs, make_command())
+    np.testing.assert_array_equal(seen[3], seen[0])
