@@ -20,6 +20,12 @@ in which the student's command was executed, a teacher with a ``sync(observation
 privileged)`` method is told the executed command and re-plans from the measured state, so
 each label is the teacher's action from the state in the data.
 
+``plan_from`` says which state that is: "measured" (the measured joints and height) or
+"executed" (the command the student sent, as if the teacher had: the label is then that command
+plus one safe step, consistent with teacher-acted data, where the label is the executed command
+and the next label continues from it). The default takes "executed" for a student that reads
+the previous command (``previous_input``), else "measured".
+
 Remembered clouds (``remember``, a ``RememberedCloud``): the recorded observation and the
 student's carry the current plus the remembered points, moved by the odometry of the commands
 executed (teacher's or student's, whichever acted); the teacher and the blind pipeline read the
@@ -95,9 +101,16 @@ class DAggerCollector:
 
     def __init__(self, teacher: CommandAdapter, writer: ShardWriter, student: CommandAdapter | None = None,
                  beta: float = 0.0, blind_fn: Callable[[Observation, Command], WBCCommand] = hold_arms_blind,
-                 rng: np.random.Generator | None = None, remember: RememberedCloud | None = None):
+                 rng: np.random.Generator | None = None, remember: RememberedCloud | None = None,
+                 plan_from: str | None = None):
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
+        if plan_from is None:  # a student that reads the previous command learns labels planned from it
+            previous_input = getattr(getattr(student, "policy", None), "previous_input", False)
+            plan_from = "executed" if previous_input else "measured"
+        if plan_from not in ("measured", "executed"):
+            raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
+        self.plan_from = plan_from
         self.teacher, self.student, self.writer = teacher, student, writer
         self.beta = 1.0 if student is None else float(beta)
         self.blind_fn = blind_fn
@@ -124,7 +137,10 @@ class DAggerCollector:
     def step(self, observation: Observation, command: Command, privileged: PrivilegedScene) -> WBCCommand:
         """Label and record this step; return the command to execute."""
         if self._executed_student is not None and hasattr(self.teacher, "sync"):
-            self.teacher.sync(observation, self._executed_student, privileged)
+            if self.plan_from == "executed":
+                self.teacher.sync(observation, self._executed_student, privileged, plan_from="executed")
+            else:
+                self.teacher.sync(observation, self._executed_student, privileged)
         self._executed_student = None
         label, info = self.teacher.adapt(observation, command, privileged)
         blind = self.blind_fn(observation, command).as_vector()

@@ -91,11 +91,16 @@ class LocomotionTeacher:
         self.previous = np.zeros(3)
         self.arms = observation.joint_pos[12:].copy()
 
-    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None) -> None:
-        """Plan the next label from the state another policy drove to (DAgger): the arm plan
-        restarts at the measured joints and the base rate limit at the executed command."""
+    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None,
+             plan_from: str = "measured") -> None:
+        """Plan the next label from the state another policy drove to (DAgger): the base rate
+        limit restarts at the executed command, the arm plan at the measured joints
+        (plan_from "measured") or at the executed arm targets ("executed"; see
+        ``AnalyticReachTeacher.sync``)."""
         del privileged
-        self.arms = observation.joint_pos[12:].copy()
+        if plan_from not in ("measured", "executed"):
+            raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
+        self.arms = (executed.u if plan_from == "executed" else observation.joint_pos[12:]).copy()
         self.previous = np.array([*executed.v, executed.omega], dtype=float)
 
     def _pushed_targets(self, q_pin: np.ndarray, targets: np.ndarray, obstacles) -> np.ndarray:

@@ -60,12 +60,22 @@ class AnalyticReachTeacher:
         self.height = None
         self.plan = observation.joint_pos.copy()
 
-    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None) -> None:
-        """Plan the next label from the state another policy drove to (DAgger): the arm plan
-        restarts at the measured joints and the height at the measured pelvis height (the
-        executed height command without the privileged pose)."""
+    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None,
+             plan_from: str = "measured") -> None:
+        """Plan the next label from the state another policy drove to (DAgger). plan_from
+        "measured": the arm plan restarts at the measured joints and the height at the measured
+        pelvis height (the executed height command without the privileged pose); "executed":
+        at the executed command's arm targets and height, as if this teacher had sent it (the
+        label is then that command plus one safe step, what a ``previous_input`` student reads;
+        an arm lagging it by more than ``resync`` is still re-planned from where it is)."""
         self.plan = observation.joint_pos.copy()
-        self.height = float(privileged.base_pose[2]) if privileged is not None else float(executed.eta)
+        if plan_from == "executed":
+            self.plan[12:] = executed.u
+            self.height = float(executed.eta)
+        elif plan_from == "measured":
+            self.height = float(privileged.base_pose[2]) if privileged is not None else float(executed.eta)
+        else:
+            raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:

@@ -1,6 +1,7 @@
 """DAgger collection: the teacher labels every step, the student acts, data lands in shards."""
 
 import numpy as np
+import pytest
 
 from recal.digit import WBCCommand
 from recal.learning import ChunkDataset, DAggerCollector, ShardWriter, StudentAdapter, RecurrentPolicy, synthetic_observation
@@ -182,3 +183,48 @@ def test_the_executed_command_is_recorded_and_a_student_is_told_the_teachers(tmp
     np.testing.assert_allclose(item["previous"][1:12].numpy(), np.array(acts[:11]), rtol=1e-6)
     teacher_steps = [k for k, a in enumerate(acts) if abs(a[0] - 0.4) < 1e-9]
     assert 0 < len(teacher_steps) < 12 and student.told == [0.4] * len(teacher_steps)
+
+
+def test_the_analytic_teachers_can_replan_from_the_executed_command():
+    from recal.digit import DigitKinematics
+    from recal.teachers.locomotion import LocomotionTeacher
+    from recal.teachers.reach import AnalyticReachTeacher
+
+    kin = DigitKinematics()
+    obs = synthetic_observation(16)
+    moved = synthetic_observation(16, np.random.default_rng(5))
+    executed = WBCCommand((0.3, -0.1), 0.2, 0.93, moved.joint_pos[12:20] + 0.05)
+    reach = AnalyticReachTeacher(kin)
+    reach.reset(obs)
+    reach.sync(moved, executed, None, plan_from="executed")
+    np.testing.assert_array_equal(reach.plan[:12], moved.joint_pos[:12])
+    np.testing.assert_array_equal(reach.plan[12:], executed.u)
+    assert reach.height == 0.93
+    loco = LocomotionTeacher(kin)
+    loco.reset(obs)
+    loco.sync(moved, executed, plan_from="executed")
+    np.testing.assert_array_equal(loco.arms, executed.u)
+    for teacher in (reach, loco):
+        with pytest.raises(ValueError, match="plan_from"):
+            teacher.sync(moved, executed, None, plan_from="target")
+
+
+class PlanFromTeacher(PlanningTeacher):
+    def sync(self, observation, executed, privileged, plan_from="measured"):
+        self.synced.append(plan_from)
+
+
+def test_a_previous_input_student_gets_labels_planned_from_what_it_sent(tmp_path, make_command):
+    prev_student = StudentAdapter(RecurrentPolicy("voxel", proj_dim=32, hidden_size=32, previous_input=True,
+                                                  encoder_kwargs=dict(channels=(8, 8, 8))))
+    obs = synthetic_observation(16)
+    for student, expected in ((prev_student, "executed"), (SpyStudent(), "measured")):
+        teacher = PlanFromTeacher()
+        dagger = DAggerCollector(teacher, ShardWriter(str(tmp_path / expected)), student, beta=0.0)
+        assert dagger.plan_from == expected
+        dagger.begin_episode(obs, "ep")
+        for _ in range(3):
+            dagger.step(obs, make_command(), privileged=None)
+        assert teacher.synced == [expected] * 2
+    with pytest.raises(ValueError, match="plan_from"):
+        DAggerCollector(PlanFromTeacher(), ShardWriter(str(tmp_path / "x")), SpyStudent(), plan_from="target")
