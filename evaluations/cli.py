@@ -78,7 +78,8 @@ def _cmd_distill(args) -> int:
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
                          train_points=args.train_points, blind_input=args.blind_input, init=args.init,
                          distance_bias=args.distance_bias, relative_values=args.relative_values,
-                         previous_input=args.previous_input,
+                         previous_input=args.previous_input, previous_base=args.previous_base,
+                         previous_noise=args.previous_noise,
                          stationary_base_weight=args.stationary_base_weight,
                          barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
@@ -271,9 +272,14 @@ def build_parser() -> argparse.ArgumentParser:
                       help="recal encoder: each attention head adds a learned -s |p - x|^2 locality bias "
                            "(default; --no-distance-bias: the first RECAL students' plain dot-product attention)")
     dist.add_argument("--previous-input", action=argparse.BooleanOptionalAction, default=False,
-                      help="the student reads the command executed at the previous step and adds its height and "
-                           "arm head to it (the teachers' plan: a label is their last command plus one safe step); "
-                           "default off. DAgger data must record the executed command (recal collect does)")
+                      help="the student reads the command executed at the previous step (the teachers' plan: a "
+                           "label is their last command plus one safe step); default off. DAgger data must record "
+                           "the executed command (recal collect does)")
+    dist.add_argument("--previous-base", action=argparse.BooleanOptionalAction, default=False,
+                      help="with --previous-input: the head adds its height and arms to the previous command instead "
+                           "of the blind one (measured: the arms drift in closed loop)")
+    dist.add_argument("--previous-noise", type=float, default=0.0,
+                      help="std of Gaussian noise on the previous-command input in training (default 0)")
     dist.add_argument("--relative-values", action=argparse.BooleanOptionalAction, default=False,
                       help="recal encoder: each head's value also carries [p, 1], so it returns the offset from "
                            "the query to the points it attends to (RecalEncoder(relative_values=True); default off)")

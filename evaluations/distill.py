@@ -57,13 +57,14 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
                 argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
                 init: str | None = None, distance_bias: bool = True, relative_values: bool = False,
-                previous_input: bool = False,
+                previous_input: bool = False, previous_base: bool = False, previous_noise: float = 0.0,
                 stationary_base_weight: float = 10.0,
                 barrier_weight: float = 0.0, barrier_margin: float = 0.0) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
-    blind_input, previous_input: the student reads the blind IK command, the previous executed
-    command (``RecurrentPolicy``); init: a student
+    blind_input, previous_input, previous_base: the student reads the blind IK command, the
+    previous executed command, and adds its head to the latter (``RecurrentPolicy``);
+    previous_noise: ``DistillConfig.previous_noise``; init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
     distance_bias, relative_values: the RECAL encoder's attention locality bias and offset values
     (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin: the
@@ -103,7 +104,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
                                train_points=train_points, stationary_base_weight=stationary_base_weight,
-                               barrier_weight=barrier_weight, barrier_margin=barrier_margin)
+                               barrier_weight=barrier_weight, barrier_margin=barrier_margin,
+                               previous_noise=previous_noise)
         if init:
             ckpt = load_checkpoint(init)
             spec, state = ckpt["policy_spec"], ckpt["model"]
@@ -120,7 +122,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
             kwargs = ({"distance_bias": bool(distance_bias), "relative_values": bool(relative_values)}
                       if encoder == "recal" else None)
             policy = RecurrentPolicy(encoder, blind_input=blind_input, encoder_kwargs=kwargs,
-                                     previous_input=previous_input)
+                                     previous_input=previous_input, previous_base=previous_base)
         trainer = DistillationTrainer(policy, dataset, config, log_dir=str(out_dir))
     start = trainer.iteration
     metrics = trainer.learn(iterations - start) if iterations > start else {}

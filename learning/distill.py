@@ -134,7 +134,10 @@ class DistillConfig:
     the points' order and count, so the student still deploys on the full cloud);
     stationary_base_weight: factor on the base components' loss weights on steps whose command
     has v = omega = 0 (1: the paper's weighting alone); barrier_weight, barrier_margin: the
-    barrier term (module docstring; weight 0: the paper's loss alone)."""
+    barrier term (module docstring; weight 0: the paper's loss alone); previous_noise: standard
+    deviation of Gaussian noise added to the ``previous`` command input in training (a
+    previous-input student then cannot copy it and learns to correct from the observation;
+    0: none)."""
 
     batch_size: int = 16
     chunk_len: int = 64
@@ -154,6 +157,7 @@ class DistillConfig:
     stationary_base_weight: float = 10.0
     barrier_weight: float = 0.0
     barrier_margin: float = 0.0
+    previous_noise: float = 0.0
 
 
 class _CsvLog:
@@ -221,6 +225,9 @@ class DistillationTrainer:
         batch = {k: torch.stack([it[k] for it in items]) for k in items[0]}
         if self.config.train_points is not None:
             batch = subsample_points(batch, self.config.train_points, self._torch_rng)
+        if self.config.previous_noise > 0.0 and "previous" in batch:
+            noise = torch.randn(batch["previous"].shape, generator=self._torch_rng) * self.config.previous_noise
+            batch = dict(batch, previous=batch["previous"] + noise)
         return {k: v.to(self.config.device) for k, v in batch.items()}
 
     @torch.no_grad()

@@ -153,18 +153,18 @@ def blind_arms(batch: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 def blind_equivalent(batch: dict[str, torch.Tensor], blind_input: bool = False,
-                     previous_input: bool = False) -> torch.Tensor:
+                     previous_base: bool = False) -> torch.Tensor:
     """The command part a residual head adds to: (v, omega, eta) of c_t and arm joints.
 
     The base part is what a blind pipeline passes on. For the arms, ``blind_input=False``
     takes the current arm joints (a "hold the arms" zero: the student learns the IK of the
     hand targets itself); ``blind_input=True`` takes the blind IK solution, so in free space
     the residual is zero and the head learns only the teacher's corrections.
-    ``previous_input=True`` takes the height and the arm joints of the previous executed
+    ``previous_base=True`` takes the height and the arm joints of the previous executed
     command instead: the head then learns the teacher's step from its plan.
     """
     cmd = batch["command"]
-    if previous_input:
+    if previous_base:
         prev = previous_command(batch)
         return torch.cat([cmd[..., 0:3], prev[..., 3:]], dim=-1)
     arms = blind_arms(batch) if blind_input else batch["proprio"][..., ARM_SLICE]

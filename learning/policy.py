@@ -11,9 +11,10 @@ joints (``blind_input=False``, the first students: the head then has to learn th
 hand targets too). In free space the teacher passes the blind command through, so the head
 only learns the corrections. The head starts near zero, so an untrained student behaves like
 the blind pipeline. ``residual=False`` predicts c^_t directly. With ``previous_input=True`` the
-command executed at the previous step is an input too and the base of the height and the arms:
-the analytic teachers integrate a plan (each label is their last command plus one safe step),
-which a student without it must infer from how the servoed arm lags.
+command executed at the previous step is an input too: the analytic teachers integrate a plan
+(each label is their last command plus one safe step), which a student without it must infer
+from how the servoed arm lags. ``previous_base=True`` also makes it the base of the height and
+the arms (the head then learns the teacher's step; measured: the arms drift, see the README).
 
 The three encoders share this wrapper; only ``encoder`` changes (paper, Baselines).
 """
@@ -54,19 +55,22 @@ class RecurrentPolicy(nn.Module):
     encoder: an encoder module (with ``name``, ``config``, ``out_dim``) or its name;
     proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM; blind_input:
     read the blind WBC command (feature ``BLIND_KEY``) and add the head to its arm joints;
-    previous_input: read the previous executed command (``PREVIOUS_KEY``) and add the head's
-    height and arms to it.
+    previous_input: read the previous executed command (``PREVIOUS_KEY``); previous_base: add the
+    head's height and arms to it.
     """
 
     def __init__(self, encoder: nn.Module | str = "recal", proj_dim: int = 256, hidden_size: int = 256,
                  num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None,
-                 blind_input: bool = True, previous_input: bool = False):
+                 blind_input: bool = True, previous_input: bool = False, previous_base: bool = False):
         super().__init__()
         if isinstance(encoder, str):
             encoder = make_encoder(encoder, **(encoder_kwargs or {}))
         self.encoder = encoder
         self.blind_input = bool(blind_input)
         self.previous_input = bool(previous_input)
+        if previous_base and not self.previous_input:
+            raise ValueError("previous_base: needs previous_input")
+        self.previous_base = bool(previous_base)
         flat_dim = FLAT_DIM + (8 if self.blind_input else 0) + (WBC_DIM if self.previous_input else 0)
         self.normalizer = RunningNormalizer(flat_dim)
         self.proj = nn.Linear(encoder.out_dim + flat_dim, proj_dim)
@@ -76,7 +80,8 @@ class RecurrentPolicy(nn.Module):
         self.hidden_size, self.num_layers = hidden_size, num_layers
         self._spec = dict(encoder=encoder.name, encoder_kwargs=dict(encoder.config), proj_dim=proj_dim,
                           hidden_size=hidden_size, num_layers=num_layers, residual=self.residual,
-                          blind_input=self.blind_input, previous_input=self.previous_input)
+                          blind_input=self.blind_input, previous_input=self.previous_input,
+                          previous_base=self.previous_base)
         # Small head: an untrained residual student starts at the blind-equivalent command.
         nn.init.normal_(self.head.weight, std=0.01)
         nn.init.zeros_(self.head.bias)
@@ -89,6 +94,7 @@ class RecurrentPolicy(nn.Module):
     def from_spec(cls, spec: dict[str, Any]) -> "RecurrentPolicy":
         spec = dict(spec)
         spec.setdefault("blind_input", False)   # checkpoints from before the blind input
+        spec.setdefault("previous_base", spec.get("previous_input", False))  # the first previous-input students
         if spec.get("encoder") == "recal":         # ... and from before the distance bias
             spec["encoder_kwargs"] = {"distance_bias": False, **(spec.get("encoder_kwargs") or {})}
         return cls(spec.pop("encoder"), encoder_kwargs=spec.pop("encoder_kwargs", None), **spec)
@@ -128,7 +134,7 @@ class RecurrentPolicy(nn.Module):
 
     def _output(self, y: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         out = self.head(y)
-        return out + blind_equivalent(batch, self.blind_input, self.previous_input) if self.residual else out
+        return out + blind_equivalent(batch, self.blind_input, self.previous_base) if self.residual else out
 
     def forward(self, batch: dict[str, torch.Tensor], hidden: Hidden | None = None,
                 reset: torch.Tensor | None = None, return_attention: bool = False):

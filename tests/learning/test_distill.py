@@ -140,3 +140,29 @@ def test_the_stationary_base_weight_enters_the_loss_and_old_checkpoints_resume_w
     del ckpt["config"]["stationary_base_weight"]
     torch.save(ckpt, tmp_path / "old.pt")
     assert DistillationTrainer.resume(str(tmp_path / "old.pt"), data).config.stationary_base_weight == 1.0
+
+
+def test_previous_noise_perturbs_only_the_previous_command_input():
+    from recal.learning.distill import DistillConfig, DistillationTrainer
+
+    class Data:
+        episode_chunks = [[0]]
+        barrier_rows = 0
+
+        def __len__(self):
+            return 1
+
+        def __getitem__(self, k):
+            return {"previous": torch.zeros(4, 12), "proprio": torch.zeros(4, 47), "mask": torch.ones(4, dtype=torch.bool)}
+
+        def manifest_hash(self):
+            return "x"
+
+    from recal.learning import RecurrentPolicy
+
+    policy = RecurrentPolicy("voxel", proj_dim=16, hidden_size=16, encoder_kwargs=dict(channels=(4, 4, 4)))
+    noisy = DistillationTrainer(policy, Data(), DistillConfig(batch_size=2, previous_noise=0.05, progress=False))
+    batch = noisy._next_batch()
+    assert 0.03 < float(batch["previous"].std()) < 0.07 and (batch["proprio"] == 0).all()
+    clean = DistillationTrainer(policy, Data(), DistillConfig(batch_size=2, progress=False))
+    assert (clean._next_batch()["previous"] == 0).all()
