@@ -73,6 +73,7 @@ class LocomotionTeacher:
         self.cache = PrivilegedCache()
         self.previous = np.zeros(3)
         self.arms = standing_configuration()[12:]
+        self.hold: np.ndarray | None = None  # the arm targets frozen arms keep
 
     def _build(self, held: np.ndarray) -> None:
         pair = (self.kin.model, self.kin.geometry)
@@ -90,13 +91,14 @@ class LocomotionTeacher:
         self.ik.reset(observation.joint_pos)
         self.previous = np.zeros(3)
         self.arms = observation.joint_pos[12:].copy()
+        self.hold = None
 
     def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None,
              plan_from: str = "measured") -> None:
         """Plan the next label from the state another policy drove to (DAgger): the base rate
         limit restarts at the executed command, the arm plan at the measured joints
         (plan_from "measured") or at the executed arm targets ("executed"; see
-        ``AnalyticReachTeacher.sync``)."""
+        ``AnalyticReachTeacher.sync``). Frozen arms keep the targets they froze at either way."""
         del privileged
         if plan_from not in ("measured", "executed"):
             raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
@@ -177,7 +179,12 @@ class LocomotionTeacher:
 
     def _arm_step(self, q: np.ndarray, command: Command, obstacles, info: dict) -> np.ndarray:
         """New arm joint targets (kept in ``self.arms``); returns the joint vector with them."""
-        if not (self.frozen_arms or command.frozen):
+        if self.frozen_arms or command.frozen:
+            if self.hold is None:  # frozen from this step on: hold the plan as it stands
+                self.hold = self.arms.copy()
+            self.arms = self.hold.copy()
+        else:
+            self.hold = None
             targets = self._pushed_targets(self.kin.to_pinocchio(q), np.stack([command.hand_left, command.hand_right]), obstacles)
             # Integrate the arm plan (see AnalyticReachTeacher); re-plan from the measured
             # arm if it lags far behind.

@@ -228,3 +228,20 @@ def test_a_previous_input_student_gets_labels_planned_from_what_it_sent(tmp_path
         assert teacher.synced == [expected] * 2
     with pytest.raises(ValueError, match="plan_from"):
         DAggerCollector(PlanFromTeacher(), ShardWriter(str(tmp_path / "x")), SpyStudent(), plan_from="target")
+
+
+@pytest.mark.parametrize("plan_from", ["measured", "executed"])
+def test_frozen_arms_keep_the_targets_they_froze_at_after_a_sync(plan_from, make_command):
+    from recal.digit import DigitKinematics
+    from recal.teachers.locomotion import LocomotionTeacher
+
+    loco = LocomotionTeacher(DigitKinematics(), frozen_arms=True)
+    obs = synthetic_observation(16)
+    loco.reset(obs)
+    held = loco._arm_step(obs.joint_pos, make_command(vx=0.5), None, {})[12:20].copy()
+    np.testing.assert_array_equal(held, obs.joint_pos[12:20])
+    drifted = synthetic_observation(16, np.random.default_rng(5))
+    loco.sync(drifted, WBCCommand((0.5, 0.0), 0.0, 1.0, drifted.joint_pos[12:20] + 0.2), plan_from=plan_from)
+    q = loco._arm_step(drifted.joint_pos, make_command(vx=0.5), None, {})
+    np.testing.assert_array_equal(q[12:20], held)
+    np.testing.assert_array_equal(q[:12], drifted.joint_pos[:12])
