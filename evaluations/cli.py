@@ -1,4 +1,4 @@
-"""The ``recal`` command: demo, eval, table, collect, distill, figures and bench."""
+"""The ``recal`` command: demo, eval, table, collect, distill, imitation, figures and bench."""
 
 from __future__ import annotations
 
@@ -84,6 +84,15 @@ def _cmd_distill(args) -> int:
                          barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
+    return 0
+
+
+def _cmd_imitation(args) -> int:
+    from recal.evaluations.imitation import imitation_error
+
+    data = [d.strip() for d in args.data.split(",") if d.strip()]
+    report = imitation_error(args.checkpoint, data, None if args.episodes == 0 else args.episodes, args.points)
+    print(json.dumps(report, indent=None if args.json else 2))
     return 0
 
 
@@ -299,6 +308,16 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--export", default=None,
                       help="also write a deployable copy (no optimiser state) here, with a json of the commands beside it")
     dist.set_defaults(func=_cmd_distill)
+
+    imi = sub.add_parser("imitation", help="a student's teacher-forced error against the labels of recorded data, "
+                                           "per task and level (and how the labels step and lead the arm), as JSON")
+    imi.add_argument("--checkpoint", required=True, help="a student checkpoint")
+    imi.add_argument("--data", required=True, help="a folder written by recal collect, or several, comma-separated")
+    imi.add_argument("--episodes", type=int, default=10, help="the first N episodes of each task and level (0: all)")
+    imi.add_argument("--points", type=int, default=None,
+                     help="cloud points read per step (default: the checkpoint's deployed count, else all)")
+    imi.add_argument("--json", action="store_true", help="compact single-line JSON")
+    imi.set_defaults(func=_cmd_imitation)
 
     fig = sub.add_parser("figures", help="figures from results")
     fig.add_argument("kind", choices=["forces", "attention"],

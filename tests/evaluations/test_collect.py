@@ -263,3 +263,48 @@ def test_collected_data_records_the_teachers_barrier_rows_and_its_labels_meet_th
 
 def test_the_cli_records_as_many_barrier_rows_as_run_collect_by_default():
     assert build_parser().parse_args(["collect", "--out", "x"]).barrier_rows == DEFAULT_BARRIER_ROWS
+
+
+def test_imitation_replays_an_episode_as_the_student_would_have_stepped_it(data, distilled):
+    """Teacher-forced over whole chunks with the state carried between them: the commands
+    equal the student stepping the recorded observations one by one."""
+    from recal.evaluations.imitation import episode_commands
+    from recal.learning.features import ARM_SLICE
+
+    out, _ = data
+    _, export = distilled
+    dataset = ChunkDataset(str(out))
+    assert len(dataset.episode_chunks[0]) > 1                  # the state crosses a chunk boundary
+    policy = StudentAdapter.load(str(export)).policy
+    run = episode_commands(policy, dataset, 0)
+    hidden, stepped = None, []
+    with torch.inference_mode():
+        for k in dataset.episode_chunks[0]:
+            item = dataset[k]
+            for t in range(int(item["mask"].sum())):
+                features = {key: v[t].unsqueeze(0) for key, v in item.items() if v.dim() > 1}
+                command, hidden = policy.step(features, hidden)
+                stepped.append(command[0].double().numpy())
+    from recal.learning.student import CommandLimits
+
+    np.testing.assert_allclose(run["command"], CommandLimits().clip(np.stack(stepped)), atol=1e-4)
+    length = load_manifest(str(out))["episodes"][0]["length"]
+    assert run["label"].shape == (length, 12) and run["arms"].shape == (length, 8)
+    np.testing.assert_array_equal(run["arms"][0], dataset[0]["proprio"][0, ARM_SLICE].double().numpy())
+
+
+def test_recal_imitation_reports_each_cell_of_the_data(data, distilled, capsys):
+    out, _ = data
+    _, export = distilled
+    assert main(["imitation", "--checkpoint", str(export), "--data", str(out), "--episodes", "0", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (cell,) = report["cells"]
+    assert cell == "reach/easy"
+    row = report["cells"][cell]
+    assert row["steps"] == load_manifest(str(out))["episodes"][0]["length"] and row["episodes"] == 1
+    for name in ("arm_error", "base_error", "omega_error", "height_error", "label_step", "plan_lead"):
+        assert 0.0 <= row[name]["median"] <= row[name]["p90"] and np.isfinite(row[name]["mean"])
+    assert row["arm_error"]["mean"] > 0.0                       # a 5-iteration student misses the labels
+    with pytest.raises(SystemExit) as exit_info:
+        main(["imitation", "--checkpoint", str(export), "--data", str(out), "--episodes", "-1"])
+    assert exit_info.value.code == 2
