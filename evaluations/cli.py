@@ -1,4 +1,4 @@
-"""The ``recal`` command: demo, eval, table, collect, distill, imitation, figures and bench."""
+"""The ``recal`` command: demo, eval, table, collect, distill, average, imitation, figures and bench."""
 
 from __future__ import annotations
 
@@ -84,6 +84,15 @@ def _cmd_distill(args) -> int:
                          barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
+    return 0
+
+
+def _cmd_average(args) -> int:
+    from recal.evaluations.distill import run_average
+
+    checkpoints = [c.strip() for c in args.checkpoints.split(",") if c.strip()]
+    record = run_average(checkpoints, args.export, argv=args.argv)
+    print(json.dumps({k: record[k] for k in ("export", "averaged_from")}, indent=2))
     return 0
 
 
@@ -308,6 +317,12 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--export", default=None,
                       help="also write a deployable copy (no optimiser state) here, with a json of the commands beside it")
     dist.set_defaults(func=_cmd_distill)
+
+    avg = sub.add_parser("average", help="average the weights of students fine-tuned from one another (SWA-style), "
+                                         "e.g. the rounds of one DAgger chain")
+    avg.add_argument("--checkpoints", required=True, help="student checkpoints, comma-separated")
+    avg.add_argument("--export", required=True, help="where to write the averaged student (a json of commands beside it)")
+    avg.set_defaults(func=_cmd_average)
 
     imi = sub.add_parser("imitation", help="a student's teacher-forced error against the labels of recorded data, "
                                            "per task and level (and how the labels step and lead the arm), as JSON")

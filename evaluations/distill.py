@@ -167,6 +167,32 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     return record
 
 
+def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None) -> dict:
+    """Write the weight average of ``checkpoints`` (``recal.learning.average_checkpoints``) to
+    ``export``, with a json beside it listing the commands of every input's chain and this one."""
+    import torch
+
+    from recal.learning import average_checkpoints
+
+    averaged = average_checkpoints(checkpoints)
+    commands: list[str] = []
+    for path in checkpoints:
+        for line in _init_commands(path):
+            if line not in commands:
+                commands.append(line)
+    command = "recal " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    commands.append(command)
+    os.makedirs(os.path.dirname(os.path.abspath(export)), exist_ok=True)
+    tmp = f"{export}.tmp.{os.getpid()}"
+    torch.save(averaged, tmp)
+    os.replace(tmp, export)
+    beside = Path(checkpoints[-1]).with_suffix(".json")   # the last one's distill record: its data, teachers
+    record = json.loads(beside.read_text()) if beside.is_file() else {}
+    record.update(commands=commands, averaged_from=list(checkpoints), command=command)
+    Path(export).with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
+    return {"export": export, **record}
+
+
 def _init_commands(init: str | None) -> list[str]:
     """The commands that produced an ``--init`` student (from the json beside it), so an
     exported fine-tuned student lists its whole chain."""

@@ -11,7 +11,8 @@ Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandA
 
 from .dagger import DAggerCollector, hold_arms_blind, teacher_rows
 from .dataset import ChunkDataset, ShardWriter, barrier_record, load_manifest, manifest_hash, merge_manifests
-from .distill import DistillConfig, DistillationTrainer, barrier_loss, cosine_lr, label_weight, load_checkpoint
+from .distill import (DistillConfig, DistillationTrainer, average_checkpoints, barrier_loss, cosine_lr, label_weight,
+                      load_checkpoint)
 from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
                        observation_arrays, step_features)
 from .pointnet_encoder import PointNetEncoder
@@ -44,6 +45,7 @@ __all__ = [
     "label_weight",
     "hold_arms_blind",
     "load_checkpoint",
+    "average_checkpoints",
     "load_manifest",
     "make_encoder",
     "manifest_hash",

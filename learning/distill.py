@@ -43,6 +43,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -364,6 +365,33 @@ def load_checkpoint(path: str, map_location: str = "cpu") -> dict:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
     return ckpt
+
+
+def average_checkpoints(paths: Sequence[str]) -> dict:
+    """One checkpoint whose weights are the mean of those at ``paths`` (weight averaging, as in
+    SWA): students of one architecture and one normaliser, e.g. the rounds of one DAgger chain
+    (``--init`` keeps the normaliser) or the periodic checkpoints of one run. Integer buffers
+    and every other field come from the last path; ``averaged_from`` lists the paths."""
+    if len(paths) < 2:
+        raise ValueError(f"checkpoints: expected at least two to average, got {len(paths)}")
+    ckpts = [load_checkpoint(p) for p in paths]
+    last = ckpts[-1]
+    spec = RecurrentPolicy.from_spec(last["policy_spec"]).spec()
+    for path, ckpt in zip(paths, ckpts):
+        if RecurrentPolicy.from_spec(ckpt["policy_spec"]).spec() != spec:
+            raise ValueError(f"checkpoints: {path} holds another architecture than {paths[-1]}")
+        if ckpt["model"].keys() != last["model"].keys():
+            raise ValueError(f"checkpoints: {path} holds other weights than {paths[-1]}")
+        for key, value in ckpt["model"].items():
+            if key.startswith("normalizer.") and not torch.equal(value, last["model"][key]):
+                raise ValueError(f"checkpoints: {path} has another normaliser ({key}) than {paths[-1]}; "
+                                 "average students fine-tuned from one another")
+    model = {key: (torch.stack([c["model"][key] for c in ckpts]).mean(dim=0)
+                   if torch.is_floating_point(value) else value.clone())
+             for key, value in last["model"].items()}
+    out = {key: value for key, value in last.items() if key != "optimizer"}
+    out.update(model=model, averaged_from=[str(p) for p in paths])
+    return out
 
 
 def benchmark_training(encoder: str = "recal", batch_size: int = 16, iterations: int = 6, warmup: int = 2,

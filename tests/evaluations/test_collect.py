@@ -107,6 +107,12 @@ def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, dist
     assert chain[:len(first)] == first and any("--student" in c for c in chain) and chain[-1] == record["command"]
     start = StudentAdapter.load(str(export)).policy.normalizer.mean
     torch.testing.assert_close(StudentAdapter.load(str(tuned)).policy.normalizer.mean, start)   # kept from init
+    # the two rounds averaged: a student whose json lists both chains and the average
+    soup = tmp_path / "soup.pt"
+    assert main(["average", "--checkpoints", f"{export},{tuned}", "--export", str(soup)]) == 0
+    record = json.loads(soup.with_suffix(".json").read_text())
+    assert record["commands"][:len(chain)] == chain and record["commands"][-1].startswith("recal average")
+    assert record["averaged_from"] == [str(export), str(tuned)] and StudentAdapter.load(str(soup)).policy is not None
 
 
 def test_init_with_relative_values_grows_a_plain_student(data, distilled, tmp_path):

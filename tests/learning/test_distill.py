@@ -166,3 +166,29 @@ def test_previous_noise_perturbs_only_the_previous_command_input():
     assert 0.03 < float(batch["previous"].std()) < 0.07 and (batch["proprio"] == 0).all()
     clean = DistillationTrainer(policy, Data(), DistillConfig(batch_size=2, progress=False))
     assert (clean._next_batch()["previous"] == 0).all()
+
+
+def test_averaging_checkpoints_means_the_weights_and_refuses_another_normaliser(data_dir, tmp_path):
+    from recal.learning import average_checkpoints
+
+    data = ChunkDataset(data_dir)
+    trainer = DistillationTrainer(small_policy(), data, CONFIG)
+    trainer.learn(2)
+    first = trainer.save(str(tmp_path / "a.pt"))
+    trainer.learn(3)
+    second = trainer.save(str(tmp_path / "b.pt"))
+    a, b = (torch.load(p, weights_only=True)["model"] for p in (first, second))
+    averaged = average_checkpoints([first, second])
+    assert averaged["averaged_from"] == [first, second] and "optimizer" not in averaged
+    key = "head.weight"
+    assert not torch.equal(a[key], b[key])
+    torch.testing.assert_close(averaged["model"][key], (a[key] + b[key]) / 2)
+    torch.save(averaged, tmp_path / "avg.pt")
+    StudentAdapter.load(str(tmp_path / "avg.pt"))                 # a student like any other
+    other = DistillationTrainer(small_policy(), data, CONFIG)
+    other.policy.normalizer.mean += 1.0
+    third = other.save(str(tmp_path / "c.pt"))
+    with pytest.raises(ValueError, match="normaliser"):
+        average_checkpoints([first, third])
+    with pytest.raises(ValueError, match="at least two"):
+        average_checkpoints([first])
