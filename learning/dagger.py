@@ -42,6 +42,7 @@ import numpy as np
 from recal.digit.adapters import CommandAdapter
 from recal.digit.cloud_memory import RememberedCloud
 from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
+from recal.teachers.privileged import check_plan_from
 
 from .dataset import ShardWriter, barrier_record
 from .distill import label_weight
@@ -108,9 +109,7 @@ class DAggerCollector:
         if plan_from is None:  # a student that reads the previous command learns labels planned from it
             previous_input = getattr(getattr(student, "policy", None), "previous_input", False)
             plan_from = "executed" if previous_input else "measured"
-        if plan_from not in ("measured", "executed"):
-            raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
-        self.plan_from = plan_from
+        self.plan_from = check_plan_from(plan_from)
         self.teacher, self.student, self.writer = teacher, student, writer
         self.beta = 1.0 if student is None else float(beta)
         self.blind_fn = blind_fn

@@ -27,7 +27,7 @@ from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig
 
-from .privileged import PrivilegedCache, grown_clearance
+from .privileged import PrivilegedCache, check_plan_from, grown_clearance
 
 
 @dataclass(frozen=True)
@@ -100,9 +100,7 @@ class LocomotionTeacher:
         (plan_from "measured") or at the executed arm targets ("executed"; see
         ``AnalyticReachTeacher.sync``). Frozen arms keep the targets they froze at either way."""
         del privileged
-        if plan_from not in ("measured", "executed"):
-            raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
-        self.arms = (executed.u if plan_from == "executed" else observation.joint_pos[12:]).copy()
+        self.arms = (executed.u if check_plan_from(plan_from) == "executed" else observation.joint_pos[12:]).copy()
         self.previous = np.array([*executed.v, executed.omega], dtype=float)
 
     def _pushed_targets(self, q_pin: np.ndarray, targets: np.ndarray, obstacles) -> np.ndarray:

@@ -16,7 +16,7 @@ from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
 
-from .privileged import PrivilegedCache, grown_clearance
+from .privileged import PrivilegedCache, check_plan_from, grown_clearance
 
 
 @dataclass(frozen=True)
@@ -69,13 +69,11 @@ class AnalyticReachTeacher:
         label is then that command plus one safe step, what a ``previous_input`` student reads;
         an arm lagging it by more than ``resync`` is still re-planned from where it is)."""
         self.plan = observation.joint_pos.copy()
-        if plan_from == "executed":
+        if check_plan_from(plan_from) == "executed":
             self.plan[12:] = executed.u
             self.height = float(executed.eta)
-        elif plan_from == "measured":
-            self.height = float(privileged.base_pose[2]) if privileged is not None else float(executed.eta)
         else:
-            raise ValueError(f"plan_from: expected 'measured' or 'executed', got {plan_from!r}")
+            self.height = float(privileged.base_pose[2]) if privileged is not None else float(executed.eta)
 
     def adapt(self, observation: Observation, command: Command,
               privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:

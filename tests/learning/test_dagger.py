@@ -245,3 +245,16 @@ def test_frozen_arms_keep_the_targets_they_froze_at_after_a_sync(plan_from, make
     q = loco._arm_step(drifted.joint_pos, make_command(vx=0.5), None, {})
     np.testing.assert_array_equal(q[12:20], held)
     np.testing.assert_array_equal(q[:12], drifted.joint_pos[:12])
+
+
+def test_an_unknown_plan_from_is_refused_by_name(tmp_path):
+    from recal.digit import DigitKinematics
+    from recal.teachers.reach import AnalyticReachTeacher
+
+    with pytest.raises(ValueError, match="plan_from"):
+        DAggerCollector(BrakingTeacher(), ShardWriter(str(tmp_path)), SpyStudent(), plan_from="planned")
+    teacher = AnalyticReachTeacher(DigitKinematics())
+    obs = synthetic_observation(16)
+    teacher.reset(obs)
+    with pytest.raises(ValueError, match="plan_from"):
+        teacher.sync(obs, WBCCommand((0.0, 0.0), 0.0, 1.0, obs.joint_pos[12:20]), None, plan_from="planned")
