@@ -17,6 +17,18 @@ from .types import Command, Observation, PrivilegedScene, WBCCommand
 from .wbc import BlindWBC, RobotState, WBCAction
 
 
+#: Where a DAgger teacher's plan restarts after another policy's step (the teachers' ``sync``):
+#: the measured state, or the executed command as if the teacher had sent it.
+PLAN_FROM = ("measured", "executed")
+
+
+def check_plan_from(plan_from: str) -> str:
+    """``plan_from`` if it is one of ``PLAN_FROM``; a ValueError naming the field otherwise."""
+    if plan_from not in PLAN_FROM:
+        raise ValueError(f"plan_from: expected one of {PLAN_FROM}, got {plan_from!r}")
+    return plan_from
+
+
 @runtime_checkable
 class CommandAdapter(Protocol):
     """reset at the start of an episode (or when swapped in); adapt once per control step."""

@@ -39,10 +39,9 @@ from typing import Callable
 
 import numpy as np
 
-from recal.digit.adapters import CommandAdapter
+from recal.digit.adapters import CommandAdapter, check_plan_from
 from recal.digit.cloud_memory import RememberedCloud
 from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
-from recal.teachers.privileged import check_plan_from
 
 from .dataset import ShardWriter, barrier_record
 from .distill import label_weight

@@ -10,18 +10,6 @@ from recal.digit import PrivilegedScene
 from recal.digit.collision import WorldObstacles
 
 
-#: Where a teacher's plan restarts after another policy's step (``sync`` in DAgger): the
-#: measured state, or the executed command as if the teacher had sent it.
-PLAN_FROM = ("measured", "executed")
-
-
-def check_plan_from(plan_from: str) -> str:
-    """``plan_from`` if it is one of ``PLAN_FROM``; a ValueError naming the field otherwise."""
-    if plan_from not in PLAN_FROM:
-        raise ValueError(f"plan_from: expected one of {PLAN_FROM}, got {plan_from!r}")
-    return plan_from
-
-
 class PrivilegedCache:
     """Checks that a teacher got the privileged scene, notices when the held objects change
     (the protected geometry must be rebuilt), and keeps the obstacles converted to Coal."""

@@ -12,11 +12,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.adapters import check_plan_from
 from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
 from recal.digit.kinematics import DigitKinematics, standing_configuration
 from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
 
-from .privileged import PrivilegedCache, check_plan_from, grown_clearance
+from .privileged import PrivilegedCache, grown_clearance
 
 
 @dataclass(frozen=True)
