@@ -37,12 +37,17 @@ def _data_summary(manifest: dict) -> dict:
 
 def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) -> str:
     """Write ``checkpoint`` without its optimiser state to ``path`` (and ``record`` as json beside it)."""
-    import torch
-
     from recal.learning import load_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
     ckpt.pop("optimizer", None)
+    return _save_student(ckpt, path, record)
+
+
+def _save_student(ckpt: dict, path: str, record: dict | None = None) -> str:
+    """Write the checkpoint dict ``ckpt`` to ``path`` atomically (and ``record`` as json beside it)."""
+    import torch
+
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp.{os.getpid()}"
     torch.save(ckpt, tmp)
@@ -50,6 +55,14 @@ def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) ->
     if record is not None:
         Path(path).with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
     return path
+
+
+def _append_new(commands: list[str], lines) -> list[str]:
+    """``commands`` with each of ``lines`` appended that it does not hold yet (order kept)."""
+    for line in lines:
+        if line not in commands:
+            commands.append(line)
+    return commands
 
 
 def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, resume: bool = False,
@@ -153,13 +166,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     (out_dir / "distill.json").write_text(json.dumps(record, indent=1) + "\n")
     if export:
         collection = _collection_runs(data)
-        commands = _init_commands(init)
-        for r in collection:
-            if not r.get("argv"):
-                continue
-            line = "recal " + " ".join(shlex.quote(a) for a in r["argv"])
-            if line not in commands:
-                commands.append(line)
+        commands = _append_new(_init_commands(init), ("recal " + " ".join(shlex.quote(a) for a in r["argv"])
+                                                      for r in collection if r.get("argv")))
         commands.append(command)
         export_checkpoint(str(path), export, {"commands": commands, "distill": record, "collection": collection,
                                               "seed_rule": collection[0].get("seed_rule") if collection else None})
@@ -170,26 +178,18 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
 def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None) -> dict:
     """Write the weight average of ``checkpoints`` (``recal.learning.average_checkpoints``) to
     ``export``, with a json beside it listing the commands of every input's chain and this one."""
-    import torch
-
     from recal.learning import average_checkpoints
 
     averaged = average_checkpoints(checkpoints)
     commands: list[str] = []
     for path in checkpoints:
-        for line in _init_commands(path):
-            if line not in commands:
-                commands.append(line)
+        _append_new(commands, _init_commands(path))
     command = "recal " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     commands.append(command)
-    os.makedirs(os.path.dirname(os.path.abspath(export)), exist_ok=True)
-    tmp = f"{export}.tmp.{os.getpid()}"
-    torch.save(averaged, tmp)
-    os.replace(tmp, export)
     beside = Path(checkpoints[-1]).with_suffix(".json")   # the last one's distill record: its data, teachers
     record = json.loads(beside.read_text()) if beside.is_file() else {}
     record.update(commands=commands, averaged_from=list(checkpoints), command=command)
-    Path(export).with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
+    _save_student(averaged, export, record)
     return {"export": export, **record}
 
 

@@ -20,10 +20,10 @@ import numpy as np
 import torch
 
 from recal.learning.dataset import ChunkDataset
-from recal.learning.distill import load_checkpoint, subsample_points
+from recal.learning.distill import subsample_points
 from recal.learning.features import ARM_SLICE, WBC_ARM_SLICE
 from recal.learning.policy import RecurrentPolicy
-from recal.learning.student import CommandLimits
+from recal.learning.student import CommandLimits, StudentAdapter
 
 QUANTILES = {"mean": None, "median": 0.5, "p90": 0.9}
 
@@ -63,12 +63,9 @@ def imitation_error(checkpoint: str, data: str | list[str], episodes_per_cell: i
     (default: the checkpoint's ``deploy_points``, else the whole cloud)."""
     if episodes_per_cell is not None and episodes_per_cell < 1:
         raise ValueError(f"episodes_per_cell: must be at least 1 or None, got {episodes_per_cell}")
-    ckpt = load_checkpoint(checkpoint)
-    policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
-    policy.load_state_dict(ckpt["model"])
-    policy.eval()
-    if points is None:
-        points = ckpt.get("deploy_points")
+    # the deployed student's policy and point count (None: the checkpoint's deploy_points)
+    student = StudentAdapter.load(checkpoint, remember=False, **({} if points is None else {"points": points}))
+    policy, points = student.policy, student.points
     dataset = ChunkDataset(data)
     cells: dict[str, list[int]] = defaultdict(list)
     for i, e in enumerate(dataset.episodes):

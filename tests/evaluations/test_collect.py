@@ -112,7 +112,9 @@ def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, dist
     assert main(["average", "--checkpoints", f"{export},{tuned}", "--export", str(soup)]) == 0
     record = json.loads(soup.with_suffix(".json").read_text())
     assert record["commands"][:len(chain)] == chain and record["commands"][-1].startswith("recal average")
-    assert record["averaged_from"] == [str(export), str(tuned)] and StudentAdapter.load(str(soup)).policy is not None
+    assert record["averaged_from"] == [str(export), str(tuned)]
+    weights = [StudentAdapter.load(str(p)).policy.head.weight for p in (export, tuned, soup)]
+    torch.testing.assert_close(weights[2], (weights[0] + weights[1]) / 2)
 
 
 def test_init_with_relative_values_grows_a_plain_student(data, distilled, tmp_path):
