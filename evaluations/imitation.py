@@ -17,12 +17,10 @@ from __future__ import annotations
 from collections import defaultdict
 
 import numpy as np
-import torch
 
 from recal.learning.dataset import ChunkDataset
-from recal.learning.distill import subsample_points
-from recal.learning.features import ARM_SLICE, WBC_ARM_SLICE
-from recal.learning.policy import RecurrentPolicy
+from recal.learning.features import WBC_ARM_SLICE
+from recal.learning.replay import replay_episode
 from recal.learning.student import CommandLimits, StudentAdapter
 
 QUANTILES = {"mean": None, "median": 0.5, "p90": 0.9}
@@ -32,34 +30,11 @@ def _summary(x: np.ndarray) -> dict[str, float]:
     return {name: float(np.mean(x) if q is None else np.quantile(x, q)) for name, q in QUANTILES.items()}
 
 
-def episode_commands(policy: RecurrentPolicy, dataset: ChunkDataset, episode: int, points: int | None = None,
-                     limits: CommandLimits = CommandLimits()) -> dict[str, np.ndarray]:
-    """One recorded episode, teacher-forced: ``command`` (T, 12) the student's clipped commands,
-    ``label`` (T, 12), ``arms`` (T, 8) the measured arm joints. points: the cloud points read
-    per step (the deployed student's ``points``; None: all), drawn as ``StudentAdapter`` draws."""
-    generator = torch.Generator().manual_seed(0)
-    hidden = None
-    commands, labels, arms = [], [], []
-    with torch.inference_mode():
-        for k in dataset.episode_chunks[episode]:
-            item = dataset[k]
-            batch = {key: value.unsqueeze(0) for key, value in item.items() if value.dim() > 0}
-            if points is not None:
-                batch = subsample_points(batch, points, generator)
-            out, hidden = policy(batch, hidden)
-            valid = item["mask"].numpy()
-            commands.append(out[0].double().numpy()[valid])
-            labels.append(item["label"].double().numpy()[valid])
-            arms.append(item["proprio"].double().numpy()[valid][:, ARM_SLICE])
-    return {"command": limits.clip(np.concatenate(commands)), "label": np.concatenate(labels),
-            "arms": np.concatenate(arms)}
-
-
 def imitation_error(checkpoint: str, data: str | list[str], episodes_per_cell: int | None = 10,
                     points: int | None = None) -> dict:
     """Per ``task/level`` of the data: the student's error against the labels and the labels'
     step and lead, each as mean / median / p90 over the steps of the first
-    ``episodes_per_cell`` episodes of the cell (None: all). points: as ``episode_commands``
+    ``episodes_per_cell`` episodes of the cell (None: all). points: as ``recal.learning.replay.replay_episode``
     (default: the checkpoint's ``deploy_points``, else the whole cloud)."""
     if episodes_per_cell is not None and episodes_per_cell < 1:
         raise ValueError(f"episodes_per_cell: must be at least 1 or None, got {episodes_per_cell}")
@@ -78,8 +53,8 @@ def imitation_error(checkpoint: str, data: str | list[str], episodes_per_cell: i
     for cell, episodes in sorted(cells.items()):
         rows = defaultdict(list)
         for i in episodes:
-            run = episode_commands(policy, dataset, i, points)
-            c, y, q = run["command"], run["label"], run["arms"]
+            run = replay_episode(policy, dataset, i, points)
+            c, y, q = CommandLimits().clip(run["command"]), run["label"], run["arms"]
             rows["arm_error"].append(np.abs(c[:, WBC_ARM_SLICE] - y[:, WBC_ARM_SLICE]).max(axis=1))
             rows["base_error"].append(np.linalg.norm(c[:, 0:2] - y[:, 0:2], axis=1))
             rows["omega_error"].append(np.abs(c[:, 2] - y[:, 2]))

@@ -4,7 +4,8 @@
 - Geometry encoders, one per module (:mod:`.recal_encoder`, :mod:`.pointnet_encoder`,
   :mod:`.voxel_encoder`) behind one recurrent policy (:mod:`.policy`).
 - Sharded episode data and 64-step chunks (:mod:`.dataset`), the distillation runner
-  (:mod:`.distill`), DAgger collection (:mod:`.dagger`) and the deployable ``StudentAdapter`` (:mod:`.student`).
+  (:mod:`.distill`), DAgger collection (:mod:`.dagger`), teacher-forced replay (:mod:`.replay`) and the
+  deployable ``StudentAdapter`` (:mod:`.student`).
 
 Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandAdapter``.
 """

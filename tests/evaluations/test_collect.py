@@ -276,15 +276,15 @@ def test_the_cli_records_as_many_barrier_rows_as_run_collect_by_default():
 def test_imitation_replays_an_episode_as_the_student_would_have_stepped_it(data, distilled):
     """Teacher-forced over whole chunks with the state carried between them: the commands
     equal the student stepping the recorded observations one by one."""
-    from recal.evaluations.imitation import episode_commands
     from recal.learning.features import ARM_SLICE
+    from recal.learning.replay import replay_episode
 
     out, _ = data
     _, export = distilled
     dataset = ChunkDataset(str(out))
     assert len(dataset.episode_chunks[0]) > 1                  # the state crosses a chunk boundary
     policy = StudentAdapter.load(str(export)).policy
-    run = episode_commands(policy, dataset, 0)
+    run = replay_episode(policy, dataset, 0)
     hidden, stepped = None, []
     with torch.inference_mode():
         for k in dataset.episode_chunks[0]:
@@ -293,9 +293,7 @@ def test_imitation_replays_an_episode_as_the_student_would_have_stepped_it(data,
                 features = {key: v[t].unsqueeze(0) for key, v in item.items() if v.dim() > 1}
                 command, hidden = policy.step(features, hidden)
                 stepped.append(command[0].double().numpy())
-    from recal.learning.student import CommandLimits
-
-    np.testing.assert_allclose(run["command"], CommandLimits().clip(np.stack(stepped)), atol=1e-4)
+    np.testing.assert_allclose(run["command"], np.stack(stepped), atol=1e-4)
     length = load_manifest(str(out))["episodes"][0]["length"]
     assert run["label"].shape == (length, 12) and run["arms"].shape == (length, 8)
     np.testing.assert_array_equal(run["arms"][0], dataset[0]["proprio"][0, ARM_SLICE].double().numpy())
