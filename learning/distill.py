@@ -370,8 +370,9 @@ def load_checkpoint(path: str, map_location: str = "cpu") -> dict:
 def average_checkpoints(paths: Sequence[str]) -> dict:
     """One checkpoint whose weights are the mean of those at ``paths`` (weight averaging, as in
     SWA): students of one architecture and one normaliser, e.g. the rounds of one DAgger chain
-    (``--init`` keeps the normaliser) or the periodic checkpoints of one run. Integer buffers
-    and every other field come from the last path; ``averaged_from`` lists the paths."""
+    (``--init`` keeps the normaliser) or the periodic checkpoints of one run. The normaliser,
+    integer buffers and every other field come from the last path (exactly: so an average can
+    be averaged again with students fine-tuned from it); ``averaged_from`` lists the paths."""
     if len(paths) < 2:
         raise ValueError(f"checkpoints: expected at least two to average, got {len(paths)}")
     ckpts = [load_checkpoint(p) for p in paths]
@@ -386,8 +387,10 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
             if key.startswith("normalizer.") and not torch.equal(value, last["model"][key]):
                 raise ValueError(f"checkpoints: {path} has another normaliser ({key}) than {paths[-1]}; "
                                  "average students fine-tuned from one another")
+    # the normaliser is one and the same (checked above): copied, since the mean of equal
+    # float64 values can differ from them in the last bit, and a later average would refuse it
     model = {key: (torch.stack([c["model"][key] for c in ckpts]).mean(dim=0)
-                   if torch.is_floating_point(value) else value.clone())
+                   if torch.is_floating_point(value) and not key.startswith("normalizer.") else value.clone())
              for key, value in last["model"].items()}
     out = {key: value for key, value in last.items() if key != "optimizer"}
     out.update(model=model, averaged_from=[str(p) for p in paths])

@@ -185,6 +185,13 @@ def test_averaging_checkpoints_means_the_weights_and_refuses_another_normaliser(
     torch.testing.assert_close(averaged["model"][key], (a[key] + b[key]) / 2)
     torch.save(averaged, tmp_path / "avg.pt")
     StudentAdapter.load(str(tmp_path / "avg.pt"))                 # a student like any other
+    for name, value in averaged["model"].items():                 # the normaliser exactly, not a mean of it
+        if name.startswith("normalizer."):
+            assert torch.equal(value, b[name])
+    trainer.learn(1)                                              # a third student: an average of three,
+    third_round = trainer.save(str(tmp_path / "b2.pt"))           # then averaged again with another
+    torch.save(average_checkpoints([first, second, third_round]), tmp_path / "avg3.pt")
+    average_checkpoints([str(tmp_path / "avg3.pt"), first])
     other = DistillationTrainer(small_policy(), data, CONFIG)
     other.policy.normalizer.mean += 1.0
     third = other.save(str(tmp_path / "c.pt"))
