@@ -21,7 +21,7 @@ import numpy as np
 from recal.learning.dataset import ChunkDataset
 from recal.learning.features import WBC_ARM_SLICE
 from recal.learning.replay import replay_episode
-from recal.learning.student import CommandLimits, StudentAdapter
+from recal.learning.student import StudentAdapter
 
 QUANTILES = {"mean": None, "median": 0.5, "p90": 0.9}
 
@@ -54,7 +54,7 @@ def imitation_error(checkpoint: str, data: str | list[str], episodes_per_cell: i
         rows = defaultdict(list)
         for i in episodes:
             run = replay_episode(policy, dataset, i, points)
-            c, y, q = CommandLimits().clip(run["command"]), run["label"], run["arms"]
+            c, y, q = student.limits.clip(run["command"]), run["label"], run["arms"]
             rows["arm_error"].append(np.abs(c[:, WBC_ARM_SLICE] - y[:, WBC_ARM_SLICE]).max(axis=1))
             rows["base_error"].append(np.linalg.norm(c[:, 0:2] - y[:, 0:2], axis=1))
             rows["omega_error"].append(np.abs(c[:, 2] - y[:, 2]))
