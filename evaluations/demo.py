@@ -23,7 +23,8 @@ def print_demo(report: dict) -> None:
     print(f"RECAL demo: {first['task']} locomotion, {first['level']} scene (seed {first['seed']}), "
           "the servoed stand-in WBC with and without the collision-aware layer.")
     if "recal" in report:
-        print("  (recal: the student shipped in learning/checkpoints (its commands in recal.json); recal+shield: the same "
+        print("  (recal: the shipped student, distilled from the teachers and refined by DAgger rounds (its commands in "
+              "learning/checkpoints/recal.json); recal+shield: the same "
               "student behind the base CBF filter on the perceived cloud. Measured over 50 episodes per cell in "
               "evaluations/results/students/)")
     for method, r in report.items():

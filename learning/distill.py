@@ -21,7 +21,7 @@ it is a function of the iteration alone, so a resumed run continues the same sch
 
 Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imitation loss
 prices an error toward an obstacle as it prices one away from it, and the teacher's command
-sits on its binding barrier rows, so a close imitation still crosses them (the shipped student
+sits on its binding barrier rows, so a close imitation still crosses them (recal-c30 seed 0
 on the teacher's own Hard locomotion steps: 10 to 24 % of the base rows in range). The rows
 the teacher's filters met at each step (``teacher_rows``, ``barrier_record``: unit ``g``,
 ``g . c <= h`` on the command in command units; the base filter's on (v_x, v_y, omega), the

@@ -18,7 +18,7 @@ Still base (``still_base=True``, the default): when the upstream command asks th
 stand still (v = omega = 0: the stationary reaches), the output keeps that base command and
 only the height and arms are adapted. The teacher of those steps is the end-effector filter,
 which never moves the base; a student that drives its own states carries locomotion-style base
-deflections into reaches (measured on the shipped student over 6 Easy and Hard reach
+deflections into reaches (measured on an earlier student over 6 Easy and Hard reach
 episodes: lateral commands up to 0.14 m/s, bases 0.12-0.52 m from their spot at the end).
 
 Remembered cloud: a student distilled on data collected with a cloud memory (the checkpoint's

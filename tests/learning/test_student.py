@@ -233,28 +233,35 @@ def test_load_takes_deploy_points_from_the_checkpoint(tmp_path):
     assert StudentAdapter.load(str(tmp_path / "s.pt")).points is None
 
 
-def test_the_committed_dagger_checkpoint_loads_with_the_commands_that_made_it(make_command):
-    """learning/checkpoints/dagger/: a student left for the next DAgger round, with its commands;
-    it sees the remembered cloud on the 30 deg rig, as its data did."""
+def test_the_shipped_student_loads_with_the_dagger_chain_that_made_it(make_command):
+    """learning/checkpoints/recal.pt: the DAgger chain from recal-c30 seed 0 (kept beside it), with
+    every command; it sees the remembered cloud on the 30 deg rig, as its data did."""
     import json
     from pathlib import Path
 
+    import recal.evaluations
     import recal.learning
     from recal.learning.student import sensor_config
 
-    path = Path(recal.learning.__file__).parent / "checkpoints" / "dagger" / "recal-c30-mixed4.pt"
-    if not path.is_file():
-        pytest.skip("the DAgger checkpoint is not in this checkout")
-    commands = json.loads(path.with_suffix(".json").read_text())["commands"]
-    assert sum(c.startswith("recal collect") and "--student" in c for c in commands) >= 12
-    assert commands[-1].startswith("recal distill") and "--init runs/ckpt-m3/recal.pt" in commands[-1]
-    adapter = StudentAdapter.load(str(path))
-    assert adapter.remembered is not None and adapter.points is None
-    assert sensor_config(str(path)).has_chest_pitch(30.0)
-    obs = synthetic_observation(1024)
-    adapter.reset(obs)
-    out, info = adapter.adapt(obs, make_command())
-    assert np.all(np.isfinite(out.as_vector())) and not info["fallback"]
+    folder = Path(recal.learning.__file__).parent / "checkpoints"
+    path, start = folder / "recal.pt", folder / "recal-c30-s0" / "recal.pt"
+    if not (path.is_file() and start.is_file()):
+        pytest.skip("the shipped students are not in this checkout")
+    record = json.loads(path.with_suffix(".json").read_text())
+    commands = record["commands"]
+    start_commands = json.loads(start.with_suffix(".json").read_text())["commands"]
+    assert commands[: len(start_commands)] == start_commands            # the chain starts at seed 0
+    assert sum(c.startswith("recal collect") and "--student" in c for c in commands) >= 20
+    assert commands[-1] == record["command"] and commands[-1].startswith("recal average")
+    assert record["row"] in (Path(recal.evaluations.__file__).parent / "results" / "students" / "table.md").read_text()
+    for student in (path, start):
+        adapter = StudentAdapter.load(str(student))
+        assert adapter.remembered is not None and adapter.points is None
+        assert sensor_config(str(student)).has_chest_pitch(30.0)
+        obs = synthetic_observation(1024)
+        adapter.reset(obs)
+        out, info = adapter.adapt(obs, make_command())
+        assert np.all(np.isfinite(out.as_vector())) and not info["fallback"]
 
 
 def test_a_previous_input_student_reads_the_hold_command_first_then_what_was_executed(make_command, monkeypatch):
