@@ -50,7 +50,7 @@ from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedS
 from recal.digit.wbc import ServoWBCConfig
 
 from .distill import load_checkpoint, subsample_points
-from .features import ARM_SLICE, hold_vector, step_features
+from .features import ARM_SLICE, WBC_DIM, hold_vector, step_features
 from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
 
@@ -87,6 +87,14 @@ class StudentAdapter:
     network as a frozen TorchScript graph (:class:`recal.learning.policy.FrozenStep`, traced at
     the first step with the weights then): the same outputs to float32 rounding, 0.3 ms less per
     step; off by default, so evaluations reproduce the committed tables bit for bit.
+    deflection_gain: on a stand-still command (the stationary reaches, whose teacher is the
+    end-effector filter), scale the student's deflection from the blind command, blind + g
+    (output - blind), before the clip: one g, or one per command component (v_x, v_y, omega,
+    eta, the 8 arm joints); students with ``blind_input`` only; 1: the network's output as it
+    is. A regression student shrinks the teacher's deflections toward their mean; g > 1 undoes
+    some of that (on every step, walking too, g = 1.1 cost the shipped student Hard
+    adaptive-arm: 0.78 against 0.88). ``load`` takes it from the checkpoint's
+    ``deflection_gain`` (absent: 1).
     points: read at most this many cloud points per step, drawn by the function distillation
     draws with (``recal.learning.distill.subsample_points``: valid points first, at random; the
     adapter's torch generator restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
@@ -95,9 +103,20 @@ class StudentAdapter:
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
                  return_attention: bool = False, kin: DigitKinematics | None = None, still_base: bool = True,
-                 memory: CloudMemoryConfig | None = None, trace: bool = False, points: int | None = None):
+                 memory: CloudMemoryConfig | None = None, trace: bool = False, points: int | None = None,
+                 deflection_gain: float | np.ndarray = 1.0):
         if points is not None and int(points) < 1:
             raise ValueError(f"points: must be at least 1 or None, got {points}")
+        gain = np.broadcast_to(np.asarray(deflection_gain, dtype=float), (WBC_DIM,)).copy() \
+            if np.size(deflection_gain) in (1, WBC_DIM) else None
+        if gain is None or not (np.all(np.isfinite(gain)) and np.all(gain > 0.0) and np.all(gain <= 3.0)):
+            raise ValueError(f"deflection_gain: expected one value or {WBC_DIM} (per command component), "
+                             f"each finite in (0, 3], got {deflection_gain!r}")
+        deflection_gain = float(gain[0]) if np.all(gain == gain[0]) else gain
+        if np.any(gain != 1.0) and not policy.blind_input:
+            raise ValueError("deflection_gain: only a student that reads the blind command (blind_input) "
+                             "has a deflection to scale")
+        self.deflection_gain = deflection_gain
         self.policy = policy.eval()
         self.points = None if points is None else int(points)
         self._point_rng = torch.Generator().manual_seed(0)
@@ -120,6 +139,7 @@ class StudentAdapter:
         policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
         policy.load_state_dict(ckpt["model"])
         kwargs.setdefault("points", ckpt.get("deploy_points"))
+        kwargs.setdefault("deflection_gain", ckpt.get("deflection_gain", 1.0))
         adapter = cls(policy, memory=memory_config(ckpt) if remember else None, **kwargs)
         adapter.checkpoint_info = {"iteration": ckpt["iteration"], "data_manifest_hash": ckpt["data_manifest_hash"]}
         return adapter
@@ -189,8 +209,11 @@ class StudentAdapter:
             self.hidden = None
             return self.safe_command(observation, command), info
         self.hidden = hidden
+        still = command.omega == 0.0 and not np.any(command.v)
+        if still and np.any(self.deflection_gain != 1.0):
+            raw = blind + self.deflection_gain * (raw - blind)
         x = self.limits.clip(raw)
-        if self.still_base and command.omega == 0.0 and not np.any(command.v):
+        if self.still_base and still:
             x[0:3] = 0.0
         self.last_eta = float(x[3])
         return WBCCommand.from_vector(x), info

@@ -235,7 +235,8 @@ def test_load_takes_deploy_points_from_the_checkpoint(tmp_path):
 
 def test_the_shipped_student_loads_with_the_dagger_chain_that_made_it(make_command):
     """learning/checkpoints/recal.pt: the DAgger chain from recal-c30 seed 0 (kept beside it), with
-    every command; it sees the remembered cloud on the 30 deg rig, as its data did."""
+    every command, and the deployment gain its json and table row name; it sees the remembered
+    cloud on the 30 deg rig, as its data did."""
     import json
     from pathlib import Path
 
@@ -253,7 +254,9 @@ def test_the_shipped_student_loads_with_the_dagger_chain_that_made_it(make_comma
     assert commands[: len(start_commands)] == start_commands            # the chain starts at seed 0
     assert sum(c.startswith("recal collect") and "--student" in c for c in commands) >= 20
     assert commands[-1] == record["command"] and commands[-1].startswith("recal average")
-    assert record["row"] in (Path(recal.evaluations.__file__).parent / "results" / "students" / "table.md").read_text()
+    table = (Path(recal.evaluations.__file__).parent / "results" / "students" / "table.md").read_text()
+    assert f"| {record['row']} |" in table and f"| {record['weights_row']} |" in table
+    assert StudentAdapter.load(str(path)).deflection_gain == record["deployment"]["deflection_gain"]
     for student in (path, start):
         adapter = StudentAdapter.load(str(student))
         assert adapter.remembered is not None and adapter.points is None
@@ -287,3 +290,44 @@ def test_a_previous_input_student_reads_the_hold_command_first_then_what_was_exe
     adapter.reset(obs)
     adapter.adapt(obs, make_command())
     np.testing.assert_array_equal(seen[3], seen[0])
+
+
+def test_the_deflection_gain_scales_the_students_step_away_from_the_blind_command_standing_only(make_command, tmp_path):
+    """deflection_gain g on a stand-still command: blind + g (network - blind), one g or one per
+    component; a walking command is left as the network gave it; from the checkpoint's
+    ``deflection_gain``; refused where there is no blind command or g is not in (0, 3]."""
+    from recal.digit import Command, HandIK
+    from recal.learning.distill import CHECKPOINT_FORMAT
+
+    obs = synthetic_observation(50)
+    gain = np.r_[1.0, 1.0, 1.0, 1.5, np.full(8, 0.5)]
+    plain = small_adapter()
+    scaled = small_adapter(deflection_gain=gain)
+    scaled.policy.load_state_dict(plain.policy.state_dict())
+    standing = Command((0.0, 0.0), 0.0, 0.95, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0), False)
+    for cmd, scaled_here in ((standing, True), (make_command(vx=0.3), False)):
+        ik = HandIK()
+        ik.reset(obs.joint_pos)
+        blind = ik(cmd).as_vector()
+        for adapter in (plain, scaled):
+            adapter.reset(obs)
+        raw = plain.adapt(obs, cmd)[1]["raw"]
+        out, info = scaled.adapt(obs, cmd)
+        np.testing.assert_allclose(info["raw"], raw, rtol=1e-6, atol=1e-7)   # the network's own output
+        expected = CommandLimits().clip(blind + gain * (raw - blind) if scaled_here else raw)
+        if scaled_here:
+            expected[0:3] = 0.0                                               # the still-base rule
+        np.testing.assert_allclose(out.as_vector(), expected, atol=1e-5)
+        moved = np.max(np.abs(out.as_vector()[3:] - CommandLimits().clip(raw)[3:]))
+        assert (moved > 1e-4) == scaled_here                                  # height and arms scaled
+    ckpt = {"format": CHECKPOINT_FORMAT, "model": plain.policy.state_dict(), "policy_spec": plain.policy.spec(),
+            "iteration": 0, "data_manifest_hash": "x", "deflection_gain": 1.1}
+    torch.save(ckpt, tmp_path / "s.pt")
+    assert StudentAdapter.load(str(tmp_path / "s.pt")).deflection_gain == 1.1
+    assert StudentAdapter.load(str(tmp_path / "s.pt"), deflection_gain=1.0).deflection_gain == 1.0
+    for bad in (0.0, -1.0, float("nan"), 3.5, [1.0, 2.0]):
+        with pytest.raises(ValueError, match="deflection_gain"):
+            small_adapter(deflection_gain=bad)
+    with pytest.raises(ValueError, match="blind"):
+        StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, blind_input=False,
+                                       encoder_kwargs=dict(d_model=32, heads=4)), deflection_gain=1.2)
