@@ -107,8 +107,11 @@ class StudentAdapter:
                  deflection_gain: float | np.ndarray = 1.0):
         if points is not None and int(points) < 1:
             raise ValueError(f"points: must be at least 1 or None, got {points}")
-        gain = np.broadcast_to(np.asarray(deflection_gain, dtype=float), (WBC_DIM,)).copy() \
-            if np.size(deflection_gain) in (1, WBC_DIM) else None
+        try:
+            gain = np.asarray(deflection_gain, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            gain = None
+        gain = np.broadcast_to(gain, (WBC_DIM,)).copy() if gain is not None and gain.size in (1, WBC_DIM) else None
         if gain is None or not (np.all(np.isfinite(gain)) and np.all(gain > 0.0) and np.all(gain <= 3.0)):
             raise ValueError(f"deflection_gain: expected one value or {WBC_DIM} (per command component), "
                              f"each finite in (0, 3], got {deflection_gain!r}")

@@ -325,7 +325,7 @@ def test_the_deflection_gain_scales_the_students_step_away_from_the_blind_comman
     torch.save(ckpt, tmp_path / "s.pt")
     assert StudentAdapter.load(str(tmp_path / "s.pt")).deflection_gain == 1.1
     assert StudentAdapter.load(str(tmp_path / "s.pt"), deflection_gain=1.0).deflection_gain == 1.0
-    for bad in (0.0, -1.0, float("nan"), 3.5, [1.0, 2.0]):
+    for bad in (0.0, -1.0, float("nan"), 3.5, [1.0, 2.0], "high", None):
         with pytest.raises(ValueError, match="deflection_gain"):
             small_adapter(deflection_gain=bad)
     with pytest.raises(ValueError, match="blind"):
