@@ -115,11 +115,11 @@ class StudentAdapter:
         if gain is None or not (np.all(np.isfinite(gain)) and np.all(gain > 0.0) and np.all(gain <= 3.0)):
             raise ValueError(f"deflection_gain: expected one value or {WBC_DIM} (per command component), "
                              f"each finite in (0, 3], got {deflection_gain!r}")
-        deflection_gain = float(gain[0]) if np.all(gain == gain[0]) else gain
         if np.any(gain != 1.0) and not policy.blind_input:
             raise ValueError("deflection_gain: only a student that reads the blind command (blind_input) "
                              "has a deflection to scale")
-        self.deflection_gain = deflection_gain
+        self.deflection_gain = float(gain[0]) if np.all(gain == gain[0]) else gain
+        self._deflection_scale = None if np.all(gain == 1.0) else gain  # None: nothing to scale
         self.policy = policy.eval()
         self.points = None if points is None else int(points)
         self._point_rng = torch.Generator().manual_seed(0)
@@ -213,8 +213,8 @@ class StudentAdapter:
             return self.safe_command(observation, command), info
         self.hidden = hidden
         still = command.omega == 0.0 and not np.any(command.v)
-        if still and np.any(self.deflection_gain != 1.0):
-            raw = blind + self.deflection_gain * (raw - blind)
+        if still and self._deflection_scale is not None:
+            raw = blind + self._deflection_scale * (raw - blind)
         x = self.limits.clip(raw)
         if self.still_base and still:
             x[0:3] = 0.0
