@@ -91,8 +91,8 @@ def _cmd_average(args) -> int:
     from recal.evaluations.distill import run_average
 
     checkpoints = [c.strip() for c in args.checkpoints.split(",") if c.strip()]
-    record = run_average(checkpoints, args.export, argv=args.argv)
-    print(json.dumps({k: record[k] for k in ("export", "averaged_from")}, indent=2))
+    record = run_average(checkpoints, args.export, argv=args.argv, deflection_gain=args.deflection_gain)
+    print(json.dumps({k: record[k] for k in ("export", "averaged_from", "deflection_gain") if k in record}, indent=2))
     return 0
 
 
@@ -322,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
                                          "e.g. the rounds of one DAgger chain")
     avg.add_argument("--checkpoints", required=True, help="student checkpoints, comma-separated")
     avg.add_argument("--export", required=True, help="where to write the averaged student (a json of commands beside it)")
+    avg.add_argument("--deflection-gain", type=float, default=None, metavar="G",
+                     help="the deployment gain on the stand-still deflection (StudentAdapter deflection_gain) "
+                          "written into the average; default: the last checkpoint's")
     avg.set_defaults(func=_cmd_average)
 
     imi = sub.add_parser("imitation", help="a student's teacher-forced error against the labels of recorded data, "

@@ -175,12 +175,20 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     return record
 
 
-def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None) -> dict:
+def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None,
+                deflection_gain: float | None = None) -> dict:
     """Write the weight average of ``checkpoints`` (``recal.learning.average_checkpoints``) to
-    ``export``, with a json beside it listing the commands of every input's chain and this one."""
-    from recal.learning import average_checkpoints
+    ``export``, with a json beside it listing the commands of every input's chain and this one.
+    deflection_gain: the deployment gain the average is loaded with (``StudentAdapter``'s; None:
+    the last checkpoint's, if any), checked as the adapter checks it."""
+    import numpy as np
+
+    from recal.learning import StudentAdapter, average_checkpoints
 
     averaged = average_checkpoints(checkpoints)
+    if deflection_gain is not None:
+        StudentAdapter.load(checkpoints[-1], deflection_gain=deflection_gain)  # refuses a bad gain, naming it
+        averaged["deflection_gain"] = float(deflection_gain)
     commands: list[str] = []
     for path in checkpoints:
         _append_new(commands, _init_commands(path))
@@ -189,6 +197,9 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     beside = Path(checkpoints[-1]).with_suffix(".json")   # the last one's distill record: its data, teachers
     record = json.loads(beside.read_text()) if beside.is_file() else {}
     record.update(commands=commands, averaged_from=list(checkpoints), command=command)
+    if "deflection_gain" in averaged:
+        gain = averaged["deflection_gain"]
+        record["deflection_gain"] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
     _save_student(averaged, export, record)
     return {"export": export, **record}
 

@@ -90,7 +90,7 @@ def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled, ca
     assert "--resume" in capsys.readouterr().err
 
 
-def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, distilled, tmp_path):
+def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, distilled, tmp_path, capsys):
     out, _ = data
     _, export = distilled
     dagger = tmp_path / "dagger"
@@ -115,6 +115,18 @@ def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, dist
     assert record["averaged_from"] == [str(export), str(tuned)]
     weights = [StudentAdapter.load(str(p)).policy.head.weight for p in (export, tuned, soup)]
     torch.testing.assert_close(weights[2], (weights[0] + weights[1]) / 2)
+    # --deflection-gain: written into the average and its json, loaded by the adapter; a bad one refused
+    assert StudentAdapter.load(str(soup)).deflection_gain == 1.0
+    gained = tmp_path / "gained.pt"
+    assert main(["average", "--checkpoints", f"{export},{tuned}", "--export", str(gained),
+                 "--deflection-gain", "1.2"]) == 0
+    assert StudentAdapter.load(str(gained)).deflection_gain == 1.2
+    assert json.loads(gained.with_suffix(".json").read_text())["deflection_gain"] == 1.2
+    with pytest.raises(SystemExit) as exit_info:
+        main(["average", "--checkpoints", f"{export},{tuned}", "--export", str(tmp_path / "bad.pt"),
+              "--deflection-gain", "0"])
+    assert exit_info.value.code == 2 and "deflection_gain" in capsys.readouterr().err
+    assert not (tmp_path / "bad.pt").exists()
 
 
 def test_init_with_relative_values_grows_a_plain_student(data, distilled, tmp_path):
