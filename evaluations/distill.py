@@ -183,11 +183,11 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     the last checkpoint's, if any), checked as the adapter checks it."""
     import numpy as np
 
-    from recal.learning import StudentAdapter, average_checkpoints
+    from recal.learning import RecurrentPolicy, StudentAdapter, average_checkpoints
 
     averaged = average_checkpoints(checkpoints)
-    if deflection_gain is not None:
-        StudentAdapter.load(checkpoints[-1], deflection_gain=deflection_gain)  # refuses a bad gain, naming it
+    if deflection_gain is not None:  # the adapter refuses a bad gain, naming it
+        StudentAdapter(RecurrentPolicy.from_spec(averaged["policy_spec"]), deflection_gain=deflection_gain)
         averaged["deflection_gain"] = float(deflection_gain)
     commands: list[str] = []
     for path in checkpoints:
