@@ -119,7 +119,8 @@ def _cmd_figures(args) -> int:
 
         if args.results is None:
             raise ValueError("results: `recal figures forces` needs --results DIR (a folder with results.json)")
-        summary = plot_forces(Path(args.results), Path(args.out), args.level)
+        methods = [m for m in args.methods.split(",") if m] if args.methods else None
+        summary = plot_forces(Path(args.results), Path(args.out), args.level, methods)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -342,6 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="forces: contact force by region from --results; attention: hand-query attention "
                           "of a RECAL student (--checkpoint) at four moments of one episode")
     fig.add_argument("--results", default=None, help="forces: a directory with results.json")
+    fig.add_argument("--methods", default=None,
+                     help="forces: comma-separated methods of the results, in bar order (default: all)")
     fig.add_argument("--checkpoint", default=None, help="attention: a RECAL student (default: the shipped one)")
     fig.add_argument("--task", default="adaptive-arm", help="attention: the episode's task")
     fig.add_argument("--seed", type=int, default=0, help="attention: the episode's seed")

@@ -12,28 +12,40 @@ import numpy as np
 REGION_ORDER = ("torso", "hips", "arms", "legs", "held_object")
 
 
-def force_summary(records: list[dict], level: str = "hard") -> dict[str, dict[str, float]]:
-    """method -> region -> mean force [N] over the level's episodes (0 where never in contact)."""
+def force_summary(records: list[dict], level: str = "hard", pool_seeds: bool = False) -> dict[str, dict[str, float]]:
+    """method -> region -> mean force [N] over the level's episodes (0 where never in contact).
+    ``pool_seeds``: a student's training seeds (``pointnet@0``, ``pointnet@1``, ...) count as one
+    method (``pointnet``)."""
     sums: dict = defaultdict(lambda: defaultdict(float))
     counts: dict = defaultdict(int)
     for r in records:
         if r["level"] != level:
             continue
-        counts[r["method"]] += 1
+        method = r["method"].split("@")[0] if pool_seeds else r["method"]
+        counts[method] += 1
         for region, force in r["force_mean_by_region"].items():
-            sums[r["method"]][region] += force
+            sums[method][region] += force
     return {m: {reg: sums[m][reg] / counts[m] for reg in REGION_ORDER} for m in counts}
 
 
-def plot_forces(results_dir: Path, out: Path, level: str = "hard") -> dict:
+def plot_forces(results_dir: Path, out: Path, level: str = "hard", methods: list[str] | None = None) -> dict:
+    """Bars of ``force_summary`` per region, one per method: ``methods`` in that order (None:
+    every method of the level in the results; a student's training seeds pooled)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     records = json.loads((Path(results_dir) / "results.json").read_text())
-    summary = force_summary(records, level)
-    methods = list(summary)
+    summary = force_summary(records, level, pool_seeds=True)
+    if methods is None:
+        methods = list(summary)
+    else:
+        missing = [m for m in methods if m not in summary]
+        if missing or not methods:
+            raise ValueError(f"methods: {missing or methods} not among the {level} results "
+                             f"({', '.join(summary) or 'none'})")
+        summary = {m: summary[m] for m in methods}
     x = np.arange(len(REGION_ORDER))
     width = 0.8 / max(len(methods), 1)
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -42,7 +54,7 @@ def plot_forces(results_dir: Path, out: Path, level: str = "hard") -> dict:
     ax.set_xticks(x, [r.replace("_", " ") for r in REGION_ORDER])
     ax.set_ylabel("mean contact force per episode [N]")
     ax.set_title(f"Contact force by body region, {level.capitalize()} tasks")
-    ax.legend()
+    ax.legend(fontsize="small", ncol=1 + len(methods) // 8)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

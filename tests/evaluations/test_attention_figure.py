@@ -47,3 +47,41 @@ def test_figures_cli_names_the_missing_argument(tmp_path, capsys, argv, field):
         main(argv + ["--out", str(tmp_path / "f.png")])
     assert exc.value.code == 2
     assert f"error: {field}" in capsys.readouterr().err
+
+
+def _force_records(tmp_path):
+    import json
+
+    from recal.evaluations.figures import REGION_ORDER
+
+    def record(method, level, arms):
+        forces = {r: 0.0 for r in REGION_ORDER}
+        forces["arms"] = arms
+        return {"method": method, "level": level, "force_mean_by_region": forces}
+
+    records = [record("teacher", "hard", 0.0), record("blind", "hard", 30.0), record("blind", "hard", 10.0),
+               record("blind", "easy", 99.0), record("recal@0", "hard", 4.0), record("recal@1", "hard", 8.0)]
+    (tmp_path / "results.json").write_text(json.dumps(records))
+    return tmp_path
+
+
+def test_forces_figure_keeps_the_named_methods_in_order(tmp_path):
+    from recal.evaluations.figures import plot_forces
+
+    results = _force_records(tmp_path)
+    summary = plot_forces(results, tmp_path / "forces.png", "hard", ["recal", "blind"])
+    assert list(summary) == ["recal", "blind"]
+    assert summary["blind"]["arms"] == pytest.approx(20.0)  # the easy episode is not averaged in
+    assert summary["recal"]["arms"] == pytest.approx(6.0)   # its two training seeds pooled
+    assert (tmp_path / "forces.png").stat().st_size > 0
+    assert set(plot_forces(results, tmp_path / "all.png", "hard")) == {"teacher", "blind", "recal"}
+
+
+def test_forces_figure_names_a_method_not_in_the_results(tmp_path, capsys):
+    results = _force_records(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(["figures", "forces", "--results", str(results), "--methods", "recal,pointnet",
+              "--out", str(tmp_path / "f.png")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "error: methods" in err and "pointnet" in err
