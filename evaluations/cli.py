@@ -91,8 +91,18 @@ def _cmd_average(args) -> int:
     from recal.evaluations.distill import run_average
 
     checkpoints = [c.strip() for c in args.checkpoints.split(",") if c.strip()]
-    record = run_average(checkpoints, args.export, argv=args.argv, deflection_gain=args.deflection_gain)
-    print(json.dumps({k: record[k] for k in ("export", "averaged_from", "deflection_gain") if k in record}, indent=2))
+    walking = None
+    if args.walking_gain is not None:
+        try:
+            walking = [float(g) for g in args.walking_gain.split(",")]
+        except ValueError:
+            raise ValueError(f"walking_gain: expected comma-separated numbers, "
+                             f"got {args.walking_gain!r}") from None
+        walking = walking[0] if len(walking) == 1 else walking
+    record = run_average(checkpoints, args.export, argv=args.argv, deflection_gain=args.deflection_gain,
+                         walking_gain=walking)
+    print(json.dumps({k: record[k] for k in ("export", "averaged_from", "deflection_gain", "walking_gain")
+                      if k in record}, indent=2))
     return 0
 
 
@@ -326,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
     avg.add_argument("--deflection-gain", type=float, default=None, metavar="G",
                      help="the deployment gain on the stand-still deflection (StudentAdapter deflection_gain) "
                           "written into the average; default: the last checkpoint's")
+    avg.add_argument("--walking-gain", default=None, metavar="G[,G...]",
+                     help="the same on walking commands (StudentAdapter walking_gain): one value, or 12, one per "
+                          "command component (v_x, v_y, omega, eta, the 8 arm joints); default: the last checkpoint's")
     avg.set_defaults(func=_cmd_average)
 
     imi = sub.add_parser("imitation", help="a student's teacher-forced error against the labels of recorded data, "

@@ -176,19 +176,21 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
 
 
 def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None,
-                deflection_gain: float | None = None) -> dict:
+                deflection_gain: float | None = None, walking_gain: float | list[float] | None = None) -> dict:
     """Write the weight average of ``checkpoints`` (``recal.learning.average_checkpoints``) to
     ``export``, with a json beside it listing the commands of every input's chain and this one.
     deflection_gain: the deployment gain the average is loaded with (``StudentAdapter``'s; None:
-    the last checkpoint's, if any), checked as the adapter checks it."""
+    the last checkpoint's, if any), checked as the adapter checks it; walking_gain: the same for
+    walking commands (one value or one per command component)."""
     import numpy as np
 
     from recal.learning import RecurrentPolicy, StudentAdapter, average_checkpoints
 
     averaged = average_checkpoints(checkpoints)
-    if deflection_gain is not None:  # the adapter refuses a bad gain, naming it
-        StudentAdapter(RecurrentPolicy.from_spec(averaged["policy_spec"]), deflection_gain=deflection_gain)
-        averaged["deflection_gain"] = float(deflection_gain)
+    gains = {k: v for k, v in (("deflection_gain", deflection_gain), ("walking_gain", walking_gain)) if v is not None}
+    StudentAdapter(RecurrentPolicy.from_spec(averaged["policy_spec"]), **gains)  # refuses a bad gain, naming it
+    for name, gain in gains.items():
+        averaged[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
     commands: list[str] = []
     for path in checkpoints:
         _append_new(commands, _init_commands(path))
@@ -197,9 +199,10 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     beside = Path(checkpoints[-1]).with_suffix(".json")   # the last one's distill record: its data, teachers
     record = json.loads(beside.read_text()) if beside.is_file() else {}
     record.update(commands=commands, averaged_from=list(checkpoints), command=command)
-    if "deflection_gain" in averaged:
-        gain = averaged["deflection_gain"]
-        record["deflection_gain"] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
+    for name in ("deflection_gain", "walking_gain"):
+        if name in averaged:
+            gain = averaged[name]
+            record[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
     _save_student(averaged, export, record)
     return {"export": export, **record}
 

@@ -94,7 +94,9 @@ class StudentAdapter:
     is. A regression student shrinks the teacher's deflections toward their mean; g > 1 undoes
     some of that (on every step, walking too, g = 1.1 cost the shipped student Hard
     adaptive-arm: 0.78 against 0.88). ``load`` takes it from the checkpoint's
-    ``deflection_gain`` (absent: 1).
+    ``deflection_gain`` (absent: 1). walking_gain: the same on the walking steps (any other
+    command); one per component lets the arms' deflection grow while the base's stays as it is.
+    ``load`` takes it from the checkpoint's ``walking_gain`` (absent: 1).
     points: read at most this many cloud points per step, drawn by the function distillation
     draws with (``recal.learning.distill.subsample_points``: valid points first, at random; the
     adapter's torch generator restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
@@ -104,22 +106,11 @@ class StudentAdapter:
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
                  return_attention: bool = False, kin: DigitKinematics | None = None, still_base: bool = True,
                  memory: CloudMemoryConfig | None = None, trace: bool = False, points: int | None = None,
-                 deflection_gain: float | np.ndarray = 1.0):
+                 deflection_gain: float | np.ndarray = 1.0, walking_gain: float | np.ndarray = 1.0):
         if points is not None and int(points) < 1:
             raise ValueError(f"points: must be at least 1 or None, got {points}")
-        try:
-            gain = np.asarray(deflection_gain, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            gain = None
-        gain = np.broadcast_to(gain, (WBC_DIM,)).copy() if gain is not None and gain.size in (1, WBC_DIM) else None
-        if gain is None or not (np.all(np.isfinite(gain)) and np.all(gain > 0.0) and np.all(gain <= 3.0)):
-            raise ValueError(f"deflection_gain: expected one value or {WBC_DIM} (per command component), "
-                             f"each finite in (0, 3], got {deflection_gain!r}")
-        if np.any(gain != 1.0) and not policy.blind_input:
-            raise ValueError("deflection_gain: only a student that reads the blind command (blind_input) "
-                             "has a deflection to scale")
-        self.deflection_gain = float(gain[0]) if np.all(gain == gain[0]) else gain
-        self._deflection_scale = None if np.all(gain == 1.0) else gain  # None: nothing to scale
+        self.deflection_gain, self._deflection_scale = _gain("deflection_gain", deflection_gain, policy.blind_input)
+        self.walking_gain, self._walking_scale = _gain("walking_gain", walking_gain, policy.blind_input)
         self.policy = policy.eval()
         self.points = None if points is None else int(points)
         self._point_rng = torch.Generator().manual_seed(0)
@@ -143,6 +134,7 @@ class StudentAdapter:
         policy.load_state_dict(ckpt["model"])
         kwargs.setdefault("points", ckpt.get("deploy_points"))
         kwargs.setdefault("deflection_gain", ckpt.get("deflection_gain", 1.0))
+        kwargs.setdefault("walking_gain", ckpt.get("walking_gain", 1.0))
         adapter = cls(policy, memory=memory_config(ckpt) if remember else None, **kwargs)
         adapter.checkpoint_info = {"iteration": ckpt["iteration"], "data_manifest_hash": ckpt["data_manifest_hash"]}
         return adapter
@@ -213,13 +205,33 @@ class StudentAdapter:
             return self.safe_command(observation, command), info
         self.hidden = hidden
         still = command.omega == 0.0 and not np.any(command.v)
-        if still and self._deflection_scale is not None:
-            raw = blind + self._deflection_scale * (raw - blind)
+        scale = self._deflection_scale if still else self._walking_scale
+        if scale is not None:
+            raw = blind + scale * (raw - blind)
         x = self.limits.clip(raw)
         if self.still_base and still:
             x[0:3] = 0.0
         self.last_eta = float(x[3])
         return WBCCommand.from_vector(x), info
+
+
+def _gain(name: str, value: float | np.ndarray, blind_input: bool) -> tuple[float | np.ndarray, np.ndarray | None]:
+    """A deflection gain as given (a float when all components share it) and as the (WBC_DIM,)
+    scale to apply (None when it is 1 everywhere); ValueError naming ``name`` when it is not one
+    value or one per component, each finite in (0, 3], or when there is no blind command."""
+    try:
+        gain = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        gain = None
+    gain = np.broadcast_to(gain, (WBC_DIM,)).copy() if gain is not None and gain.size in (1, WBC_DIM) else None
+    if gain is None or not (np.all(np.isfinite(gain)) and np.all(gain > 0.0) and np.all(gain <= 3.0)):
+        raise ValueError(f"{name}: expected one value or {WBC_DIM} (per command component), "
+                         f"each finite in (0, 3], got {value!r}")
+    if np.any(gain != 1.0) and not blind_input:
+        raise ValueError(f"{name}: only a student that reads the blind command (blind_input) "
+                         "has a deflection to scale")
+    shared = float(gain[0]) if np.all(gain == gain[0]) else gain
+    return shared, (None if np.all(gain == 1.0) else gain)
 
 
 def memory_config(checkpoint: dict | str) -> CloudMemoryConfig | None:

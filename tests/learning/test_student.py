@@ -331,3 +331,41 @@ def test_the_deflection_gain_scales_the_students_step_away_from_the_blind_comman
     with pytest.raises(ValueError, match="blind"):
         StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, blind_input=False,
                                        encoder_kwargs=dict(d_model=32, heads=4)), deflection_gain=1.2)
+
+
+def test_the_walking_gain_scales_the_deflection_on_walking_commands_only(make_command, tmp_path):
+    """walking_gain g: blind + g (network - blind) on a walking command (here the arms only, the
+    base left as the network gave it), a stand-still command untouched; from the checkpoint's
+    ``walking_gain``; a bad one refused, naming it."""
+    from recal.digit import Command, HandIK
+    from recal.learning.distill import CHECKPOINT_FORMAT
+
+    obs = synthetic_observation(50)
+    gain = np.r_[1.0, 1.0, 1.0, 1.0, np.full(8, 0.5)]
+    plain = small_adapter()
+    scaled = small_adapter(walking_gain=gain)
+    scaled.policy.load_state_dict(plain.policy.state_dict())
+    standing = Command((0.0, 0.0), 0.0, 0.95, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0), False)
+    for cmd, scaled_here in ((make_command(vx=0.3), True), (standing, False)):
+        ik = HandIK()
+        ik.reset(obs.joint_pos)
+        blind = ik(cmd).as_vector()
+        for adapter in (plain, scaled):
+            adapter.reset(obs)
+        want = plain.adapt(obs, cmd)[0].as_vector()
+        out, info = scaled.adapt(obs, cmd)
+        raw = info["raw"]
+        if scaled_here:
+            want = CommandLimits().clip(blind + gain * (raw - blind))
+            assert np.max(np.abs(want[4:] - CommandLimits().clip(raw)[4:])) > 1e-4   # the arms moved
+        np.testing.assert_allclose(out.as_vector(), want, atol=1e-5)
+        np.testing.assert_allclose(out.as_vector()[:4], CommandLimits().clip(raw)[:4] if scaled_here
+                                   else want[:4], atol=1e-5)                        # base and height as they were
+    ckpt = {"format": CHECKPOINT_FORMAT, "model": plain.policy.state_dict(), "policy_spec": plain.policy.spec(),
+            "iteration": 0, "data_manifest_hash": "x", "walking_gain": gain.tolist()}
+    torch.save(ckpt, tmp_path / "s.pt")
+    np.testing.assert_array_equal(StudentAdapter.load(str(tmp_path / "s.pt")).walking_gain, gain)
+    assert StudentAdapter.load(str(tmp_path / "s.pt")).deflection_gain == 1.0
+    for bad in (0.0, float("inf"), np.ones(5), "low"):
+        with pytest.raises(ValueError, match="walking_gain"):
+            small_adapter(walking_gain=bad)
