@@ -292,20 +292,24 @@ def test_a_previous_input_student_reads_the_hold_command_first_then_what_was_exe
     np.testing.assert_array_equal(seen[3], seen[0])
 
 
-def test_the_deflection_gain_scales_the_students_step_away_from_the_blind_command_standing_only(make_command, tmp_path):
-    """deflection_gain g on a stand-still command: blind + g (network - blind), one g or one per
-    component; a walking command is left as the network gave it; from the checkpoint's
-    ``deflection_gain``; refused where there is no blind command or g is not in (0, 3]."""
+@pytest.mark.parametrize("name", ["deflection_gain", "walking_gain"])
+def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(name, make_command, tmp_path):
+    """deflection_gain g on a stand-still command, walking_gain on a walking one: blind + g
+    (network - blind), one g or one per component; the other kind of command is left as the
+    network gave it; from the checkpoint's field of that name; refused, naming it, where there is
+    no blind command or g is not one value or 12, each in (0, 3]."""
     from recal.digit import Command, HandIK
     from recal.learning.distill import CHECKPOINT_FORMAT
 
     obs = synthetic_observation(50)
     gain = np.r_[1.0, 1.0, 1.0, 1.5, np.full(8, 0.5)]
     plain = small_adapter()
-    scaled = small_adapter(deflection_gain=gain)
+    scaled = small_adapter(**{name: gain})
     scaled.policy.load_state_dict(plain.policy.state_dict())
     standing = Command((0.0, 0.0), 0.0, 0.95, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0), False)
-    for cmd, scaled_here in ((standing, True), (make_command(vx=0.3), False)):
+    walking = make_command(vx=0.3)
+    cases = ((standing, True), (walking, False)) if name == "deflection_gain" else ((walking, True), (standing, False))
+    for cmd, scaled_here in cases:
         ik = HandIK()
         ik.reset(obs.joint_pos)
         blind = ik(cmd).as_vector()
@@ -315,57 +319,23 @@ def test_the_deflection_gain_scales_the_students_step_away_from_the_blind_comman
         out, info = scaled.adapt(obs, cmd)
         np.testing.assert_allclose(info["raw"], raw, rtol=1e-6, atol=1e-7)   # the network's own output
         expected = CommandLimits().clip(blind + gain * (raw - blind) if scaled_here else raw)
-        if scaled_here:
+        if cmd is standing:
             expected[0:3] = 0.0                                               # the still-base rule
         np.testing.assert_allclose(out.as_vector(), expected, atol=1e-5)
         moved = np.max(np.abs(out.as_vector()[3:] - CommandLimits().clip(raw)[3:]))
         assert (moved > 1e-4) == scaled_here                                  # height and arms scaled
+        if scaled_here and cmd is walking:                                    # the base's gain is 1
+            np.testing.assert_allclose(out.as_vector()[:3], CommandLimits().clip(raw)[:3], atol=1e-5)
     ckpt = {"format": CHECKPOINT_FORMAT, "model": plain.policy.state_dict(), "policy_spec": plain.policy.spec(),
-            "iteration": 0, "data_manifest_hash": "x", "deflection_gain": 1.1}
+            "iteration": 0, "data_manifest_hash": "x", name: 1.1}
     torch.save(ckpt, tmp_path / "s.pt")
-    assert StudentAdapter.load(str(tmp_path / "s.pt")).deflection_gain == 1.1
-    assert StudentAdapter.load(str(tmp_path / "s.pt"), deflection_gain=1.0).deflection_gain == 1.0
-    for bad in (0.0, -1.0, float("nan"), 3.5, [1.0, 2.0], "high", None):
-        with pytest.raises(ValueError, match="deflection_gain"):
-            small_adapter(deflection_gain=bad)
+    loaded = StudentAdapter.load(str(tmp_path / "s.pt"))
+    other = "walking_gain" if name == "deflection_gain" else "deflection_gain"
+    assert getattr(loaded, name) == 1.1 and getattr(loaded, other) == 1.0
+    assert getattr(StudentAdapter.load(str(tmp_path / "s.pt"), **{name: 1.0}), name) == 1.0
+    for bad in (0.0, -1.0, float("nan"), float("inf"), 3.5, [1.0, 2.0], np.ones(5), "high", None):
+        with pytest.raises(ValueError, match=name):
+            small_adapter(**{name: bad})
     with pytest.raises(ValueError, match="blind"):
         StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, blind_input=False,
-                                       encoder_kwargs=dict(d_model=32, heads=4)), deflection_gain=1.2)
-
-
-def test_the_walking_gain_scales_the_deflection_on_walking_commands_only(make_command, tmp_path):
-    """walking_gain g: blind + g (network - blind) on a walking command (here the arms only, the
-    base left as the network gave it), a stand-still command untouched; from the checkpoint's
-    ``walking_gain``; a bad one refused, naming it."""
-    from recal.digit import Command, HandIK
-    from recal.learning.distill import CHECKPOINT_FORMAT
-
-    obs = synthetic_observation(50)
-    gain = np.r_[1.0, 1.0, 1.0, 1.0, np.full(8, 0.5)]
-    plain = small_adapter()
-    scaled = small_adapter(walking_gain=gain)
-    scaled.policy.load_state_dict(plain.policy.state_dict())
-    standing = Command((0.0, 0.0), 0.0, 0.95, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0), False)
-    for cmd, scaled_here in ((make_command(vx=0.3), True), (standing, False)):
-        ik = HandIK()
-        ik.reset(obs.joint_pos)
-        blind = ik(cmd).as_vector()
-        for adapter in (plain, scaled):
-            adapter.reset(obs)
-        want = plain.adapt(obs, cmd)[0].as_vector()
-        out, info = scaled.adapt(obs, cmd)
-        raw = info["raw"]
-        if scaled_here:
-            want = CommandLimits().clip(blind + gain * (raw - blind))
-            assert np.max(np.abs(want[4:] - CommandLimits().clip(raw)[4:])) > 1e-4   # the arms moved
-        np.testing.assert_allclose(out.as_vector(), want, atol=1e-5)
-        np.testing.assert_allclose(out.as_vector()[:4], CommandLimits().clip(raw)[:4] if scaled_here
-                                   else want[:4], atol=1e-5)                        # base and height as they were
-    ckpt = {"format": CHECKPOINT_FORMAT, "model": plain.policy.state_dict(), "policy_spec": plain.policy.spec(),
-            "iteration": 0, "data_manifest_hash": "x", "walking_gain": gain.tolist()}
-    torch.save(ckpt, tmp_path / "s.pt")
-    np.testing.assert_array_equal(StudentAdapter.load(str(tmp_path / "s.pt")).walking_gain, gain)
-    assert StudentAdapter.load(str(tmp_path / "s.pt")).deflection_gain == 1.0
-    for bad in (0.0, float("inf"), np.ones(5), "low"):
-        with pytest.raises(ValueError, match="walking_gain"):
-            small_adapter(walking_gain=bad)
+                                       encoder_kwargs=dict(d_model=32, heads=4)), **{name: 1.2})
