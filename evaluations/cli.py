@@ -93,12 +93,8 @@ def _cmd_average(args) -> int:
     checkpoints = [c.strip() for c in args.checkpoints.split(",") if c.strip()]
     walking = None
     if args.walking_gain is not None:
-        try:
-            walking = [float(g) for g in args.walking_gain.split(",")]
-        except ValueError:
-            raise ValueError(f"walking_gain: expected comma-separated numbers, "
-                             f"got {args.walking_gain!r}") from None
-        walking = walking[0] if len(walking) == 1 else walking
+        walking = _numbers(args.walking_gain, "walking_gain")
+        walking = walking[0] if len(walking) == 1 else list(walking)
     record = run_average(checkpoints, args.export, argv=args.argv, deflection_gain=args.deflection_gain,
                          walking_gain=walking)
     print(json.dumps({k: record[k] for k in ("export", "averaged_from", "deflection_gain", "walking_gain")
@@ -135,11 +131,15 @@ def _cmd_figures(args) -> int:
     return 0
 
 
-def _weights(text: str, names: tuple[str, ...], field: str) -> tuple[float, ...]:
+def _numbers(text: str, field: str) -> tuple[float, ...]:
     try:
-        w = tuple(float(x) for x in text.split(","))
+        return tuple(float(x) for x in text.split(","))
     except ValueError as exc:
         raise ValueError(f"{field}: expected comma-separated numbers, got {text!r}") from exc
+
+
+def _weights(text: str, names: tuple[str, ...], field: str) -> tuple[float, ...]:
+    w = _numbers(text, field)
     if len(w) != len(names) or min(w) < 0 or sum(w) <= 0:
         raise ValueError(f"{field}: expected {len(names)} non-negative weights ({', '.join(names)}), got {text!r}")
     return w

@@ -189,8 +189,7 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     averaged = average_checkpoints(checkpoints)
     gains = {k: v for k, v in (("deflection_gain", deflection_gain), ("walking_gain", walking_gain)) if v is not None}
     StudentAdapter(RecurrentPolicy.from_spec(averaged["policy_spec"]), **gains)  # refuses a bad gain, naming it
-    for name, gain in gains.items():
-        averaged[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
+    averaged.update(gains)
     commands: list[str] = []
     for path in checkpoints:
         _append_new(commands, _init_commands(path))
@@ -199,10 +198,10 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     beside = Path(checkpoints[-1]).with_suffix(".json")   # the last one's distill record: its data, teachers
     record = json.loads(beside.read_text()) if beside.is_file() else {}
     record.update(commands=commands, averaged_from=list(checkpoints), command=command)
-    for name in ("deflection_gain", "walking_gain"):
+    for name in ("deflection_gain", "walking_gain"):  # given here or the last checkpoint's: plain floats
         if name in averaged:
             gain = averaged[name]
-            record[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
+            averaged[name] = record[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
     _save_student(averaged, export, record)
     return {"export": export, **record}
 
