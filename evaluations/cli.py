@@ -81,7 +81,8 @@ def _cmd_distill(args) -> int:
                          previous_input=args.previous_input, previous_base=args.previous_base,
                          previous_noise=args.previous_noise,
                          stationary_base_weight=args.stationary_base_weight,
-                         barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin)
+                         barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin,
+                         unsafe_step_weight=args.unsafe_step_weight)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
@@ -321,6 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "default 0: the imitation loss alone)")
     dist.add_argument("--barrier-margin", type=float, default=0.0,
                       help="with --barrier-weight: rows count as violated this far inside already (command units)")
+    dist.add_argument("--unsafe-step-weight", type=float, default=1.0,
+                      help="factor on the loss weights of the steps where the command executed at collection "
+                           "(the acting student's) lies outside one of the teacher's recorded barrier rows "
+                           "(DAgger data from recal collect --barrier-rows; default 1: none)")
     dist.add_argument("--init", default=None,
                       help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
                            "schedule), e.g. the previous DAgger round's student")

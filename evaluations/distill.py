@@ -72,7 +72,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 init: str | None = None, distance_bias: bool = True, relative_values: bool = False,
                 previous_input: bool = False, previous_base: bool = False, previous_noise: float = 0.0,
                 stationary_base_weight: float = 10.0,
-                barrier_weight: float = 0.0, barrier_margin: float = 0.0) -> dict:
+                barrier_weight: float = 0.0, barrier_margin: float = 0.0, unsafe_step_weight: float = 1.0) -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
     blind_input, previous_input, previous_base: the student reads the blind IK command, the
@@ -80,8 +80,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     previous_noise: ``DistillConfig.previous_noise``; init: a student
     checkpoint whose weights and normaliser start a new run (its architecture is used);
     distance_bias, relative_values: the RECAL encoder's attention locality bias and offset values
-    (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin: the
-    ``DistillConfig`` fields of those names.
+    (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin,
+    unsafe_step_weight: the ``DistillConfig`` fields of those names.
     """
     import torch
 
@@ -98,6 +98,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     for name, value in (("barrier_weight", barrier_weight), ("barrier_margin", barrier_margin)):
         if not math.isfinite(value) or value < 0:
             raise ValueError(f"{name}: must be finite and >= 0, got {value}")
+    if not math.isfinite(unsafe_step_weight) or unsafe_step_weight < 1:
+        raise ValueError(f"unsafe_step_weight: must be finite and >= 1, got {unsafe_step_weight}")
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -118,7 +120,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
                                train_points=train_points, stationary_base_weight=stationary_base_weight,
                                barrier_weight=barrier_weight, barrier_margin=barrier_margin,
-                               previous_noise=previous_noise)
+                               unsafe_step_weight=unsafe_step_weight, previous_noise=previous_noise)
         if init:
             ckpt = load_checkpoint(init)
             spec, state = ckpt["policy_spec"], ckpt["model"]

@@ -13,7 +13,7 @@ Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandA
 from .dagger import DAggerCollector, hold_arms_blind, teacher_rows
 from .dataset import ChunkDataset, ShardWriter, barrier_record, load_manifest, manifest_hash, merge_manifests
 from .distill import (DistillConfig, DistillationTrainer, average_checkpoints, barrier_loss, cosine_lr, label_weight,
-                      load_checkpoint)
+                      load_checkpoint, unsafe_steps)
 from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
                        observation_arrays, step_features)
 from .pointnet_encoder import PointNetEncoder
@@ -55,4 +55,5 @@ __all__ = [
     "step_features",
     "synthetic_observation",
     "teacher_rows",
+    "unsafe_steps",
 ]

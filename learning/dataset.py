@@ -382,7 +382,8 @@ class ChunkDataset(Dataset):
 
     Keys: the feature dict, ``label`` (T, 12), ``weight`` (T, 12), ``blind`` (T, 12), ``mask``
     (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
-    ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh), and
+    ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh),
+    ``executed`` (T, 12): the command executed at the step (NaN where the shard did not record it),
     ``barrier`` (T, K, 13) when any folder recorded K barrier rows (steps without: inactive rows),
     and ``previous`` (T, 12): the command executed at the step before (an episode's first step:
     ``hold_vector``), from the shard's ``executed`` rows, or from its labels where the folder's
@@ -451,7 +452,8 @@ class ChunkDataset(Dataset):
         mask = torch.zeros(t, dtype=torch.bool)
         mask[:n] = True
         out["mask"] = mask
-        out.pop("executed", None)
+        if "executed" not in out:  # shards from before the key: NaN, as the writer stores "not given"
+            out["executed"] = torch.full((t, WBC_DIM), float("nan"))
         out[PREVIOUS_KEY] = self._previous(shard, self.episodes[ei], c, start, n, t)
         out["episode"] = torch.tensor(ei)
         out["chunk"] = torch.tensor(c)

@@ -34,6 +34,13 @@ a push inward otherwise: the control barrier function's own condition taught as 
 constraint, where the Huber term teaches the command. Measured (README, students table):
 it cuts those crossings on the teacher's states, but the students it trained hold back
 (stalls, hands short of their targets) rather than become collision-free alone.
+
+Unsafe-step weight (``unsafe_step_weight`` > 1, DAgger data with barrier rows): the imitation
+weights of a step are multiplied by it where the command *executed* at collection (the acting
+student's) lies more than ``UNSAFE_TOL`` outside one of the teacher's rows, i.e. where the
+student that collected the data was driving toward an obstacle. Still the imitation loss,
+toward the teacher's label: the steps that precede a student's close passes count more, no
+row is imposed on the new student's command.
 """
 
 from __future__ import annotations
@@ -54,6 +61,9 @@ from .dataset import ChunkDataset
 from .policy import RecurrentPolicy
 
 CHECKPOINT_FORMAT = "recal-student"
+#: How far (command units) an executed command must lie outside a teacher row to make its step
+#: an unsafe one (``unsafe_steps``).
+UNSAFE_TOL = 0.01
 
 
 def label_weight(blind_vector, teacher_vector, gain: float = 4.0, base_scale: float = 0.1,
@@ -119,6 +129,13 @@ def barrier_loss(command: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor, 
     return (per * m).sum() / m.sum().clamp_min(1.0)
 
 
+def unsafe_steps(executed: torch.Tensor, rows: torch.Tensor, tol: float = UNSAFE_TOL) -> torch.Tensor:
+    """(...) bool: steps whose executed command (..., 12) lies more than ``tol`` outside one of
+    the rows (..., K, 13) ``[g, h]``, ``g . c <= h``; a NaN command (not recorded) is not unsafe."""
+    excess = torch.einsum("...kj,...j->...k", rows[..., :-1], executed) - rows[..., -1]
+    return (excess > tol).any(-1)
+
+
 def cosine_lr(iteration: int, total: int, lr: float, lr_min: float) -> float:
     """lr_min + (lr - lr_min) (1 + cos(pi min(i / total, 1))) / 2."""
     x = min(iteration / max(total, 1), 1.0)
@@ -135,7 +152,9 @@ class DistillConfig:
     the points' order and count, so the student still deploys on the full cloud);
     stationary_base_weight: factor on the base components' loss weights on steps whose command
     has v = omega = 0 (1: the paper's weighting alone); barrier_weight, barrier_margin: the
-    barrier term (module docstring; weight 0: the paper's loss alone); previous_noise: standard
+    barrier term (module docstring; weight 0: the paper's loss alone); unsafe_step_weight: factor
+    on the weights of the steps where the acting student left a teacher row (module docstring;
+    1: none); previous_noise: standard
     deviation of Gaussian noise added to the ``previous`` command input in training (a
     previous-input student then cannot copy it and learns to correct from the observation;
     0: none)."""
@@ -158,6 +177,7 @@ class DistillConfig:
     stationary_base_weight: float = 10.0
     barrier_weight: float = 0.0
     barrier_margin: float = 0.0
+    unsafe_step_weight: float = 1.0
     previous_noise: float = 0.0
 
 
@@ -190,6 +210,9 @@ class DistillationTrainer:
             raise ValueError("dataset: empty")
         if config.barrier_weight > 0 and not getattr(dataset, "barrier_rows", 0):
             raise ValueError("barrier_weight: the data has no barrier rows (collect it with recal collect --barrier-rows K)")
+        if config.unsafe_step_weight != 1.0 and not getattr(dataset, "barrier_rows", 0):
+            raise ValueError("unsafe_step_weight: the data has no barrier rows (collect it with recal collect "
+                             "--barrier-rows K)")
         self.policy = policy.to(config.device)
         self.dataset, self.config, self.log_dir = dataset, config, log_dir
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -247,6 +270,9 @@ class DistillationTrainer:
         mask = batch["mask"].to(pred.dtype).unsqueeze(-1)
         per = F.smooth_l1_loss(pred, batch["label"], reduction="none", beta=self.config.huber_beta)
         weight = stationary_weighting(batch["weight"], batch["command"], self.config.stationary_base_weight)
+        if self.config.unsafe_step_weight != 1.0:
+            unsafe = unsafe_steps(batch["executed"], batch["barrier"]).unsqueeze(-1)
+            weight = weight * torch.where(unsafe, weight.new_tensor(self.config.unsafe_step_weight), weight.new_tensor(1.0))
         loss = (per * weight * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1.0)
         if self.config.barrier_weight > 0.0:
             if "barrier" not in batch:

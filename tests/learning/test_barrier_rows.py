@@ -8,7 +8,8 @@ import torch
 
 from recal.digit import WBCCommand
 from recal.learning import (ChunkDataset, DAggerCollector, DistillConfig, DistillationTrainer, RecurrentPolicy,
-                            ShardWriter, barrier_loss, barrier_record, synthetic_observation, teacher_rows)
+                            ShardWriter, barrier_loss, barrier_record, synthetic_observation, teacher_rows,
+                            unsafe_steps)
 from recal.learning.dataset import INACTIVE_ROW
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, PrimitiveObstacles, ProtectedGeometry
 from recal.safety.barriers import BarrierRows
@@ -182,3 +183,52 @@ def test_a_barrier_weight_on_data_without_rows_is_refused(tmp_path, make_command
     policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
     with pytest.raises(ValueError, match="barrier_weight"):
         DistillationTrainer(policy, data, DistillConfig(batch_size=2, progress=False, barrier_weight=1.0))
+
+
+def test_unsafe_steps_are_those_whose_executed_command_leaves_a_row_by_more_than_the_tolerance():
+    rows = torch.tensor(np.array([[row([1.0], 0.3), row([0.0, 1.0], 0.1)]] * 4), dtype=torch.float32)
+    executed = torch.tensor(np.array([cmd(0.2), cmd(0.305), cmd(0.35), cmd(0.0, 0.2)]), dtype=torch.float32)
+    assert unsafe_steps(executed, rows).tolist() == [False, False, True, True]
+    not_recorded = torch.full((1, 12), float("nan"))
+    assert unsafe_steps(not_recorded, rows[:1]).tolist() == [False]
+
+
+def test_the_unsafe_step_weight_pulls_the_student_toward_the_labels_of_unsafe_steps(tmp_path, make_command):
+    """Indistinguishable steps, half labelled v_x = 0.2 where the acting command (0.5) crossed a
+    row v_x <= 0.3, half labelled 0.6 where it (0.1) did not: the weight moves the student's v_x
+    toward the unsafe steps' label."""
+    record = barrier_record([[1.0]], [0.3], cmd(), 2)
+    rng = np.random.default_rng(0)
+    with ShardWriter(str(tmp_path), barrier_rows=2) as w:
+        for ep in range(6):
+            w.begin_episode(ep, task="adaptive-arm", level="hard", seed=ep)
+            for k in range(40):
+                obs = synthetic_observation(8, rng)
+                vx, acted = (0.2, 0.5) if rng.random() < 0.5 else (0.6, 0.1)
+                label = np.concatenate([[vx, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
+                executed = np.concatenate([[acted, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
+                w.add(obs, make_command(vx=0.4), label, blind=label, barrier=record, executed=executed)
+            w.end_episode()
+    data = ChunkDataset(str(tmp_path))
+    means = {}
+    for factor in (1.0, 6.0):
+        torch.manual_seed(0)
+        policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
+        config = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=120, normalizer_chunks=8,
+                               log_every=0, checkpoint_every=0, progress=False, unsafe_step_weight=factor)
+        trainer = DistillationTrainer(policy, data, config)
+        trainer.learn(120)
+        batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
+        with torch.no_grad():
+            pred, _ = policy({k: batch[k] for k in policy.feature_keys}, reset=batch["chunk"] == 0)
+        means[factor] = float(pred[..., 0][batch["mask"]].mean())
+    assert means[6.0] < 0.3 and means[6.0] < means[1.0] - 0.08
+
+
+def test_an_unsafe_step_weight_on_data_without_rows_is_refused(tmp_path, make_command):
+    with ShardWriter(str(tmp_path)) as w:
+        _write(w, 5, make_command)
+    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
+    with pytest.raises(ValueError, match="unsafe_step_weight"):
+        DistillationTrainer(policy, ChunkDataset(str(tmp_path)), DistillConfig(batch_size=2, progress=False,
+                                                                               unsafe_step_weight=3.0))

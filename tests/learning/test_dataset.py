@@ -168,7 +168,9 @@ def test_previous_is_the_executed_command_of_the_step_before_with_the_hold_comma
     np.testing.assert_array_equal(first["previous"][0].numpy(), hold_vector(obs0.joint_pos, make_command().eta))
     np.testing.assert_array_equal(first["previous"][1:].numpy(), executed[:63])
     np.testing.assert_array_equal(second["previous"][:6].numpy(), executed[63:69])
-    assert (second["previous"][6:] == 0).all() and "executed" not in first
+    assert (second["previous"][6:] == 0).all()
+    np.testing.assert_array_equal(first["executed"].numpy(), executed[:64])   # the step's own, unshifted
+    np.testing.assert_array_equal(second["executed"][:6].numpy(), executed[64:])
 
     labels = {}
     for name, acting in (("teacher", "teacher"), ("student", "student")):
