@@ -146,32 +146,42 @@ def test_the_collector_records_the_teachers_rows_at_its_label(tmp_path, make_com
     np.testing.assert_allclose(expected[0], row([1.0], 0.2))   # binding at the label: zero slack
 
 
-def test_the_barrier_term_trains_the_student_inside_rows_its_labels_cross(tmp_path, make_command):
-    """Labels at v_x = 0.5 against a row v_x <= 0.3: imitation alone learns 0.5; with the
-    barrier term the student's v_x ends near or inside the row."""
+def _vx_episodes(path, make_command, step):
+    """Six 40-step episodes against the row v_x <= 0.3; ``step(rng)`` gives a step's (label v_x,
+    executed v_x or None)."""
     record = barrier_record([[1.0]], [0.3], cmd(), 2)
     rng = np.random.default_rng(0)
-    with ShardWriter(str(tmp_path), barrier_rows=2) as w:
+    with ShardWriter(str(path), barrier_rows=2) as w:
         for ep in range(6):
             w.begin_episode(ep, task="adaptive-arm", level="hard", seed=ep)
             for _ in range(40):
                 obs = synthetic_observation(8, rng)
-                label = np.concatenate([[0.5, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
-                w.add(obs, make_command(vx=0.5), label, blind=label, barrier=record)
+                vx, acted = step(rng)
+                label = np.concatenate([[vx, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
+                executed = None if acted is None else np.concatenate([[acted, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
+                w.add(obs, make_command(vx=0.5), label, blind=label, barrier=record, executed=executed)
             w.end_episode()
-    data = ChunkDataset(str(tmp_path))
-    means = {}
-    for weight in (0.0, 5.0):
-        torch.manual_seed(0)
-        policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
-        config = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=120, normalizer_chunks=8,
-                               log_every=0, checkpoint_every=0, progress=False, barrier_weight=weight)
-        trainer = DistillationTrainer(policy, data, config)
-        trainer.learn(120)
-        batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
-        with torch.no_grad():
-            pred, _ = policy({k: batch[k] for k in policy.feature_keys}, reset=batch["chunk"] == 0)
-        means[weight] = float(pred[..., 0][batch["mask"]].mean())
+    return ChunkDataset(str(path))
+
+
+def _trained_vx_mean(data, **loss_options) -> float:
+    """Mean v_x of a small student trained 120 iterations on ``data`` with these DistillConfig options."""
+    torch.manual_seed(0)
+    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
+    config = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=120, normalizer_chunks=8,
+                           log_every=0, checkpoint_every=0, progress=False, **loss_options)
+    DistillationTrainer(policy, data, config).learn(120)
+    batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
+    with torch.no_grad():
+        pred, _ = policy({k: batch[k] for k in policy.feature_keys}, reset=batch["chunk"] == 0)
+    return float(pred[..., 0][batch["mask"]].mean())
+
+
+def test_the_barrier_term_trains_the_student_inside_rows_its_labels_cross(tmp_path, make_command):
+    """Labels at v_x = 0.5 against a row v_x <= 0.3: imitation alone learns 0.5; with the
+    barrier term the student's v_x ends near or inside the row."""
+    data = _vx_episodes(tmp_path, make_command, lambda rng: (0.5, None))
+    means = {weight: _trained_vx_mean(data, barrier_weight=weight) for weight in (0.0, 5.0)}
     assert abs(means[0.0] - 0.5) < 0.05
     assert means[5.0] < 0.36 and means[5.0] < means[0.0] - 0.12
 
@@ -197,31 +207,8 @@ def test_the_unsafe_step_weight_pulls_the_student_toward_the_labels_of_unsafe_st
     """Indistinguishable steps, half labelled v_x = 0.2 where the acting command (0.5) crossed a
     row v_x <= 0.3, half labelled 0.6 where it (0.1) did not: the weight moves the student's v_x
     toward the unsafe steps' label."""
-    record = barrier_record([[1.0]], [0.3], cmd(), 2)
-    rng = np.random.default_rng(0)
-    with ShardWriter(str(tmp_path), barrier_rows=2) as w:
-        for ep in range(6):
-            w.begin_episode(ep, task="adaptive-arm", level="hard", seed=ep)
-            for k in range(40):
-                obs = synthetic_observation(8, rng)
-                vx, acted = (0.2, 0.5) if rng.random() < 0.5 else (0.6, 0.1)
-                label = np.concatenate([[vx, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
-                executed = np.concatenate([[acted, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
-                w.add(obs, make_command(vx=0.4), label, blind=label, barrier=record, executed=executed)
-            w.end_episode()
-    data = ChunkDataset(str(tmp_path))
-    means = {}
-    for factor in (1.0, 6.0):
-        torch.manual_seed(0)
-        policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
-        config = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=120, normalizer_chunks=8,
-                               log_every=0, checkpoint_every=0, progress=False, unsafe_step_weight=factor)
-        trainer = DistillationTrainer(policy, data, config)
-        trainer.learn(120)
-        batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
-        with torch.no_grad():
-            pred, _ = policy({k: batch[k] for k in policy.feature_keys}, reset=batch["chunk"] == 0)
-        means[factor] = float(pred[..., 0][batch["mask"]].mean())
+    data = _vx_episodes(tmp_path, make_command, lambda rng: (0.2, 0.5) if rng.random() < 0.5 else (0.6, 0.1))
+    means = {factor: _trained_vx_mean(data, unsafe_step_weight=factor) for factor in (1.0, 6.0)}
     assert means[6.0] < 0.3 and means[6.0] < means[1.0] - 0.08
 
 
