@@ -208,11 +208,10 @@ class DistillationTrainer:
                  log_dir: str | None = None):
         if len(dataset) == 0:
             raise ValueError("dataset: empty")
-        if config.barrier_weight > 0 and not getattr(dataset, "barrier_rows", 0):
-            raise ValueError("barrier_weight: the data has no barrier rows (collect it with recal collect --barrier-rows K)")
-        if config.unsafe_step_weight != 1.0 and not getattr(dataset, "barrier_rows", 0):
-            raise ValueError("unsafe_step_weight: the data has no barrier rows (collect it with recal collect "
-                             "--barrier-rows K)")
+        for name, reads_rows in (("barrier_weight", config.barrier_weight > 0),
+                                 ("unsafe_step_weight", config.unsafe_step_weight != 1.0)):
+            if reads_rows and not getattr(dataset, "barrier_rows", 0):
+                raise ValueError(f"{name}: the data has no barrier rows (collect it with recal collect --barrier-rows K)")
         self.policy = policy.to(config.device)
         self.dataset, self.config, self.log_dir = dataset, config, log_dir
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
