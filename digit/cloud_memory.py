@@ -20,7 +20,7 @@ trained on fixed-size clouds sees both.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
@@ -227,11 +227,11 @@ class RememberedCloud:
 
     def observe(self, observation: Observation) -> Observation:
         pts = observation.points
-        current = pts[observation.points_mask & np.isfinite(pts).all(axis=1)].astype(float)
+        current = pts[observation.points_mask].astype(float)  # an Observation's points are finite
         merged = self.memory.update(current, self.odometry.motion(observation.base_quat))
         packed, mask, self.n_current = pack_cloud(current, merged[len(current):], len(pts), self.config.reserve)
         self.n_remembered = int(mask.sum()) - self.n_current
-        return replace(observation, points=packed, points_mask=mask)
+        return observation.with_cloud(packed, mask)
 
     def executed(self, command: WBCCommand) -> None:
         self.odometry.executed(command.v, command.omega, command.eta)

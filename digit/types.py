@@ -6,7 +6,7 @@ raises ``ValueError`` naming the field. Frames: base frame (x forward, y left, z
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -125,6 +125,20 @@ class Observation:
         object.__setattr__(self, "held_objects", _array("held_objects", self.held_objects, (3, HELD_OBJECT_DIM)))
         object.__setattr__(self, "queries", _array("queries", self.queries, (N_QUERIES, 3)))
         object.__setattr__(self, "query_mask", _array("query_mask", self.query_mask, (N_QUERIES,), dtype=bool))
+
+    def with_cloud(self, points: np.ndarray, points_mask: np.ndarray) -> "Observation":
+        """This observation with its cloud replaced (validated as on construction, N may
+        change); the other fields, read-only and validated already, are shared, not re-checked
+        (a perception stage's per-step cost)."""
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
+        out = object.__new__(type(self))
+        for f in fields(self):
+            object.__setattr__(out, f.name, getattr(self, f.name))
+        object.__setattr__(out, "points", _array("points", pts, pts.shape, dtype=np.float32))
+        object.__setattr__(out, "points_mask", _array("points_mask", points_mask, (pts.shape[0],), dtype=bool))
+        return out
 
     def proprioception(self) -> np.ndarray:
         """s_t as one vector (47,): joint positions, velocities, base angular velocity, quaternion."""

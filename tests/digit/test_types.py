@@ -52,3 +52,29 @@ def test_privileged_scene_expresses_obstacles_in_the_base_frame():
     scene = PrivilegedScene((o,), (1.0, 0.0, 1.0, np.pi / 2), np.zeros((3, 11)))
     (b,) = scene.obstacles_in_base()
     np.testing.assert_allclose(b.position, (1.0, 0.0, -0.5), atol=1e-12)
+
+
+def test_with_cloud_replaces_the_cloud_as_construction_would():
+    from dataclasses import replace
+
+    from recal.learning.student import synthetic_observation
+
+    obs = synthetic_observation(64, np.random.default_rng(0))
+    pts = np.random.default_rng(1).normal(size=(80, 3))
+    mask = np.arange(80) % 3 > 0
+    new = obs.with_cloud(pts, mask)
+    ref = replace(obs, points=pts, points_mask=mask)
+    assert type(new) is type(obs)
+    assert new.points.dtype == np.float32 and new.points.shape == (80, 3)
+    np.testing.assert_array_equal(new.points, ref.points)
+    np.testing.assert_array_equal(new.points_mask, ref.points_mask)
+    assert not new.points.flags.writeable and not new.points_mask.flags.writeable
+    assert new.joint_pos is obs.joint_pos  # validated fields shared, not copied
+    pts[0] = 9.0
+    assert new.points[0, 0] != 9.0     # the new cloud is a copy
+    with pytest.raises(ValueError, match="points:"):
+        obs.with_cloud(np.zeros((5, 2)), np.ones(5, bool))
+    with pytest.raises(ValueError, match="points: contains NaN"):
+        obs.with_cloud(np.full((5, 3), np.nan), np.ones(5, bool))
+    with pytest.raises(ValueError, match="points_mask:"):
+        obs.with_cloud(np.zeros((5, 3)), np.ones(4, bool))
