@@ -117,11 +117,7 @@ class Observation:
         object.__setattr__(self, "joint_vel", _array("joint_vel", self.joint_vel, (N_JOINTS,)))
         object.__setattr__(self, "base_ang_vel", _array("base_ang_vel", self.base_ang_vel, (3,)))
         object.__setattr__(self, "base_quat", _array("base_quat", self.base_quat, (4,)))
-        pts = np.asarray(self.points)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
-        object.__setattr__(self, "points", _array("points", pts, pts.shape, dtype=np.float32))
-        object.__setattr__(self, "points_mask", _array("points_mask", self.points_mask, (pts.shape[0],), dtype=bool))
+        self._set_cloud(self.points, self.points_mask)
         object.__setattr__(self, "held_objects", _array("held_objects", self.held_objects, (3, HELD_OBJECT_DIM)))
         object.__setattr__(self, "queries", _array("queries", self.queries, (N_QUERIES, 3)))
         object.__setattr__(self, "query_mask", _array("query_mask", self.query_mask, (N_QUERIES,), dtype=bool))
@@ -130,15 +126,19 @@ class Observation:
         """This observation with its cloud replaced (validated as on construction, N may
         change); the other fields, read-only and validated already, are shared, not re-checked
         (a perception stage's per-step cost)."""
-        pts = np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
         out = object.__new__(type(self))
         for f in fields(self):
             object.__setattr__(out, f.name, getattr(self, f.name))
-        object.__setattr__(out, "points", _array("points", pts, pts.shape, dtype=np.float32))
-        object.__setattr__(out, "points_mask", _array("points_mask", points_mask, (pts.shape[0],), dtype=bool))
+        out._set_cloud(points, points_mask)
         return out
+
+    def _set_cloud(self, points, points_mask) -> None:
+        """Validate and set ``points`` (N, 3) float32 and ``points_mask`` (N,) bool."""
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
+        object.__setattr__(self, "points", _array("points", pts, pts.shape, dtype=np.float32))
+        object.__setattr__(self, "points_mask", _array("points_mask", points_mask, (pts.shape[0],), dtype=bool))
 
     def proprioception(self) -> np.ndarray:
         """s_t as one vector (47,): joint positions, velocities, base angular velocity, quaternion."""
