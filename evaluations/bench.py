@@ -223,4 +223,62 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
             out[key] = tr["train_samples_per_s"]
     out["train_samples_per_s"] = out["recal_train_samples_per_s"]
     out["peak_rss_mb"] = tr["peak_rss_mb"]
+    out.update(bench_shipped_student())
     return out
+
+
+def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), seed: int = 0) -> dict:
+    """Time per control step [ms] of the shipped RECAL student's ``adapt`` (its remembered
+    cloud, features, network, clipping; one thread) while it drives one Hard episode of each of
+    ``tasks`` in the simulator, on the cameras' clouds: eager (``recal eval``'s path) and traced
+    (``StudentAdapter(trace=True)``, the deployment path). Hard carrying has 21 active queries
+    and part of its cloud invalid; Hard held-box reach 29 and a full cloud. Also the valid
+    points and active queries the network saw per step (means)."""
+    import torch
+
+    from recal.digit import DigitKinematics
+    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.methods import student_checkpoint
+    from recal.evaluations.runner import make_simulator, play
+    from recal.learning import StudentAdapter
+
+    kin = DigitKinematics()
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out: dict = {}
+    try:
+        for trace, key in ((False, "shipped_eager"), (True, "shipped_traced")):
+            times, valid, active = [], [], []
+            for task in tasks:
+                episode = make_episode(task, "hard", seed, kin)
+                sim = make_simulator(episode, "recal", seed)
+                student = StudentAdapter.load(str(student_checkpoint("recal")), kin=kin, trace=trace)
+                timed = _TimedAdapter(student)
+                for _, seen, _, info, _, _ in play(episode, sim, timed):
+                    valid.append(int(np.sum(info.get("points_mask", seen.points_mask))))
+                    active.append(int(np.sum(seen.query_mask)))
+                times.extend(timed.times[1:])  # the first step traces the graph
+            out[f"{key}_infer_ms_p50"] = _percentile_ms(times, 50)
+            out[f"{key}_infer_ms_p99"] = _percentile_ms(times, 99)
+        out.update(shipped_steps=len(valid), shipped_valid_points_mean=float(np.mean(valid)),
+                   shipped_active_queries_mean=float(np.mean(active)))
+    finally:
+        torch.set_num_threads(previous)
+    return out
+
+
+class _TimedAdapter:
+    """An adapter that records the wall time [s] of each ``adapt`` of the one it wraps."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.times: list[float] = []
+
+    def reset(self, observation=None) -> None:
+        self.inner.reset(observation)
+
+    def adapt(self, observation, command, privileged=None):
+        t0 = time.perf_counter()
+        result = self.inner.adapt(observation, command, privileged)
+        self.times.append(time.perf_counter() - t0)
+        return result

@@ -46,6 +46,13 @@ GEOMETRY = 5  # query/key dimensions per head that carry the distance bias
 OFFSET = 4    # value dimensions per head that carry [p, 1] with relative_values
 
 
+def elu(x: torch.Tensor) -> torch.Tensor:
+    """ELU as max(x, e^min(x, 0) - 1), the same function (e^x - 1 > x for x < 0, and 0 <= x
+    otherwise), to float rounding, gradient included: F.elu uses expm1, which this CPU's torch
+    runs without vectors (0.36 ms against 0.16 on a 1024 x 64 point hidden layer, measured)."""
+    return torch.maximum(x, torch.exp(torch.clamp_max(x, 0.0)) - 1.0)
+
+
 def mlp(sizes: list[int], activate_last: bool = False) -> nn.Sequential:
     """Linear layers with ELU between them (and after the last when ``activate_last``)."""
     layers: list[nn.Module] = []
@@ -107,20 +114,47 @@ class RecalEncoder(nn.Module):
     def forward(self, points: torch.Tensor, points_mask: torch.Tensor, queries: torch.Tensor,
                 query_mask: torch.Tensor, return_attention: bool = False):
         """The flat features (B, out_dim); with ``return_attention`` also (B, heads, 37, N + 1)
-        attention weights, the last column being the sink."""
-        b, n, _ = points.shape
+        attention weights, the last column being the sink.
+
+        At batch 1 without ``return_attention`` (a control step) only the active queries attend,
+        over the valid points only: masked points get no weight and masked queries' features are
+        zeroed anyway, so the result is the same to float rounding, for a fraction of the work
+        (13 of the 37 queries on the walking tasks, 21 carrying, 29 with a box at the shelf)."""
+        b = points.shape[0]
         pmask = points_mask.bool()
         qmask = query_mask.bool()
-        points = torch.where(pmask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype))
-        queries = torch.where(qmask.unsqueeze(-1), queries, torch.zeros((), dtype=queries.dtype))
+        if b == 1 and not return_attention:
+            valid, active = pmask[0].nonzero().squeeze(1), qmask[0].nonzero().squeeze(1)
+            z_active, _ = self._attend(points.index_select(1, valid), None, queries.index_select(1, active),
+                                       self.query_identity.index_select(0, active), False)
+            z = z_active.new_zeros(1, self.n_queries, z_active.shape[-1]).index_copy(1, active, z_active)
+            weights = None
+        else:
+            points = torch.where(pmask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype))
+            queries = torch.where(qmask.unsqueeze(-1), queries, torch.zeros((), dtype=queries.dtype))
+            z, weights = self._attend(points, pmask, queries, self.query_identity, return_attention)
+            z = z * qmask.unsqueeze(-1)                                    # masked queries -> 0
+        flat = torch.cat([z, qmask.unsqueeze(-1).to(z.dtype)], dim=-1).reshape(b, -1)
+        out = self.compress(flat)
+        if return_attention:
+            return out, weights
+        return out
 
+    def _attend(self, points: torch.Tensor, pmask: torch.Tensor | None, queries: torch.Tensor,
+                identity: torch.Tensor, return_attention: bool):
+        """Compressed per-query features (B, M, query_dim) of ``queries`` (B, M, 3) with their
+        identity embeddings (M, d_model) attending over ``points`` (B, N, 3) and the sink;
+        ``pmask`` (B, N) bool, or None when every point is valid. Second: the attention
+        weights (B, H, M, N + 1) with ``return_attention``, else None."""
+        b, n, _ = points.shape
+        m = queries.shape[1]
         # the point MLP's last layer and the key/value projection are two linear maps in a row:
         # one product of their weights (e = MLP_p(p) itself is never needed)
         first, last = self.point_mlp[0], self.point_mlp[2]
         kv_weight = self.kv_proj.weight @ last.weight
         kv_bias = torch.addmv(self.kv_proj.bias, self.kv_proj.weight, last.bias)
-        hidden = F.elu(F.linear(points, first.weight, first.bias))        # (B, N, d)
-        q = self.query_mlp(queries) + self.query_identity                 # (B, M, d)
+        hidden = elu(F.linear(points, first.weight, first.bias))          # (B, N, d)
+        q = self.query_mlp(queries) + identity                            # (B, M, d)
         split = (self.heads * self.key_dim, self.heads * self.value_dim)
         k, v = F.linear(hidden, kv_weight, kv_bias).split(split, dim=-1)
         sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
@@ -132,8 +166,10 @@ class RecalEncoder(nn.Module):
             pa = torch.cat([points, torch.ones_like(points[..., :1])], -1)
             pa = torch.cat([pa, pa.new_zeros(b, 1, OFFSET)], dim=1)           # (B, N+1, OFFSET)
             vh = torch.cat([vh, pa.unsqueeze(1).expand(-1, self.heads, -1, -1)], -1)
-        valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
-        attn_mask = valid[:, None, None, :]                               # (B, 1, 1, N+1)
+        attn_mask = None
+        if pmask is not None:
+            valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
+            attn_mask = valid[:, None, None, :]                           # (B, 1, 1, N+1)
         scale = None
         if self.distance_bias:
             # -s_h |p - x|^2 = [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1]: the last GEOMETRY dimensions
@@ -151,7 +187,8 @@ class RecalEncoder(nn.Module):
         weights = None
         if return_attention:
             scores = qh @ kh.transpose(-2, -1) * (1.0 / math.sqrt(qh.shape[-1]) if scale is None else scale)
-            scores = scores.masked_fill(~attn_mask, float("-inf"))
+            if attn_mask is not None:
+                scores = scores.masked_fill(~attn_mask, float("-inf"))
             weights = scores.softmax(dim=-1)                               # (B, H, M, N+1)
             ctx = weights @ vh
         else:
@@ -160,15 +197,10 @@ class RecalEncoder(nn.Module):
             centroid, w = ctx[..., -OFFSET:-1], ctx[..., -1:]
             offset = centroid - w * queries.unsqueeze(1)
             ctx = torch.cat([ctx[..., :-OFFSET], offset, w], -1)
-        ctx = ctx.transpose(1, 2).reshape(b, self.n_queries, self.d_model)
+        ctx = ctx.transpose(1, 2).reshape(b, m, self.d_model)
         z = q + self.out_proj(ctx)
         z = z + self.ffn(self.norm(z))
-        z = self.compress_query(z) * qmask.unsqueeze(-1)                  # masked queries -> 0
-        flat = torch.cat([z, qmask.unsqueeze(-1).to(z.dtype)], dim=-1).reshape(b, -1)
-        out = self.compress(flat)
-        if return_attention:
-            return out, weights
-        return out
+        return self.compress_query(z), weights
 
     @torch.no_grad()
     def attention(self, points, points_mask, queries, query_mask) -> torch.Tensor:

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from recal.learning import PointNetEncoder, RecalEncoder, VoxelEncoder, make_encoder
+from recal.learning.recal_encoder import elu
 
 ENCODER_NAMES = ("recal", "pointnet", "voxel")
 #: every encoder, RECAL without its attention distance bias too (the first students) and with
@@ -50,10 +51,11 @@ def _garble_masked(batch, seed=1):
     return out
 
 
+@pytest.mark.parametrize("b", (1, 2))  # batch 1: a control step (RECAL gathers what is valid)
 @pytest.mark.parametrize("name,kwargs", VARIANTS)
-def test_masked_points_and_queries_do_not_change_the_output(name, kwargs, make_batch):
+def test_masked_points_and_queries_do_not_change_the_output(name, kwargs, b, make_batch):
     enc = make_encoder(name, **kwargs).eval()
-    batch = make_batch(b=2, n=60, valid=0.5)
+    batch = make_batch(b=b, n=60, valid=0.5)
     torch.testing.assert_close(enc(*_args(_garble_masked(batch))), enc(*_args(batch)), rtol=0, atol=1e-6)
 
 
@@ -95,6 +97,36 @@ def test_explicit_attention_path_matches_the_fused_kernel(kwargs, make_batch):
     fused = enc(*_args(batch))
     explicit, _ = enc(*_args(batch), return_attention=True)
     torch.testing.assert_close(explicit, fused, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kwargs", RECAL_KWARGS)
+def test_a_single_step_attends_with_its_active_queries_over_its_valid_points_only(kwargs, make_batch):
+    """Batch 1 gathers the active queries and the valid points: the same features (float32
+    rounding) as the masked batch computation, also with no valid point or no active query."""
+    enc = RecalEncoder(**kwargs).eval()
+    batch = make_batch(b=1, n=50, valid=0.6)
+    cases = {"mixed": batch,
+             "no valid point": dict(batch, points_mask=torch.zeros_like(batch["points_mask"])),
+             "every point valid": dict(batch, points_mask=torch.ones_like(batch["points_mask"])),
+             "no active query": dict(batch, query_mask=torch.zeros_like(batch["query_mask"])),
+             "every query active": dict(batch, query_mask=torch.ones_like(batch["query_mask"]))}
+    other = make_batch(b=1, n=50, seed=3)
+    for name, case in cases.items():
+        single = enc(*_args(case))
+        padded = enc(*(torch.cat([a, b]) for a, b in zip(_args(case), _args(other))))[:1]  # batch 2: masked
+        assert torch.isfinite(single).all(), name
+        torch.testing.assert_close(single, padded, rtol=1e-5, atol=1e-6, msg=name)
+    assert not torch.allclose(enc(*_args(cases["mixed"])), enc(*_args(cases["every point valid"])), atol=1e-5)
+
+
+def test_elu_is_torchs_elu_in_value_and_gradient():
+    x = torch.cat([torch.linspace(-20.0, 20.0, 4001), torch.tensor([0.0, -1e-9, 1e-9, 88.0, -88.0])])
+    mine, ref = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y, y_ref = elu(mine), torch.nn.functional.elu(ref)
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=2e-7)
+    y.sum().backward()
+    y_ref.sum().backward()
+    torch.testing.assert_close(mine.grad, ref.grad, rtol=0, atol=2e-7)
 
 
 @pytest.mark.parametrize("name,kwargs", VARIANTS)

@@ -339,3 +339,21 @@ def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(
     with pytest.raises(ValueError, match="blind"):
         StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, blind_input=False,
                                        encoder_kwargs=dict(d_model=32, heads=4)), **{name: 1.2})
+
+
+def test_one_traced_graph_follows_the_number_of_valid_points_and_active_queries(make_command):
+    """The RECAL graph gathers the valid points and active queries inside: one graph per
+    cloud size, right for every count (none valid, none active included)."""
+    eager = small_adapter()
+    traced = small_adapter(trace=True)
+    traced.policy.load_state_dict(eager.policy.state_dict())
+    rng = np.random.default_rng(5)
+    for valid, active in ((0.9, 13), (0.3, 21), (0.0, 29), (1.0, 37), (0.6, 0), (0.9, 13)):
+        obs = synthetic_observation(60, rng, valid_fraction=valid)
+        qmask = np.zeros(37, dtype=bool)
+        qmask[:active] = True
+        obs = dataclasses.replace(obs, query_mask=qmask)
+        a = eager.adapt(obs, make_command())[1]["raw"]
+        b = traced.adapt(obs, make_command())[1]["raw"]
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6, err_msg=f"valid {valid}, active {active}")
+    assert len(traced.frozen_step.graphs) == 1 and not traced.frozen_step.failed
