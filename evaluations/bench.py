@@ -229,11 +229,12 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
 
 def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), seed: int = 0) -> dict:
     """Time per control step [ms] of the shipped RECAL student's ``adapt`` (its remembered
-    cloud, features, network, clipping; one thread) while it drives one Hard episode of each of
-    ``tasks`` in the simulator, on the cameras' clouds: eager (``recal eval``'s path) and traced
-    (``StudentAdapter(trace=True)``, the deployment path). Hard carrying has 21 active queries
-    and part of its cloud invalid; Hard held-box reach 29 and a full cloud. Also the valid
-    points and active queries the network saw per step (means)."""
+    cloud, features, network, clipping) while it drives one Hard episode of each of ``tasks`` in
+    the simulator, on the cameras' clouds: on one intra-op thread eager (``recal eval``'s path)
+    and traced (``StudentAdapter(trace=True)``, the deployment path), and traced on two threads
+    (``shipped_traced_2threads``: a deployment with a core to spare). Hard carrying has 21
+    active queries and part of its cloud invalid; Hard held-box reach 29 and a full cloud.
+    Also the valid points and active queries the network saw per step (means)."""
     import torch
 
     from recal.digit import DigitKinematics
@@ -244,10 +245,11 @@ def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), s
 
     kin = DigitKinematics()
     previous = torch.get_num_threads()
-    torch.set_num_threads(1)
     out: dict = {}
     try:
-        for trace, key in ((False, "shipped_eager"), (True, "shipped_traced")):
+        for trace, threads, key in ((False, 1, "shipped_eager"), (True, 1, "shipped_traced"),
+                                    (True, 2, "shipped_traced_2threads")):
+            torch.set_num_threads(threads)
             times, valid, active = [], [], []
             for task in tasks:
                 episode = make_episode(task, "hard", seed, kin)

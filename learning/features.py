@@ -94,7 +94,7 @@ def step_features(observation: Observation, command: Command, blind=None, previo
         arrays[BLIND_KEY] = np.asarray(blind, dtype=np.float32).reshape(WBC_DIM)
     if previous is not None:
         arrays[PREVIOUS_KEY] = np.asarray(previous, dtype=np.float32).reshape(WBC_DIM)
-    return {k: torch.from_numpy(np.array(v, copy=True)).unsqueeze(0) for k, v in arrays.items()}
+    return {k: torch.from_numpy(np.array(v, copy=True)[None]) for k, v in arrays.items()}
 
 
 def batch_observations(observations: Sequence[Observation], commands: Sequence[Command]) -> dict[str, torch.Tensor]:

@@ -197,9 +197,9 @@ class StudentAdapter:
                 out, hidden = self.frozen_step(features, self.hidden)
             else:
                 out, hidden = self.policy.step(features, self.hidden)
-        raw = out[0].double().numpy()
+        raw = out[0].numpy().astype(np.float64)  # numpy from here: a torch op costs several numpy ones
         info["raw"] = raw
-        if not np.all(np.isfinite(raw)) or not all(torch.isfinite(h).all() for h in hidden):
+        if not np.isfinite(raw).all() or not all(np.isfinite(h.numpy()).all() for h in hidden):
             info["fallback"] = True
             self.hidden = None
             return self.safe_command(observation, command), info
