@@ -189,8 +189,9 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     """``recal bench student``: batch-1 inference of each student (one thread, the deployed
     point count, one process) and distillation throughput (default-size student, batch 16
     lanes of 64-step chunks, all torch threads), with the full cloud and with ``train_points``
-    points per step. Top-level ``infer_ms_p50`` and ``train_samples_per_s`` are the RECAL
-    student's (full cloud)."""
+    points per step; then the shipped student in episodes (:func:`bench_shipped_student`).
+    Top-level ``infer_ms_p50``: the shipped student on its deployment runtime (ONNX, one thread,
+    Hard episodes); ``train_samples_per_s``: the RECAL student's (full cloud)."""
     import torch
 
     from recal.learning import benchmark_inference
@@ -200,17 +201,17 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     for encoder in ("recal", "pointnet", "voxel"):
         inf = benchmark_inference(encoder, n_points=n_points)
         out[f"{encoder}_infer_ms_p50"], out[f"{encoder}_infer_ms_p99"] = inf["p50_ms"], inf["p99_ms"]
-    out["infer_ms_p50"] = out["recal_infer_ms_p50"]
     from recal.digit.cloud_memory import CloudMemoryConfig
 
     # a RECAL student with the cloud memory, on a walking view of a static scene
     mem = benchmark_inference("recal", n_points=n_points, memory=CloudMemoryConfig())
     out["recal_memory_infer_ms_p50"], out["recal_memory_infer_ms_p99"] = mem["p50_ms"], mem["p99_ms"]
     out["recal_memory_mean_remembered"] = mem["mean_remembered"]
-    # the same students as frozen TorchScript graphs (StudentAdapter(trace=True))
-    for memory, key in ((None, "recal_traced"), (CloudMemoryConfig(), "recal_memory_traced")):
-        traced = benchmark_inference("recal", n_points=n_points, memory=memory, trace=True)
-        out[f"{key}_infer_ms_p50"], out[f"{key}_infer_ms_p99"] = traced["p50_ms"], traced["p99_ms"]
+    # the same students as frozen TorchScript graphs and in ONNX Runtime (StudentAdapter(runtime=...))
+    for runtime, name in (("torchscript", "traced"), ("onnx", "onnx")):
+        for memory, key in ((None, f"recal_{name}"), (CloudMemoryConfig(), f"recal_memory_{name}")):
+            timed = benchmark_inference("recal", n_points=n_points, memory=memory, runtime=runtime)
+            out[f"{key}_infer_ms_p50"], out[f"{key}_infer_ms_p99"] = timed["p50_ms"], timed["p99_ms"]
     # the RECAL student reading train_points of the cloud per step, as it was distilled
     # (StudentAdapter(points=...), a checkpoint's deploy_points)
     sub = benchmark_inference("recal", n_points=n_points, points=train_points)
@@ -224,15 +225,16 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     out["train_samples_per_s"] = out["recal_train_samples_per_s"]
     out["peak_rss_mb"] = tr["peak_rss_mb"]
     out.update(bench_shipped_student())
+    out["infer_ms_p50"] = out["shipped_onnx_infer_ms_p50"]
     return out
 
 
 def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), seed: int = 0) -> dict:
     """Time per control step [ms] of the shipped RECAL student's ``adapt`` (its remembered
     cloud, features, network, clipping) while it drives one Hard episode of each of ``tasks`` in
-    the simulator, on the cameras' clouds: on one intra-op thread eager (``recal eval``'s path)
-    and traced (``StudentAdapter(trace=True)``, the deployment path), and traced on two threads
-    (``shipped_traced_2threads``: a deployment with a core to spare). Hard carrying has 21
+    the simulator, on the cameras' clouds, by ``StudentAdapter`` runtime on one intra-op thread:
+    eager (``recal eval``'s path), traced (TorchScript) and onnx (ONNX Runtime, the deployment
+    path); and onnx on two threads (``shipped_onnx_2threads``: a deployment with a core to spare). Hard carrying has 21
     active queries and part of its cloud invalid; Hard held-box reach 29 and a full cloud.
     Also the valid points and active queries the network saw per step (means)."""
     import torch
@@ -247,19 +249,19 @@ def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), s
     previous = torch.get_num_threads()
     out: dict = {}
     try:
-        for trace, threads, key in ((False, 1, "shipped_eager"), (True, 1, "shipped_traced"),
-                                    (True, 2, "shipped_traced_2threads")):
+        for runtime, threads, key in (("eager", 1, "shipped_eager"), ("torchscript", 1, "shipped_traced"),
+                                      ("onnx", 1, "shipped_onnx"), ("onnx", 2, "shipped_onnx_2threads")):
             torch.set_num_threads(threads)
             times, valid, active = [], [], []
             for task in tasks:
                 episode = make_episode(task, "hard", seed, kin)
                 sim = make_simulator(episode, "recal", seed)
-                student = StudentAdapter.load(str(student_checkpoint("recal")), kin=kin, trace=trace)
+                student = StudentAdapter.load(str(student_checkpoint("recal")), kin=kin, runtime=runtime)
                 timed = _TimedAdapter(student)
                 for _, seen, _, info, _, _ in play(episode, sim, timed):
                     valid.append(int(np.sum(info.get("points_mask", seen.points_mask))))
                     active.append(int(np.sum(seen.query_mask)))
-                times.extend(timed.times[1:])  # the first step traces the graph
+                times.extend(timed.times[1:])  # the first step builds the graph
             out[f"{key}_infer_ms_p50"] = _percentile_ms(times, 50)
             out[f"{key}_infer_ms_p99"] = _percentile_ms(times, 99)
         out.update(shipped_steps=len(valid), shipped_valid_points_mean=float(np.mean(valid)),

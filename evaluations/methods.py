@@ -20,6 +20,11 @@
   loaded from ``<checkpoint dir>/<encoder>-s<s>.pt``. The table averages a student's seeds
   (mean and spread over seeds) and says which teachers labelled its data.
 
+Student runtime: ``RECAL_STUDENT_RUNTIME`` (one of ``recal.learning.RUNTIMES``; default
+"eager") says how the students' networks run (``StudentAdapter(runtime=...)``): e.g.
+``RECAL_STUDENT_RUNTIME=onnx recal eval ...`` plays the deployment path; each record's
+``student`` entry names it.
+
 Checkpoint dir: the environment variable ``RECAL_CHECKPOINT_DIR`` if set, else the
 ``checkpoints/`` folder of the installed ``recal.learning`` package (where the shipped
 checkpoints live). An environment variable rather than a ``recal eval`` option because the
@@ -42,6 +47,7 @@ STUDENTS = {"recal": "recal", "pointnet": "pointnet", "voxel": "voxel", "recal+s
 METHODS = ("blind", "teacher", "teacher-mpc", "teacher-rl", "recal", "pointnet", "voxel", "recal+shield",
            "blind+shield")
 CHECKPOINT_ENV = "RECAL_CHECKPOINT_DIR"
+STUDENT_RUNTIME_ENV = "RECAL_STUDENT_RUNTIME"
 RL_TEACHER_ENV = "RECAL_RL_TEACHER"
 
 
@@ -120,7 +126,8 @@ def student_provenance(method: str) -> dict:
     import json
 
     path = student_checkpoint(method)
-    info = {"checkpoint": path.name, "training_seed": parse_method(method)[1], "teachers": None}
+    info = {"checkpoint": path.name, "training_seed": parse_method(method)[1], "teachers": None,
+            "runtime": student_runtime()}
     record = path.with_suffix(".json")
     if record.is_file():
         distill = json.loads(record.read_text()).get("distill", {})
@@ -129,6 +136,16 @@ def student_provenance(method: str) -> dict:
         if info["training_seed"] is None:
             info["training_seed"] = distill.get("seed")
     return info
+
+
+def student_runtime() -> str:
+    """``$RECAL_STUDENT_RUNTIME``, else "eager"; ValueError naming the variable for an unknown one."""
+    from recal.learning.student import RUNTIMES
+
+    runtime = os.environ.get(STUDENT_RUNTIME_ENV) or "eager"
+    if runtime not in RUNTIMES:
+        raise ValueError(f"{STUDENT_RUNTIME_ENV}: expected one of {', '.join(RUNTIMES)}, got {runtime!r}")
+    return runtime
 
 
 def rl_teacher_path() -> Path:
@@ -155,6 +172,7 @@ def check_available(method: str) -> None:
         raise ValueError(f"method: 'teacher-rl' needs an RL reach teacher checkpoint at {rl_teacher_path()} (train "
                          f"one with `recal train reach-teacher --export`, or set {RL_TEACHER_ENV})")
     if is_student(method):
+        student_runtime()
         path = student_checkpoint(method)
         if not path.is_file():
             raise ValueError(f"method: {method!r} needs a student checkpoint at {path} (train one with "
@@ -230,7 +248,7 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         # Batch-1 inference is fastest on one thread, and the evaluation's workers are the
         # parallelism: more intra-op threads only oversubscribe the cores.
         torch.set_num_threads(1)
-        student = StudentAdapter.load(str(path), return_attention=False, kin=kin)
+        student = StudentAdapter.load(str(path), return_attention=False, kin=kin, runtime=student_runtime())
         if parse_method(method)[0] == "recal+shield":
             return shielded(student, task, kin)
         return student

@@ -148,7 +148,9 @@ def _students_note(records: list[dict]) -> list[str]:
     parts = []
     for method, info in seen.items():
         teachers = ", ".join(info.get("teachers") or ["unknown (no json beside the checkpoint)"])
-        parts.append(f"{method}: `{info['checkpoint']}` (training seed {info.get('training_seed')}), labelled by {teachers}")
+        runtime = info.get("runtime") or "eager"
+        parts.append(f"{method}: `{info['checkpoint']}` (training seed {info.get('training_seed')}), labelled by {teachers}"
+                     + ("" if runtime == "eager" else f", its network in the {runtime} runtime"))
     return ["", "Students and the teachers that labelled their data: " + "; ".join(parts) + "."]
 
 

@@ -5,7 +5,8 @@
   :mod:`.voxel_encoder`) behind one recurrent policy (:mod:`.policy`).
 - Sharded episode data and 64-step chunks (:mod:`.dataset`), the distillation runner
   (:mod:`.distill`), DAgger collection (:mod:`.dagger`), teacher-forced replay (:mod:`.replay`) and the
-  deployable ``StudentAdapter`` (:mod:`.student`).
+  deployable ``StudentAdapter`` (:mod:`.student`), whose network runs eagerly, as a frozen
+  TorchScript graph (``policy.FrozenStep``) or in ONNX Runtime (:mod:`.onnx_step`).
 
 Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandAdapter``.
 """
@@ -19,7 +20,7 @@ from .features import (RunningNormalizer, batch_observations, collate_features, 
 from .pointnet_encoder import PointNetEncoder
 from .policy import ENCODERS, RecurrentPolicy, make_encoder
 from .recal_encoder import RecalEncoder
-from .student import CommandLimits, StudentAdapter, benchmark_inference, synthetic_observation
+from .student import RUNTIMES, CommandLimits, StudentAdapter, benchmark_inference, synthetic_observation
 from .voxel_encoder import VoxelEncoder
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "ENCODERS",
     "PointNetEncoder",
     "RecalEncoder",
+    "RUNTIMES",
     "RecurrentPolicy",
     "RunningNormalizer",
     "ShardWriter",

@@ -107,9 +107,10 @@ class RecalEncoder(nn.Module):
         self.compress_query = nn.Linear(d_model, query_dim)
         self.compress = mlp([n_queries * (query_dim + 1), 256, out_dim], activate_last=True)
 
-    def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, width = x.shape
-        return x.view(b, n, self.heads, width // self.heads).transpose(1, 2)
+    def _heads(self, x: torch.Tensor, head_width: int) -> torch.Tensor:
+        """(B, N, H * head_width) -> (B, H, N, head_width); the width a constant, not read off
+        ``x``, so an exported graph keeps it when N is 0 (no active query)."""
+        return x.unflatten(-1, (self.heads, head_width)).transpose(1, 2)
 
     def forward(self, points: torch.Tensor, points_mask: torch.Tensor, queries: torch.Tensor,
                 query_mask: torch.Tensor, return_attention: bool = False):
@@ -160,8 +161,8 @@ class RecalEncoder(nn.Module):
         sink_k, sink_v = F.linear(self.sink, self.kv_proj.weight, self.kv_proj.bias).split(split, dim=-1)
         k = torch.cat([k, sink_k.expand(b, 1, -1)], dim=1)                # (B, N+1, H * key_dim)
         v = torch.cat([v, sink_v.expand(b, 1, -1)], dim=1)
-        qh = self._heads(F.linear(q, self.q_proj.weight, self.q_proj.bias))
-        kh, vh = self._heads(k), self._heads(v)
+        qh = self._heads(F.linear(q, self.q_proj.weight, self.q_proj.bias), self.key_dim)
+        kh, vh = self._heads(k, self.key_dim), self._heads(v, self.value_dim)
         if self.relative_values:  # [p, 1] per head; the sink's [0, 0, 0, 0] (masked points get no weight)
             pa = torch.cat([points, torch.ones_like(points[..., :1])], -1)
             pa = torch.cat([pa, pa.new_zeros(b, 1, OFFSET)], dim=1)           # (B, N+1, OFFSET)

@@ -51,8 +51,13 @@ from recal.digit.wbc import ServoWBCConfig
 
 from .distill import load_checkpoint, subsample_points
 from .features import ARM_SLICE, WBC_DIM, hold_vector, step_features
+from .onnx_step import OnnxStep
 from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
+
+
+#: how a student's network runs (``StudentAdapter(runtime=...)``)
+RUNTIMES = ("eager", "torchscript", "onnx")
 
 
 @dataclass(frozen=True)
@@ -83,10 +88,12 @@ class StudentAdapter:
     kinematics for the blind IK (students with ``blind_input``; a new ``DigitKinematics`` when
     None). still_base: keep a stand-still base command (see the module docstring). memory: the
     cloud memory the student was trained with (None: the current cloud only; ``load`` reads it
-    from the checkpoint). trace: run the
-    network as a frozen TorchScript graph (:class:`recal.learning.policy.FrozenStep`, traced at
-    the first step with the weights then): the same outputs to float32 rounding, 0.3 ms less per
-    step; off by default, so evaluations reproduce the committed tables bit for bit.
+    from the checkpoint). runtime: how the network runs, one of ``RUNTIMES``: "eager" (the
+    default, ``recal eval``'s path), "torchscript" (:class:`recal.learning.policy.FrozenStep`, a
+    frozen graph traced at the first step with the weights then) or "onnx"
+    (:class:`recal.learning.onnx_step.OnnxStep`, an ONNX Runtime session exported at the first
+    step; the deployment path): the same outputs to float32 rounding, each faster than the one
+    before it (``recal bench student``); the attention needs "eager".
     deflection_gain: on a stand-still command (the stationary reaches, whose teacher is the
     end-effector filter), scale the student's deflection from the blind command, blind + g
     (output - blind), before the clip: one g, or one per command component (v_x, v_y, omega,
@@ -105,7 +112,7 @@ class StudentAdapter:
 
     def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
                  return_attention: bool = False, kin: DigitKinematics | None = None, still_base: bool = True,
-                 memory: CloudMemoryConfig | None = None, trace: bool = False, points: int | None = None,
+                 memory: CloudMemoryConfig | None = None, runtime: str = "eager", points: int | None = None,
                  deflection_gain: float | np.ndarray = 1.0, walking_gain: float | np.ndarray = 1.0):
         if points is not None and int(points) < 1:
             raise ValueError(f"points: must be at least 1 or None, got {points}")
@@ -119,7 +126,11 @@ class StudentAdapter:
         self.limits = limits
         self.blind_ik = HandIK(kin) if policy.blind_input else None
         self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
-        self.frozen_step = FrozenStep(self.policy) if trace and not self.return_attention else None
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime: expected one of {', '.join(RUNTIMES)}, got {runtime!r}")
+        self.runtime = "eager" if self.return_attention else runtime
+        compiled = {"torchscript": FrozenStep, "onnx": OnnxStep}.get(self.runtime)
+        self.runtime_step = compiled(self.policy) if compiled is not None else None
         self.still_base = bool(still_base)
         self.hidden = None
         self.last_eta: float | None = None
@@ -193,8 +204,8 @@ class StudentAdapter:
                 w = attn[0].mean(dim=0).numpy()                      # (37, N + 1)
                 w = w * observation.query_mask[:, None]
                 info["attention"], info["sink"] = w[:, :-1], w[:, -1]
-            elif self.frozen_step is not None:
-                out, hidden = self.frozen_step(features, self.hidden)
+            elif self.runtime_step is not None:
+                out, hidden = self.runtime_step(features, self.hidden)
             else:
                 out, hidden = self.policy.step(features, self.hidden)
         raw = out[0].numpy().astype(np.float64)  # numpy from here: a torch op costs several numpy ones
@@ -305,15 +316,15 @@ def walking_observations(n_points: int = 1024, steps: int = 64, speed: float = 0
 
 def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 200, warmup: int = 20,
                         return_attention: bool = False, threads: int | None = 1,
-                        memory: CloudMemoryConfig | None = None, trace: bool = False,
+                        memory: CloudMemoryConfig | None = None, runtime: str = "eager",
                         points: int | None = None) -> dict[str, Any]:
     """p50 / p99 / mean [ms] of one batch-1 ``StudentAdapter.adapt`` on CPU (features, network,
     clipping) for an untrained policy with ``encoder``. threads: torch intra-op threads for the
     measurement (restored after; default 1, the deployment setting: batch-1 ops are too small
     to split, and a descheduled second OpenMP thread stalls every op); None keeps the current one.
     memory: a student with this cloud memory, fed ``walking_observations`` (the memory's cost
-    included; ``mean_remembered`` says how many remembered points it packed). trace: the
-    adapter's frozen graph (traced during the warm-up). points: the adapter reads that many of
+    included; ``mean_remembered`` says how many remembered points it packed). runtime: the
+    adapter's (``RUNTIMES``; a graph is built during the warm-up). points: the adapter reads that many of
     the ``n_points`` per step (``StudentAdapter(points=...)``; the draw included)."""
     previous = torch.get_num_threads()
     if threads is not None:
@@ -321,7 +332,7 @@ def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 20
     try:
         torch.manual_seed(0)
         adapter = StudentAdapter(RecurrentPolicy(encoder), return_attention=return_attention, memory=memory,
-                                 trace=trace, points=points)
+                                 runtime=runtime, points=points)
         observations = (walking_observations(n_points, steps=warmup + iterations) if memory is not None
                         else [synthetic_observation(n_points, np.random.default_rng(0))] * (warmup + iterations))
         cmd = Command((0.5, 0.0), 0.2, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
@@ -338,7 +349,7 @@ def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 20
         ms = times * 1e3
         return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
                 "threads": torch.get_num_threads(), "return_attention": return_attention,
-                "memory": memory is not None, "trace": adapter.frozen_step is not None, "points": points,
+                "memory": memory is not None, "runtime": adapter.runtime, "points": points,
                 "mean_remembered": float(remembered.mean()),
                 "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
                 "mean_ms": float(ms.mean())}

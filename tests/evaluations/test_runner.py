@@ -50,3 +50,27 @@ def test_the_shield_alone_keeps_the_blind_command_off_what_the_cameras_see():
     assert shielded["progress"] > 0.9  # it went round, not stopped in front
     arms = {task: make_adapter("blind+shield", task, None).config.arms is not None for task in ("reach", "carrying")}
     assert arms == {"reach": True, "carrying": False}
+
+
+
+def test_the_student_runtime_comes_from_the_environment_and_a_bad_one_is_named(monkeypatch):
+    import pytest
+
+    from recal.evaluations import methods
+
+    monkeypatch.delenv(methods.STUDENT_RUNTIME_ENV, raising=False)
+    assert make_student("recal").runtime == "eager"
+    monkeypatch.setenv(methods.STUDENT_RUNTIME_ENV, "onnx")
+    student = make_student("recal")
+    assert student.runtime == "onnx" and student.runtime_step is not None
+    assert methods.student_provenance("recal")["runtime"] == "onnx"
+    monkeypatch.setenv(methods.STUDENT_RUNTIME_ENV, "fast")
+    with pytest.raises(ValueError, match=methods.STUDENT_RUNTIME_ENV):
+        methods.check_available("recal")
+
+
+def make_student(method):
+    from recal.digit import DigitKinematics
+    from recal.evaluations.methods import make_adapter
+
+    return make_adapter(method, "reach", DigitKinematics())

@@ -158,36 +158,53 @@ def test_a_memory_student_sees_a_point_out_of_view_carried_by_the_command_the_wb
     assert abs(seen[False][0] - 0.9) > 0.01                                  # its own command moved it
 
 
+def _compiled_count(adapter) -> int:
+    """Graphs (TorchScript: one per input signature) or sessions (ONNX: one, the cloud size dynamic) built."""
+    step = adapter.runtime_step
+    return len(step.graphs) if adapter.runtime == "torchscript" else int(step.session is not None)
+
+
+@pytest.mark.parametrize("runtime", ("torchscript", "onnx"))
 @pytest.mark.parametrize("encoder", ("recal", "pointnet", "voxel"))
-def test_traced_student_matches_the_eager_one_step_by_step(encoder, make_command):
-    """trace=True runs frozen TorchScript graphs: the same commands (float32 rounding) over an
-    episode with its recurrent state, and a second point count gets its own graph."""
+def test_a_compiled_student_matches_the_eager_one_step_by_step(encoder, runtime, make_command):
+    """The TorchScript and ONNX runtimes give the same commands (float32 rounding) over an
+    episode with its recurrent state; a second point count mid-episode gets its own TorchScript
+    graph, and the same ONNX session (the point axis is dynamic)."""
     eager = small_adapter(encoder)
-    traced = small_adapter(encoder, trace=True)
-    traced.policy.load_state_dict(eager.policy.state_dict())
+    compiled = small_adapter(encoder, runtime=runtime)
+    compiled.policy.load_state_dict(eager.policy.state_dict())
     rng = np.random.default_rng(4)
-    for n in (60, 60, 60, 90, 60):  # a new N mid-episode: another graph, the same state
+    for n in (60, 60, 60, 90, 60):
         obs = synthetic_observation(n, rng)
         a = eager.adapt(obs, make_command())[1]["raw"]
-        b = traced.adapt(obs, make_command())[1]["raw"]
+        b = compiled.adapt(obs, make_command())[1]["raw"]
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
-    assert len(traced.frozen_step.graphs) == 2 and not traced.frozen_step.failed
-    for h_eager, h_traced in zip(eager.hidden, traced.hidden):
-        torch.testing.assert_close(h_traced, h_eager, rtol=1e-5, atol=1e-6)
+    assert not compiled.runtime_step.failed
+    assert _compiled_count(compiled) == {"torchscript": 2, "onnx": 1}[runtime]
+    for h_eager, h_compiled in zip(eager.hidden, compiled.hidden):
+        torch.testing.assert_close(h_compiled, h_eager, rtol=1e-5, atol=1e-6)
 
 
-def test_a_student_whose_tracing_fails_runs_eagerly(make_command, monkeypatch):
+@pytest.mark.parametrize("runtime,target", (("torchscript", torch.jit), ("onnx", torch.onnx)))
+def test_a_student_whose_compilation_fails_runs_eagerly(runtime, target, make_command, monkeypatch):
     def broken(*args, **kwargs):
-        raise RuntimeError("no TorchScript here")
+        raise RuntimeError(f"no {runtime} here")
 
-    monkeypatch.setattr(torch.jit, "trace", broken)
-    eager, traced = small_adapter(), small_adapter(trace=True)
-    traced.policy.load_state_dict(eager.policy.state_dict())
+    monkeypatch.setattr(target, "trace" if runtime == "torchscript" else "export", broken)
+    eager, compiled = small_adapter(), small_adapter(runtime=runtime)
+    compiled.policy.load_state_dict(eager.policy.state_dict())
     obs = synthetic_observation(40)
-    with pytest.warns(UserWarning, match="tracing failed"):
-        b = traced.adapt(obs, make_command())[1]["raw"]
+    with pytest.warns(UserWarning, match="failed"):
+        b = compiled.adapt(obs, make_command())[1]["raw"]
     np.testing.assert_array_equal(b, eager.adapt(obs, make_command())[1]["raw"])
-    assert traced.frozen_step.failed
+    assert compiled.runtime_step.failed
+
+
+def test_an_unknown_runtime_is_refused_and_the_attention_runs_eagerly():
+    with pytest.raises(ValueError, match="runtime"):
+        small_adapter(runtime="tensorrt")
+    adapter = small_adapter(runtime="onnx", return_attention=True)
+    assert adapter.runtime == "eager" and adapter.runtime_step is None
 
 
 def test_a_student_with_deploy_points_reads_that_many_valid_points_and_replays_after_reset(make_command):
@@ -341,12 +358,13 @@ def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(
                                        encoder_kwargs=dict(d_model=32, heads=4)), **{name: 1.2})
 
 
-def test_one_traced_graph_follows_the_number_of_valid_points_and_active_queries(make_command):
-    """The RECAL graph gathers the valid points and active queries inside: one graph per
-    cloud size, right for every count (none valid, none active included)."""
+@pytest.mark.parametrize("runtime", ("torchscript", "onnx"))
+def test_one_compiled_graph_follows_the_number_of_valid_points_and_active_queries(runtime, make_command):
+    """The RECAL graph gathers the valid points and active queries inside: one graph (or
+    session) per cloud size, right for every count (none valid, none active included)."""
     eager = small_adapter()
-    traced = small_adapter(trace=True)
-    traced.policy.load_state_dict(eager.policy.state_dict())
+    compiled = small_adapter(runtime=runtime)
+    compiled.policy.load_state_dict(eager.policy.state_dict())
     rng = np.random.default_rng(5)
     for valid, active in ((0.9, 13), (0.3, 21), (0.0, 29), (1.0, 37), (0.6, 0), (0.9, 13)):
         obs = synthetic_observation(60, rng, valid_fraction=valid)
@@ -354,6 +372,6 @@ def test_one_traced_graph_follows_the_number_of_valid_points_and_active_queries(
         qmask[:active] = True
         obs = dataclasses.replace(obs, query_mask=qmask)
         a = eager.adapt(obs, make_command())[1]["raw"]
-        b = traced.adapt(obs, make_command())[1]["raw"]
+        b = compiled.adapt(obs, make_command())[1]["raw"]
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6, err_msg=f"valid {valid}, active {active}")
-    assert len(traced.frozen_step.graphs) == 1 and not traced.frozen_step.failed
+    assert _compiled_count(compiled) == 1 and not compiled.runtime_step.failed

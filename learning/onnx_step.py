@@ -1,0 +1,99 @@
+"""``OnnxStep``: one control step of a ``RecurrentPolicy`` in ONNX Runtime.
+
+The deployment path of a student (``StudentAdapter(runtime="onnx")``). ``policy.step`` is
+exported once, at the first call, with the weights of that moment (build a new one after
+changing them), the point count a dynamic axis: the RECAL encoder's gathering of valid points
+and active queries becomes ONNX ``NonZero`` / ``Gather``, so one session serves every cloud.
+Same outputs as ``policy.step`` to float32 rounding (tests). ONNX Runtime's CPU kernels and its
+per-op dispatch are cheaper than TorchScript's at batch 1 on this CPU (the shipped network,
+1024 points: 2.08 against 2.86 ms for the frozen TorchScript graph, one thread, measured).
+
+Where the export fails it warns once and runs ``policy.step`` from then on (``failed``).
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+
+import torch
+from torch import nn
+
+from .policy import Hidden, RecurrentPolicy
+
+OPSET = 17
+#: a 1-D cloud axis in these features, dynamic in the exported graph
+POINT_AXES = {"points": 1, "points_mask": 1}
+
+
+def _addmv(g, bias, mat, vec, beta, alpha):
+    """``aten::addmv`` (the RECAL encoder's folded key/value bias) as ONNX Add(MatMul), beta =
+    alpha = 1 as the encoder calls it; the stock exporter has no symbolic for it."""
+    return g.op("Add", bias, g.op("MatMul", mat, vec))
+
+
+class _FlatStep(nn.Module):
+    """``policy.step`` over positional tensors (the exporter's calling convention)."""
+
+    def __init__(self, policy: RecurrentPolicy, keys: tuple[str, ...]):
+        super().__init__()
+        self.policy, self.keys = policy, keys
+
+    def forward(self, *args):
+        features = dict(zip(self.keys, args[:-2]))
+        out, (h, c) = self.policy.step(features, (args[-2], args[-1]))
+        return out, h, c
+
+
+class OnnxStep:
+    """``policy.step`` at inference in an ONNX Runtime session, on ``threads`` intra-op threads
+    (None: torch's count when the session is built)."""
+
+    def __init__(self, policy: RecurrentPolicy, threads: int | None = None):
+        self.policy = policy
+        self.threads = threads
+        self.session = None
+        self.keys: tuple[str, ...] = ()
+        self.failed = False
+
+    def __call__(self, features: dict[str, torch.Tensor], hidden: Hidden | None = None) -> tuple[torch.Tensor, Hidden]:
+        """(c^ (B, 12), hidden), as ``policy.step(features, hidden)``."""
+        b = features["proprio"].shape[0]
+        if hidden is None:
+            hidden = self.policy.initial_hidden(b, features["proprio"].device)
+        if self.failed:
+            return self.policy.step(features, hidden)
+        if self.session is None or tuple(features) != self.keys:
+            if not self._export(features, hidden):
+                return self.policy.step(features, hidden)
+        feed = {k: features[k].numpy() for k in self.keys}
+        feed["h"], feed["c"] = hidden[0].numpy(), hidden[1].numpy()
+        out, h, c = self.session.run(None, feed)
+        return torch.from_numpy(out), (torch.from_numpy(h), torch.from_numpy(c))
+
+    def _export(self, features, hidden) -> bool:
+        try:
+            import onnxruntime as ort
+
+            keys = tuple(features)
+            module = _FlatStep(self.policy, keys).eval()
+            names = [*keys, "h", "c"]
+            dynamic = {k: {axis: "n_points"} for k, axis in POINT_AXES.items() if k in keys}
+            buffer = io.BytesIO()
+            torch.onnx.register_custom_op_symbolic("aten::addmv", _addmv, OPSET)
+            with warnings.catch_warnings(), torch.no_grad():
+                warnings.simplefilter("ignore")  # the exporter's notes on traced shapes
+                torch.onnx.export(module, (*(features[k] for k in keys), *hidden), buffer, input_names=names,
+                                  output_names=["out", "h_next", "c_next"], dynamic_axes=dynamic,
+                                  opset_version=OPSET, dynamo=False)
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = self.threads or torch.get_num_threads()
+            options.inter_op_num_threads = 1
+            options.log_severity_level = 3  # errors only
+            self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+            self.keys = keys
+            return True
+        except Exception as exc:  # noqa: BLE001 - any export failure falls back to eager
+            warnings.warn(f"OnnxStep: export failed ({exc!r}); running policy.step")
+            self.failed = True
+            return False
