@@ -160,6 +160,13 @@ class StudentAdapter:
         if self.blind_ik is not None:
             self.blind_ik.reset(None if observation is None else observation.joint_pos)
 
+    def warm_up(self, observation: Observation, command: Command) -> None:
+        """Build the runtime's graph before a control loop (the first step's trace or export:
+        about 1 s for TorchScript, 2 to 4 s for ONNX on this CPU): one ``adapt``, then ``reset``
+        to ``observation`` (the graph stays; the episode starts from a clean state)."""
+        self.adapt(observation, command)
+        self.reset(observation)
+
     def safe_command(self, observation: Observation, command: Command) -> WBCCommand:
         """The fallback: stop, hold the current height, hold the arms where they are."""
         eta = command.eta if self.last_eta is None else self.last_eta

@@ -200,6 +200,21 @@ def test_a_student_whose_compilation_fails_runs_eagerly(runtime, target, make_co
     assert compiled.runtime_step.failed
 
 
+@pytest.mark.parametrize("runtime", ("torchscript", "onnx"))
+def test_a_warmed_up_student_has_its_graph_and_starts_the_episode_clean(runtime, make_command):
+    eager = small_adapter()
+    compiled = small_adapter(runtime=runtime)
+    compiled.policy.load_state_dict(eager.policy.state_dict())
+    rng = np.random.default_rng(6)
+    first, second = synthetic_observation(60, rng), synthetic_observation(60, rng)
+    compiled.warm_up(first, make_command())
+    assert _compiled_count(compiled) == 1 and compiled.hidden is None
+    eager.reset(first)  # the state warm_up leaves: reset to its observation
+    compiled_raw = compiled.adapt(second, make_command())[1]["raw"]
+    np.testing.assert_allclose(compiled_raw, eager.adapt(second, make_command())[1]["raw"], rtol=1e-5, atol=1e-6)
+    assert _compiled_count(compiled) == 1
+
+
 def test_an_unknown_runtime_is_refused_and_the_attention_runs_eagerly():
     with pytest.raises(ValueError, match="runtime"):
         small_adapter(runtime="tensorrt")
