@@ -147,3 +147,31 @@ def test_normalizer_statistics_do_not_depend_on_the_batching():
     restored = RunningNormalizer(FLAT_DIM)
     restored.load_state_dict(one.state_dict())
     torch.testing.assert_close(restored(x), y)
+
+
+def test_onnx_step_keeps_a_session_per_batch_size_and_falls_back_when_a_run_fails(make_batch):
+    """Batch 1 runs the gathering branch, batch 2 the masked one: each its own session, both
+    equal to policy.step; a session that raises mid-run sends the step (and the rest) to eager."""
+    from recal.learning.onnx_step import OnnxStep
+
+    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=32, heads=4)).eval()
+    step = OnnxStep(policy)
+    for b, n in ((1, 40), (2, 40), (1, 55)):
+        batch = make_batch(b=b, n=n, seed=b + n)
+        with torch.no_grad():
+            out, (h, c) = step(batch)
+            ref, (h_ref, c_ref) = policy.step(batch)
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(c, c_ref, rtol=1e-5, atol=1e-6)
+    assert len(step.sessions) == 2 and not step.failed          # N=55 reused batch 1's session
+
+    class Broken:
+        def run(self, *args, **kwargs):
+            raise RuntimeError("session lost")
+
+    step.sessions = {k: Broken() for k in step.sessions}
+    batch = make_batch(b=1, n=40)
+    with pytest.warns(UserWarning, match="failed"), torch.no_grad():
+        out, _ = step(batch)
+    torch.testing.assert_close(out, policy.step(batch)[0])
+    assert step.failed

@@ -159,9 +159,10 @@ def test_a_memory_student_sees_a_point_out_of_view_carried_by_the_command_the_wb
 
 
 def _compiled_count(adapter) -> int:
-    """Graphs (TorchScript: one per input signature) or sessions (ONNX: one, the cloud size dynamic) built."""
+    """Graphs (TorchScript: one per input signature) or sessions (ONNX: one per signature but
+    the cloud size, which is dynamic) built."""
     step = adapter.runtime_step
-    return len(step.graphs) if adapter.runtime == "torchscript" else int(step.session is not None)
+    return len(step.graphs) if adapter.runtime == "torchscript" else len(step.sessions)
 
 
 @pytest.mark.parametrize("runtime", ("torchscript", "onnx"))
