@@ -199,19 +199,20 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
 
     out: dict = {"n_points": n_points, "torch_threads_train": torch.get_num_threads()}
     for encoder in ("recal", "pointnet", "voxel"):
-        inf = benchmark_inference(encoder, n_points=n_points)
-        out[f"{encoder}_infer_ms_p50"], out[f"{encoder}_infer_ms_p99"] = inf["p50_ms"], inf["p99_ms"]
+        for runtime, suffix in (("eager", ""), ("onnx", "_onnx")):  # the baselines on the deployment runtime too
+            inf = benchmark_inference(encoder, n_points=n_points, runtime=runtime)
+            out[f"{encoder}{suffix}_infer_ms_p50"], out[f"{encoder}{suffix}_infer_ms_p99"] = inf["p50_ms"], inf["p99_ms"]
     from recal.digit.cloud_memory import CloudMemoryConfig
 
     # a RECAL student with the cloud memory, on a walking view of a static scene
     mem = benchmark_inference("recal", n_points=n_points, memory=CloudMemoryConfig())
     out["recal_memory_infer_ms_p50"], out["recal_memory_infer_ms_p99"] = mem["p50_ms"], mem["p99_ms"]
     out["recal_memory_mean_remembered"] = mem["mean_remembered"]
-    # the same students as frozen TorchScript graphs and in ONNX Runtime (StudentAdapter(runtime=...))
-    for runtime, name in (("torchscript", "traced"), ("onnx", "onnx")):
-        for memory, key in ((None, f"recal_{name}"), (CloudMemoryConfig(), f"recal_memory_{name}")):
-            timed = benchmark_inference("recal", n_points=n_points, memory=memory, runtime=runtime)
-            out[f"{key}_infer_ms_p50"], out[f"{key}_infer_ms_p99"] = timed["p50_ms"], timed["p99_ms"]
+    # the RECAL students as frozen TorchScript graphs, and the memory one in ONNX Runtime too
+    for runtime, memory, key in (("torchscript", None, "recal_traced"), ("torchscript", CloudMemoryConfig(), "recal_memory_traced"),
+                                 ("onnx", CloudMemoryConfig(), "recal_memory_onnx")):
+        timed = benchmark_inference("recal", n_points=n_points, memory=memory, runtime=runtime)
+        out[f"{key}_infer_ms_p50"], out[f"{key}_infer_ms_p99"] = timed["p50_ms"], timed["p99_ms"]
     # the RECAL student reading train_points of the cloud per step, as it was distilled
     # (StudentAdapter(points=...), a checkpoint's deploy_points)
     sub = benchmark_inference("recal", n_points=n_points, points=train_points)
