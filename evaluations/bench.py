@@ -235,9 +235,11 @@ def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), s
     cloud, features, network, clipping) while it drives one Hard episode of each of ``tasks`` in
     the simulator, on the cameras' clouds, by ``StudentAdapter`` runtime on one intra-op thread:
     eager (``recal eval``'s path), traced (TorchScript) and onnx (ONNX Runtime, the deployment
-    path); and onnx on two threads (``shipped_onnx_2threads``: a deployment with a core to spare). Hard carrying has 21
-    active queries and part of its cloud invalid; Hard held-box reach 29 and a full cloud.
-    Also the valid points and active queries the network saw per step (means)."""
+    path); and onnx on two threads (``shipped_onnx_2threads``: a deployment with a core to
+    spare). One student per runtime plays both episodes (``play`` resets it), its first step,
+    which builds the graph, left out. Hard carrying has 21 active queries and part of its cloud
+    invalid; Hard held-box reach 29 and a full cloud. Also the valid points and active queries
+    the network saw per step (means)."""
     import torch
 
     from recal.digit import DigitKinematics
@@ -253,16 +255,15 @@ def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), s
         for runtime, threads, key in (("eager", 1, "shipped_eager"), ("torchscript", 1, "shipped_traced"),
                                       ("onnx", 1, "shipped_onnx"), ("onnx", 2, "shipped_onnx_2threads")):
             torch.set_num_threads(threads)
-            times, valid, active = [], [], []
+            timed = _TimedAdapter(StudentAdapter.load(str(student_checkpoint("recal")), kin=kin, runtime=runtime))
+            valid, active = [], []
             for task in tasks:
                 episode = make_episode(task, "hard", seed, kin)
                 sim = make_simulator(episode, "recal", seed)
-                student = StudentAdapter.load(str(student_checkpoint("recal")), kin=kin, runtime=runtime)
-                timed = _TimedAdapter(student)
                 for _, seen, _, info, _, _ in play(episode, sim, timed):
                     valid.append(int(np.sum(info.get("points_mask", seen.points_mask))))
                     active.append(int(np.sum(seen.query_mask)))
-                times.extend(timed.times[1:])  # the first step builds the graph
+            times = timed.times[1:]  # the first step builds the graph
             out[f"{key}_infer_ms_p50"] = _percentile_ms(times, 50)
             out[f"{key}_infer_ms_p99"] = _percentile_ms(times, 99)
         out.update(shipped_steps=len(valid), shipped_valid_points_mean=float(np.mean(valid)),

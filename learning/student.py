@@ -56,8 +56,10 @@ from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
 
 
+#: the compiled runtimes of a student's network, by name
+COMPILED_STEPS = {"torchscript": FrozenStep, "onnx": OnnxStep}
 #: how a student's network runs (``StudentAdapter(runtime=...)``)
-RUNTIMES = ("eager", "torchscript", "onnx")
+RUNTIMES = ("eager", *COMPILED_STEPS)
 
 
 @dataclass(frozen=True)
@@ -129,7 +131,7 @@ class StudentAdapter:
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime: expected one of {', '.join(RUNTIMES)}, got {runtime!r}")
         self.runtime = "eager" if self.return_attention else runtime
-        compiled = {"torchscript": FrozenStep, "onnx": OnnxStep}.get(self.runtime)
+        compiled = COMPILED_STEPS.get(self.runtime)
         self.runtime_step = compiled(self.policy) if compiled is not None else None
         self.still_base = bool(still_base)
         self.hidden = None

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from recal.evaluations.runner import run_eval
 from recal.evaluations.table import format_table
 
@@ -52,10 +54,7 @@ def test_the_shield_alone_keeps_the_blind_command_off_what_the_cameras_see():
     assert arms == {"reach": True, "carrying": False}
 
 
-
 def test_the_student_runtime_comes_from_the_environment_and_a_bad_one_is_named(monkeypatch):
-    import pytest
-
     from recal.evaluations import methods
 
     monkeypatch.delenv(methods.STUDENT_RUNTIME_ENV, raising=False)
