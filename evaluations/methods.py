@@ -23,7 +23,8 @@
 Student runtime: ``RECAL_STUDENT_RUNTIME`` (one of ``recal.learning.RUNTIMES``; default
 "eager") says how the students' networks run (``StudentAdapter(runtime=...)``): e.g.
 ``RECAL_STUDENT_RUNTIME=onnx recal eval ...`` plays the deployment path; each record's
-``student`` entry names it.
+``student`` entry names it. A compiled runtime's student is built once per worker process
+and checkpoint and reset at each episode (eager students are loaded per episode).
 
 Checkpoint dir: the environment variable ``RECAL_CHECKPOINT_DIR`` if set, else the
 ``checkpoints/`` folder of the installed ``recal.learning`` package (where the shipped
@@ -209,6 +210,18 @@ def make_teacher(task: str, kin: DigitKinematics, margin: float = 0.0):
     return AnalyticReachTeacher(kin, ReachTeacherConfig().with_margin(margin))
 
 
+@functools.lru_cache(maxsize=4)
+def _compiled_student(path: str, mtime_ns: int, runtime: str):
+    """One student per checkpoint file (its path and modification time) and compiled runtime
+    in a process, so that an evaluation worker traces or exports it (1 to 4 s) once, not at
+    every episode; ``play`` resets it at each episode's start (hidden state, cloud memory,
+    blind IK, point draws), so an episode plays as on a fresh adapter (tests)."""
+    del mtime_ns  # part of the key only: a rewritten checkpoint loads anew
+    from recal.learning import StudentAdapter
+
+    return StudentAdapter.load(path, return_attention=False, runtime=runtime)
+
+
 def make_adapter(method: str, task: str, kin: DigitKinematics):
     """A fresh ``CommandAdapter`` for ``method`` on ``task``."""
     from .episodes import LOCOMOTION_TASKS
@@ -248,7 +261,11 @@ def make_adapter(method: str, task: str, kin: DigitKinematics):
         # Batch-1 inference is fastest on one thread, and the evaluation's workers are the
         # parallelism: more intra-op threads only oversubscribe the cores.
         torch.set_num_threads(1)
-        student = StudentAdapter.load(str(path), return_attention=False, kin=kin, runtime=student_runtime())
+        runtime = student_runtime()
+        if runtime == "eager":
+            student = StudentAdapter.load(str(path), return_attention=False, kin=kin)
+        else:
+            student = _compiled_student(str(path), path.stat().st_mtime_ns, runtime)
         if parse_method(method)[0] == "recal+shield":
             return shielded(student, task, kin)
         return student

@@ -73,3 +73,24 @@ def make_student(method):
     from recal.evaluations.methods import make_adapter
 
     return make_adapter(method, "reach", DigitKinematics())
+
+
+def test_a_compiled_student_is_built_once_per_process_and_each_episode_replays(monkeypatch):
+    from recal.evaluations import methods
+    from recal.evaluations.runner import run_episode
+
+    monkeypatch.setenv(methods.STUDENT_RUNTIME_ENV, "onnx")
+    methods._compiled_student.cache_clear()
+    first, second = make_student("recal"), make_student("recal")
+    assert first is second and first.runtime_step is not None
+    monkeypatch.setenv(methods.STUDENT_RUNTIME_ENV, "eager")
+    assert make_student("recal") is not make_student("recal")  # eager: loaded per episode
+    monkeypatch.setenv(methods.STUDENT_RUNTIME_ENV, "onnx")
+    # the reset at each episode's start leaves nothing of the one before: the same episode
+    # twice through the one cached student, a different one between them
+    a = run_episode("reach-held", "hard", 3, "recal")
+    run_episode("reach-held", "easy", 4, "recal")
+    b = run_episode("reach-held", "hard", 3, "recal")
+    assert methods._compiled_student.cache_info().currsize == 1
+    assert _strip([a]) == _strip([b])
+    assert a["student"]["runtime"] == "onnx"
