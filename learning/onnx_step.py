@@ -20,9 +20,8 @@ import warnings
 from typing import Any
 
 import torch
-from torch import nn
 
-from .policy import Hidden, RecurrentPolicy
+from .policy import Hidden, RecurrentPolicy, StepModule
 
 OPSET = 17
 #: the point-count axis (N) of the cloud features: dynamic in the exported graph
@@ -33,19 +32,6 @@ def _addmv(g, bias, mat, vec, beta, alpha):
     """``aten::addmv`` (the RECAL encoder's folded key/value bias) as ONNX Add(MatMul), beta =
     alpha = 1 as the encoder calls it; the stock exporter has no symbolic for it."""
     return g.op("Add", bias, g.op("MatMul", mat, vec))
-
-
-class _FlatStep(nn.Module):
-    """``policy.step`` over positional tensors (the exporter's calling convention)."""
-
-    def __init__(self, policy: RecurrentPolicy, keys: tuple[str, ...]):
-        super().__init__()
-        self.policy, self.keys = policy, keys
-
-    def forward(self, *args):
-        features = dict(zip(self.keys, args[:-2]))
-        out, (h, c) = self.policy.step(features, (args[-2], args[-1]))
-        return out, h, c
 
 
 class OnnxStep:
@@ -85,7 +71,7 @@ class OnnxStep:
         import onnxruntime as ort
 
         keys = tuple(features)
-        module = _FlatStep(self.policy, keys).eval()
+        module = StepModule(self.policy, keys).eval()
         names = [*keys, "h", "c"]
         dynamic = {k: {axis: "n_points"} for k, axis in POINT_AXES.items() if k in keys}
         buffer = io.BytesIO()

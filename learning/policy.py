@@ -193,15 +193,17 @@ class RecurrentPolicy(nn.Module):
         return out, hidden
 
 
-class _StepModule(nn.Module):
-    """``policy.step`` with the hidden state as two tensors (what tracing takes)."""
+class StepModule(nn.Module):
+    """``policy.step`` over positional tensors, the features in the order of ``keys`` and then
+    the hidden state's two tensors: what the TorchScript tracer and the ONNX exporter take."""
 
-    def __init__(self, policy: RecurrentPolicy):
+    def __init__(self, policy: RecurrentPolicy, keys: tuple[str, ...]):
         super().__init__()
-        self.policy = policy
+        self.policy, self.keys = policy, tuple(keys)
 
-    def forward(self, features: dict[str, torch.Tensor], h: torch.Tensor, c: torch.Tensor):
-        out, (h, c) = self.policy.step(features, (h, c))
+    def forward(self, *tensors: torch.Tensor):
+        features = dict(zip(self.keys, tensors[:-2]))
+        out, (h, c) = self.policy.step(features, (tensors[-2], tensors[-1]))
         return out, h, c
 
 
@@ -234,7 +236,7 @@ class FrozenStep:
                 if graph is None:
                     return self.policy.step(features, hidden)
                 self.graphs[key] = graph
-            out, h, c = graph(features, *hidden)
+            out, h, c = graph(*features.values(), *hidden)
         return out, (h, c)
 
     def _trace(self, features, hidden):
@@ -243,8 +245,8 @@ class FrozenStep:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TorchScript's deprecation and tracer notes
-                module = _StepModule(self.policy).eval()
-                traced = torch.jit.trace(module, (features, *hidden), strict=False, check_trace=False)
+                module = StepModule(self.policy, tuple(features)).eval()
+                traced = torch.jit.trace(module, (*features.values(), *hidden), check_trace=False)
                 return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
         except Exception as exc:  # noqa: BLE001 - any tracing failure falls back to eager
             warnings.warn(f"FrozenStep: tracing failed ({exc!r}); running policy.step")
