@@ -223,7 +223,9 @@ def _compiled_student(path: str, mtime_ns: int, runtime: str):
 
 
 def make_adapter(method: str, task: str, kin: DigitKinematics):
-    """A fresh ``CommandAdapter`` for ``method`` on ``task``."""
+    """A ``CommandAdapter`` for ``method`` on ``task``: a fresh one, except a student on a
+    compiled runtime, which is this process's one for its checkpoint (``_compiled_student``,
+    with its own kinematics; ``play`` resets it), wrapped in a fresh shield for ``+shield``."""
     from .episodes import LOCOMOTION_TASKS
 
     if method in ("blind", "blind+shield"):
