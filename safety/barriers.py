@@ -57,7 +57,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from .distances import PairDistances
+from .distances import CLOUD, PairDistances
 from .geometry import MAX_VERTICES, ProtectedGeometry
 from .row_kernel import barrier_levels, vertex_rows
 
@@ -280,3 +280,28 @@ def reference_barrier(pairs: PairDistances, h: np.ndarray) -> np.ndarray:
 def barrier_values(pairs: PairDistances, d_min: float) -> np.ndarray:
     """h = d - d_min per pair [m]."""
     return pairs.distance - d_min
+
+
+def binding_pairs(names, pairs: PairDistances, rows: BarrierRows, x: np.ndarray, primitives, cloud, slack: float,
+                  tol: float = 1e-7) -> list[tuple[str, str]]:
+    """(primitive name, obstacle name) of the rows binding at x, each pair once, in row order.
+
+    A row binds when ``G x >= h + slack - tol (1 + |h|)``. ``names`` are the primitives' names
+    when the step was filtered (a held box may be detached since); a cloud point is named
+    ``<cloud name>[<point index>]``. Both filters report their ``active_pairs`` with it.
+    """
+    if rows.inactive:
+        return []
+    h = rows.h
+    active = rows.G @ x >= h + slack - tol * (1.0 + np.abs(h))  # the binding rows
+    binding = sorted(set(rows.pair[active].tolist()))  # pair indices (a handful: a set beats np.unique)
+    out, seen = [], set()
+    if not binding:
+        return out
+    for g, o, k in zip(pairs.geometry.take(binding).tolist(), pairs.obstacle.take(binding).tolist(),
+                       pairs.point_index.take(binding).tolist()):
+        key = (names[g], f"{cloud.name}[{k}]" if o == CLOUD else primitives.names[o])
+        if key not in seen:
+            seen.add(key)
+            out.append(key)
+    return out

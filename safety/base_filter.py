@@ -19,6 +19,10 @@ cannot be met even with the full velocity box (penetrating, boxed in), the filte
 safest command: the one that minimises a uniform slack t on every row (moving along the
 barrier gradients, away from the obstacles), and among those the slowest (brake), with
 ``feasible=False``.
+
+The QP is assembled from row and bound sources (:mod:`recal.safety.rows`): the barrier rows
+(:class:`BaseBarrierRows`), the velocity box (:class:`VelocityBox`), the acceleration limits
+(:class:`AccelerationLimit`, the first to give way) and any ``sources`` the user adds.
 """
 
 from __future__ import annotations
@@ -26,16 +30,19 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import numpy as np
 
-from .barriers import barrier_rows, base_velocity_map, discrete_gamma, lag_margin
+from .barriers import BarrierRows, barrier_rows, base_velocity_map, binding_pairs, discrete_gamma, lag_margin
 from . import cloud_kernel, row_kernel
-from .distances import CLOUD, PairDistances, compute_distances
+from .distances import PairDistances, compute_distances
 from .geometry import ProtectedGeometry
-from .obstacles import PointCloudObstacles, PrimitiveObstacles
-from .qp import solve_qp
+from .obstacles import PointCloudObstacles, PrimitiveObstacles, split_obstacles
+from .qp import safest_command, solve_qp
 from .result import FilterResult
+from .rows import Bounds, intersected_bounds, split_sources, stacked_rows
+from .validation import checked_vector
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,15 @@ class BaseFilterConfig:
         return discrete_gamma(self.alpha, self.dt)
 
 
+class BaseStep(NamedTuple):
+    """What the base filter's row and bound sources read at one step (base frame, SI)."""
+
+    q: np.ndarray  # configuration of the geometry's model (nq,); the geometry is updated at it
+    pairs: PairDistances  # the pairs in range this step
+    previous_command: np.ndarray | None  # last filtered (v_x, v_y, omega), None on the first step
+    current_velocity: np.ndarray  # executed base velocity (3,) (the lag margin's)
+
+
 def _phi(t: float) -> float:
     return float(np.expm1(t) - t)
 
@@ -79,36 +95,112 @@ def _se2_remainder(rxy, speed: float, dt: float, phi: float, phi_lin: float):
     return rxy * phi + speed * dt * phi_lin
 
 
-def _as_obstacle_lists(obstacles):
-    if obstacles is None:
-        return None, None
-    if isinstance(obstacles, PrimitiveObstacles):
-        return obstacles, None
-    if isinstance(obstacles, PointCloudObstacles):
-        return None, obstacles
-    prims, clouds = [], []
-    items = obstacles if isinstance(obstacles, (list, tuple)) else [obstacles]
-    for o in items:
-        if isinstance(o, PrimitiveObstacles):
-            prims.append(o)
-        elif isinstance(o, PointCloudObstacles):
-            clouds.append(o)
-        else:
-            raise ValueError(
-                f"obstacles: expected PrimitiveObstacles / PointCloudObstacles, got {type(o).__name__}"
-            )
-    if len(prims) > 1 or len(clouds) > 1:
-        raise ValueError("obstacles: pass at most one PrimitiveObstacles and one PointCloudObstacles")
-    return (prims[0] if prims else None), (clouds[0] if clouds else None)
+class BaseBarrierRows:
+    """The barrier rows of the base velocity: per protected core vertex p and pair in range,
+
+        -n^T A(p) u <= sigma + h - tau - (1 - gamma) H - E(p),   A(p) = dt [[1, 0, -p_y], [0, 1, p_x], 0],
+
+    (see :mod:`recal.safety.barriers`) with E the SE(2) remainder bound over the whole velocity
+    box (module docstring) and, with ``tracking_lag``, h lowered by the lag margin of the
+    current velocity's approach speed.
+
+    Args:
+        geometry: the protected primitives (updated by the filter at each step's q).
+        config: :class:`BaseFilterConfig` (its dt, gamma, d_min, v_max, tracking_lag).
+    """
+
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig) -> None:
+        self.geometry, self.config = geometry, config
+        vmax = np.asarray(config.v_max, float)
+        phi, phi_lin = _se2_phi(vmax[2] * config.dt)
+        # (phi, phi / theta, |v|_max, omega_max) of the remainder bound E over the velocity box
+        self._motion = (phi, phi_lin, float(np.hypot(vmax[0], vmax[1])), float(vmax[2]))
+        self._point_map = base_velocity_map(config.dt)
+        self._vertices = self._bounds = None  # vertex_bounds, for the geometry's vertices then
+
+    def vertex_bounds(self):
+        """(E, max displacement, relevance band) per core vertex / primitive at the geometry's
+        current vertices, computed once per geometry update: E (G, 8) [m], the most a vertex
+        moves over one step for any command in the box plus E (G, 8) [m], and per primitive
+        the band [m] beyond which no cloud point can bind a row."""
+        c = self.config
+        V = self.geometry.vertices
+        if self._vertices is V:
+            return self._bounds
+        phi, phi_lin, v_b, w_max = self._motion
+        rxy = np.hypot(V[..., 0], V[..., 1])  # (G, 8)
+        E = _se2_remainder(rxy, v_b, c.dt, phi, phi_lin)
+        smax = c.dt * (v_b + w_max * rxy) + E
+        reach = smax + E
+        if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
+            reach = reach + c.tracking_lag * (v_b + w_max * rxy)
+        reach = np.where(self.geometry.vertex_mask, reach, 0.0)
+        self._vertices, self._bounds = V, (E, smax, reach.max(axis=1) + 1e-6)
+        return self._bounds
+
+    def compute_qp_inequalities(self, step: BaseStep) -> BarrierRows:
+        """The rows ``G u <= h`` of ``step.pairs`` (one per pair and core vertex that can bind)."""
+        c, pairs = self.config, step.pairs
+        margin = 0.0
+        if c.tracking_lag > 0.0 and len(pairs):
+            A = self._point_map(pairs.geometry, pairs.core_point)
+            vel = np.einsum("pij,j->pi", A, step.current_velocity) / c.dt
+            margin = lag_margin(-np.einsum("pi,pi->p", pairs.normal, vel), c.tracking_lag)
+        E, smax, _ = self.vertex_bounds()
+        return barrier_rows(self.geometry, pairs, self._point_map, c.gamma, c.d_min, margin, E, smax)
+
+    def hold_at(self, rows: BarrierRows, u: np.ndarray) -> bool:
+        """Whether the command u meets every row with the remainder bound of u itself.
+
+        The rows carry E for the whole velocity box (the QP may pick any command in it); for one
+        given u the remainder of the exact motion is at most ``E_u(p) = |p_xy| phi(theta_u) +
+        |v_u| dt phi(theta_u) / theta_u``, theta_u = |omega_u| dt, which is 0 for a pure
+        translation and for u = 0: standing still, or moving straight, is not refused for a
+        rotation it does not make. Dropped rows stay unbinding (E_u <= E)."""
+        if rows.inactive:
+            return True
+        Gu = rows.G @ u
+        if (Gu <= rows.h).all():
+            return True
+        c = self.config
+        phi, phi_lin = _se2_phi(abs(float(u[2])) * c.dt)
+        E_u = _se2_remainder(np.hypot(rows.point[:, 0], rows.point[:, 1]), float(np.hypot(u[0], u[1])), c.dt, phi, phi_lin)
+        E, _, _ = self.vertex_bounds()
+        return bool((Gu <= rows.h + E.reshape(-1).take(rows.vertex) - E_u).all())
 
 
-def _vector(value, name: str, n: int) -> np.ndarray:
-    a = np.asarray(value, dtype=float)
-    if a.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: contains NaN or infinite values")
-    return a
+class VelocityBox:
+    """``-v_max <= u <= v_max`` [m/s, m/s, rad/s]: the commands the base may be given."""
+
+    def __init__(self, v_max) -> None:
+        vmax = np.asarray(v_max, float)
+        self.bounds = Bounds(-vmax, vmax.copy(), "velocity box")
+
+    def compute_qp_bounds(self, step: BaseStep) -> Bounds:
+        return self.bounds
+
+
+class AccelerationLimit:
+    """``|u - u_prev| <= a_max dt``: the command changes by at most a_max [m/s^2, m/s^2,
+    rad/s^2] over the period dt [s] (nothing on the first step, without a previous command).
+    The filter gives these bounds up first (before the barrier rows) when they conflict."""
+
+    def __init__(self, a_max, dt: float) -> None:
+        self.step = None if a_max is None else np.asarray(a_max, float) * dt
+
+    def compute_qp_bounds(self, step: BaseStep) -> Bounds | None:
+        u_prev = step.previous_command
+        if u_prev is None or self.step is None:
+            return None
+        return Bounds(u_prev - self.step, u_prev + self.step, "acceleration limit")
+
+
+def _within_box(lb: np.ndarray, ub: np.ndarray, accel: Bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The acceleration bounds inside the box ``[lb, ub]``; a previous command outside the box
+    accelerates back toward it (the box wins over the acceleration limit)."""
+    lb_a, ub_a = np.maximum(lb, accel.lower), np.minimum(ub, accel.upper)
+    lb_a, ub_a = np.minimum(lb_a, ub), np.maximum(ub_a, lb)
+    return np.minimum(lb_a, ub_a), np.maximum(lb_a, ub_a)
 
 
 class BaseVelocityFilter:
@@ -117,79 +209,38 @@ class BaseVelocityFilter:
     Args:
         geometry: the protected primitives (held boxes included).
         config: :class:`BaseFilterConfig`.
+        sources: extra row / bound sources (:mod:`recal.safety.rows`), read with a
+            :class:`BaseStep`: their rows join the barrier rows, their bounds the velocity box.
     """
 
-    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None) -> None:
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None, sources=()) -> None:
         self.geometry = geometry
         self.config = config or BaseFilterConfig()
+        self._extra_rows, self._extra_bounds = split_sources(sources)
         cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
         row_kernel.warm_up()
 
+    @property
+    def config(self) -> BaseFilterConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: BaseFilterConfig) -> None:
+        """A new configuration rebuilds the sources that depend on it."""
+        self._config = config
+        self.barrier = BaseBarrierRows(self.geometry, config)
+        self.velocity_box = VelocityBox(config.v_max)
+        self.acceleration = AccelerationLimit(config.a_max, config.dt)
+        self._weights = np.diag(np.asarray(config.weights, float))
+
     # ------------------------------------------------------------------ pieces
-    def _motion_bounds(self):
-        """(phi, phi / theta, |v|_max, omega_max) of the SE(2) remainder bound E."""
-        c = self.config
-        cache = getattr(self, "_motion_cache", None)
-        if cache is not None and cache[0] is c:
-            return cache[1]
-        out = self._motion_bounds_of(c)
-        self._motion_cache = (c, out)
-        return out
-
-    @staticmethod
-    def _motion_bounds_of(c):
-        vmax = np.asarray(c.v_max, float)
-        phi, phi_lin = _se2_phi(vmax[2] * c.dt)
-        return phi, phi_lin, float(np.hypot(vmax[0], vmax[1])), float(vmax[2])
-
-    def _box_constants(self):
-        """(-v_max, v_max, a_max dt or None, W) for the current config (cached; read-only)."""
-        c = self.config
-        cache = getattr(self, "_box_cache", None)
-        if cache is None or cache[0] is not c:
-            vmax = np.asarray(c.v_max, float)
-            step = None if c.a_max is None else np.asarray(c.a_max, float) * c.dt
-            cache = self._box_cache = (c, (-vmax, vmax.copy(), step, np.diag(np.asarray(c.weights, float))))
-        return cache[1]
-
-    def _second_order(self, p: np.ndarray) -> np.ndarray:
-        """E(p) [m]: remainder of the linear point displacement over one step."""
-        phi, phi_lin, v_b, _ = self._motion_bounds()
-        return _se2_remainder(np.hypot(p[..., 0], p[..., 1]), v_b, self.config.dt, phi, phi_lin)
-
-    def _max_displacement(self, p: np.ndarray) -> np.ndarray:
-        """Bound [m] on |linear displacement| + E of a point over one step, for any command."""
-        _, _, v_b, w_max = self._motion_bounds()
-        return self.config.dt * (v_b + w_max * np.hypot(p[..., 0], p[..., 1])) + self._second_order(p)
-
-    def _vertex_bounds(self):
-        """(E, max displacement, relevance band) per core vertex / primitive at the geometry's
-        current vertices, computed once per geometry update (the same formulas as
-        :meth:`_second_order` and :meth:`_max_displacement`)."""
-        c = self.config
-        V = self.geometry.vertices
-        cache = getattr(self, "_vertex_cache", None)
-        if cache is not None and cache[0] is V and cache[1] is c:
-            return cache[2]
-        phi, phi_lin, v_b, w_max = self._motion_bounds()
-        rxy = np.hypot(V[..., 0], V[..., 1])  # (G, 8)
-        E = _se2_remainder(rxy, v_b, c.dt, phi, phi_lin)
-        smax = c.dt * (v_b + w_max * rxy) + E
-        reach = smax + E
-        if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
-            reach = reach + c.tracking_lag * (v_b + w_max * rxy)
-        reach = np.where(self.geometry.vertex_mask, reach, 0.0)
-        out = (E, smax, reach.max(axis=1) + 1e-6)
-        self._vertex_cache = (V, c, out)
-        return out
-
     def relevance_band(self) -> np.ndarray:
         """Per primitive [m]: cloud points farther than this beyond its nearest point can
         never bind a row (see barriers: the row's right side then exceeds any displacement)."""
-        return self._vertex_bounds()[2]
+        return self.barrier.vertex_bounds()[2]
 
     def distances(self, q: np.ndarray, obstacles) -> tuple[PairDistances, PrimitiveObstacles | None, PointCloudObstacles | None]:
-        prims, cloud = _as_obstacle_lists(obstacles)
+        prims, cloud = split_obstacles(obstacles)
         self.geometry.update(q, jacobians=False)
         c = self.config
         band = self.relevance_band() if cloud is not None else None
@@ -199,17 +250,9 @@ class BaseVelocityFilter:
         )
         return pairs, prims, cloud
 
-    def rows(self, pairs: PairDistances, current_velocity: np.ndarray):
-        """Barrier rows ``G u <= h`` for the pairs (see module docstring)."""
-        c = self.config
-        point_map = base_velocity_map(c.dt)
-        margin = 0.0
-        if c.tracking_lag > 0.0 and len(pairs):
-            A = point_map(pairs.geometry, pairs.core_point)
-            vel = np.einsum("pij,j->pi", A, current_velocity) / c.dt
-            margin = lag_margin(-np.einsum("pi,pi->p", pairs.normal, vel), c.tracking_lag)
-        E, smax, _ = self._vertex_bounds()
-        return barrier_rows(self.geometry, pairs, point_map, c.gamma, c.d_min, margin, E, smax)
+    def rows(self, pairs: PairDistances, current_velocity: np.ndarray) -> BarrierRows:
+        """Barrier rows ``G u <= h`` for the pairs (see :class:`BaseBarrierRows`)."""
+        return self.barrier.compute_qp_inequalities(BaseStep(None, pairs, None, current_velocity))
 
     # ------------------------------------------------------------------ main
     def filter(
@@ -232,27 +275,26 @@ class BaseVelocityFilter:
         """
         t0 = time.perf_counter()
         c = self.config
-        u_nom = _vector(nominal, "nominal", 3)
-        u_prev = None if previous_command is None else _vector(previous_command, "previous_command", 3)
-        v_cur = u_prev if current_velocity is None else _vector(current_velocity, "current_velocity", 3)
+        u_nom = checked_vector(nominal, "nominal", 3)
+        u_prev = None if previous_command is None else checked_vector(previous_command, "previous_command", 3)
+        v_cur = u_prev if current_velocity is None else checked_vector(current_velocity, "current_velocity", 3)
         if v_cur is None:
             v_cur = np.zeros(3)
         pairs, prims, cloud = self.distances(q, obstacles)
         t_dist = time.perf_counter()
-        rows = self.rows(pairs, v_cur)
+        step = BaseStep(q, pairs, u_prev, v_cur)
+        barrier = self.barrier.compute_qp_inequalities(step)
+        rows = stacked_rows(barrier, self._extra_rows, step, 3)
 
-        lb, ub, step, W = self._box_constants()
-        if u_prev is not None and step is not None:
-            lb_a, ub_a = np.maximum(lb, u_prev - step), np.minimum(ub, u_prev + step)
-            # a previous command outside the box: accelerate back toward the box
-            lb_a, ub_a = np.minimum(lb_a, ub), np.maximum(ub_a, lb)
-            lb_a, ub_a = np.minimum(lb_a, ub_a), np.maximum(lb_a, ub_a)
-        else:
-            lb_a, ub_a = lb, ub
+        box = self.velocity_box.compute_qp_bounds(step)
+        lb, ub = intersected_bounds(box.lower, box.upper, self._extra_bounds, step)
+        W = self._weights
+        accel = self.acceleration.compute_qp_bounds(step)
+        lb_a, ub_a = (lb, ub) if accel is None else _within_box(lb, ub, accel)
         qp_ms = 0.0
         feasible, slack = True, 0.0
         u_clip = np.clip(u_nom, lb_a, ub_a)
-        if self._passes(rows, u_clip):
+        if self._passes(barrier, rows, u_clip):
             u = u_clip  # minimal intervention: nothing binds, the nominal passes (clipped)
         else:
             sol = solve_qp(W, -W @ u_nom, rows.G, rows.h, lb_a, ub_a, c.solver)
@@ -264,13 +306,14 @@ class BaseVelocityFilter:
                 u = sol.x
             else:
                 feasible = False
-                u, slack, ms = self._safest(rows, W, lb, ub)
+                u, slack, ms = safest_command(rows, W, lb, ub, c.solver)
                 qp_ms += ms
         u = np.where(np.isfinite(u), u, 0.0)
         return FilterResult(
             command=u,
             feasible=feasible,
-            name_active_pairs=partial(_active_pairs, tuple(self.geometry.names), pairs, rows, u.copy(), prims, cloud, slack),
+            name_active_pairs=partial(binding_pairs, tuple(self.geometry.names), pairs, barrier, u.copy(), prims, cloud,
+                                      slack),
             min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
@@ -278,67 +321,14 @@ class BaseVelocityFilter:
             qp_ms=qp_ms,
             total_ms=(time.perf_counter() - t0) * 1e3,
             n_rows=len(rows.h),
-            rows=rows,
+            rows=barrier,
         )
 
-    def _passes(self, rows, u: np.ndarray) -> bool:
-        """Whether the command u meets every row with the remainder bound of u itself.
-
-        The rows carry E for the whole velocity box (the QP may pick any command in it); for one
-        given u the remainder of the exact motion is at most ``E_u(p) = |p_xy| phi(theta_u) +
-        |v_u| dt phi(theta_u) / theta_u``, theta_u = |omega_u| dt, which is 0 for a pure
-        translation and for u = 0: standing still, or moving straight, is not refused for a
-        rotation it does not make. Dropped rows stay unbinding (E_u <= E)."""
-        if rows.inactive:
-            return True
-        Gu = rows.G @ u
-        if (Gu <= rows.h).all():
-            return True
-        c = self.config
-        phi, phi_lin = _se2_phi(abs(float(u[2])) * c.dt)
-        E_u = _se2_remainder(np.hypot(rows.point[:, 0], rows.point[:, 1]), float(np.hypot(u[0], u[1])), c.dt, phi, phi_lin)
-        E, _, _ = self._vertex_bounds()
-        return bool((Gu <= rows.h + E.reshape(-1).take(rows.vertex) - E_u).all())
-
-    def _safest(self, rows, W, lb, ub):
-        """min 1/2 eps u^T W u + 1/2 rho t^2 s.t. G u - t <= h, lb <= u <= ub, t >= 0."""
-        return safest_command(rows, W, lb, ub, self.config.solver)
-
-
-def safest_command(rows, W, lb, ub, solver="daqp"):
-    """Uniformly relaxed rows: the smallest slack t, then the smallest weighted command.
-
-    Returns (x, t, qp_ms); x is zero (full brake / no motion) if even this QP fails.
-    """
-    n = W.shape[0]
-    eps, rho = 1e-4, 1e4  # slack first: t is in metres, the command term only breaks ties
-    H = np.zeros((n + 1, n + 1))
-    H[:n, :n] = eps * W
-    H[n, n] = rho
-    A = np.hstack([rows.G, -np.ones((len(rows.h), 1))])
-    lbx = np.append(lb, 0.0)
-    ubx = np.append(ub, 1e3)
-    sol = solve_qp(H, np.zeros(n + 1), A, rows.h, lbx, ubx, solver)
-    if not sol.success:
-        return np.zeros(n), float(np.max(-rows.h, initial=0.0)), sol.solve_ms
-    return sol.x[:n], float(sol.x[n]), sol.solve_ms
-
-
-def _active_pairs(names, pairs, rows, x, prims, cloud, slack, tol=1e-7):
-    """(primitive name, obstacle name) of the rows binding at x (names: the primitives' names
-    when the step was filtered)."""
-    if rows.inactive:
-        return []
-    h = rows.h
-    active = rows.G @ x >= h + slack - tol * (1.0 + np.abs(h))  # the binding rows
-    binding = sorted(set(rows.pair[active].tolist()))  # pair indices (a handful: a set beats np.unique)
-    out, seen = [], set()
-    if not binding:
-        return out
-    for g, o, k in zip(pairs.geometry.take(binding).tolist(), pairs.obstacle.take(binding).tolist(),
-                       pairs.point_index.take(binding).tolist()):
-        key = (names[g], f"{cloud.name}[{k}]" if o == CLOUD else prims.names[o])
-        if key not in seen:
-            seen.add(key)
-            out.append(key)
-    return out
+    def _passes(self, barrier: BarrierRows, rows, u: np.ndarray) -> bool:
+        """Whether u meets the extra sources' rows exactly and the barrier rows with the
+        remainder bound of u itself (:meth:`BaseBarrierRows.hold_at`)."""
+        if rows is not barrier:
+            n = len(barrier.h)
+            if not (rows.G[n:] @ u <= rows.h[n:]).all():
+                return False
+        return self.barrier.hold_at(barrier, u)

@@ -178,15 +178,17 @@ def primitive_distances(
         return _empty()
     g, o = gi.take(kept).astype(np.int64, copy=False), oi.take(kept).astype(np.int64, copy=False)
     d = np.array(d)
-    p1, p2, n, core = _witnesses(np.array(w), d, geometry.radii.take(g))
+    p1, p2, n, core = coal_witnesses(np.array(w), d, geometry.radii.take(g))
     return PairDistances(g, o, np.full(len(g), -1, dtype=np.int64), d, p1, p2, n, core)
 
 
 @nb.njit(cache=True)
-def _witnesses(w, d, radii):
+def coal_witnesses(w, d, radii):
     """(robot points, obstacle points, unit normals obstacle -> robot, core points) (P, 3) from
     Coal's (nearest point 1, nearest point 2, normal) per pair (P, 3, 3); a degenerate normal is
-    rebuilt from the witnesses (sign of the distance), or (1, 0, 0) when they coincide."""
+    rebuilt from the witnesses (sign of the distance), or (1, 0, 0) when they coincide.
+
+    Public because :func:`recal.safety.row_kernel.warm_up` compiles it with the other kernels."""
     m = w.shape[0]
     p1, p2, n, core = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
     for k in range(m):

@@ -44,7 +44,9 @@ import numpy as np
 import pinocchio as pin
 
 from .barriers import barrier_rows, discrete_gamma, reference_barrier
-from .base_filter import _active_pairs, _as_obstacle_lists, safest_command
+from .barriers import binding_pairs
+from .obstacles import split_obstacles
+from .qp import safest_command
 from . import cloud_kernel, row_kernel
 from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry, all_finite
@@ -428,7 +430,7 @@ class EndEffectorFilter:
         if height is not None and not np.isfinite(height):
             raise ValueError("height: must be finite")
         z_nom = z if height is None else float(height)
-        prims, cloud = _as_obstacle_lists(obstacles)
+        prims, cloud = split_obstacles(obstacles)
         mask = self._protected_mask()
 
         geo = self.geometry
@@ -477,7 +479,7 @@ class EndEffectorFilter:
         return EndEffectorResult(
             command=x,
             feasible=bool(feasible),
-            name_active_pairs=partial(_active_pairs, tuple(geo.names), pairs, solved, x.copy(), prims, cloud, slack),
+            name_active_pairs=partial(binding_pairs, tuple(geo.names), pairs, solved, x.copy(), prims, cloud, slack),
             min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,

@@ -258,3 +258,30 @@ class PointCloudObstacles:
         """The same valid points seen from another frame: ``x' = R x + t``."""
         p = self.valid_points @ np.asarray(rotation, float).T + np.asarray(translation, float)
         return PointCloudObstacles(p, None, self.name)
+
+
+def split_obstacles(obstacles) -> tuple[PrimitiveObstacles | None, PointCloudObstacles | None]:
+    """(primitives, cloud) of what a filter was given as ``obstacles``: None, one
+    :class:`PrimitiveObstacles` or :class:`PointCloudObstacles`, or a list / tuple of at most one
+    of each. Every filter accepts the same forms, so they are told apart here, once;
+    ``ValueError`` naming ``obstacles`` for anything else."""
+    if obstacles is None:
+        return None, None
+    if isinstance(obstacles, PrimitiveObstacles):
+        return obstacles, None
+    if isinstance(obstacles, PointCloudObstacles):
+        return None, obstacles
+    prims, clouds = [], []
+    items = obstacles if isinstance(obstacles, (list, tuple)) else [obstacles]
+    for o in items:
+        if isinstance(o, PrimitiveObstacles):
+            prims.append(o)
+        elif isinstance(o, PointCloudObstacles):
+            clouds.append(o)
+        else:
+            raise ValueError(
+                f"obstacles: expected PrimitiveObstacles / PointCloudObstacles, got {type(o).__name__}"
+            )
+    if len(prims) > 1 or len(clouds) > 1:
+        raise ValueError("obstacles: pass at most one PrimitiveObstacles and one PointCloudObstacles")
+    return (prims[0] if prims else None), (clouds[0] if clouds else None)

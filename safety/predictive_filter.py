@@ -76,7 +76,8 @@ from typing import NamedTuple
 import coal
 import numpy as np
 
-from .base_filter import BaseFilterConfig, BaseVelocityFilter, _vector
+from .base_filter import BaseFilterConfig, BaseVelocityFilter
+from .validation import checked_vector
 from .geometry import ProtectedGeometry
 from .obstacles import ObstacleBounds, PrimitiveObstacles
 from .result import FilterResult
@@ -530,10 +531,10 @@ class PredictiveBaseFilter:
                 (default ``nominal``).
         """
         t0 = time.perf_counter()
-        u_nom = _vector(nominal, "nominal", 3)
-        u_prev = np.zeros(3) if previous_command is None else _vector(previous_command, "previous_command", 3)
-        w0 = u_prev if current_velocity is None else _vector(current_velocity, "current_velocity", 3)
-        u_fb = u_nom if fallback_nominal is None else _vector(fallback_nominal, "fallback_nominal", 3)
+        u_nom = checked_vector(nominal, "nominal", 3)
+        u_prev = np.zeros(3) if previous_command is None else checked_vector(previous_command, "previous_command", 3)
+        w0 = u_prev if current_velocity is None else checked_vector(current_velocity, "current_velocity", 3)
+        u_fb = u_nom if fallback_nominal is None else checked_vector(fallback_nominal, "fallback_nominal", 3)
         if obstacles is not None and not isinstance(obstacles, PrimitiveObstacles):
             raise ValueError(f"obstacles: expected PrimitiveObstacles (the horizon model uses exact primitives), "
                              f"got {type(obstacles).__name__}")

@@ -179,3 +179,27 @@ def warm_up() -> None:
     f1, f11 = np.zeros(1), np.eye(1)
     _daqp_bounds(f1, f1, f1)
     _violated_by_clipped_minimiser(f11, f1, f11, f1, f1, f1)
+
+
+def safest_command(rows, W: np.ndarray, lb: np.ndarray, ub: np.ndarray, solver: str = "daqp"):
+    """The command when no command meets every row: the smallest uniform slack t, then the
+    smallest weighted command,
+
+        min 1/2 eps x^T W x + 1/2 rho t^2   s.t.  G x - t <= h,  lb <= x <= ub,  t >= 0,
+
+    which moves along the rows' gradients (away from the obstacles) as little as it must and
+    otherwise brakes. ``rows``: anything with ``G`` (m, n) and ``h`` (m,). Returns (x, t, qp_ms);
+    x is zero (full brake / no motion) if even this QP fails.
+    """
+    n = W.shape[0]
+    eps, rho = 1e-4, 1e4  # slack first: t is in metres, the command term only breaks ties
+    H = np.zeros((n + 1, n + 1))
+    H[:n, :n] = eps * W
+    H[n, n] = rho
+    A = np.hstack([rows.G, -np.ones((len(rows.h), 1))])
+    lbx = np.append(lb, 0.0)
+    ubx = np.append(ub, 1e3)
+    sol = solve_qp(H, np.zeros(n + 1), A, rows.h, lbx, ubx, solver)
+    if not sol.success:
+        return np.zeros(n), float(np.max(-rows.h, initial=0.0)), sol.solve_ms
+    return sol.x[:n], float(sol.x[n]), sol.solve_ms

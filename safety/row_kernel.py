@@ -23,7 +23,7 @@ import numpy as np
 
 from .chain_kernel import frame_points
 from .geometry import MAX_VERTICES, all_finite, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
-from .distances import _witnesses
+from .distances import coal_witnesses
 from .obstacles import near_oriented_boxes, oriented_box_distances
 from . import qp
 
@@ -304,7 +304,7 @@ def warm_up() -> None:
     rows_hold_with_slack(np.zeros((1, 2)), f1, np.zeros(2), i1, i1, f1)
     oriented_box_distances(f3, f3, np.eye(3)[None], f3, f1)
     near_oriented_boxes(f3, f1, np.ones(1, dtype=np.bool_), f3, np.eye(3)[None], f3, f1)
-    _witnesses(np.zeros((1, 3, 3)), f1, f1)
+    coal_witnesses(np.zeros((1, 3, 3)), f1, f1)
     qp.warm_up()
     remainder_bounds(np.ones((1, 1)), f1, f1, 1.0, 0.0, f1)
     step_bounds(f1, f1, f1, f1)
