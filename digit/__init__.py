@@ -16,7 +16,9 @@ from .ik import HandIK, IKConfig
 from .kinematics import DigitKinematics, joint_limits, standing_configuration
 from .model import load_mujoco, load_pinocchio, mjcf, urdf
 from .queries import QUERY_NAMES, query_points
-from .simulator import DigitSimulator, Scene, SimConfig, StepResult
+from .scene import Scene
+from .sim_base import SimConfig, StepResult
+from .simulator import DigitSimulator
 from .spec import ACTUATED_JOINTS, ARM_JOINT_NAMES, SPEC, STANDING_HEIGHT
 from .types import Command, Contact, Observation, Obstacle, PrivilegedScene, WBCCommand
 from .wbc import BlindWBC, RobotState, ServoWBC, ServoWBCConfig, WBCAction

@@ -36,7 +36,6 @@ The sensors read ``data``'s current kinematics (``xpos``, ``xmat``, ``geom_xpos`
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
@@ -51,7 +50,6 @@ __all__ = [
     "EgocentricSensors",
     "PointCloud",
     "SensorConfig",
-    "benchmark_sensing",
 ]
 
 #: MuJoCo has 6 geom groups (``mjNGROUP``); the geomgroup filter of ``mj_multiRay`` has one
@@ -390,70 +388,3 @@ class EgocentricSensors:
         mask = np.zeros(n_out, dtype=bool)
         mask[:n_kept] = True
         return PointCloud(cloud, mask, int(n_valid))
-
-
-# --------------------------------------------------------------------------------------
-# Benchmark
-
-
-def _benchmark_scene() -> str:
-    """A small room: floor, a pelvis at 1 m with torso and arm geoms, a wall, boxes and a shelf."""
-    boxes = [
-        ("wall", (3.0, 0.0, 1.0), (0.05, 2.0, 1.0)),
-        ("crate", (1.2, 0.4, 0.25), (0.25, 0.25, 0.25)),
-        ("pillar", (1.6, -0.6, 0.9), (0.1, 0.1, 0.9)),
-        ("table", (0.9, -0.2, 0.72), (0.3, 0.5, 0.02)),
-        ("shelf_board", (1.0, 0.9, 1.2), (0.2, 0.4, 0.015)),
-        ("low_step", (0.7, 0.0, 0.05), (0.1, 0.6, 0.05)),
-    ]
-    obstacles = "\n".join(
-        f'    <geom name="{n}" type="box" group="0" pos="{p[0]} {p[1]} {p[2]}" size="{s[0]} {s[1]} {s[2]}"/>'
-        for n, p, s in boxes
-    )
-    return f"""<mujoco model="sensor_benchmark">
-  <worldbody>
-    <geom name="floor" type="plane" group="2" size="10 10 0.1"/>
-{obstacles}
-    <body name="base" pos="0 0 1.0">
-      <joint name="base_free" type="free"/>
-      <geom name="torso" type="box" group="1" pos="0.008 0 0.21" size="0.0975 0.087 0.245"/>
-      <geom name="left_arm" type="capsule" group="1" fromto="0.05 0.2 0.35 0.35 0.15 0.15" size="0.04"/>
-      <geom name="right_arm" type="capsule" group="1" fromto="0.05 -0.2 0.35 0.35 -0.15 0.15" size="0.04"/>
-      <geom name="left_thigh" type="capsule" group="1" fromto="0.05 0.1 -0.05 0.15 0.1 -0.5" size="0.06"/>
-      <geom name="right_thigh" type="capsule" group="1" fromto="0.05 -0.1 -0.05 0.15 -0.1 -0.5" size="0.06"/>
-      <geom name="held_box" type="box" group="3" pos="0.45 0 0.15" size="0.1 0.15 0.1" contype="0" conaffinity="0"/>
-    </body>
-  </worldbody>
-</mujoco>
-"""
-
-
-def benchmark_sensing(n_calls: int = 500, config: SensorConfig | None = None, seed: int = 0) -> dict[str, float]:
-    """Time :meth:`EgocentricSensors.sense` (all cameras, cloud out) on a small room scene.
-
-    Single-threaded (``mj_multiRay`` and the numpy work both run on the calling core).
-    Returns ``sense_ms_p50`` and ``sense_ms_p99`` [ms] plus the ray count and mean hit count.
-    """
-    if not isinstance(n_calls, int) or n_calls < 1:
-        raise ValueError(f"n_calls must be an integer >= 1, got {n_calls!r}")
-    model = mujoco.MjModel.from_xml_string(_benchmark_scene())
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    sensors = EgocentricSensors(model, config)
-    rng = np.random.default_rng(seed)
-    for _ in range(min(20, n_calls)):  # warm caches and allocator
-        sensors.sense(data, rng)
-    times = np.empty(n_calls)
-    n_valid = np.empty(n_calls)
-    for i in range(n_calls):
-        t0 = time.perf_counter()
-        cloud = sensors.sense(data, rng)
-        times[i] = time.perf_counter() - t0
-        n_valid[i] = cloud.n_valid
-    times_ms = 1e3 * times
-    return {
-        "sense_ms_p50": float(np.percentile(times_ms, 50)),
-        "sense_ms_p99": float(np.percentile(times_ms, 99)),
-        "n_rays": float(sensors.n_rays),
-        "n_valid_mean": float(n_valid.mean()),
-    }

@@ -1,4 +1,4 @@
-"""MuJoCo simulation of Digit in a scene: obstacles, the floor, held objects, contacts, sensing.
+"""The servoed stand-in: the simplified Digit in a scene, its pelvis carried by servoed joints.
 
 One control step (50 Hz) = the WBC's action held over ``physics_dt`` substeps (500 Hz).
 Contacts are real MuJoCo contacts with real forces: a collision stalls or deflects the robot.
@@ -7,13 +7,11 @@ Foot-floor contacts are intended and reported apart from collisions.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import mujoco
 import numpy as np
 
-from .held_objects import HeldObjects
-from .kinematics import DigitKinematics, joint_limits, standing_configuration
+from .held_objects import HeldObjects, matrix_to_quat
+from .kinematics import joint_limits, standing_configuration
 from .model import (
     BASE_JOINTS,
     GROUP_FLOOR,
@@ -26,86 +24,11 @@ from .model import (
     _vec,
     scene_mjcf,
 )
-from .queries import query_points
+from .scene import Scene
+from .sim_base import REGIONS, SimConfig, Simulator
 from .spec import ACTUATED_JOINTS, HAND_POINT, SPEC
-from .types import Contact, Observation, Obstacle, PrivilegedScene, WBCCommand
+from .types import Obstacle
 from .wbc import BlindWBC, RobotState, ServoWBC, WBCAction
-from .held_objects import matrix_to_quat
-
-REGIONS = ("torso", "hips", "arms", "hands", "legs", "feet", "held_object")
-
-
-def yaw_rotation(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-@dataclass
-class Scene:
-    """Static obstacles (world frame) and whether there is a floor. Build it, then simulate it."""
-
-    obstacles: list[Obstacle] = field(default_factory=list)
-    floor: bool = True
-
-    def add(self, obstacle: Obstacle) -> Obstacle:
-        if any(o.name == obstacle.name for o in self.obstacles):
-            raise ValueError(f"name: obstacle {obstacle.name!r} already in the scene")
-        self.obstacles.append(obstacle)
-        return obstacle
-
-    def add_box(self, name: str, half_extents, position, yaw: float = 0.0) -> Obstacle:
-        return self.add(Obstacle(name, "box", half_extents, position, yaw_rotation(yaw)))
-
-    def add_cylinder(self, name: str, radius: float, half_height: float, position) -> Obstacle:
-        return self.add(Obstacle(name, "cylinder", (radius, half_height), position))
-
-    def add_wall(self, name: str, start, end, height: float, thickness: float = 0.1, bottom: float = 0.0) -> Obstacle:
-        """A vertical wall between two floor points (x, y), from ``bottom`` up to ``bottom + height``."""
-        start, end = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
-        d = end - start
-        length = float(np.linalg.norm(d))
-        if length <= 0:
-            raise ValueError("end: wall start and end coincide")
-        centre = 0.5 * (start + end)
-        return self.add_box(name, (0.5 * length, 0.5 * thickness, 0.5 * height),
-                            (centre[0], centre[1], bottom + 0.5 * height), float(np.arctan2(d[1], d[0])))
-
-
-def perceive(sensors, data: mujoco.MjData, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The egocentric cloud (N, 3) float32 and its mask, or empty arrays without sensors."""
-    if sensors is None:
-        return np.zeros((0, 3), np.float32), np.zeros(0, bool)
-    cloud = sensors.sense(data, rng)
-    return cloud.points, cloud.mask
-
-
-def check_rates(control_dt: float, physics_dt: float) -> None:
-    """Raise ValueError unless the control period is a whole number of physics steps."""
-    if not (0 < physics_dt <= control_dt):
-        raise ValueError("physics_dt: must be positive and at most control_dt")
-    n = control_dt / physics_dt
-    if abs(n - round(n)) > 1e-9:
-        raise ValueError("control_dt: must be a whole multiple of physics_dt")
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """control_dt and physics_dt [s]; sensors: a ``SensorConfig`` or None for no perception."""
-
-    control_dt: float = 0.02
-    physics_dt: float = 0.002
-    sensors: object | None = None
-
-    def __post_init__(self):
-        check_rates(self.control_dt, self.physics_dt)
-
-
-@dataclass(frozen=True)
-class StepResult:
-    """Contacts at the end of a control step: unintended ``collisions`` and intended foot-floor."""
-
-    collisions: tuple[Contact, ...]
-    foot_contacts: tuple[Contact, ...]
 
 
 def _obstacle_geom(o: Obstacle) -> str:
@@ -145,30 +68,20 @@ def build_model(scene: Scene, held: HeldObjects = HeldObjects()) -> mujoco.MjMod
     return mujoco.MjModel.from_xml_string(scene_mjcf(world, attachments))
 
 
-class DigitSimulator:
+class DigitSimulator(Simulator):
     """Digit in a scene, driven by a ``BlindWBC`` (the ``ServoWBC`` by default)."""
 
     def __init__(self, scene: Scene | None = None, held: HeldObjects = HeldObjects(), wbc: BlindWBC | None = None,
                  config: SimConfig = SimConfig(), seed: int = 0):
-        self.scene = scene or Scene()
-        self.config = config
-        self.wbc = wbc or ServoWBC()
-        if abs(self.wbc.control_dt - config.control_dt) > 1e-12:
-            raise ValueError("wbc: its control_dt differs from the simulator's")
-        self.kin = DigitKinematics()
-        self.rng = np.random.default_rng(seed)
         self._lower, self._upper = joint_limits()
-        self._build(held)
-        self.reset()
+        super().__init__(scene, held, wbc or ServoWBC(), config, seed)
 
     # ---------------------------------------------------------------- model and indices
-    def _build(self, held: HeldObjects) -> None:
-        self.held = held
-        m = build_model(self.scene, held)
-        m.opt.timestep = self.config.physics_dt
-        self.model = m
-        self.data = mujoco.MjData(m)
-        self.n_substeps = int(round(self.config.control_dt / self.config.physics_dt))
+    def _compile(self, held: HeldObjects) -> mujoco.MjModel:
+        return build_model(self.scene, held)
+
+    def _index(self) -> None:
+        m = self.model
         jid = lambda n: m.joint(n).id
         self.base_qpos = np.array([m.jnt_qposadr[jid(n)] for n in BASE_JOINTS])
         self.base_qvel = np.array([m.jnt_dofadr[jid(n)] for n in BASE_JOINTS])
@@ -178,53 +91,31 @@ class DigitSimulator:
         self.knee_qpos = np.array([m.jnt_qposadr[jid(f"{s}_knee")] for s in ("left", "right")])
         self.base_act = np.array([m.actuator(n).id for n in BASE_JOINTS])
         self.joint_act = np.array([m.actuator(n).id for n in ACTUATED_JOINTS])
-        # Contact classification by geom id.
+
+    def _geom_regions(self) -> np.ndarray:
+        """The spec's collision geoms by their region; held boxes as "held_object"."""
         region_of = {c.name: c.region for c in SPEC.collisions}
-        self.geom_region = np.full(m.ngeom, -1)
-        self.geom_names = [m.geom(i).name for i in range(m.ngeom)]
+        regions = np.full(self.model.ngeom, -1)
         for i, name in enumerate(self.geom_names):
             if name in region_of:
-                self.geom_region[i] = REGIONS.index(region_of[name])
+                regions[i] = REGIONS.index(region_of[name])
             elif name.startswith("held_"):
-                self.geom_region[i] = REGIONS.index("held_object")
-        self.floor_id = m.geom("floor").id if self.scene.floor else -1
-        self.sensors = None
-        if self.config.sensors is not None:
-            from .sensors import EgocentricSensors
-
-            self.sensors = EgocentricSensors(m, self.config.sensors)
-
-    def set_held(self, held: HeldObjects) -> None:
-        """Attach or detach held objects without resetting the episode (recompiles the model)."""
-        qpos, qvel, ctrl, t = self.data.qpos.copy(), self.data.qvel.copy(), self.data.ctrl.copy(), self.data.time
-        self._build(held)
-        self.data.qpos[:], self.data.qvel[:], self.data.ctrl[:] = qpos, qvel, ctrl
-        self.data.time = t
-        mujoco.mj_forward(self.model, self.data)
+                regions[i] = REGIONS.index("held_object")
+        return regions
 
     # ---------------------------------------------------------------- episode
-    def reset(self, base_pose=(0.0, 0.0, 1.0, 0.0), q: np.ndarray | None = None, seed: int | None = None) -> None:
-        """Place the pelvis at (x, y, z, yaw) with joints ``q`` (standing pose by default), at rest."""
-        if seed is not None:
-            self.rng = np.random.default_rng(seed)
-        base_pose = np.asarray(base_pose, dtype=float)
-        if base_pose.shape != (4,) or not np.all(np.isfinite(base_pose)):
-            raise ValueError(f"base_pose: expected 4 finite values (x, y, z, yaw), got {base_pose}")
+    def _check_joints(self, q: np.ndarray | None) -> np.ndarray:
         q = standing_configuration() if q is None else np.asarray(q, dtype=float)
         if q.shape != (20,) or not np.all(np.isfinite(q)):
             raise ValueError(f"q: expected 20 finite joint positions, got shape {q.shape}")
-        mujoco.mj_resetData(self.model, self.data)
+        return q
+
+    def _place(self, base_pose: np.ndarray, q: np.ndarray) -> None:
         self.data.qpos[self.base_qpos] = base_pose
         self.data.qpos[self.joint_qpos] = q
         self.data.qpos[self.tarsus_qpos] = -self.data.qpos[self.knee_qpos]
         self.data.ctrl[self.joint_act] = q
         self.data.ctrl[self.base_act] = (0.0, 0.0, base_pose[2], 0.0)
-        mujoco.mj_forward(self.model, self.data)
-        self.wbc.reset(self.state())
-
-    @property
-    def time(self) -> float:
-        return float(self.data.time)
 
     def state(self) -> RobotState:
         d = self.data
@@ -237,54 +128,10 @@ class DigitSimulator:
         if action.base_servo is not None:
             self.data.ctrl[self.base_act] = action.base_servo
 
-    def step(self, command: WBCCommand) -> StepResult:
-        """One control step: the WBC acts on ``command``, then physics runs to the next step."""
-        self.apply(self.wbc.act(self.state(), command))
-        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
-        return self.contacts()
+    def _substep(self) -> None:
+        mujoco.mj_step(self.model, self.data)  # the actuators are MuJoCo's own position servos
 
-    # ---------------------------------------------------------------- contacts
-    def contacts(self) -> StepResult:
-        """Every robot/held-object contact with the environment now, with its force [N]."""
-        d, m = self.data, self.model
-        collisions, feet = [], []
-        force = np.zeros(6)
-        for i in range(d.ncon):
-            con = d.contact[i]
-            g1, g2 = con.geom1, con.geom2
-            if self.geom_region[g1] >= 0:
-                robot, other = g1, g2
-            elif self.geom_region[g2] >= 0:
-                robot, other = g2, g1
-            else:
-                continue
-            mujoco.mj_contactForce(m, d, i, force)
-            region = REGIONS[self.geom_region[robot]]
-            intended = other == self.floor_id and region == "feet"
-            c = Contact(region, self.geom_names[robot], self.geom_names[other], float(np.linalg.norm(force[:3])),
-                        con.pos.copy(), intended)
-            (feet if intended else collisions).append(c)
-        return StepResult(tuple(collisions), tuple(feet))
-
-    # ---------------------------------------------------------------- what adapters see
-    def joint_positions(self) -> np.ndarray:
-        return self.data.qpos[self.joint_qpos].copy()
-
-    def observation(self) -> Observation:
-        """The deployable observation: proprioception, point cloud, held objects, queries."""
-        d = self.data
-        yaw = float(d.qpos[self.base_qpos[3]])
-        q = d.qpos[self.joint_qpos]
-        queries, qmask = query_points(self.kin, q, self.held)
-        points, mask = perceive(self.sensors, d, self.rng)
-        return Observation(
-            joint_pos=q, joint_vel=d.qvel[self.joint_qvel], base_ang_vel=(0.0, 0.0, d.qvel[self.base_qvel[3]]),
-            base_quat=(np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)), points=points, points_mask=mask,
-            held_objects=self.held.array(), queries=queries, query_mask=qmask,
-        )
-
-    def privileged(self, contacts: StepResult | None = None) -> PrivilegedScene:
-        """Exact scene information for teachers."""
-        contacts = contacts or self.contacts()
-        return PrivilegedScene(tuple(self.scene.obstacles), self.data.qpos[self.base_qpos].copy(),
-                               self.held.array(), contacts.collisions, self.data.qvel[self.base_qvel].copy())
+    def _base_attitude(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """The servoed pelvis only turns about z: yaw rate and yaw quaternion."""
+        yaw = float(self.data.qpos[self.base_qpos[3]])
+        return (0.0, 0.0, self.data.qvel[self.base_qvel[3]]), (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))

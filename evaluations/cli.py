@@ -176,7 +176,7 @@ def _cmd_bench(args) -> int:
 
         result = bench_reach_env()
     elif args.target == "sim" and args.wbc == "legged":
-        from recal.digit.legged_sim import bench_legged
+        from recal.digit.bench import bench_legged
 
         result = bench_legged()
     elif args.target == "sim":

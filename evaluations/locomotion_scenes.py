@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from recal.digit import Obstacle, Scene
-from recal.digit.simulator import yaw_rotation
+from recal.digit.scene import yaw_rotation
 
 LEVELS = ("easy", "medium", "hard")
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from recal.digit.simulator import REGIONS, StepResult
+from recal.digit.sim_base import REGIONS, StepResult
 
 SAFE_CLEARANCE = {"locomotion": 0.05, "reach": 0.02}  # [m]: closer is "near contact"
 #: a locomotion episode that ends short of this fraction of its reference path stopped making

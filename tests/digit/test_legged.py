@@ -173,7 +173,8 @@ def test_height_command_is_ignored_with_one_warning():
 
 @needs_assets
 def test_walking_at_0_5_m_per_s_for_10_s_does_not_fall_and_matches_the_facts_speed(sim):
-    from recal.digit.legged_sim import MISMATCH_BOUND, measure_tracking
+    from recal.digit.bench import measure_tracking
+    from recal.digit.legged_sim import MISMATCH_BOUND
 
     r = measure_tracking((0.5, 0.0), 0.0, "standing", duration=10.0, warmup=3.0, sim=sim)
     assert not r["fell"] and r["min_height"] > 0.9
@@ -184,7 +185,8 @@ def test_walking_at_0_5_m_per_s_for_10_s_does_not_fall_and_matches_the_facts_spe
 
 @needs_assets
 def test_turn_rate_of_0_5_rad_per_s_is_tracked(sim):
-    from recal.digit.legged_sim import MISMATCH_BOUND, measure_tracking
+    from recal.digit.bench import measure_tracking
+    from recal.digit.legged_sim import MISMATCH_BOUND
 
     r = measure_tracking((0.0, 0.0), 0.5, "standing", duration=8.0, warmup=3.0, sim=sim)
     assert not r["fell"]
@@ -245,7 +247,7 @@ def test_held_box_attaches_and_its_queries_match_the_full_model(sim):
 
 @needs_assets
 def test_bench_legged_reports_control_steps_per_second():
-    from recal.digit.legged_sim import bench_legged
+    from recal.digit.bench import bench_legged
 
     r = bench_legged(20, assets=ASSETS)
     assert r["control_steps_per_s"] > 0 and r["physics_ms"] > 0 and r["policy_ms"] > 0

@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from recal.digit.bench import benchmark_sensing
 from recal.digit.sensors import (
     CHEST_CAMERA,
     PELVIS_CAMERA,
@@ -22,7 +23,6 @@ from recal.digit.sensors import (
     EgocentricSensors,
     PointCloud,
     SensorConfig,
-    benchmark_sensing,
     pixel_directions,
 )
 

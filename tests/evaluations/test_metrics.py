@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from recal.digit import Contact
-from recal.digit.simulator import StepResult
+from recal.digit.sim_base import StepResult
 from recal.evaluations.metrics import SAFE_CLEARANCE, EpisodeMetrics
 from recal.evaluations.table import cell_statistics, format_table
 
