@@ -194,8 +194,7 @@ def bench_student(n_points: int = 1024, train_points: int = 256) -> dict:
     Hard episodes); ``train_samples_per_s``: the RECAL student's (full cloud)."""
     import torch
 
-    from recal.learning import benchmark_inference
-    from recal.learning.distill import benchmark_training
+    from recal.learning.bench import benchmark_inference, benchmark_training
 
     out: dict = {"n_points": n_points, "torch_threads_train": torch.get_num_threads()}
     for encoder in ("recal", "pointnet", "voxel"):

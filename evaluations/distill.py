@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shlex
 import sys
 import time
@@ -33,28 +32,6 @@ def _data_summary(manifest: dict) -> dict:
     return {"counts": manifest["counts"], "n_points": manifest.get("n_points"), "teachers": manifest["teachers"],
             "episodes_by_task_level": by_task, "seed_min": min(manifest["seeds"]), "seed_max": max(manifest["seeds"]),
             "cloud_memory": manifest.get("cloud_memory"), "sensors": manifest.get("sensors")}
-
-
-def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) -> str:
-    """Write ``checkpoint`` without its optimiser state to ``path`` (and ``record`` as json beside it)."""
-    from recal.learning import load_checkpoint
-
-    ckpt = load_checkpoint(checkpoint)
-    ckpt.pop("optimizer", None)
-    return _save_student(ckpt, path, record)
-
-
-def _save_student(ckpt: dict, path: str, record: dict | None = None) -> str:
-    """Write the checkpoint dict ``ckpt`` to ``path`` atomically (and ``record`` as json beside it)."""
-    import torch
-
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
-    if record is not None:
-        Path(path).with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
-    return path
 
 
 def _append_new(commands: list[str], lines) -> list[str]:
@@ -86,6 +63,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     import torch
 
     from recal.learning import ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, load_checkpoint
+    from recal.learning.checkpoint import export_checkpoint
     from recal.learning.policy import ENCODERS
     from recal.learning.recal_encoder import add_relative_values
 
@@ -187,6 +165,7 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     import numpy as np
 
     from recal.learning import RecurrentPolicy, StudentAdapter, average_checkpoints
+    from recal.learning.checkpoint import load_record, save_checkpoint
 
     averaged = average_checkpoints(checkpoints)
     gains = {k: v for k, v in (("deflection_gain", deflection_gain), ("walking_gain", walking_gain)) if v is not None}
@@ -197,24 +176,22 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
         _append_new(commands, _init_commands(path))
     command = "recal " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     commands.append(command)
-    beside = Path(checkpoints[-1]).with_suffix(".json")   # the last one's distill record: its data, teachers
-    record = json.loads(beside.read_text()) if beside.is_file() else {}
+    record = load_record(checkpoints[-1])   # the last one's distill record: its data, teachers
     record.update(commands=commands, averaged_from=list(checkpoints), command=command)
     for name in ("deflection_gain", "walking_gain"):  # given here or the last checkpoint's: plain floats
         if name in averaged:
             gain = averaged[name]
             averaged[name] = record[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
-    _save_student(averaged, export, record)
+    save_checkpoint(averaged, export, record)
     return {"export": export, **record}
 
 
 def _init_commands(init: str | None) -> list[str]:
     """The commands that produced an ``--init`` student (from the json beside it), so an
     exported fine-tuned student lists its whole chain."""
-    if not init:
-        return []
-    path = Path(init).with_suffix(".json")
-    return list(json.loads(path.read_text()).get("commands", [])) if path.is_file() else []
+    from recal.learning.checkpoint import load_record
+
+    return list(load_record(init).get("commands", [])) if init else []
 
 
 def _collection_runs(data: str) -> list[dict]:

@@ -4,23 +4,26 @@
 - Geometry encoders, one per module (:mod:`.recal_encoder`, :mod:`.pointnet_encoder`,
   :mod:`.voxel_encoder`) behind one recurrent policy (:mod:`.policy`).
 - Sharded episode data and 64-step chunks (:mod:`.dataset`), the distillation runner
-  (:mod:`.distill`), DAgger collection (:mod:`.dagger`), teacher-forced replay (:mod:`.replay`) and the
-  deployable ``StudentAdapter`` (:mod:`.student`), whose network runs eagerly, as a frozen
-  TorchScript graph (``policy.FrozenStep``) or in ONNX Runtime (:mod:`.onnx_step`).
+  (:mod:`.distill`), the checkpoint format (:mod:`.checkpoint`), DAgger collection
+  (:mod:`.dagger`), teacher-forced replay (:mod:`.replay`) and the deployable
+  ``StudentAdapter`` (:mod:`.student`), whose network runs eagerly, as a frozen TorchScript
+  graph (``policy.FrozenStep``) or in ONNX Runtime (:mod:`.onnx_step`).
+- Outside the library API: synthetic observations (:mod:`.synthetic`) and the students'
+  benchmarks (:mod:`.bench`), imported by name where needed.
 
 Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandAdapter``.
 """
 
+from .checkpoint import average_checkpoints, load_checkpoint
 from .dagger import DAggerCollector, hold_arms_blind, teacher_rows
 from .dataset import ChunkDataset, ShardWriter, barrier_record, load_manifest, manifest_hash, merge_manifests
-from .distill import (DistillConfig, DistillationTrainer, average_checkpoints, barrier_loss, cosine_lr, label_weight,
-                      load_checkpoint, unsafe_steps)
+from .distill import DistillConfig, DistillationTrainer, barrier_loss, cosine_lr, label_weight, unsafe_steps
 from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
                        observation_arrays, step_features)
 from .pointnet_encoder import PointNetEncoder
 from .policy import ENCODERS, RecurrentPolicy, make_encoder
 from .recal_encoder import RecalEncoder
-from .student import RUNTIMES, CommandLimits, StudentAdapter, benchmark_inference, synthetic_observation
+from .student import RUNTIMES, CommandLimits, StudentAdapter
 from .voxel_encoder import VoxelEncoder
 
 __all__ = [
@@ -41,7 +44,6 @@ __all__ = [
     "barrier_loss",
     "barrier_record",
     "batch_observations",
-    "benchmark_inference",
     "collate_features",
     "command_vector",
     "cosine_lr",
@@ -55,7 +57,6 @@ __all__ = [
     "merge_manifests",
     "observation_arrays",
     "step_features",
-    "synthetic_observation",
     "teacher_rows",
     "unsafe_steps",
 ]

@@ -49,18 +49,18 @@ import csv
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
-from typing import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from .checkpoint import load_checkpoint, save_checkpoint, training_checkpoint
 from .dataset import ChunkDataset
+from .features import subsample_points
 from .policy import RecurrentPolicy
 
-CHECKPOINT_FORMAT = "recal-student"
 #: How far (command units) an executed command must lie outside a teacher row to make its step
 #: an unsafe one (``unsafe_steps``).
 UNSAFE_TOL = 0.01
@@ -97,24 +97,6 @@ def stationary_weighting(weight: torch.Tensor, command: torch.Tensor, factor: fl
     scale = torch.ones_like(weight)
     scale[..., 0:3] = torch.where(still, weight.new_tensor(float(factor)), weight.new_tensor(1.0))
     return weight * scale
-
-
-def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Generator | None = None
-                     ) -> dict[str, torch.Tensor]:
-    """``batch`` with ``points`` (..., N, 3) / ``points_mask`` (..., N) cut to n random points
-    per step, valid points drawn before invalid ones (unchanged if N <= n). Training draws on
-    (B, T, N) chunks; a deployed student (``StudentAdapter(points=n)``) on its (1, N) step."""
-    points, mask = batch["points"], batch["points_mask"]
-    if n < 1:
-        raise ValueError(f"train_points: must be at least 1, got {n}")
-    if mask.shape[-1] <= n:
-        return batch
-    score = torch.rand(mask.shape, generator=generator) + mask.to(torch.float32)
-    idx = score.topk(n, dim=-1, sorted=False).indices                      # (..., n)
-    out = dict(batch)
-    out["points"] = points.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, points.shape[-1]))
-    out["points_mask"] = mask.gather(-1, idx)
-    return out
 
 
 def barrier_loss(command: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor, margin: float = 0.0,
@@ -330,30 +312,12 @@ class DistillationTrainer:
 
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self) -> dict:
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "model": self.policy.state_dict(),
-            "policy_spec": self.policy.spec(),
-            "optimizer": self.optimizer.state_dict(),
-            "iteration": self.iteration,
-            "config": asdict(self.config),
-            "normalizer": self.policy.normalizer.state_dict(),
-            "data_manifest_hash": self.data_hash,
-            # the cloud memory the data was recorded with (None: current clouds); the student
-            # adapter rebuilds it (``student.memory_config``)
-            "cloud_memory": self.dataset.manifest.get("cloud_memory"),
-            # the depth sensors the data was recorded with (None: the default rig); the
-            # evaluation gives the student the same cameras (``student.sensor_config``)
-            "sensors": self.dataset.manifest.get("sensors"),
-        }
+        return training_checkpoint(self.policy, self.optimizer, self.iteration, self.config, self.data_hash,
+                                   self.dataset.manifest)
 
     def save(self, path: str) -> str:
         """Write a plain ``torch.save`` dict (atomically) and return the path."""
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        tmp = f"{path}.tmp.{os.getpid()}"
-        torch.save(self.checkpoint(), tmp)
-        os.replace(tmp, path)
-        return path
+        return save_checkpoint(self.checkpoint(), path)
 
     def load(self, path: str, strict_data: bool = False) -> None:
         """Restore model, normaliser, optimiser and iteration from a checkpoint.
@@ -382,91 +346,3 @@ class DistillationTrainer:
         trainer = cls(RecurrentPolicy.from_spec(ckpt["policy_spec"]), dataset, config, log_dir)
         trainer.load(path)
         return trainer
-
-
-def load_checkpoint(path: str, map_location: str = "cpu") -> dict:
-    """A student checkpoint dict, checked for its format."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
-    return ckpt
-
-
-def average_checkpoints(paths: Sequence[str]) -> dict:
-    """One checkpoint whose weights are the mean of those at ``paths`` (weight averaging, as in
-    SWA): students of one architecture and one normaliser, e.g. the rounds of one DAgger chain
-    (``--init`` keeps the normaliser) or the periodic checkpoints of one run. The normaliser,
-    integer buffers and every other field come from the last path (exactly: so an average can
-    be averaged again with students fine-tuned from it); ``averaged_from`` lists the paths."""
-    if len(paths) < 2:
-        raise ValueError(f"checkpoints: expected at least two to average, got {len(paths)}")
-    ckpts = [load_checkpoint(p) for p in paths]
-    last = ckpts[-1]
-    spec = RecurrentPolicy.from_spec(last["policy_spec"]).spec()
-    for path, ckpt in zip(paths, ckpts):
-        if RecurrentPolicy.from_spec(ckpt["policy_spec"]).spec() != spec:
-            raise ValueError(f"checkpoints: {path} holds another architecture than {paths[-1]}")
-        if ckpt["model"].keys() != last["model"].keys():
-            raise ValueError(f"checkpoints: {path} holds other weights than {paths[-1]}")
-        for key, value in ckpt["model"].items():
-            if key.startswith("normalizer.") and not torch.equal(value, last["model"][key]):
-                raise ValueError(f"checkpoints: {path} has another normaliser ({key}) than {paths[-1]}; "
-                                 "average students fine-tuned from one another")
-    # the normaliser is one and the same (checked above): copied, since the mean of equal
-    # float64 values can differ from them in the last bit, and a later average would refuse it
-    model = {key: (torch.stack([c["model"][key] for c in ckpts]).mean(dim=0)
-                   if torch.is_floating_point(value) and not key.startswith("normalizer.") else value.clone())
-             for key, value in last["model"].items()}
-    out = {key: value for key, value in last.items() if key != "optimizer"}
-    out.update(model=model, averaged_from=[str(p) for p in paths])
-    return out
-
-
-def benchmark_training(encoder: str = "recal", batch_size: int = 16, iterations: int = 6, warmup: int = 2,
-                       n_points: int = 1024, train_points: int | None = None, threads: int | None = None,
-                       seed: int = 0) -> dict:
-    """Training throughput of a default-size student on a small synthetic data set written
-    to a temporary folder (the real data path: shards, chunks, lanes, normaliser, AdamW).
-
-    Returns ``train_samples_per_s`` (labelled control steps per second, padding excluded),
-    ``iteration_s`` (mean), and the process's peak resident memory [MB] so far.
-    """
-    import resource
-    import tempfile
-
-    from recal.digit import Command
-
-    from .dataset import ShardWriter
-    from .student import synthetic_observation
-
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        rng = np.random.default_rng(seed)
-        with tempfile.TemporaryDirectory() as root:
-            with ShardWriter(root, shard_episodes=8, teacher="synthetic") as writer:
-                for ep in range(max(2, batch_size // 2)):
-                    writer.begin_episode(ep, task="synthetic", seed=ep)
-                    for _ in range(256):
-                        obs = synthetic_observation(n_points, rng)
-                        cmd = Command((0.5, 0.0), 0.0, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
-                        label = np.concatenate([[0.5, 0.0, 0.0, 1.0], obs.joint_pos[12:20]])
-                        writer.add(obs, cmd, label, blind=label)
-                    writer.end_episode()
-            torch.manual_seed(seed)
-            config = DistillConfig(batch_size=batch_size, total_iterations=warmup + iterations, normalizer_chunks=8,
-                                   log_every=0, checkpoint_every=0, progress=False, seed=seed,
-                                   train_points=train_points)
-            trainer = DistillationTrainer(RecurrentPolicy(encoder), ChunkDataset(root), config)
-            trainer.learn(warmup)
-            steps, t0 = 0, time.perf_counter()
-            for _ in range(iterations):
-                steps += trainer.learn(1)["steps"]
-            seconds = time.perf_counter() - t0
-        return {"encoder": encoder, "batch_size": batch_size, "chunk_len": config.chunk_len, "n_points": n_points,
-                "train_points": train_points, "threads": torch.get_num_threads(),
-                "train_samples_per_s": steps / seconds, "iteration_s": seconds / iterations,
-                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
-    finally:
-        torch.set_num_threads(previous)

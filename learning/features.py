@@ -17,7 +17,9 @@ One step becomes a dict of tensors (the *feature dict*) with these keys and trai
 
 Batches put leading dimensions in front: (B, ...) for one step, (B, T, ...) for sequences.
 The flat vectors (proprio, command, held) are what the normaliser standardises; point sets
-stay in metres because the encoders reason about distances.
+stay in metres because the encoders reason about distances. ``subsample_points`` cuts a
+batch to n of its points, one draw for training and deployment alike (every encoder is
+invariant to the points' order and count).
 """
 
 from __future__ import annotations
@@ -114,6 +116,24 @@ def collate_features(items: Iterable[dict[str, torch.Tensor]]) -> dict[str, torc
     """Stack feature dicts (e.g. dataset chunks) along a new leading dimension."""
     items = list(items)
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Generator | None = None
+                     ) -> dict[str, torch.Tensor]:
+    """``batch`` with ``points`` (..., N, 3) / ``points_mask`` (..., N) cut to n random points
+    per step, valid points drawn before invalid ones (unchanged if N <= n). Training draws on
+    (B, T, N) chunks; a deployed student (``StudentAdapter(points=n)``) on its (1, N) step."""
+    points, mask = batch["points"], batch["points_mask"]
+    if n < 1:
+        raise ValueError(f"train_points: must be at least 1, got {n}")
+    if mask.shape[-1] <= n:
+        return batch
+    score = torch.rand(mask.shape, generator=generator) + mask.to(torch.float32)
+    idx = score.topk(n, dim=-1, sorted=False).indices                      # (..., n)
+    out = dict(batch)
+    out["points"] = points.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, points.shape[-1]))
+    out["points_mask"] = mask.gather(-1, idx)
+    return out
 
 
 def flat_vector(batch: dict[str, torch.Tensor], blind_input: bool = False, previous_input: bool = False) -> torch.Tensor:

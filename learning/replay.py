@@ -11,8 +11,7 @@ import numpy as np
 import torch
 
 from .dataset import ChunkDataset
-from .distill import subsample_points
-from .features import ARM_SLICE
+from .features import ARM_SLICE, subsample_points
 from .policy import RecurrentPolicy
 
 

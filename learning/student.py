@@ -35,7 +35,6 @@ runs a student's episodes with them.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,11 +45,11 @@ from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
 from recal.digit.sensors import SensorConfig
 from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, joint_limits
-from recal.digit.types import HELD_OBJECT_DIM, Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
 from recal.digit.wbc import ServoWBCConfig
 
-from .distill import load_checkpoint, subsample_points
-from .features import ARM_SLICE, WBC_DIM, hold_vector, step_features
+from .checkpoint import load_checkpoint
+from .features import ARM_SLICE, WBC_DIM, hold_vector, step_features, subsample_points
 from .onnx_step import OnnxStep
 from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
@@ -107,7 +106,7 @@ class StudentAdapter:
     command); one per component lets the arms' deflection grow while the base's stays as it is.
     ``load`` takes it from the checkpoint's ``walking_gain`` (absent: 1).
     points: read at most this many cloud points per step, drawn by the function distillation
-    draws with (``recal.learning.distill.subsample_points``: valid points first, at random; the
+    draws with (``recal.learning.features.subsample_points``: valid points first, at random; the
     adapter's torch generator restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
     it from the checkpoint's ``deploy_points`` (absent: None).
     """
@@ -274,93 +273,3 @@ def sensor_config(checkpoint: dict | str, chest_pitch: float | None = None) -> S
         raise ValueError(f"chest_pitch: the student{where} was trained with the chest camera at {config.chest_pitch:g} "
                          f"deg, not {chest_pitch:g}; a student sees through the cameras of its data")
     return config
-
-
-def synthetic_observation(n_points: int = 1024, rng: np.random.Generator | None = None,
-                          valid_fraction: float = 0.9) -> Observation:
-    """A plausible random Observation (points around the robot, body queries active) for
-    benchmarks and tests."""
-    rng = rng or np.random.default_rng(0)
-    points = rng.uniform([-1.0, -1.0, -1.0], [2.0, 1.0, 1.0], size=(n_points, 3)).astype(np.float32)
-    mask = rng.random(n_points) < valid_fraction
-    points[~mask] = 0.0
-    queries = np.zeros((37, 3))
-    queries[:13] = rng.uniform([-0.2, -0.4, -1.0], [0.4, 0.4, 0.6], size=(13, 3))
-    qmask = np.zeros(37, dtype=bool)
-    qmask[:13] = True
-    quat = np.array([1.0, 0.0, 0.0, 0.0])
-    return Observation(rng.normal(0, 0.3, 20), rng.normal(0, 0.1, 20), rng.normal(0, 0.05, 3), quat,
-                       points, mask, np.zeros((3, HELD_OBJECT_DIM)), queries, qmask)
-
-
-def walking_observations(n_points: int = 1024, steps: int = 64, speed: float = 0.5, turn: float = 0.2,
-                         dt: float = 0.02, seed: int = 0) -> list[Observation]:
-    """Observations of one static random scene (pillars and boards, 20 000 surface points)
-    seen from a base walking at ``speed`` [m/s] and turning at ``turn`` [rad/s]: the points in
-    front of it (0.1 to 3 m ahead, a 87 deg wide view) in the base frame, ``n_points`` of them at
-    most. A moving view of a fixed world, which a cloud memory thins as a real one (a fresh random
-    cloud every step would fill it with new cells)."""
-    rng = np.random.default_rng(seed)
-    world = np.concatenate([
-        rng.uniform([0.0, -2.0, -0.9], [6.0, 2.0, 0.6], size=(10_000, 3)).round(1),   # a lattice of posts
-        rng.uniform([0.0, -2.0, -0.2], [6.0, 2.0, -0.2], size=(10_000, 3)),          # a board
-    ])
-    base = synthetic_observation(n_points, rng)
-    out, x, y, yaw = [], 0.0, 0.0, 0.0
-    for _ in range(steps):
-        c, s = np.cos(yaw), np.sin(yaw)
-        rel = world - [x, y, 0.0]
-        local = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]])
-        view = local[(local[:, 0] > 0.1) & (local[:, 0] < 3.0) & (np.abs(local[:, 1]) < 0.95 * local[:, 0])]
-        view = view[rng.permutation(len(view))[:n_points]]
-        points = np.zeros((n_points, 3), np.float32)
-        mask = np.zeros(n_points, dtype=bool)
-        points[:len(view)], mask[:len(view)] = view, True
-        quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-        out.append(Observation(base.joint_pos, base.joint_vel, base.base_ang_vel, quat, points, mask,
-                               base.held_objects, base.queries, base.query_mask))
-        x, y, yaw = x + c * speed * dt, y + s * speed * dt, yaw + turn * dt
-    return out
-
-
-def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 200, warmup: int = 20,
-                        return_attention: bool = False, threads: int | None = 1,
-                        memory: CloudMemoryConfig | None = None, runtime: str = "eager",
-                        points: int | None = None) -> dict[str, Any]:
-    """p50 / p99 / mean [ms] of one batch-1 ``StudentAdapter.adapt`` on CPU (features, network,
-    clipping) for an untrained policy with ``encoder``. threads: torch intra-op threads for the
-    measurement (restored after; default 1, the deployment setting: batch-1 ops are too small
-    to split, and a descheduled second OpenMP thread stalls every op); None keeps the current one.
-    memory: a student with this cloud memory, fed ``walking_observations`` (the memory's cost
-    included; ``mean_remembered`` says how many remembered points it packed). runtime: the
-    adapter's (``RUNTIMES``; a graph is built during the warm-up). points: the adapter reads that many of
-    the ``n_points`` per step (``StudentAdapter(points=...)``; the draw included)."""
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        torch.manual_seed(0)
-        adapter = StudentAdapter(RecurrentPolicy(encoder), return_attention=return_attention, memory=memory,
-                                 runtime=runtime, points=points)
-        observations = (walking_observations(n_points, steps=warmup + iterations) if memory is not None
-                        else [synthetic_observation(n_points, np.random.default_rng(0))] * (warmup + iterations))
-        cmd = Command((0.5, 0.0), 0.2, 1.0, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
-        adapter.reset(observations[0])
-        for obs in observations[:warmup]:
-            adapter.adapt(obs, cmd)
-        times = np.empty(iterations)
-        remembered = np.zeros(iterations)
-        for k, obs in enumerate(observations[warmup:]):
-            t0 = time.perf_counter()
-            _, info = adapter.adapt(obs, cmd)
-            times[k] = time.perf_counter() - t0
-            remembered[k] = info.get("n_remembered", 0)
-        ms = times * 1e3
-        return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
-                "threads": torch.get_num_threads(), "return_attention": return_attention,
-                "memory": memory is not None, "runtime": adapter.runtime, "points": points,
-                "mean_remembered": float(remembered.mean()),
-                "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-                "mean_ms": float(ms.mean())}
-    finally:
-        torch.set_num_threads(previous)

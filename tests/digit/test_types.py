@@ -57,7 +57,7 @@ def test_privileged_scene_expresses_obstacles_in_the_base_frame():
 def test_with_cloud_replaces_the_cloud_as_construction_would():
     from dataclasses import replace
 
-    from recal.learning.student import synthetic_observation
+    from recal.learning.synthetic import synthetic_observation
 
     obs = synthetic_observation(64, np.random.default_rng(0))
     pts = np.random.default_rng(1).normal(size=(80, 3))

@@ -8,9 +8,9 @@ import torch
 
 from recal.digit import WBCCommand
 from recal.learning import (ChunkDataset, DAggerCollector, DistillConfig, DistillationTrainer, RecurrentPolicy,
-                            ShardWriter, barrier_loss, barrier_record, synthetic_observation, teacher_rows,
-                            unsafe_steps)
+                            ShardWriter, barrier_loss, barrier_record, teacher_rows, unsafe_steps)
 from recal.learning.dataset import INACTIVE_ROW
+from recal.learning.synthetic import synthetic_observation
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, PrimitiveObstacles, ProtectedGeometry
 from recal.safety.barriers import BarrierRows
 from recal.safety.toy_models import single_primitive

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from recal.digit import WBCCommand
-from recal.learning import ChunkDataset, DAggerCollector, ShardWriter, StudentAdapter, RecurrentPolicy, synthetic_observation
+from recal.learning import ChunkDataset, DAggerCollector, ShardWriter, StudentAdapter, RecurrentPolicy
+from recal.learning.synthetic import synthetic_observation
 
 
 class BrakingTeacher:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from recal.learning import (ChunkDataset, ShardWriter, label_weight, load_manifest, manifest_hash, merge_manifests,
-                            synthetic_observation)
+from recal.learning import ChunkDataset, ShardWriter, label_weight, load_manifest, manifest_hash, merge_manifests
+from recal.learning.synthetic import synthetic_observation
 
 
 def write_episode(writer, episode_id, length, make_command, n_points=16, seed=0):

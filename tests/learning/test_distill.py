@@ -9,9 +9,10 @@ import torch
 
 from recal.digit import Command
 from recal.learning import (ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, ShardWriter,
-                            StudentAdapter, cosine_lr, synthetic_observation)
+                            StudentAdapter, cosine_lr)
 from recal.learning.distill import stationary_weighting
 from recal.learning.features import FEATURE_KEYS
+from recal.learning.synthetic import synthetic_observation
 
 N_POINTS = 24
 

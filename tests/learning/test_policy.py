@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from recal.digit import Command
-from recal.learning import RecurrentPolicy, RunningNormalizer, batch_observations, command_vector, synthetic_observation
+from recal.learning import RecurrentPolicy, RunningNormalizer, batch_observations, command_vector
 from recal.learning.features import FLAT_DIM, blind_equivalent
+from recal.learning.synthetic import synthetic_observation
 
 
 def small_policy(encoder="recal"):

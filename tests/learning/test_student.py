@@ -8,7 +8,8 @@ import torch
 
 from recal.digit import PrivilegedScene, WBCCommand
 from recal.digit.adapters import CommandAdapter
-from recal.learning import CommandLimits, RecurrentPolicy, StudentAdapter, benchmark_inference, synthetic_observation
+from recal.learning import CommandLimits, RecurrentPolicy, StudentAdapter
+from recal.learning.synthetic import synthetic_observation
 
 
 def small_adapter(encoder="recal", **kwargs):
@@ -89,17 +90,6 @@ def test_recal_student_reports_its_attention(make_command):
     np.testing.assert_allclose(total[obs.query_mask], 1.0, rtol=1e-5)
     assert np.all(total[~obs.query_mask] == 0) and np.all(info["attention"][:, ~obs.points_mask] == 0)
     assert "attention" not in small_adapter().adapt(obs, make_command())[1]  # off by default: the fused kernel
-
-
-def test_benchmark_reports_percentiles():
-    r = benchmark_inference("voxel", n_points=64, iterations=5, warmup=1)
-    assert r["p99_ms"] >= r["p50_ms"] > 0 and r["n_points"] == 64 and r["threads"] == 1
-    from recal.digit.cloud_memory import CloudMemoryConfig
-
-    m = benchmark_inference("voxel", n_points=64, iterations=30, warmup=10, memory=CloudMemoryConfig(reserve=16))
-    assert m["memory"] and 0 < m["mean_remembered"] <= 16     # the walking view leaves points behind
-    s = benchmark_inference("voxel", n_points=64, iterations=5, warmup=1, points=16)
-    assert s["points"] == 16 and s["n_points"] == 64
 
 
 def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
@@ -252,7 +242,7 @@ def test_a_student_with_deploy_points_reads_that_many_valid_points_and_replays_a
 
 
 def test_load_takes_deploy_points_from_the_checkpoint(tmp_path):
-    from recal.learning.distill import CHECKPOINT_FORMAT, load_checkpoint
+    from recal.learning.checkpoint import CHECKPOINT_FORMAT, load_checkpoint
 
     adapter = small_adapter()
     ckpt = {"format": CHECKPOINT_FORMAT, "model": adapter.policy.state_dict(), "policy_spec": adapter.policy.spec(),
@@ -332,7 +322,7 @@ def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(
     network gave it; from the checkpoint's field of that name; refused, naming it, where there is
     no blind command or g is not one value or 12, each in (0, 3]."""
     from recal.digit import Command, HandIK
-    from recal.learning.distill import CHECKPOINT_FORMAT
+    from recal.learning.checkpoint import CHECKPOINT_FORMAT
 
     obs = synthetic_observation(50)
     gain = np.r_[1.0, 1.0, 1.0, 1.5, np.full(8, 0.5)]

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from recal.learning.distill import subsample_points
+from recal.learning.features import subsample_points
 
 
 def _batch(b=2, t=3, n=50, valid=20):
