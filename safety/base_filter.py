@@ -41,7 +41,7 @@ from .geometry import ProtectedGeometry
 from .obstacles import PointCloudObstacles, PrimitiveObstacles, split_obstacles
 from .qp import safest_command, solve_qp
 from .result import FilterResult
-from .rows import Bounds, intersected_bounds, split_sources, stacked_rows
+from .rows import Bounds, collected_rows, intersected_bounds, split_sources, stacked
 from .validation import checked_vector
 
 
@@ -284,7 +284,7 @@ class BaseVelocityFilter:
         t_dist = time.perf_counter()
         step = BaseStep(q, pairs, u_prev, v_cur)
         barrier = self.barrier.compute_qp_inequalities(step)
-        rows = stacked_rows(barrier, self._extra_rows, step, 3)
+        rows = stacked(barrier, collected_rows(self._extra_rows, step, 3))
 
         box = self.velocity_box.compute_qp_bounds(step)
         lb, ub = intersected_bounds(box.lower, box.upper, self._extra_bounds, step)

@@ -8,7 +8,9 @@ displacement [m] (optional). Cost (least squares, all in the base frame):
 
 subject to joint position limits (q_min - q <= dq <= q_max - q), velocity limits
 (|dq| <= v_max dt, |dz| <= v_z dt) and one barrier row per protected vertex vs obstacle
-(see :mod:`recal.safety.barriers`; x is a displacement, so the rows carry no 1/dt).
+(see :mod:`recal.safety.barriers`; x is a displacement, so the rows carry no 1/dt). Each
+comes from its own source (:mod:`recal.safety.rows`): :class:`ArmBarrierRows`,
+:class:`JointPositionLimits`, :class:`JointVelocityLimits`, plus any the user adds.
 
 The rows are first order in dq (forward kinematics bends). Two checks close that gap, so the
 discrete barrier condition holds for the exact kinematics:
@@ -38,21 +40,21 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import coal
 import numpy as np
 import pinocchio as pin
 
-from .barriers import barrier_rows, discrete_gamma, reference_barrier
-from .barriers import binding_pairs
-from .obstacles import split_obstacles
-from .qp import safest_command
+from .barriers import BarrierRows, PointMap, barrier_rows, binding_pairs, discrete_gamma, reference_barrier
 from . import cloud_kernel, row_kernel
 from .distances import CLOUD, PairDistances, compute_distances
 from .geometry import ProtectedGeometry, all_finite
-from .qp import solve_qp, solve_qp_lazy
+from .obstacles import split_obstacles
+from .qp import safest_command, solve_qp, solve_qp_lazy
 from .result import EndEffectorResult
 from .row_kernel import joint_vertex_maps
+from .rows import Bounds, collected_rows, intersected_bounds, split_sources, stacked
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,98 @@ class EndEffectorFilterConfig:
         return discrete_gamma(self.alpha, self.dt)
 
 
+class ArmStep(NamedTuple):
+    """What the end-effector filter's row and bound sources read at one step (base frame, SI).
+    The bounds are asked for before the distances (they size the band of points kept), so
+    ``pairs`` and the vertex maps are None there."""
+
+    q: np.ndarray  # configuration of the geometry's model (nq,); the geometry is updated at it
+    height: float  # current base height z [m] (the height joint's, or the virtual one)
+    pairs: PairDistances | None = None  # the pairs in range this step
+    vertex_maps: np.ndarray | None = None  # A(v) of every core vertex (G, 8, 3, nx), see barriers
+    max_displacement: np.ndarray | float = np.inf  # (G, 8) [m]: the most a vertex moves over any step
+
+
+class ArmBarrierRows:
+    """The barrier rows of the step x = (dq, dz): per protected core vertex v and pair in range,
+
+        -n^T A(v) x <= sigma + h - tau - (1 - gamma) H,   A(v) = [J_v[:, arm], height column],
+
+    (see :mod:`recal.safety.barriers`; x is a displacement, so no 1/dt), first order in dq: the
+    filter closes the gap with the remainder bound and the exact check (module docstring).
+
+    Args:
+        geometry: the protected primitives (updated by the filter with Jacobians).
+        config: :class:`EndEffectorFilterConfig` (its gamma and d_min).
+        point_map: A(p) of any point (used where the step has no vertex maps).
+    """
+
+    def __init__(self, geometry: ProtectedGeometry, config: "EndEffectorFilterConfig", point_map: PointMap) -> None:
+        self.geometry, self.config, self.point_map = geometry, config, point_map
+
+    def compute_qp_inequalities(self, step: ArmStep) -> BarrierRows:
+        c, A = self.config, step.vertex_maps
+        return barrier_rows(self.geometry, step.pairs, None if A is not None else self.point_map, c.gamma, c.d_min, 0.0,
+                            None, step.max_displacement, vertex_maps=A)
+
+
+class JointVelocityLimits:
+    """``|x_i| <= v_max,i dt``: each arm joint moves at most its velocity limit [rad/s] (scaled
+    by ``joint_velocity_scale``) over the period dt [s], the height at most ``height_velocity``
+    [m/s]; ``step`` (nx,) holds those per-step bounds [rad, m]."""
+
+    def __init__(self, step: np.ndarray) -> None:
+        self.bounds = Bounds(-step, step, "joint velocity limits")
+
+    def compute_qp_bounds(self, step: ArmStep) -> Bounds:
+        return self.bounds
+
+
+class JointPositionLimits:
+    """``q_min - q <= dq <= q_max - q`` for the arm joints (and the height, last, against its
+    joint's limits or ``height_range``) [rad, m]."""
+
+    def __init__(self, arm_q: np.ndarray, lower: np.ndarray, upper: np.ndarray, use_height: bool) -> None:
+        self.arm_q, self.lower, self.upper, self.use_height = arm_q, lower, upper, use_height
+
+    def compute_qp_bounds(self, step: ArmStep) -> Bounds:
+        pos = step.q.take(self.arm_q)
+        if self.use_height:
+            pos = np.append(pos, step.height)
+        return Bounds(self.lower - pos, self.upper - pos, "joint position limits")
+
+
+class HandConstants(NamedTuple):
+    """Per hand frame (frame id, whether ``data.J`` is exact for it, its supporting decision
+    columns as 0/1), and for the compiled path (every hand exact) the arrays (parent joints,
+    positions in them, supports), else None."""
+
+    per_hand: tuple
+    compiled: tuple | None
+
+
+@dataclass(frozen=True)
+class FilterConstants:
+    """What :class:`EndEffectorFilter` derives from its model, primitive set and config, built
+    in one place (:meth:`EndEffectorFilter.constants`). Rebuilt when the primitive set changes
+    (``geometry.revision``: a held box attached or detached) or the config object is replaced;
+    read-only otherwise (the arrays are shared by every step)."""
+
+    revision: int  # the geometry's revision they were built for
+    config: "EndEffectorFilterConfig"  # the config they were built for
+    protected: np.ndarray  # (G,) bool: primitives with barrier rows
+    protected_index: np.ndarray  # their indices
+    moves: np.ndarray  # (G, n_arm) 1.0 where the arm joint moves the primitive
+    lever: np.ndarray  # (G,) R [m] of the remainder bound R/2 (sum |dq|)^2
+    column_support: np.ndarray | None  # (G, columns) 0/1 for the compiled vertex maps; None: per joint
+    no_cap: np.ndarray  # (nx,) +inf: the remainder bound without a cap
+    velocity_limits: JointVelocityLimits
+    position_limits: JointPositionLimits
+    barrier: ArmBarrierRows
+    hessian: np.ndarray  # (nx, nx) the cost's constant part: damping, posture and height weights
+    hands: HandConstants
+
+
 class EndEffectorFilter:
     """Differential-IK filter of hand targets with barrier rows.
 
@@ -105,6 +199,9 @@ class EndEffectorFilter:
         protected_names: primitives with barrier rows (default: those moved by the arm joints,
             plus held boxes).
         posture: arm posture to regularise toward (default: the model's neutral).
+        sources: extra row / bound sources (:mod:`recal.safety.rows`), read with an
+            :class:`ArmStep`: their rows join the barrier rows (exact in x), their bounds the
+            joint limits.
     """
 
     def __init__(
@@ -117,8 +214,10 @@ class EndEffectorFilter:
         protected_names: list[str] | None = None,
         posture: np.ndarray | None = None,
         use_height: bool = True,
+        sources=(),
     ) -> None:
         self.geometry = geometry
+        self._extra_rows, self._extra_bounds = split_sources(sources)
         self.config = config or EndEffectorFilterConfig()
         cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
         row_kernel.warm_up()
@@ -178,37 +277,38 @@ class EndEffectorFilter:
             name = model.joints[hj].shortname()
             height_ok = (name.startswith("JointModelP") or "Prismatic" in name) and hj not in self._moved_joints
         self._remainder_bound_valid = revolute and height_ok
-        self._mask_key, self._mask = None, None
+        self._constants: FilterConstants | None = None
 
-    def _protected_mask(self) -> np.ndarray:
-        g = self.geometry
-        key = g.revision
-        if self._mask_key == key:
-            return self._mask
+    # ------------------------------------------------------------------ constants
+    def constants(self) -> FilterConstants:
+        """The filter's :class:`FilterConstants` for the current primitive set and config
+        (built here, and again after ``geometry.revision`` or ``config`` changes)."""
+        k, geo, c = self._constants, self.geometry, self.config
+        if k is None or k.revision != geo.revision or k.config is not c:
+            k = self._constants = self._build_constants()
+        return k
+
+    def _build_constants(self) -> FilterConstants:
+        model, g, c = self.model, self.geometry, self.config
         if self._protected_names is not None:
-            mask = np.zeros(g.size, dtype=bool)
+            protected = np.zeros(g.size, dtype=bool)
             for n in self._protected_names:
-                mask[g.index(n)] = True
-            mask |= g.held
+                protected[g.index(n)] = True
+            protected |= g.held
         else:
-            mask = np.array([int(pj) in self._moved_joints for pj in g.parent_joints], dtype=bool) | g.held
-        self._mask_key, self._mask, self._mask_index = key, mask, mask.nonzero()[0]
-        self._geometry_constants(mask)
-        return mask
-
-    def _geometry_constants(self, mask: np.ndarray) -> None:
-        """Per primitive: arm columns that move it (G, n_arm) and its lever bound R [m]."""
-        model, g = self.model, self.geometry
+            protected = np.array([int(pj) in self._moved_joints for pj in g.parent_joints], dtype=bool) | g.held
+        index = protected.nonzero()[0]
+        # per primitive: the arm columns that move it and its lever R [m]: the chain length from
+        # the first arm joint (walking rootward from its joint) to its farthest core vertex
         arm_set = {int(j): k for k, j in enumerate(self.arm_joint_ids)}
         moves = np.zeros((g.size, self.n_arm), dtype=bool)
         lever = np.zeros(g.size)
         for i in range(g.size):
-            # chain from the primitive's joint to the root; lever = length from the first arm joint
             chain, j = [], int(g.parent_joints[i])
             while j > 0:
                 chain.append(j)
                 j = model.parents[j]
-            local = g._place_t[i] + g.local_vertices[i] @ g._place_R[i].T
+            local = g.joint_frame_vertices(i)
             length = float(np.max(np.linalg.norm(local[g.vertex_mask[i]], axis=1)))
             best = 0.0
             for j in chain:  # walking rootward: segment lengths accumulate
@@ -217,8 +317,50 @@ class EndEffectorFilter:
                     best = length
                 length += float(np.linalg.norm(model.jointPlacements[j].translation))
             lever[i] = best
-        self._moves, self._lever = moves.astype(float), lever
-        self._no_cap = np.full(self.nx, np.inf)
+        # the compiled vertex maps need every protected primitive's Jacobian exact by masking
+        # data.J (not so on a chain with mimic joints: then the per-joint path)
+        per_primitive = [g.joint_support(int(j)) for j in g.parent_joints]
+        fast = all(per_primitive[i][1] for i in index.tolist())
+        support = (np.ascontiguousarray(np.array([sup for sup, _ in per_primitive])[:, self._columns], dtype=float)
+                   if fast else None)
+        # per-step velocity bounds (the height's last) and position limits: the arm joints' and,
+        # for the height, the joint's or ``height_range``
+        vstep = model.velocityLimit[self.arm_v] * c.joint_velocity_scale * c.dt
+        q_lo, q_hi = model.lowerPositionLimit[self.arm_q], model.upperPositionLimit[self.arm_q]
+        if self.use_height:
+            vstep = np.append(vstep, c.height_velocity * c.dt)
+            if self.height_q is not None:
+                z_lo, z_hi = model.lowerPositionLimit[self.height_q], model.upperPositionLimit[self.height_q]
+            else:
+                z_lo, z_hi = c.height_range
+            q_lo, q_hi = np.append(q_lo, z_lo), np.append(q_hi, z_hi)
+        # the constant part of the Hessian: damping, posture and height weights
+        H0 = c.damping * np.eye(self.nx)
+        n = self.n_arm
+        H0[np.arange(n), np.arange(n)] += c.posture_weight
+        if self.use_height:
+            H0[n, n] += c.height_weight
+        return FilterConstants(
+            revision=g.revision, config=c, protected=protected, protected_index=index,
+            moves=moves.astype(float), lever=lever, column_support=support, no_cap=np.full(self.nx, np.inf),
+            velocity_limits=JointVelocityLimits(vstep),
+            position_limits=JointPositionLimits(self.arm_q, q_lo, q_hi, self.use_height),
+            barrier=ArmBarrierRows(g, c, self.point_map()),
+            hessian=H0, hands=self._hand_constants(),
+        )
+
+    def _hand_constants(self) -> HandConstants:
+        m, geo, cols = self.model, self.geometry, self._columns
+        per_hand = []
+        for f in self.hand_frames:
+            sup, fast = geo.joint_support(int(m.frames[f].parentJoint))
+            per_hand.append((f, fast, sup[cols].astype(float)))
+        compiled = None
+        if all(fast for _, fast, _ in per_hand):
+            compiled = (np.array([m.frames[f].parentJoint for f in self.hand_frames], dtype=np.int64),
+                        np.array([m.frames[f].placement.translation for f in self.hand_frames]).reshape(-1, 3),
+                        np.ascontiguousarray([sup for _, _, sup in per_hand]))
+        return HandConstants(tuple(per_hand), compiled)
 
     # ------------------------------------------------------------------ maths
     def point_map(self):
@@ -227,7 +369,7 @@ class EndEffectorFilter:
         arm_v, hv, use_h = self.arm_v, self.height_v, self.use_height
 
         def point_map(g: np.ndarray, p: np.ndarray) -> np.ndarray:
-            if len(p) == 1 and getattr(geo, "_J_world", None) is None:
+            if len(p) == 1 and not geo.jacobians_ready:
                 return np.zeros((1, 3, self.nx))
             J = geo.point_jacobians(g, p)
             A = np.zeros((len(p), 3, self.nx))
@@ -241,14 +383,14 @@ class EndEffectorFilter:
 
         return point_map
 
-    def _vertex_maps(self, idx: np.ndarray, umax: np.ndarray, e_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A of every core vertex of the primitives ``idx``: (G, 8, 3, nx), zero elsewhere, and
+    def _vertex_maps(self, k: FilterConstants, umax: np.ndarray, e_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A of every core vertex of the protected primitives: (G, 8, 3, nx), zero elsewhere, and
         smax (G, 8): ``sum_i |A_i(v)| umax_i + E_max``, the most the vertex moves over any step
         in the box ``|x| <= umax`` (E_max alone for the other primitives)."""
-        geo = self.geometry
-        support = self._column_support()
-        if support is not None:  # one compiled pass (row_kernel)
-            return joint_vertex_maps(geo.vertices, idx, support, np.ascontiguousarray(geo.world_jacobian()[:, self._columns]), self.nx,
+        geo, idx = self.geometry, k.protected_index
+        if k.column_support is not None:  # one compiled pass (row_kernel)
+            return joint_vertex_maps(geo.vertices, idx, k.column_support,
+                                     np.ascontiguousarray(geo.world_jacobian()[:, self._columns]), self.nx,
                                      self.use_height and self.height_v is None, umax, e_max)
         A = np.zeros((geo.size, 8, 3, self.nx))
         if len(idx):
@@ -262,81 +404,28 @@ class EndEffectorFilter:
         smax = np.sqrt(np.einsum("gkij,gkij->gkj", A, A)) @ umax + e_max[:, None]
         return A, smax
 
-    def _column_support(self) -> np.ndarray | None:
-        """(G, len(columns)) 0/1: the decision columns that move each primitive, for the
-        compiled vertex maps; None when a protected primitive hangs on a chain whose Jacobian
-        ``data.J`` does not give by masking (mimic joints: the per-joint path). Cached per
-        geometry set."""
-        geo = self.geometry
-        key = geo.revision
-        cache = getattr(self, "_support_cache", None)
-        if cache is None or cache[0] != key:
-            per_primitive = [geo.joint_support(int(j)) for j in geo.parent_joints]
-            fast = all(per_primitive[i][1] for i in self._mask_index.tolist())
-            support = (np.ascontiguousarray(np.array([sup for sup, _ in per_primitive])[:, self._columns], dtype=float)
-                       if fast else None)
-            cache = self._support_cache = (key, support)
-        return cache[1]
-
-    def _bound_constants(self):
-        """(per-step velocity bounds (nx,) with the height's last, lower and upper position
-        limits (nx,): the arm joints' and, for the height, the joint's or ``height_range``)
-        for the current config (cached)."""
-        c, m = self.config, self.model
-        cache = getattr(self, "_bound_cache", None)
-        if cache is None or cache[0] is not c:
-            vstep = m.velocityLimit[self.arm_v] * c.joint_velocity_scale * c.dt
-            q_lo, q_hi = m.lowerPositionLimit[self.arm_q], m.upperPositionLimit[self.arm_q]
-            if self.use_height:
-                vstep = np.append(vstep, c.height_velocity * c.dt)
-                if self.height_q is not None:
-                    z_lo, z_hi = m.lowerPositionLimit[self.height_q], m.upperPositionLimit[self.height_q]
-                else:
-                    z_lo, z_hi = c.height_range
-                q_lo, q_hi = np.append(q_lo, z_lo), np.append(q_hi, z_hi)
-            cache = (c, (vstep, q_lo, q_hi))
-            self._bound_cache = cache
-        return cache[1]
-
-    def _bounds(self, q: np.ndarray, z: float):
-        """(lb, ub, umax) of the step x at (q, z) (see :func:`row_kernel.step_bounds`)."""
-        vstep, q_lo, q_hi = self._bound_constants()
-        pos = q.take(self.arm_q)
-        if self.use_height:
-            pos = np.append(pos, z)
-        return row_kernel.step_bounds(pos, vstep, q_lo, q_hi)
+    def _bounds(self, k: FilterConstants, step: ArmStep):
+        """(lb, ub, umax = max(|lb|, |ub|)) of the step x: the velocity limits, the position
+        limits and the extra sources' bounds intersected; outside a position limit, moving
+        back in is allowed and moving further out is not (:func:`row_kernel.step_box`)."""
+        v = k.velocity_limits.compute_qp_bounds(step)
+        lo, hi = intersected_bounds(v.lower, v.upper, (k.position_limits,) + self._extra_bounds, step)
+        return row_kernel.step_box(lo, hi)
 
     def _remainder(self, x: np.ndarray, growth: float = 1.0, pad: float = 0.0, cap: np.ndarray | None = None) -> np.ndarray:
         """E per primitive [m]: ``R/2 (sum of s_i over the arm joints moving it)^2`` with
         ``s_i = min(growth |x_i| + pad, cap_i)`` (by default the step x's magnitudes)."""
+        k = self._constants
         if cap is None:
-            cap = self._no_cap
-        return row_kernel.remainder_bounds(self._moves, self._lever, x, float(growth), float(pad), cap)
+            cap = k.no_cap
+        return row_kernel.remainder_bounds(k.moves, k.lever, x, float(growth), float(pad), cap)
 
-    def _hand_constants(self):
-        """Per hand frame: (frame id, whether data.J is exact for it, its supporting decision
-        columns (len(columns),) as 0/1) (cached), and for the compiled path (every hand exact)
-        the arrays (parent joints, positions in them, supports) or None."""
-        if getattr(self, "_hand_cache", None) is None:
-            m, geo, cols = self.model, self.geometry, self._columns
-            out = []
-            for f in self.hand_frames:
-                sup, fast = geo.joint_support(int(m.frames[f].parentJoint))
-                out.append((f, fast, sup[cols].astype(float)))
-            compiled = None
-            if all(fast for _, fast, _ in out):
-                compiled = (np.array([m.frames[f].parentJoint for f in self.hand_frames], dtype=np.int64),
-                            np.array([m.frames[f].placement.translation for f in self.hand_frames]).reshape(-1, 3),
-                            np.ascontiguousarray([sup for _, _, sup in out]))
-            self._hand_cache = (out, compiled)
-        return self._hand_cache
-
-    def _hand_jacobians(self):
+    def _hand_jacobians(self, hands: HandConstants):
         """(positions (H, 3), Jacobians (H, 3, nx)) of the hand frames at the geometry's state."""
         m, geo = self.model, self.geometry
         d = geo.data
         cols = self._columns
-        per_hand, compiled = self._hand_constants()
+        per_hand, compiled = hands
         if compiled is not None and geo.joint_poses is not None:  # one compiled pass
             joints, local, support = compiled
             return row_kernel.frame_point_maps(geo.joint_poses, joints, local, support,
@@ -358,31 +447,18 @@ class EndEffectorFilter:
                 Jx[k, :, : len(cols)] = np.reshape(pin.getFrameJacobian(m, d, f, pin.LOCAL_WORLD_ALIGNED), (6, -1))[:3, cols]
         return pos, Jx
 
-    def _cost_constant(self) -> np.ndarray:
-        """The constant part of the Hessian: damping, posture and height weights (cached)."""
+    def _cost(self, k: FilterConstants, q, z, hand_targets, z_nom):
         c = self.config
-        cache = getattr(self, "_cost_cache", None)
-        if cache is None or cache[0] is not c:
-            H0 = c.damping * np.eye(self.nx)
-            n = self.n_arm
-            H0[np.arange(n), np.arange(n)] += c.posture_weight
-            if self.use_height:
-                H0[n, n] += c.height_weight
-            cache = self._cost_cache = (c, H0)
-        return cache[1]
-
-    def _cost(self, q, z, hand_targets, z_nom):
-        c = self.config
-        pos, Jx = self._hand_jacobians()
+        pos, Jx = self._hand_jacobians(k.hands)
         height_gradient = c.height_weight * (z - z_nom) if self.use_height else 0.0
         return row_kernel.tracking_cost(np.ascontiguousarray(Jx), pos, hand_targets, float(c.hand_weight),
-                                        self._cost_constant(), q.take(self.arm_q) - self.posture,
+                                        k.hessian, q.take(self.arm_q) - self.posture,
                                         float(c.posture_weight), float(height_gradient))
 
     def _hand_positions(self, q, dz_virtual=0.0):
         m, d = self.model, self.data
         chain = self.geometry.chain
-        compiled = self._hand_constants()[1]
+        compiled = self.constants().hands.compiled
         if chain is not None and compiled is not None:
             out = chain.points(q, compiled[0], compiled[1])
         else:
@@ -431,21 +507,22 @@ class EndEffectorFilter:
             raise ValueError("height: must be finite")
         z_nom = z if height is None else float(height)
         prims, cloud = split_obstacles(obstacles)
-        mask = self._protected_mask()
+        k = self.constants()
 
         geo = self.geometry
         geo.update(q, jacobians=True)
-        lb, ub, umax = self._bounds(q, z)
-        idx = self._mask_index
+        step = ArmStep(q, z)
+        lb, ub, umax = self._bounds(k, step)
+        idx = k.protected_index
         has_cloud = cloud is not None and len(cloud) > 0
         have_obstacles = (prims is not None and len(prims) > 0) or has_cloud
         e_max = self._remainder(umax)
         if have_obstacles:
-            A, smax = self._vertex_maps(idx, umax, e_max)
+            A, smax = self._vertex_maps(k, umax, e_max)
             band = smax.max(axis=1) + 1e-6
         else:
             A, smax, band = None, np.inf, None
-        H, g = self._cost(q, z, targets, z_nom)
+        H, g = self._cost(k, q, z, targets, z_nom)
         e_rows = None  # per primitive, the remainder bound the rows are tightened by
         if (have_obstacles and c.remainder_growth is not None and self._remainder_bound_valid
                 and self._last_step is not None and self._last_step.shape == umax.shape):
@@ -457,12 +534,13 @@ class EndEffectorFilter:
             thin = np.minimum(band, 1.5 * self._last_moved + c.lazy_band)
             if np.all(thin.take(idx) > 0.5 * band.take(idx)):
                 thin = band  # hardly thinner: not worth a second solve when it fails
-        pairs, rows, solved, x, feasible, slack, qp_ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, thin,
-                                                                             smax, A, e_rows)
+        step = step._replace(vertex_maps=A, max_displacement=smax)
+        pairs, rows, qp_rows, solved, x, feasible, slack, qp_ms, t_dist = self._solve(k, step, H, g, lb, ub, prims, cloud,
+                                                                                      thin, e_rows)
         moved = self._moved(x, A) if A is not None and has_cloud else None  # only the lazy band reads it
         if thin is not band and not self._band_covers(moved, thin, pairs):
-            pairs, rows, solved, x, feasible, slack, ms, t_dist = self._solve(H, g, lb, ub, prims, cloud, mask, band,
-                                                                              smax, A, e_rows)
+            pairs, rows, qp_rows, solved, x, feasible, slack, ms, t_dist = self._solve(k, step, H, g, lb, ub, prims,
+                                                                                       cloud, band, e_rows)
             moved = self._moved(x, A)
             qp_ms += ms
         self._last_moved = moved
@@ -486,36 +564,39 @@ class EndEffectorFilter:
             distance_ms=(t_dist - t0) * 1e3 + check_ms,
             qp_ms=qp_ms,
             total_ms=(time.perf_counter() - t0) * 1e3,
-            n_rows=len(rows.h),
+            n_rows=len(qp_rows.h),
             rows=rows,
             arm_joint_targets=q_next[self.arm_q],
             height_target=(z + dz) if self.use_height else None,
             reach_hands=partial(self._hand_positions, q_next),
         )
 
-    def _solve(self, H, g, lb, ub, prims, cloud, mask, band, smax, A, e_rows=None):
-        """Distances with ``band``, barrier rows and the QP: (pairs, rows, the rows as solved
-        (tightened by ``e_rows`` per primitive), x, feasible, slack, qp_ms, the time the distances
-        were done)."""
+    def _solve(self, k: FilterConstants, step: ArmStep, H, g, lb, ub, prims, cloud, band, e_rows=None):
+        """Distances with ``band``, the rows and the QP: (pairs, barrier rows, every QP row
+        (the barrier rows, then the extra sources'), the barrier rows as solved (tightened by
+        ``e_rows`` per primitive), x, feasible, slack, qp_ms, the time the distances were done)."""
         c, geo = self.config, self.geometry
         pairs = compute_distances(
-            geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, mask, band
+            geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, k.protected, band
         )
         t_dist = time.perf_counter()
-        rows = barrier_rows(geo, pairs, None if A is not None else self.point_map(), c.gamma, c.d_min, 0.0, None,
-                            smax, vertex_maps=A)
+        step = step._replace(pairs=pairs)
+        rows = k.barrier.compute_qp_inequalities(step)
+        extra = collected_rows(self._extra_rows, step, self.nx)
+        qp_rows = stacked(rows, extra)
         h = rows.h
         if e_rows is not None and len(h):
             # tightened by at most the row's own right side: x = 0 stays feasible from h >= 0
             h = row_kernel.tightened(h, e_rows, rows.pair, pairs.geometry)
+        G, b = (rows.G, h) if extra is None else (qp_rows.G, np.concatenate([h, extra.h]))
         # H >= damping I: with damping > 0 the minimiser is unique, and solving with the rows it
         # needs gives the full solution
         if c.damping > 0.0:
             # first guess: the rows the previous step's solution violates or meets within 5 mm
             # (rows about to bind; 1.43 -> 1.17 solves per call in the benchmark)
-            sol = solve_qp_lazy(H, g, rows.G, h, lb, ub, c.solver, x_guess=self._last_step, guess_margin=0.005)
+            sol = solve_qp_lazy(H, g, G, b, lb, ub, c.solver, x_guess=self._last_step, guess_margin=0.005)
         else:
-            sol = solve_qp(H, g, rows.G, h, lb, ub, c.solver)
+            sol = solve_qp(H, g, G, b, lb, ub, c.solver)
         qp_ms = sol.solve_ms
         feasible, slack = sol.success, 0.0
         # the rows the returned x was solved against (the safest command uses the untightened ones)
@@ -523,16 +604,16 @@ class EndEffectorFilter:
         if sol.success:
             x = sol.x
         else:
-            x, slack, ms = safest_command(rows, np.eye(self.nx), lb, ub, c.solver)
+            x, slack, ms = safest_command(qp_rows, np.eye(self.nx), lb, ub, c.solver)
             qp_ms += ms
         if not all_finite(x):
             x = np.where(np.isfinite(x), x, 0.0)
-        return pairs, rows, solved, x, feasible, slack, qp_ms, t_dist
+        return pairs, rows, qp_rows, solved, x, feasible, slack, qp_ms, t_dist
 
     def _moved(self, x: np.ndarray, A: np.ndarray) -> np.ndarray:
         """Per primitive, the most any core vertex moves over the step x: ``|A(v) x| + E(x)``
         (exact, with the remainder bound)."""
-        return row_kernel.vertex_motion(A, self._mask_index, x) + self._remainder(x)
+        return row_kernel.vertex_motion(A, self._constants.protected_index, x) + self._remainder(x)
 
     def _band_covers(self, moved: np.ndarray, band: np.ndarray, pairs: PairDistances) -> bool:
         """Whether the cloud points beyond ``band`` (per primitive) cannot bind at a step that
@@ -542,7 +623,7 @@ class EndEffectorFilter:
         needs no other vertex (halving the step only shortens the motion)."""
         if len(pairs) and pairs.distance.min() < self.config.d_min:
             return False
-        idx = self._mask_index
+        idx = self._constants.protected_index
         return bool((moved.take(idx) < band.take(idx)).all())
 
     def _linear_step_is_exact(self, x: np.ndarray, rows, pairs: PairDistances) -> bool:
@@ -600,7 +681,7 @@ class EndEffectorFilter:
                 dz_virtual = dz
             if use_rows:
                 R = t = None  # only the protected primitives' vertices: the row vertices are theirs
-                V = self.geometry.vertices_at(q_next, self.data, dz_virtual, self._mask_index)
+                V = self.geometry.vertices_at(q_next, self.data, dz_virtual, self._constants.protected_index)
                 ok = row_kernel.pairs_meeting_planes(V.reshape(-1, 3), rows.vertex, rows.pair, normal, core, base)
                 if ok.all():
                     return x

@@ -115,6 +115,7 @@ class ProtectedGeometry:
         self._robot_specs = specs
         self._held: list[PrimitiveSpec] = []
         self._q: np.ndarray | None = None
+        self._J_world: np.ndarray | None = None  # the last update's Jacobian columns, if any
         self._rebuild()
 
     # ----------------------------------------------------------------- construction
@@ -318,6 +319,16 @@ class ProtectedGeometry:
                 sup, ok, _ = _jacobian_supports(self.model, self.model.createData(), np.array([joint]))
                 cache[joint] = (sup[0], bool(ok[0]))
         return cache[joint]
+
+    def joint_frame_vertices(self, i: int) -> np.ndarray:
+        """(8, 3) core vertices of primitive i in its parent joint's frame (padded like
+        ``vertices``): the lever arms that bound how far a joint's rotation moves them."""
+        return self._place_t[i] + self.local_vertices[i] @ self._place_R[i].T
+
+    @property
+    def jacobians_ready(self) -> bool:
+        """Whether the last :meth:`update` computed Jacobians (``jacobians=True`` and nv > 0)."""
+        return self._J_world is not None
 
     def world_jacobian(self) -> np.ndarray:
         """(6, nv) world-frame Jacobian columns of the last ``update(q, jacobians=True)``."""

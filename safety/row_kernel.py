@@ -217,15 +217,16 @@ def remainder_bounds(moves, lever, x, growth, pad, cap):
 
 
 @nb.njit(cache=True)
-def step_bounds(position, vstep, lower, upper):
-    """Per-step box (lb, ub, umax = max(|lb|, |ub|)) of a displacement from ``position``
-    within the speed bound ``vstep`` and the position limits; outside a limit, moving back
-    in is allowed and moving further out is not."""
-    n = position.shape[0]
+def step_box(lower, upper):
+    """The per-step box (lb, ub, umax = max(|lb|, |ub|)) from the intersected velocity and
+    position bounds ``lower = max(-v dt, q_min - q)``, ``upper = min(v dt, q_max - q)``: where
+    they cross (outside a position limit), moving back in is allowed and moving further out is
+    not (below the lower limit the step moves back at most v dt; above the upper limit the box
+    is the one displacement back to it)."""
+    n = lower.shape[0]
     lb, ub, umax = np.empty(n), np.empty(n), np.empty(n)
     for i in range(n):
-        lo = max(-vstep[i], lower[i] - position[i])
-        hi = min(vstep[i], upper[i] - position[i])
+        lo, hi = lower[i], upper[i]
         lo = min(lo, max(hi, -abs(lo)))
         lo = min(lo, hi)
         lb[i], ub[i], umax[i] = lo, hi, max(abs(lo), abs(hi))
@@ -307,7 +308,7 @@ def warm_up() -> None:
     coal_witnesses(np.zeros((1, 3, 3)), f1, f1)
     qp.warm_up()
     remainder_bounds(np.ones((1, 1)), f1, f1, 1.0, 0.0, f1)
-    step_bounds(f1, f1, f1, f1)
+    step_box(f1, f1)
     all_finite(f1)
     all_finite(f3)
     tightened(f1, f1, i1, i1)

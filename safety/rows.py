@@ -85,10 +85,9 @@ def split_sources(sources: Sequence) -> tuple[tuple, tuple]:
     return tuple(rows), tuple(bounds)
 
 
-def stacked_rows(first, sources: Sequence[RowSource], step, nx: int):
-    """``first`` (the filter's barrier rows: anything with G, h) with the rows of ``sources``
-    below it, as one ``Constraint`` (``first`` itself when no source adds a row)."""
-    extra = []
+def collected_rows(sources: Sequence[RowSource], step, nx: int) -> Constraint | None:
+    """The rows of ``sources`` at ``step``, stacked in order (None when none adds a row)."""
+    parts = []
     for s in sources:
         c = s.compute_qp_inequalities(step)
         if c is None or c.inactive:
@@ -96,11 +95,20 @@ def stacked_rows(first, sources: Sequence[RowSource], step, nx: int):
         G, h = np.asarray(c.G, float).reshape(-1, nx), np.asarray(c.h, float).reshape(-1)
         if len(G) != len(h):
             raise ValueError(f"sources: {type(s).__name__} gave {len(G)} rows G and {len(h)} right sides h")
-        extra.append((G, h))
-    if not extra:
+        parts.append((G, h))
+    if not parts:
+        return None
+    if len(parts) == 1:
+        return Constraint(parts[0][0], parts[0][1], "extra")
+    return Constraint(np.vstack([G for G, _ in parts]), np.concatenate([h for _, h in parts]), "extra")
+
+
+def stacked(first, extra: Constraint | None):
+    """``first`` (a filter's barrier rows: anything with G, h) with the ``extra`` rows below it
+    (``first`` itself when there are none: the barrier rows' own arrays, no copy)."""
+    if extra is None:
         return first
-    return Constraint(np.vstack([first.G] + [G for G, _ in extra]), np.concatenate([first.h] + [h for _, h in extra]),
-                      "stacked")
+    return Constraint(np.vstack([first.G, extra.G]), np.concatenate([first.h, extra.h]), "stacked")
 
 
 def intersected_bounds(lower: np.ndarray, upper: np.ndarray, sources: Sequence[BoundSource], step):

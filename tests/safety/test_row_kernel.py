@@ -86,10 +86,11 @@ def test_compiled_vertex_maps_equal_point_jacobians():
     geo.update(q)
     for height in ("base_height", None):
         flt = EndEffectorFilter(geo, toy_humanoid_arm_joints(), ["left_hand", "right_hand"], height)
-        idx = flt._protected_mask().nonzero()[0]
+        constants = flt.constants()
+        idx = constants.protected_index
         umax = rng.uniform(0.01, 0.05, flt.nx)
         e_max = rng.uniform(0.0, 0.01, geo.size)
-        A, smax = flt._vertex_maps(idx, umax, e_max)
+        A, smax = flt._vertex_maps(constants, umax, e_max)
         cols = flt._columns
         J = geo.point_jacobians(idx.repeat(8), geo.vertices[idx].reshape(-1, 3), cols).reshape(len(idx), 8, 3, -1)
         np.testing.assert_allclose(A[idx, :, :, : len(cols)], J, rtol=0, atol=1e-12)
