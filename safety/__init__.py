@@ -16,7 +16,7 @@ from .distances import CLOUD, PairDistances, compute_distances
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
 from .geometry import ProtectedGeometry
 from .obstacles import PointCloudObstacles, PrimitiveObstacles
-from .predictive_filter import PredictiveBaseFilter, PredictiveFilterConfig, PredictiveResult
+from .predictive import PredictiveBaseFilter, PredictiveFilterConfig, PredictiveResult
 from .qp import QPSolution, solve_qp
 from .result import EndEffectorResult, FilterResult
 from .verification import BarrierReport, barrier_history, check_barrier_trajectory, worst_violation

@@ -19,7 +19,8 @@ from recal.safety import (
     ProtectedGeometry,
     compute_distances,
 )
-from recal.safety.predictive_filter import ObstacleBounds, horizon_distances
+from recal.safety.obstacles import ObstacleBounds
+from recal.safety.predictive import horizon_distances
 from recal.safety.toy_models import single_primitive
 
 from safety_scenes import se2_step, world_to_base

@@ -1,0 +1,32 @@
+"""The receding-horizon barrier filter on the planar base: (x, y, yaw) over a horizon of ~1.5 s.
+
+A one-step CBF-QP (:class:`~recal.safety.base_filter.BaseVelocityFilter`) is myopic: the
+minimal change to a command pointing at a wide obstacle, or at a doorway narrower than the
+shoulders, is to brake. This filter plans N body-frame commands ``u_k = (v_x, v_y, omega)_k``
+[m/s, m/s, rad/s], each held for ``step`` [s], applies the first one, and plans again at the
+next control step (warm-started from the previous plan, shifted by the control period).
+
+The pieces, one module each: :mod:`.config` (configuration and result), :mod:`.horizon_model`
+(motion model, cost residuals and the distances along a planned trajectory),
+:mod:`.horizon_qp` (the SQP step's sparse QP), :mod:`.routes` (which way around an obstacle)
+and :mod:`.filter` (:class:`PredictiveBaseFilter`, which assembles them).
+"""
+
+from .config import PredictiveFilterConfig, PredictiveResult
+from .filter import PredictiveBaseFilter
+from .horizon_model import HorizonModel, HorizonPairs, first_clear, horizon_distances
+from .horizon_qp import HorizonQP
+from .routes import Route, RouteSearch
+
+__all__ = [
+    "HorizonModel",
+    "HorizonPairs",
+    "HorizonQP",
+    "PredictiveBaseFilter",
+    "PredictiveFilterConfig",
+    "PredictiveResult",
+    "Route",
+    "RouteSearch",
+    "first_clear",
+    "horizon_distances",
+]
