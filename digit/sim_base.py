@@ -16,9 +16,9 @@ A control loop drives any :class:`Simulator` through this contract, and nothing 
 
 One control step = the WBC's action held over ``n_substeps`` physics substeps. A subclass
 compiles its MuJoCo model and says how its robot is read (``state``, joint addresses, base
-attitude, geom regions) and driven (``apply``, one ``_substep``); this class does the rest the
-same way for every robot model: the episode, the step loop, the contact report, the
-observation and the privileged scene.
+attitude, geom regions) and driven (``apply``, and ``_substep`` where its actuation is not
+MuJoCo's own); this class does the rest the same way for every robot model: the episode, the
+step loop, the contact report, the observation and the privileged scene.
 """
 
 from __future__ import annotations
@@ -133,10 +133,6 @@ class Simulator(ABC):
         """Take the WBC's action for the next control period."""
 
     @abstractmethod
-    def _substep(self) -> None:
-        """One physics step of ``physics_dt`` under the applied action."""
-
-    @abstractmethod
     def _base_attitude(self) -> tuple[np.ndarray, np.ndarray]:
         """Base angular velocity (3,) [rad/s] and orientation quaternion (w, x, y, z), in the world."""
 
@@ -201,6 +197,10 @@ class Simulator(ABC):
         """Run physics for one control period (``n_substeps`` substeps) under the applied action."""
         for _ in range(self.n_substeps):
             self._substep()
+
+    def _substep(self) -> None:
+        """One physics step of ``physics_dt``; a simulator with its own actuation model overrides it."""
+        mujoco.mj_step(self.model, self.data)
 
     # ---------------------------------------------------------------- contacts
     def contacts(self) -> StepResult:

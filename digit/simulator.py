@@ -128,8 +128,10 @@ class DigitSimulator(Simulator):
         if action.base_servo is not None:
             self.data.ctrl[self.base_act] = action.base_servo
 
-    def _substep(self) -> None:
-        mujoco.mj_step(self.model, self.data)  # the actuators are MuJoCo's own position servos
+    def advance(self) -> None:
+        # The actuators are MuJoCo's own position servos, so the substeps are plain: one call runs
+        # them all (bitwise the same as one call per substep, without the Python round trips).
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
 
     def _base_attitude(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """The servoed pelvis only turns about z: yaw rate and yaw quaternion."""

@@ -131,3 +131,17 @@ def test_out_of_range_command_is_clipped_not_rejected():
     v, _ = _base_velocity(sim)
     assert v[0] == pytest.approx(sim.wbc.config.max_forward, abs=0.06)
     assert sim.state().base_pose[2] <= sim.wbc.config.max_height + 0.01
+
+
+def test_one_mujoco_call_for_all_substeps_matches_the_base_loop_bitwise():
+    """``DigitSimulator.advance`` runs its plain substeps in one call; ``Simulator.advance`` loops."""
+    from recal.digit.sim_base import Simulator
+
+    one_call, loop = DigitSimulator(Scene()), DigitSimulator(Scene())
+    command = WBCCommand((0.5, 0.1), 0.3, 0.95, ARMS)
+    for _ in range(30):
+        one_call.step(command)
+        loop.apply(loop.wbc.act(loop.state(), command))
+        Simulator.advance(loop)
+    np.testing.assert_array_equal(one_call.data.qpos, loop.data.qpos)
+    np.testing.assert_array_equal(one_call.data.qvel, loop.data.qvel)
