@@ -5,12 +5,15 @@
 - The interface types of a control step (:mod:`.types`), the ``BlindWBC`` protocol and the
   servoed stand-in WBC (:mod:`.wbc`), hand IK (:mod:`.ik`), the simulator (:mod:`.simulator`)
   and egocentric depth sensing (:mod:`.sensors`).
-- The ``CommandAdapter`` protocol and ``CollisionAwareWBC`` (an adapter in front of a blind
-  WBC, swappable between steps) (:mod:`.adapters`); ``ShieldedAdapter``, any adapter behind the
-  base CBF filter on the perceived point cloud (:mod:`.shield`, import it from there).
+- The ``CommandAdapter`` protocol, the typed ``AdapterInfo`` and ``CollisionAwareWBC`` (an
+  adapter in front of a blind WBC, swappable between steps) (:mod:`.adapters`); the one control
+  loop that drives a simulator with it (:mod:`.control_loop`); Digit's safety filters as every
+  teacher and the shield build them (:mod:`.filters`). The shield itself, the runtime fallback,
+  is a teacher-side adapter: ``recal.teachers.shield``.
 """
 
-from .adapters import CollisionAwareWBC, CommandAdapter
+from .adapters import AdapterInfo, CollisionAwareWBC, CommandAdapter, TracksExecutedCommand
+from .control_loop import CommandSource, ControlStep, run_control_loop
 from .held_objects import HeldBox, HeldObjects
 from .ik import HandIK, IKConfig
 from .kinematics import DigitKinematics, joint_limits, standing_configuration
@@ -25,6 +28,11 @@ from .wbc import BlindWBC, RobotState, ServoWBC, ServoWBCConfig, WBCAction
 
 __all__ = [
     "ACTUATED_JOINTS",
+    "AdapterInfo",
+    "CommandSource",
+    "ControlStep",
+    "TracksExecutedCommand",
+    "run_control_loop",
     "ARM_JOINT_NAMES",
     "BlindWBC",
     "CollisionAwareWBC",

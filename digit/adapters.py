@@ -6,15 +6,26 @@ blind pipeline (IK only), a privileged teacher, or a learned student. Teachers r
 state, so one can be swapped for another between two control steps.
 
 This module imports no teacher and no student: anything with ``reset`` and ``adapt`` is an
-adapter (``CommandAdapter`` is a structural protocol).
+adapter (``CommandAdapter`` is a structural protocol). What an adapter says about a step beside
+its command is an :class:`AdapterInfo` (a teacher's filter results, a shield's inner proposal, a
+student's attention), typed so that a reader names the field it reads.
+
+A wrapper that changes another adapter's command (the shield) tells the inner adapter what was
+actually sent to the WBC through :class:`TracksExecutedCommand` (``executed(command)``): a
+student whose cloud memory follows odometry, or whose input is its previous command, must
+integrate the command the robot executed, not the one it proposed.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from .types import Command, Observation, PrivilegedScene, WBCCommand
 from .wbc import BlindWBC, RobotState, WBCAction
+
+if TYPE_CHECKING:
+    from recal.safety import EndEffectorResult, FilterResult
 
 
 #: Where a DAgger teacher's plan restarts after another policy's step (the teachers' ``sync``):
@@ -29,6 +40,28 @@ def check_plan_from(plan_from: str) -> str:
     return plan_from
 
 
+@dataclass
+class AdapterInfo:
+    """What an adapter reports about one control step, beside its command.
+
+    base_result: the base-velocity filter's answer (a :class:`recal.safety.FilterResult`), when
+    a base filter ran this step; arm_result: the end-effector filter's
+    (:class:`recal.safety.EndEffectorResult`). Both carry the barrier rows that DAgger records
+    and the feasibility flag. Adapters add their own fields by subclassing (``ShieldInfo``,
+    ``StudentInfo``, ``PredictiveInfo``), so every field a reader uses is declared somewhere.
+    """
+
+    base_result: FilterResult | None = None
+    arm_result: EndEffectorResult | None = None
+
+    @property
+    def feasible(self) -> bool:
+        """False when a filter found no command meeting every barrier row this step (its command
+        is then the safest one: brake and back off); True when every filter that ran met them,
+        or none ran."""
+        return all(r is None or r.feasible for r in (self.base_result, self.arm_result))
+
+
 @runtime_checkable
 class CommandAdapter(Protocol):
     """reset at the start of an episode (or when swapped in); adapt once per control step."""
@@ -36,7 +69,26 @@ class CommandAdapter(Protocol):
     def reset(self, observation: Observation) -> None: ...
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict[str, Any]]: ...
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, AdapterInfo]: ...
+
+
+@runtime_checkable
+class TracksExecutedCommand(Protocol):
+    """An adapter that wants to know the command the WBC actually received when a wrapper (a
+    shield) changed the one it proposed: ``executed`` is called after ``adapt`` in the same step."""
+
+    def executed(self, command: WBCCommand) -> None: ...
+
+
+@runtime_checkable
+class ReplansFromExecuted(Protocol):
+    """A teacher that integrates its own plan (arm joints, height, a rate limit) and can re-plan
+    from the state another policy drove the robot to: DAgger calls ``sync`` before labelling a
+    step that follows one where the student's command was executed. ``plan_from`` is one of
+    ``PLAN_FROM``."""
+
+    def sync(self, observation: Observation, executed: WBCCommand, privileged: PrivilegedScene | None = None,
+             plan_from: str = "measured") -> None: ...
 
 
 class CollisionAwareWBC:
@@ -60,8 +112,8 @@ class CollisionAwareWBC:
     fresh; nothing carries over from the adapter it replaces. The old adapter is returned
     and left as it was, so swapping back means resetting it again.
 
-    ``last_info`` keeps the info dict of the last ``step`` (with ``"adapter"``, the index of
-    the swap that produced it: 0 before any swap).
+    ``last_info`` keeps the :class:`AdapterInfo` of the last ``step``, and ``last_swap`` the
+    index of the swap whose adapter produced it (0 before any swap).
     """
 
     def __init__(self, adapter: CommandAdapter, wbc: BlindWBC):
@@ -71,7 +123,8 @@ class CollisionAwareWBC:
         self.adapter = adapter
         self.wbc = wbc
         self.swaps = 0
-        self.last_info: dict[str, Any] = {}
+        self.last_info: AdapterInfo = AdapterInfo()
+        self.last_swap = 0
         self._needs_reset = True
 
     @property
@@ -103,7 +156,7 @@ class CollisionAwareWBC:
             self.adapter.reset(observation)
             self._needs_reset = False
         out, info = self.adapter.adapt(observation, command, privileged)
-        self.last_info = dict(info, adapter=self.swaps)
+        self.last_info, self.last_swap = info, self.swaps
         return out
 
     def act(self, state: RobotState, command: WBCCommand) -> WBCAction:

@@ -60,7 +60,7 @@ def bench_eval(episodes: int = 3, seed: int = 0) -> dict:
     """Episodes and control steps per wall-clock second of the runner (one process), for the
     blind and the teacher methods, over one episode of every task at the Hard level."""
     from recal.digit import DigitKinematics
-    from recal.evaluations.episodes import TASKS
+    from recal.evaluations.tasks import TASKS
     from recal.evaluations.runner import run_episode
 
     kin = DigitKinematics()
@@ -89,7 +89,7 @@ def bench_reach_env(num_envs: int = 16, steps: int = 100, seed: int = 0) -> dict
     bounds ``recal train reach-teacher``."""
     import torch
 
-    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.tasks import make_episode
     from recal.teachers.reach_env import ReachEnv
 
     torch.set_num_threads(1)
@@ -128,7 +128,7 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
     (an obstacle in the way of the command); ``mpc_fallback_rate``: share of calls that fell
     back to the one-step filter (late or failed)."""
     from recal.digit import DigitKinematics
-    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.tasks import make_episode
     from recal.evaluations.runner import make_simulator, play
     from recal.teachers.predictive import PredictiveLocomotionTeacher
 
@@ -137,9 +137,9 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
     for task in tasks:
         episode = make_episode(task, "hard", seed, kin)
         sim = make_simulator(episode, "teacher-mpc", seed)
-        teacher = PredictiveLocomotionTeacher(kin, frozen_arms=task != "adaptive-arm")
-        for _, _, _, info, _, _ in play(episode, sim, teacher):
-            res = info["predictive_result"]
+        teacher = PredictiveLocomotionTeacher(kin, frozen_arms=episode.spec.frozen_arms)
+        for step in play(episode, sim, teacher):
+            res = step.info.predictive_result
             total.append(res.total_ms)
             if res.iterations or res.fallback:
                 planning.append(res.total_ms)
@@ -161,8 +161,8 @@ def bench_shield(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "reach"
     ``shield_arms_ms_p50/p99``: the reach tasks (both filters); ``shield_points_mean/max``:
     the cloud the filters saw (current + remembered + columns)."""
     from recal.digit import DigitKinematics
-    from recal.evaluations.episodes import LOCOMOTION_TASKS, make_episode
     from recal.evaluations.methods import make_adapter
+    from recal.evaluations.tasks import make_episode
     from recal.evaluations.runner import make_simulator, play
 
     kin = DigitKinematics()
@@ -172,9 +172,9 @@ def bench_shield(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "reach"
         episode = make_episode(task, "hard", seed, kin)
         sim = make_simulator(episode, "blind+shield", seed)
         adapter = make_adapter("blind+shield", task, kin)
-        for _, _, _, info, _, _ in play(episode, sim, adapter):
-            times["base" if task in LOCOMOTION_TASKS else "arms"].append(info["shield_ms"])
-            points.append(info["n_points"])
+        for step in play(episode, sim, adapter):
+            times["base" if episode.spec.kind == "locomotion" else "arms"].append(step.info.shield_ms)
+            points.append(step.info.n_points)
     out = {}
     for kind, samples in times.items():
         if samples:
@@ -242,7 +242,7 @@ def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), s
     import torch
 
     from recal.digit import DigitKinematics
-    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.tasks import make_episode
     from recal.evaluations.methods import student_checkpoint
     from recal.evaluations.runner import make_simulator, play
     from recal.learning import StudentAdapter
@@ -259,8 +259,10 @@ def bench_shipped_student(tasks: tuple[str, ...] = ("carrying", "reach-held"), s
             for task in tasks:
                 episode = make_episode(task, "hard", seed, kin)
                 sim = make_simulator(episode, "recal", seed)
-                for _, seen, _, info, _, _ in play(episode, sim, timed):
-                    valid.append(int(np.sum(info.get("points_mask", seen.points_mask))))
+                for step in play(episode, sim, timed):
+                    seen, info = step.observation, step.info
+                    mask = seen.points_mask if info.points_mask is None else info.points_mask
+                    valid.append(int(np.sum(mask)))
                     active.append(int(np.sum(seen.query_mask)))
             times = timed.times[1:]  # the first step builds the graph
             out[f"{key}_infer_ms_p50"] = _percentile_ms(times, 50)

@@ -25,11 +25,43 @@ def _cmd_eval(args) -> int:
     from recal.evaluations.table import format_table
 
     records = run_eval(args.methods, args.tasks, args.levels, args.episodes, args.seed, args.workers, Path(args.out),
-                       wbc=args.wbc, chest_pitch=args.chest_pitch)
+                       _eval_config(args))
     table = format_table(records, "recal " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     (Path(args.out) / "table.md").write_text(table)
     print(table)
     return 0
+
+
+def _eval_config(args):
+    """The ``EvalConfig`` of a command's flags; a flag not given falls back to its documented
+    environment variable (``EvalConfig.from_env``)."""
+    from recal.evaluations.methods import EvalConfig
+
+    return EvalConfig.from_env(checkpoint_dir=getattr(args, "checkpoint_dir", None),
+                               student_runtime=getattr(args, "student_runtime", None),
+                               rl_teacher=getattr(args, "rl_teacher", None),
+                               legged_assets=getattr(args, "legged_assets", None),
+                               wbc=getattr(args, "wbc", None), chest_pitch=getattr(args, "chest_pitch", None),
+                               planner_budget_ms=getattr(args, "planner_budget_ms", None))
+
+
+def _add_config_flags(parser, students: bool = True, wbc: bool = True) -> None:
+    """The flags of an ``EvalConfig`` (each defaults to its environment variable, then to the package's)."""
+    if students:
+        parser.add_argument("--checkpoint-dir", default=None, metavar="DIR",
+                            help="students load DIR/<encoder>.pt (default: $RECAL_CHECKPOINT_DIR, else the "
+                                 "package's learning/checkpoints)")
+        parser.add_argument("--student-runtime", default=None, choices=["eager", "torchscript", "onnx"],
+                            help="how student networks run (default: $RECAL_STUDENT_RUNTIME, else eager)")
+    parser.add_argument("--rl-teacher", default=None, metavar="CKPT",
+                        help="the RL reach teacher's checkpoint (default: $RECAL_RL_TEACHER, else the package's "
+                             "teachers/checkpoints/reach_rl.pt)")
+    parser.add_argument("--planner-budget-ms", type=float, default=None, metavar="MS",
+                        help="the predictive teacher's wall-clock budget per step before its one-step fallback "
+                             "takes over (default: 15; inf: results independent of the machine's load)")
+    if wbc:
+        parser.add_argument("--legged-assets", default=None, metavar="DIR",
+                            help="the legged WBC's checkpoint and MJCF folder (default: $RECAL_LEGGED_ASSETS)")
 
 
 def _cmd_table(args) -> int:
@@ -63,7 +95,8 @@ def _cmd_collect(args) -> int:
     manifest = run_collect(args.tasks, args.levels, args.episodes, args.seed, args.workers, args.out,
                            student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
                            loco_teacher=args.loco_teacher, memory=args.memory, chest_pitch=args.chest_pitch,
-                           label_margin=args.label_margin, barrier_rows=args.barrier_rows)
+                           label_margin=args.label_margin, barrier_rows=args.barrier_rows,
+                           config=_eval_config(args))
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
     print(json.dumps(summary, indent=2))
@@ -147,7 +180,7 @@ def _weights(text: str, names: tuple[str, ...], field: str) -> tuple[float, ...]
 
 
 def _cmd_train(args) -> int:
-    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.tasks import make_episode
     from recal.teachers.reach_env import ReachEnvConfig
     from recal.teachers.train_reach import latest_checkpoint, run_train, run_warm_start
 
@@ -216,9 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="run methods x tasks x levels and write results.json and table.md")
     ev.add_argument("--methods", default="blind,teacher",
-                    help="comma-separated: blind, teacher, teacher-mpc (predictive locomotion teacher), teacher-rl (reach tasks; $RECAL_RL_TEACHER or the package's "
-                         "teachers/checkpoints/reach_rl.pt), recal, pointnet, voxel, recal+shield, blind+shield (the shield alone on the blind command), or all; students "
-                         "load <dir>/<encoder>.pt, dir = $RECAL_CHECKPOINT_DIR or the package's learning/checkpoints")
+                    help="comma-separated: blind, teacher, teacher-mpc (predictive locomotion teacher), teacher-rl (reach "
+                         "tasks; --rl-teacher), recal, pointnet, voxel, recal+shield, blind+shield (the shield alone on "
+                         "the blind command), or all; students load <--checkpoint-dir>/<encoder>.pt")
     ev.add_argument("--tasks", default="all")
     ev.add_argument("--levels", default="all")
     ev.add_argument("--episodes", type=int, default=50)
@@ -226,12 +259,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--workers", type=int, default=2)
     ev.add_argument("--out", required=True)
     ev.add_argument("--wbc", choices=["servo", "legged"], default="servo",
-                    help="the blind WBC: the servoed stand-in, or the learned legged policy "
-                         "(assets from $RECAL_LEGGED_ASSETS)")
+                    help="the blind WBC: the servoed stand-in, or the learned legged policy (--legged-assets)")
     ev.add_argument("--chest-pitch", type=float, default=None, metavar="DEG",
                     help="the chest camera DEG down for the methods that perceive without a checkpoint "
                          "(blind+shield; default 30); students always get the cameras of their data, and "
                          "a different DEG for one is refused")
+    _add_config_flags(ev)
     ev.set_defaults(func=_cmd_eval)
 
     tab = sub.add_parser("table", help="merge the results of several evaluations into one results.json and table.md")
@@ -277,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "distilled on the data get the same cameras in recal eval); a student that acts brings "
                           "its own cameras")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")
+    _add_config_flags(col, students=False, wbc=False)
     col.set_defaults(func=_cmd_collect)
 
     dist = sub.add_parser("distill", help="train a student on collected data; writes OUT/checkpoint.pt and distill.json")

@@ -3,7 +3,7 @@
 Each episode is played in the simulator with the egocentric depth sensors on
 (``SimConfig(sensors=SensorConfig())``). Every control step
 
-    label  = the task's teacher (``methods.make_adapter("teacher", task, kin)``) on the privileged scene;
+    label  = the task's teacher (``methods.make_teacher(task, kin)``) on the privileged scene;
              for reach tasks ``reach_teacher="teacher-rl"`` labels with the RL reach teacher instead
              (as the paper does; each episode's manifest entry names its teacher), and for
              locomotion tasks ``loco_teacher="teacher-mpc"`` with the predictive locomotion teacher
@@ -90,42 +90,36 @@ def done_episodes(out: Path) -> set[str]:
     return done
 
 
-def collect_episode(collector, blind, task: str, level: str, seed: int, kin, sensors) -> int:
-    """Play one episode with ``collector`` (a ``DAggerCollector``); returns the steps recorded
-    (0 if it was already done)."""
+def collect_episode(collector, task: str, level: str, seed: int, kin, sensors) -> int:
+    """Play one episode with ``collector`` (a ``DAggerCollector``, the adapter of the control
+    loop); returns the steps recorded (0 if it was already done)."""
     from recal.digit import DigitSimulator, SimConfig
 
-    from .episodes import make_episode
+    from .runner import play
+    from .tasks import make_episode
 
     episode = make_episode(task, level, seed, kin)
     sim = DigitSimulator(episode.scene, episode.held, config=SimConfig(sensors=sensors), seed=seed)
     sim.reset(episode.start_pose, episode.start_q)
-    obs = sim.observation()
-    if not collector.begin_episode(obs, episode_id(task, level, seed), task, level, seed):
+    if not collector.open_episode(episode_id(task, level, seed), task, level, seed):
         return 0
-    blind.reset(obs)
-    result = sim.contacts()
-    steps = int(round(episode.duration / sim.config.control_dt))
-    k = 0
+    steps = 0
     try:
-        for k in range(steps):
-            command = episode.command(k * sim.config.control_dt, sim.state().base_pose)
-            act = collector.step(obs, command, sim.privileged(result))
-            result = sim.step(act)
-            obs = sim.observation()
-            if episode.done():
-                break
+        for step in play(episode, sim, collector):
+            steps = step.index + 1
     except BaseException:
         collector.writer.discard_episode()
         raise
     collector.end_episode()
-    return k + 1
+    return steps
 
 
 def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: float, report,
                   reach_teacher: str = "teacher", loco_teacher: str = "teacher", memory: dict | None = None,
-                  sensors: dict | None = None, label_margin: float = 0.0, barrier_rows: int = 0) -> None:
-    """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student."""
+                  sensors: dict | None = None, label_margin: float = 0.0, barrier_rows: int = 0,
+                  config=None) -> None:
+    """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student;
+    ``config``: the ``EvalConfig`` the teachers are built with (the RL teacher's checkpoint)."""
     import torch
 
     from recal.digit import DigitKinematics
@@ -134,8 +128,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     from recal.learning import DAggerCollector, ShardWriter, StudentAdapter
     from recal.teachers.blind import Blind
 
-    from .episodes import REACH_TASKS
-    from .methods import make_adapter, make_teacher
+    from .methods import EvalConfig, make_adapter, make_teacher
+    from .tasks import get_task
+
+    config = config or EvalConfig()
 
     torch.set_num_threads(1)  # batch-1 inference; workers are the parallelism
     kin = DigitKinematics()
@@ -153,15 +149,17 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     blind = Blind(kin)
     try:
         for task, level, seed in jobs:
-            name = reach_teacher if task in REACH_TASKS else loco_teacher
-            teacher = make_teacher(task, kin, label_margin) if name == "teacher" else make_adapter(name, task, kin)
+            spec = get_task(task)
+            name = reach_teacher if spec.kind == "reach" else loco_teacher
+            teacher = (make_teacher(spec, kin, label_margin) if name == "teacher"
+                       else make_adapter(name, spec, kin, config))
             writer.teacher = type(teacher).__name__ + (f"+{label_margin:g}m" if label_margin else "")
             collector = DAggerCollector(teacher, writer, student_adapter, beta=beta,
-                                        blind_fn=lambda o, c: blind.adapt(o, c)[0],
+                                        blind=blind,
                                         rng=np.random.default_rng([seed, 17]),
                                         remember=None if memory is None else RememberedCloud(CloudMemoryConfig(**memory)))
             try:
-                n = collect_episode(collector, blind, task, level, seed, kin, sensors)
+                n = collect_episode(collector, task, level, seed, kin, sensors)
                 report(("done", (task, level, seed), n))
             except Exception:
                 report(("failed", (task, level, seed), traceback.format_exc()))
@@ -171,10 +169,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
 
 def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None,
-                  sensors=None, label_margin=0.0, barrier_rows=0) -> None:
+                  sensors=None, label_margin=0.0, barrier_rows=0, config=None) -> None:
     try:
         _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors,
-                      label_margin, barrier_rows)
+                      label_margin, barrier_rows, config)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
 
@@ -214,7 +212,7 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
                 progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
                 loco_teacher: str = "teacher", memory: bool = False, chest_pitch: float | None = None,
-                label_margin: float = 0.0, barrier_rows: int = DEFAULT_BARRIER_ROWS) -> dict:
+                label_margin: float = 0.0, barrier_rows: int = DEFAULT_BARRIER_ROWS, config=None) -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
     (also written to ``out/manifest.json`` with a ``collection`` record). ``chest_pitch``
     [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``).
@@ -222,15 +220,16 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     (recorded in the manifests and the teacher names, e.g. ``LocomotionTeacher+0.03m``).
     ``barrier_rows``: how many of the teacher's barrier rows (base and arm filters,
     ``teacher_rows``) each step records, the least slack first (``recal distill
-    --barrier-weight`` trains on them; 0: none)."""
+    --barrier-weight`` trains on them; 0: none). ``config``: the ``EvalConfig`` the teachers
+    are built with (the RL teacher's checkpoint, the planner's budget)."""
     from recal.learning import load_manifest
     from tqdm import tqdm
 
-    from .episodes import TASKS
+    from .tasks import TASK_NAMES
     from .locomotion_scenes import LEVELS
     from .runner import _expand
 
-    task_list = _expand(tasks, TASKS, "tasks")
+    task_list = _expand(tasks, TASK_NAMES, "tasks")
     level_list = _expand(levels, LEVELS, "levels")
     if episodes < 1 or workers < 1:
         raise ValueError("episodes, workers: must be at least 1")
@@ -249,9 +248,10 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     if label_margin and "teacher" not in (reach_teacher, loco_teacher):
         raise ValueError("label_margin: only the analytic teachers take a margin (reach_teacher or loco_teacher "
                          "must be 'teacher')")
-    from .methods import check_available
+    from .methods import EvalConfig, check_available
 
-    check_available(reach_teacher)
+    config = config or EvalConfig()
+    check_available(reach_teacher, config)
     memory_dict = _memory_for(student, memory)
     sensors_dict = _sensors_for(student, chest_pitch)
     out = Path(out)
@@ -298,12 +298,12 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
 
         if todo and workers == 1:
             _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict,
-                          sensors_dict, label_margin, barrier_rows)
+                          sensors_dict, label_margin, barrier_rows, config)
         elif todo:
             q = mp.get_context("fork").Queue()
             procs = [mp.get_context("fork").Process(target=_process_main,
                                                     args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher,
-                                                          memory_dict, sensors_dict, label_margin, barrier_rows))
+                                                          memory_dict, sensors_dict, label_margin, barrier_rows, config))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()

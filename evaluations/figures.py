@@ -72,7 +72,7 @@ def attention_trace(checkpoint: str, task: str = "adaptive-arm", level: str = "h
     from recal.digit import DigitKinematics
     from recal.learning import StudentAdapter
 
-    from .episodes import make_episode
+    from .tasks import make_episode
     from .runner import ClearanceMonitor, make_simulator, play
 
     kin = DigitKinematics()
@@ -87,14 +87,15 @@ def attention_trace(checkpoint: str, task: str = "adaptive-arm", level: str = "h
     hands = list(HAND_QUERIES.values())
     trace: dict[str, list] = {k: [] for k in ("t", "points", "mask", "queries", "attention", "sink")}
     clearance = [monitor()]  # before each step: what the robot was at when the student looked
-    for t, seen, _, info, _, _ in play(episode, sim, student):
-        trace["t"].append(t)
+    for step in play(episode, sim, student):
+        seen, info = step.observation, step.info
+        trace["t"].append(step.t)
         # a memory student attends over its remembered cloud, not the sensor's
-        trace["points"].append(np.array(info.get("points", seen.points)))
-        trace["mask"].append(np.array(info.get("points_mask", seen.points_mask)))
+        trace["points"].append(np.array(seen.points if info.points is None else info.points))
+        trace["mask"].append(np.array(seen.points_mask if info.points_mask is None else info.points_mask))
         trace["queries"].append(seen.queries.copy())
-        trace["attention"].append(info["attention"][hands])
-        trace["sink"].append(info["sink"][hands])
+        trace["attention"].append(info.attention[hands])
+        trace["sink"].append(info.sink[hands])
         clearance.append(monitor())
     trace["clearance"] = clearance[:-1]
     return {k: np.asarray(v) for k, v in trace.items()}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .episodes import TASKS
+from .tasks import TASKS
 from .locomotion_scenes import LEVELS
 from .metrics import STALL_PROGRESS, stalled
 

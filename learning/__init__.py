@@ -23,7 +23,7 @@ from .features import (RunningNormalizer, batch_observations, collate_features, 
 from .pointnet_encoder import PointNetEncoder
 from .policy import ENCODERS, RecurrentPolicy, make_encoder
 from .recal_encoder import RecalEncoder
-from .student import RUNTIMES, CommandLimits, StudentAdapter
+from .student import RUNTIMES, CommandLimits, StudentAdapter, StudentInfo
 from .voxel_encoder import VoxelEncoder
 
 __all__ = [
@@ -40,6 +40,7 @@ __all__ = [
     "RunningNormalizer",
     "ShardWriter",
     "StudentAdapter",
+    "StudentInfo",
     "VoxelEncoder",
     "barrier_loss",
     "barrier_record",

@@ -56,7 +56,7 @@ def benchmark_inference(encoder: str, n_points: int = 1024, iterations: int = 20
             t0 = time.perf_counter()
             _, info = adapter.adapt(obs, cmd)
             times[k] = time.perf_counter() - t0
-            remembered[k] = info.get("n_remembered", 0)
+            remembered[k] = info.n_remembered or 0
         ms = times * 1e3
         return {"encoder": encoder, "n_points": n_points, "iterations": iterations,
                 "threads": torch.get_num_threads(), "return_attention": return_attention,

@@ -11,7 +11,7 @@ ranges and the arm joint limits. If the network returns a non-finite value, the 
 returns the documented safe result instead - zero planar velocity and turn rate, the current
 height (the last height this adapter commanded since ``reset``; the Observation carries no
 pelvis height, so before any finite output the commanded eta, clipped), and the current arm
-joints - sets ``info["fallback"] = True`` and clears the recurrent state (a NaN state would
+joints - sets ``info.fallback`` (a :class:`StudentInfo`) and clears the recurrent state (a NaN state would
 poison every later step).
 
 Still base (``still_base=True``, the default): when the upstream command asks the base to
@@ -36,11 +36,11 @@ runs a student's episodes with them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
 
+from recal.digit.adapters import AdapterInfo
 from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
 from recal.digit.sensors import SensorConfig
 from recal.digit.ik import HandIK
@@ -78,6 +78,25 @@ class CommandLimits:
         lo = np.array([*self.v_min, -self.omega_max, self.eta_min, *self.u_min])
         hi = np.array([*self.v_max, self.omega_max, self.eta_max, *self.u_max])
         return np.clip(x, lo, hi)
+
+
+@dataclass
+class StudentInfo(AdapterInfo):
+    """A student's report of a step.
+
+    fallback: the network's output or state was non-finite and the safe command was sent;
+    raw: the network's 12-d output before the gains and clipping; points, points_mask: the
+    cloud it read, when that differs from the observation's (a subsample, or the remembered
+    cloud); attention (37, N) and sink (37,): head-averaged weights with ``return_attention``;
+    n_remembered: points its cloud memory held."""
+
+    fallback: bool = False
+    raw: np.ndarray | None = None
+    points: np.ndarray | None = None
+    points_mask: np.ndarray | None = None
+    attention: np.ndarray | None = None
+    sink: np.ndarray | None = None
+    n_remembered: int | None = None
 
 
 class StudentAdapter:
@@ -175,7 +194,7 @@ class StudentAdapter:
         return WBCCommand.from_vector(self.limits.clip(x))
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
+              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, StudentInfo]:
         del privileged  # a student must not read the privileged scene
         if self.remembered is not None:
             if self._sent is not None:
@@ -183,9 +202,9 @@ class StudentAdapter:
             observation = self.remembered.observe(observation)
         out, info = self._adapt(observation, command)
         if self.remembered is not None:
-            info.setdefault("points", observation.points)  # what it saw
-            info.setdefault("points_mask", observation.points_mask)
-            info["n_remembered"] = self.remembered.n_remembered
+            if info.points is None:  # what it saw
+                info.points, info.points_mask = observation.points, observation.points_mask
+            info.n_remembered = self.remembered.n_remembered
         self._sent = out
         return out, info
 
@@ -194,8 +213,8 @@ class StudentAdapter:
         (the odometry of the cloud memory follows it)."""
         self._sent = command
 
-    def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, dict[str, Any]]:
-        info: dict[str, Any] = {"fallback": False}
+    def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, StudentInfo]:
+        info = StudentInfo()
         blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
         previous = None
         if self.policy.previous_input:
@@ -204,22 +223,22 @@ class StudentAdapter:
         features = step_features(observation, command, blind, previous)
         if self.points is not None and features["points"].shape[1] > self.points:
             features = subsample_points(features, self.points, self._point_rng)
-            info["points"] = features["points"][0].numpy()  # what it read
-            info["points_mask"] = features["points_mask"][0].numpy()
+            info.points = features["points"][0].numpy()  # what it read
+            info.points_mask = features["points_mask"][0].numpy()
         with torch.inference_mode():
             if self.return_attention:
                 out, hidden, attn = self.policy.step(features, self.hidden, return_attention=True)
                 w = attn[0].mean(dim=0).numpy()                      # (37, N + 1)
                 w = w * observation.query_mask[:, None]
-                info["attention"], info["sink"] = w[:, :-1], w[:, -1]
+                info.attention, info.sink = w[:, :-1], w[:, -1]
             elif self.runtime_step is not None:
                 out, hidden = self.runtime_step(features, self.hidden)
             else:
                 out, hidden = self.policy.step(features, self.hidden)
         raw = out[0].numpy().astype(np.float64)  # numpy from here: a torch op costs several numpy ones
-        info["raw"] = raw
+        info.raw = raw
         if not np.isfinite(raw).all() or not all(np.isfinite(h.numpy()).all() for h in hidden):
-            info["fallback"] = True
+            info.fallback = True
             self.hidden = None
             return self.safe_command(observation, command), info
         self.hidden = hidden

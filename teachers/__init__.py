@@ -6,6 +6,9 @@
 - :class:`PredictiveLocomotionTeacher`: the same arms, with the receding-horizon base filter
   (turns sideways through doorways, goes around walls; the one-step filter as fallback).
 - :class:`AnalyticReachTeacher`: the end-effector filter with height on privileged furniture.
+- :class:`ShieldedAdapter`: the runtime fallback. Any adapter (a student, the blind command, a
+  teacher) behind the base filter (and optionally the end-effector filter) on the *perceived*
+  point cloud: the analytic filters without privileged geometry, deployable (:mod:`.shield`).
 - :class:`RLReachTeacher`: the recurrent PPO reach teacher (rsl-rl), trained on
   :class:`ReachEnv` by ``recal train reach-teacher`` (:mod:`.train_reach`). These two import
   torch and rsl-rl, so they load on first use.
@@ -15,6 +18,7 @@ from .blind import Blind
 from .locomotion import LocomotionTeacher, LocomotionTeacherConfig
 from .predictive import PredictiveLocomotionTeacher, PredictiveTeacherConfig
 from .reach import AnalyticReachTeacher, ReachTeacherConfig
+from .shield import FloorColumns, ShieldConfig, ShieldedAdapter, ShieldInfo
 
 _LAZY = {"RLReachTeacher": "rl_reach", "ReachEnv": "reach_env", "ReachEnvConfig": "reach_env",
          "ResidualReach": "reach_env"}
@@ -28,6 +32,6 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["AnalyticReachTeacher", "Blind", "LocomotionTeacher", "LocomotionTeacherConfig",
+__all__ = ["AnalyticReachTeacher", "Blind", "FloorColumns", "LocomotionTeacher", "LocomotionTeacherConfig",
            "PredictiveLocomotionTeacher", "PredictiveTeacherConfig", "RLReachTeacher", "ReachEnv", "ReachEnvConfig",
-           "ReachTeacherConfig", "ResidualReach"]
+           "ReachTeacherConfig", "ResidualReach", "ShieldConfig", "ShieldInfo", "ShieldedAdapter"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from recal.digit import Command, HandIK, Observation, PrivilegedScene, WBCCommand
+from recal.digit.adapters import AdapterInfo
 from recal.digit.kinematics import DigitKinematics
 
 
@@ -18,5 +19,5 @@ class Blind:
         self.ik.reset(observation.joint_pos)
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict]:
-        return self.ik(command), {}
+              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, AdapterInfo]:
+        return self.ik(command), AdapterInfo()

@@ -21,12 +21,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
-from recal.digit.adapters import check_plan_from
-from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
+from recal.digit import Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.adapters import AdapterInfo, check_plan_from
+from recal.digit.filters import base_velocity_filter, end_effector_filter
 from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, standing_configuration
-from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig
+from recal.safety import BaseFilterConfig, EndEffectorFilterConfig
 
 from .privileged import PrivilegedCache, grown_clearance
 
@@ -77,14 +77,10 @@ class LocomotionTeacher:
         self.hold: np.ndarray | None = None  # the arm targets frozen arms keep
 
     def _build(self, held: np.ndarray) -> None:
-        pair = (self.kin.model, self.kin.geometry)
-        self.base_geometry = protected_geometry(None, ALL_GEOMETRY, pair)
-        attach_held(self.base_geometry, held, self.config.held_inflation)
-        self.base_filter = BaseVelocityFilter(self.base_geometry, self.config.base)
-        arm_geometry = protected_geometry(held, ALL_GEOMETRY, pair)
-        self.arm_filter = EndEffectorFilter(arm_geometry, list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
-                                            config=self.config.arms, use_height=False,
-                                            posture=standing_configuration()[12:])
+        self.base_filter = base_velocity_filter(self.kin, held, self.config.base,
+                                                held_inflation=self.config.held_inflation)
+        self.base_geometry = self.base_filter.geometry
+        self.arm_filter = end_effector_filter(self.kin, held, self.config.arms, use_height=False)
         self.cache.reset(held)
 
     def reset(self, observation: Observation) -> None:
@@ -165,18 +161,22 @@ class LocomotionTeacher:
         return np.array([push[0], push[1], turn])
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, AdapterInfo]:
         if self.cache.check(privileged):
             self._build(privileged.held_objects)
         world = self.cache.world(privileged)
         obstacles = world.in_base(privileged.base_pose)
-        info: dict = {}
+        info = self._new_info()
         q_next = self._arm_step(observation.joint_pos, command, obstacles, info)
         base = self._base_step(self.kin.to_pinocchio(q_next), command, obstacles, privileged, info)
         self.previous = base.copy()
         return WBCCommand(base[:2], base[2], command.eta, self.arms), info
 
-    def _arm_step(self, q: np.ndarray, command: Command, obstacles, info: dict) -> np.ndarray:
+    def _new_info(self) -> AdapterInfo:
+        """This teacher's report of a step (the predictive teacher's adds its plan)."""
+        return AdapterInfo()
+
+    def _arm_step(self, q: np.ndarray, command: Command, obstacles, info: AdapterInfo) -> np.ndarray:
         """New arm joint targets (kept in ``self.arms``); returns the joint vector with them."""
         if self.frozen_arms or command.frozen:
             if self.hold is None:  # frozen from this step on: hold the plan as it stands
@@ -192,17 +192,17 @@ class LocomotionTeacher:
                 plan[12:] = self.arms
             arm = self.arm_filter.filter(self.kin.to_pinocchio(plan), None, targets, obstacles)
             self.arms = np.asarray(arm.arm_joint_targets, dtype=float).copy()
-            info["arm_result"] = arm
+            info.arm_result = arm
         q_next = q.copy()
         q_next[12:] = self.arms
         return q_next
 
     def _base_step(self, q_pin: np.ndarray, command: Command, obstacles, privileged: PrivilegedScene,
-                   info: dict) -> np.ndarray:
+                   info: AdapterInfo) -> np.ndarray:
         """The filtered (v_x, v_y, omega): the command plus the repulsive push, through the
         one-step barrier filter, with the arms at their new targets (``q_pin``)."""
         nominal = np.array([command.v[0], command.v[1], command.omega]) + self._base_push(q_pin, obstacles)
         base = self.base_filter.filter(q_pin, nominal, obstacles, previous_command=self.previous,
                                        current_velocity=privileged.base_velocity_in_base())
-        info["base_result"] = base
+        info.base_result = base
         return base.command

@@ -10,7 +10,7 @@ Each control step:
    shoulders) or go around (a wide wall) where the one-step filter stalls. Its first command
    goes through the one-step base filter. When the plan fails or is late, the one-step
    teacher's base step takes over unchanged (the command plus the repulsive push, filtered by
-   the one-step filter); ``info["predictive_result"].fallback`` says so.
+   the one-step filter); ``info.predictive_result.fallback`` (a :class:`PredictiveInfo`) says so.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recal.digit import Command, DigitKinematics, Observation, PrivilegedScene
-from recal.safety import PredictiveBaseFilter, PredictiveFilterConfig
+from recal.digit.adapters import AdapterInfo
+from recal.safety import PredictiveBaseFilter, PredictiveFilterConfig, PredictiveResult
 
 from .locomotion import LocomotionTeacher, LocomotionTeacherConfig
 
@@ -43,6 +44,14 @@ class PredictiveTeacherConfig:
         return self.planner or _planner_config(self.teacher.base)
 
 
+@dataclass
+class PredictiveInfo(AdapterInfo):
+    """The locomotion teacher's report plus the horizon plan of this step (its first command,
+    whether it fell back to the one-step filter and why, its timings)."""
+
+    predictive_result: PredictiveResult | None = None
+
+
 class PredictiveLocomotionTeacher(LocomotionTeacher):
     """The privileged locomotion teacher with a predictive base filter, as a ``CommandAdapter``."""
 
@@ -62,8 +71,11 @@ class PredictiveLocomotionTeacher(LocomotionTeacher):
         super().reset(observation)
         self.predictive.reset()
 
+    def _new_info(self) -> PredictiveInfo:
+        return PredictiveInfo()
+
     def _base_step(self, q_pin: np.ndarray, command: Command, obstacles, privileged: PrivilegedScene,
-                   info: dict) -> np.ndarray:
+                   info: PredictiveInfo) -> np.ndarray:
         """The predictive filter on the command; its fallback is the one-step teacher's base
         step (command plus the repulsive push through the one-step filter)."""
         nominal = np.array([command.v[0], command.v[1], command.omega])
@@ -71,6 +83,6 @@ class PredictiveLocomotionTeacher(LocomotionTeacher):
         result = self.predictive.filter(q_pin, nominal, obstacles, previous_command=self.previous,
                                         current_velocity=privileged.base_velocity_in_base(),
                                         fallback_nominal=fallback)
-        info["base_result"] = result.base
-        info["predictive_result"] = result
+        info.base_result = result.base
+        info.predictive_result = result
         return result.command

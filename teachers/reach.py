@@ -11,11 +11,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from recal.digit import ARM_JOINT_NAMES, Command, Observation, PrivilegedScene, WBCCommand
-from recal.digit.adapters import check_plan_from
-from recal.digit.collision import ALL_GEOMETRY, attach_held, protected_geometry
-from recal.digit.kinematics import DigitKinematics, standing_configuration
-from recal.safety import EndEffectorFilter, EndEffectorFilterConfig
+from recal.digit import Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.adapters import AdapterInfo, check_plan_from
+from recal.digit.filters import end_effector_filter
+from recal.digit.kinematics import DigitKinematics
+from recal.safety import EndEffectorFilterConfig
 
 from .privileged import PrivilegedCache, grown_clearance
 
@@ -49,11 +49,8 @@ class AnalyticReachTeacher:
         self.height = 1.0
 
     def _build(self, held: np.ndarray) -> None:
-        geometry = protected_geometry(None, ALL_GEOMETRY, (self.kin.model, self.kin.geometry))
-        attach_held(geometry, held, self.config.held_inflation)
-        self.filter = EndEffectorFilter(geometry, list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
-                                        config=self.config.filter, use_height=True,
-                                        posture=standing_configuration()[12:])
+        self.filter = end_effector_filter(self.kin, held, self.config.filter, use_height=True,
+                                          held_inflation=self.config.held_inflation)
         self.cache.reset(held)
 
     def reset(self, observation: Observation) -> None:
@@ -77,7 +74,7 @@ class AnalyticReachTeacher:
             self.height = float(privileged.base_pose[2]) if privileged is not None else float(executed.eta)
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, AdapterInfo]:
         if self.cache.check(privileged):
             self._build(privileged.held_objects)
         world = self.cache.world(privileged)
@@ -98,4 +95,4 @@ class AnalyticReachTeacher:
                                     current_height=self.height)
         self.height = float(result.height_target)
         self.plan[12:] = result.arm_joint_targets
-        return WBCCommand((0.0, 0.0), 0.0, self.height, result.arm_joint_targets), {"result": result}
+        return WBCCommand((0.0, 0.0), 0.0, self.height, result.arm_joint_targets), AdapterInfo(arm_result=result)

@@ -35,7 +35,7 @@ penalties (at the first contact and per step in contact; the episode ends after
 ``max_contact_steps`` such steps), and smoothness penalties on the residual's rate, its second
 difference (jerk) and its size.
 
-Episodes come from an ``episodes(task, level, seed, kin)`` callable (``evaluations.episodes.
+Episodes come from an ``episodes(task, level, seed, kin)`` callable (``evaluations.tasks.
 make_episode`` in ``recal train``), since ``teachers`` may not import ``evaluations``.
 """
 

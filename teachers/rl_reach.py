@@ -11,16 +11,26 @@ constructor arguments and the ``ResidualConfig`` it was trained with.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from recal.digit import Command, DigitKinematics, Observation, PrivilegedScene, WBCCommand
+from recal.digit.adapters import AdapterInfo
 
 from .reach_env import ACTION_DIM, OBS_DIM, ResidualConfig, ResidualReach
 
 CHECKPOINT_FORMAT = "recal-rl-reach-teacher/1"
+
+
+@dataclass
+class RLReachInfo(AdapterInfo):
+    """action: the actor's mean action this step (height, two 4-d arm residuals, normalised);
+    blind: the blind IK command it is a residual on."""
+
+    action: np.ndarray | None = None
+    blind: WBCCommand | None = None
 
 
 def build_actor(model: dict):
@@ -64,7 +74,7 @@ class RLReachTeacher:
         self.actor.reset()  # clears the LSTM state
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None) -> tuple[WBCCommand, dict]:
+              privileged: PrivilegedScene | None) -> tuple[WBCCommand, RLReachInfo]:
         if privileged is None:
             raise ValueError("privileged: the teacher needs the privileged scene")
         regions = {c.region for c in privileged.contacts}
@@ -75,4 +85,4 @@ class RLReachTeacher:
         with torch.inference_mode():
             action = self.actor(TensorDict({"policy": torch.from_numpy(obs)[None]}, batch_size=[1]))[0].numpy()
         self.last_observation, self.last_action = obs, action.astype(float)
-        return self.io.act(self.last_action), {"action": self.last_action, "blind": self.io.blind}
+        return self.io.act(self.last_action), RLReachInfo(action=self.last_action, blind=self.io.blind)

@@ -15,7 +15,7 @@ What the shield reads, per step, and only this:
 - ``observation.held_objects``: the held boxes, attached to the protected geometry
   (``protected_geometry(held)``); the geometry is rebuilt when they change.
 
-The filter's ``feasible`` flag goes into ``info["feasible"]``: False means no base command
+The filters' ``feasible`` flags go into ``info.feasible`` (a :class:`ShieldInfo`): False means no base command
 met every barrier row (the robot is already too close, or boxed in) and the command is the
 safest one (brake, back off along the barrier gradients). This is the infeasibility signal
 the paper lists as missing; a caller can hand control back to a human or a teacher on it.
@@ -51,21 +51,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
 
-from recal.safety import (BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig,
-                          PointCloudObstacles)
-
-from .adapters import CommandAdapter
-from .cloud_memory import CloudMemory, CloudMemoryConfig
-from .collision import ALL_GEOMETRY, protected_geometry
-from .kinematics import DigitKinematics, standing_configuration
-from .odometry import CommandOdometry
-from .spec import ARM_JOINT_NAMES, STANDING_HEIGHT
-from .types import Command, Observation, PrivilegedScene, WBCCommand
-from .wbc import ServoWBCConfig
+from recal.digit.adapters import AdapterInfo, CommandAdapter, TracksExecutedCommand
+from recal.digit.cloud_memory import CloudMemory, CloudMemoryConfig
+from recal.digit.collision import ALL_GEOMETRY
+from recal.digit.filters import base_velocity_filter, end_effector_filter
+from recal.digit.kinematics import DigitKinematics
+from recal.digit.odometry import CommandOdometry
+from recal.digit.spec import STANDING_HEIGHT
+from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
+from recal.digit.wbc import ServoWBCConfig
+from recal.safety import BaseFilterConfig, EndEffectorFilterConfig, PointCloudObstacles
 
 _WBC = ServoWBCConfig()
 
@@ -160,23 +158,27 @@ class ShieldConfig:
     columns: FloorColumns | None = field(default_factory=FloorColumns)
 
 
-def _with_points(cloud: PointCloudObstacles, points: np.ndarray) -> PointCloudObstacles:
-    """A cloud of ``points`` (finite, all valid) that keeps ``cloud``'s name and its count of
-    ignored rows (what the shield reports)."""
-    out = PointCloudObstacles(points, name=cloud.name)
-    object.__setattr__(out, "n_ignored", cloud.n_ignored)
-    return out
+@dataclass
+class ShieldInfo(AdapterInfo):
+    """The shield's report of a step: its filters' results (``base_result`` is None when no
+    point was perceived and the command passed unchanged; ``arm_result`` with the arm filter),
+    the inner adapter's command (``proposed``) and report (``inner``), the perceived rows it
+    dropped as non-finite or masked (``n_ignored_points``), the points the base filter saw
+    (``n_points``: current, remembered and floor columns) and the filters' time [ms]."""
+
+    inner: AdapterInfo | None = None
+    proposed: WBCCommand | None = None
+    n_ignored_points: int = 0
+    n_points: int = 0
+    shield_ms: float = 0.0
 
 
 class ShieldedAdapter:
     """``CommandAdapter`` = ``inner`` followed by the base filter (and optionally the arm
     filter) on the perceived point cloud. See the module docstring.
 
-    info: ``inner`` (the inner adapter's info), ``proposed`` (its ``WBCCommand``), ``feasible``,
-    ``base_result`` (a ``FilterResult``; None when no point was perceived, and the command
-    passed unchanged), ``arm_result`` (with arms), ``n_ignored_points`` (non-finite rows
-    dropped), ``n_points`` (the cloud the base filter saw: current, remembered and columns),
-    ``shield_ms`` (filter time this step).
+    info: a :class:`ShieldInfo`. An inner adapter that implements ``TracksExecutedCommand``
+    (a student with cloud memory or a previous-command input) is told the filtered command.
 
     Cost, measured (``ShieldedAdapter.shield`` on the 1024-point sensor cloud of a Hard
     adaptive-arm / reach episode, 200 steps, one core of a busy 2-core machine): base filter
@@ -215,20 +217,17 @@ class ShieldedAdapter:
 
     # ------------------------------------------------------------------ geometry
     def _build(self, held: np.ndarray) -> None:
-        pair = (self.kin.model, self.kin.geometry)
-        base = self.config.base
-        if self.config.arms is not None:  # one clearance for both filters (see ShieldConfig.arms)
-            base = replace(base, d_min=min(base.d_min, self.config.arms.d_min))
-        grown = self.config.held_inflation
-        self.base_filter = BaseVelocityFilter(protected_geometry(held, self.config.protected, pair, grown), base)
+        c = self.config
+        base = c.base
+        if c.arms is not None:  # one clearance for both filters (see ShieldConfig.arms)
+            base = replace(base, d_min=min(base.d_min, c.arms.d_min))
+        self.base_filter = base_velocity_filter(self.kin, held, base, c.protected, c.held_inflation)
         self.arm_filter = None
-        if self.config.arms is not None:
-            w = self.config.wbc
-            arms = replace(self.config.arms, height_velocity=w.height_rate, height_range=(w.min_height, w.max_height))
-            self.arm_filter = EndEffectorFilter(protected_geometry(held, self.config.protected, pair, grown),
-                                                list(ARM_JOINT_NAMES), ["left_hand", "right_hand"],
-                                                config=arms, use_height=True,
-                                                posture=standing_configuration()[12:])
+        if c.arms is not None:
+            w = c.wbc
+            arms = replace(c.arms, height_velocity=w.height_rate, height_range=(w.min_height, w.max_height))
+            self.arm_filter = end_effector_filter(self.kin, held, arms, use_height=True, protected=c.protected,
+                                                  held_inflation=c.held_inflation)
         self._held_key = np.asarray(held, dtype=float).tobytes()
 
     def _ensure_geometry(self, held: np.ndarray) -> None:
@@ -247,24 +246,25 @@ class ShieldedAdapter:
     def _remembered(self, cloud: PointCloudObstacles, base_quat: np.ndarray | None) -> PointCloudObstacles:
         """The current cloud plus the memory, moved by the odometry of the last step
         (``CommandOdometry.motion``)."""
-        return _with_points(cloud, self.memory.update(cloud.valid_points, self.odometry.motion(base_quat)))
+        return PointCloudObstacles(self.memory.update(cloud.valid_points, self.odometry.motion(base_quat)),
+                                   name=cloud.name)
 
     def _with_columns(self, cloud: PointCloudObstacles) -> PointCloudObstacles:
         """The cloud with the floor columns below it (the floor at minus the height estimate)."""
-        return _with_points(cloud, self.config.columns(cloud.valid_points, -self.height))
+        return PointCloudObstacles(self.config.columns(cloud.valid_points, -self.height), name=cloud.name)
 
     def shield(self, command: WBCCommand, joint_pos: np.ndarray, points: np.ndarray, points_mask: np.ndarray | None,
-               held_objects: np.ndarray, base_quat: np.ndarray | None = None) -> tuple[WBCCommand, dict[str, Any]]:
+               held_objects: np.ndarray, base_quat: np.ndarray | None = None) -> tuple[WBCCommand, ShieldInfo]:
         """Filter one ``WBCCommand`` against a cloud (N, 3) in the base frame (rows with
         ``points_mask`` False or non-finite values are ignored). ``base_quat`` (w, x, y, z):
         the IMU orientation, for the memory's odometry."""
         t0 = time.perf_counter()
         self._ensure_geometry(held_objects)
         cloud = PointCloudObstacles(np.asarray(points, dtype=float), points_mask)
+        info = ShieldInfo(n_ignored_points=cloud.n_ignored)
         if self.memory is not None:
             cloud = self._remembered(cloud, base_quat)
         q = np.array(joint_pos, dtype=float)
-        info: dict[str, Any] = {}
         u, eta = command.u, command.eta
         w = self.config.wbc
         if self.arm_filter is not None:
@@ -279,7 +279,7 @@ class ShieldedAdapter:
             u = np.asarray(arm.arm_joint_targets, dtype=float)
             eta = float(arm.height_target)
             self.arm_plan = u.copy()
-            info["arm_result"] = arm
+            info.arm_result = arm
         q[12:] = u
         dz = self.odometry.planned_dz(eta)  # what the WBC's height does this step
         # The WBC clips to its envelope anyway; filtering the clipped command makes the
@@ -299,20 +299,17 @@ class ShieldedAdapter:
             base = self.base_filter.filter(self.kin.to_pinocchio(q), nominal, seen, current_velocity=self.velocity)
             base_cmd, omega = base.command[:2], float(base.command[2])
         self.odometry.executed(base_cmd, omega, eta)
-        info["base_result"] = base
-        info["feasible"] = (base is None or base.feasible) and ("arm_result" not in info or info["arm_result"].feasible)
-        info["n_ignored_points"] = cloud.n_ignored
-        info["n_points"] = len(cloud)
-        info["shield_ms"] = (time.perf_counter() - t0) * 1e3
+        info.base_result = base
+        info.n_points = len(cloud)
+        info.shield_ms = (time.perf_counter() - t0) * 1e3
         return WBCCommand(base_cmd, omega, eta, u), info
 
     def adapt(self, observation: Observation, command: Command,
-              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, dict[str, Any]]:
+              privileged: PrivilegedScene | None = None) -> tuple[WBCCommand, ShieldInfo]:
         proposed, inner_info = self.inner.adapt(observation, command, privileged)
         out, info = self.shield(proposed, observation.joint_pos, observation.points, observation.points_mask,
                                 observation.held_objects, observation.base_quat)
-        info["inner"] = inner_info
-        info["proposed"] = proposed
-        if hasattr(self.inner, "executed"):  # e.g. a student's own odometry: what the WBC got
+        info.inner, info.proposed = inner_info, proposed
+        if isinstance(self.inner, TracksExecutedCommand):  # e.g. a student's odometry: what the WBC got
             self.inner.executed(out)
         return out, info

@@ -1,10 +1,19 @@
 """CollisionAwareWBC: an adapter in front of the blind WBC, swappable mid-episode."""
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
 from recal.digit import Command, DigitSimulator, HandIK, Scene, ServoWBC, WBCCommand
-from recal.digit.adapters import CollisionAwareWBC, CommandAdapter
+from recal.digit.adapters import AdapterInfo, CollisionAwareWBC, CommandAdapter
+
+
+@dataclass
+class GainInfo(AdapterInfo):
+    """A user's adapter reports its own fields by subclassing ``AdapterInfo``."""
+
+    gain: float = 1.0
 
 
 class ForwardAdapter:
@@ -23,7 +32,7 @@ class ForwardAdapter:
     def adapt(self, observation, command, privileged):
         self.calls += 1
         blind = self.ik(command)
-        return WBCCommand(self.gain * blind.v, blind.omega, blind.eta, blind.u), {"gain": self.gain}
+        return WBCCommand(self.gain * blind.v, blind.omega, blind.eta, blind.u), GainInfo(gain=self.gain)
 
 
 COMMAND = Command((0.5, 0.0), 0.0, 1.0, (0.3, 0.25, 0.0), (0.3, -0.25, 0.0))
@@ -61,7 +70,8 @@ def test_swap_mid_episode_keeps_the_simulator_state_and_continues():
     sim.step(aware.step(obs, COMMAND, None))
     assert stopper.resets == 1 and stopper.reset_obs is obs     # reset with the current observation
     assert stopper.calls == 1 and first.calls == 50             # the swapped-in adapter acts from this step
-    assert aware.last_info == {"gain": 0.0, "adapter": 1}
+    assert aware.last_info == GainInfo(gain=0.0) and aware.last_swap == 1
+    assert aware.last_info.feasible                             # no filter ran: nothing was infeasible
     assert sim.time == pytest.approx(t + sim.config.control_dt)
     # The base keeps its velocity through the swap (no reset), then the new command brakes it.
     assert sim.state().base_vel[0] > 0.25

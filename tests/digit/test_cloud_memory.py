@@ -6,7 +6,7 @@ import pytest
 
 from recal.digit import Observation, WBCCommand, standing_configuration
 from recal.digit.cloud_memory import CloudMemory, CloudMemoryConfig
-from recal.digit.shield import ShieldConfig, ShieldedAdapter
+from recal.teachers.shield import ShieldConfig, ShieldedAdapter
 from recal.digit.types import HELD_OBJECT_DIM
 
 Q0 = standing_configuration()

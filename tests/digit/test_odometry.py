@@ -38,7 +38,7 @@ def test_motion_reads_the_yaw_change_from_the_imu_and_the_translation_from_the_e
 def test_integrated_motion_follows_the_simulated_base_within_a_few_centimetres():
     """On the servoed reference WBC the odometry is off only by the base servo's own lag."""
     kin = DigitKinematics()
-    from recal.evaluations.episodes import make_episode
+    from recal.evaluations.tasks import make_episode
 
     episode = make_episode("frozen-arm", "easy", 3, kin)
     sim = DigitSimulator(episode.scene, episode.held, config=SimConfig(), seed=3)

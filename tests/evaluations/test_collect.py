@@ -165,25 +165,26 @@ def test_workers_write_their_own_shards_and_a_resume_with_other_workers_skips_do
     assert sorted(e["seed"] for e in again["episodes"]) == [training_seed(4, k) for k in range(3)]
 
 
-def test_students_run_in_the_evaluation_with_the_point_cloud(distilled, monkeypatch):
+def test_students_run_in_the_evaluation_with_the_point_cloud(distilled):
     from recal.evaluations import methods
+    from recal.evaluations.methods import EvalConfig
     from recal.evaluations.runner import run_episode
 
     _, export = distilled
-    monkeypatch.setenv(methods.CHECKPOINT_ENV, str(export.parent))
-    assert methods.checkpoint_path("recal") == export
+    config = EvalConfig(checkpoint_dir=export.parent)
+    assert methods.checkpoint_path("recal", config=config) == export
     assert methods.needs_perception("recal+shield") and not methods.needs_perception("teacher")
-    record = run_episode("reach", "easy", 0, "recal+shield")
+    record = run_episode("reach", "easy", 0, "recal+shield", config=config)
     assert record["method"] == "recal+shield" and record["steps"] > 100
     # the shield filters the arms on the reaches only
     from recal.digit import DigitKinematics
 
     kin = DigitKinematics()
-    arms = {task: methods.make_adapter("recal+shield", task, kin).config.arms is not None
+    arms = {task: methods.make_adapter("recal+shield", task, kin, config).config.arms is not None
             for task in ("reach", "reach-held", "adaptive-arm", "frozen-arm", "carrying")}
     assert arms == {"reach": True, "reach-held": True, "adaptive-arm": False, "frozen-arm": False, "carrying": False}
-    with pytest.raises(ValueError, match="RECAL_CHECKPOINT_DIR"):
-        methods.make_adapter("pointnet", "reach", None)
+    with pytest.raises(ValueError, match="checkpoint-dir"):
+        methods.make_adapter("pointnet", "reach", kin, config)
 
 
 def test_remembered_cloud_data_trains_a_student_that_remembers(data, distilled, tmp_path):
@@ -243,14 +244,15 @@ def test_a_student_keeps_the_cameras_of_its_data_from_collection_to_evaluation(d
     with pytest.raises(ValueError, match="chest_pitch"):
         _sensors_for(str(export), 30.0)
     # the evaluation gives it its cameras, and refuses to give it others
-    monkeypatch.setenv(methods.CHECKPOINT_ENV, str(export.parent))
+    config = methods.EvalConfig(checkpoint_dir=export.parent)
+    tilted = methods.EvalConfig(checkpoint_dir=export.parent, chest_pitch=20.0)
     methods._student_sensors.cache_clear()
-    assert methods.sensors_for("recal").chest_pitch == pytest.approx(20.0)
-    assert methods.sensors_for("blind+shield").chest_pitch == pytest.approx(30.0)
-    assert methods.sensors_for("blind+shield", 20.0).chest_pitch == pytest.approx(20.0)
-    assert methods.sensors_for("teacher", 20.0) is None
+    assert methods.sensors_for("recal", config).chest_pitch == pytest.approx(20.0)
+    assert methods.sensors_for("blind+shield", config).chest_pitch == pytest.approx(30.0)
+    assert methods.sensors_for("blind+shield", tilted).chest_pitch == pytest.approx(20.0)
+    assert methods.sensors_for("teacher", tilted) is None
     with pytest.raises(ValueError, match="chest_pitch"):
-        methods.sensors_for("recal", 30.0)
+        methods.sensors_for("recal", methods.EvalConfig(checkpoint_dir=export.parent, chest_pitch=30.0))
     methods._student_sensors.cache_clear()
 
 

@@ -25,18 +25,18 @@ def test_student_is_a_command_adapter_returning_a_finite_wbc_command(encoder, ma
     adapter.reset(obs)
     out, info = adapter.adapt(obs, make_command(), None)
     assert isinstance(out, WBCCommand) and np.all(np.isfinite(out.as_vector()))
-    assert info["fallback"] is False
+    assert info.fallback is False
 
 
 def test_state_carries_across_adapt_calls_and_reset_clears_it(make_command):
     adapter = small_adapter()
     obs = synthetic_observation(50)
     adapter.reset(obs)
-    first = adapter.adapt(obs, make_command())[1]["raw"]
-    second = adapter.adapt(obs, make_command())[1]["raw"]
+    first = adapter.adapt(obs, make_command())[1].raw
+    second = adapter.adapt(obs, make_command())[1].raw
     assert not np.allclose(first, second, atol=1e-7)
     adapter.reset(obs)
-    np.testing.assert_allclose(adapter.adapt(obs, make_command())[1]["raw"], first, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(adapter.adapt(obs, make_command())[1].raw, first, rtol=1e-6, atol=1e-7)
 
 
 def test_nan_weights_give_the_documented_safe_command(make_command):
@@ -47,7 +47,7 @@ def test_nan_weights_give_the_documented_safe_command(make_command):
     cmd = make_command(vx=0.8)
     adapter.reset(obs)
     out, info = adapter.adapt(obs, cmd)
-    assert info["fallback"] is True and adapter.hidden is None
+    assert info.fallback is True and adapter.hidden is None
     np.testing.assert_array_equal(out.v, [0.0, 0.0])
     assert out.omega == 0.0 and out.eta == pytest.approx(cmd.eta)
     np.testing.assert_allclose(out.u, CommandLimits().clip(np.r_[0, 0, 0, 1, obs.joint_pos[12:20]])[4:])
@@ -60,7 +60,7 @@ def test_nan_fallback_holds_the_last_commanded_height(make_command):
     with torch.no_grad():
         adapter.policy.head.weight.fill_(float("nan"))
     out, info = adapter.adapt(obs, make_command())
-    assert info["fallback"] and out.eta == pytest.approx(good.eta)
+    assert info.fallback and out.eta == pytest.approx(good.eta)
 
 
 def test_outputs_are_clipped_to_the_wbc_ranges(make_command):
@@ -85,11 +85,11 @@ def test_privileged_scene_is_ignored(make_command):
 def test_recal_student_reports_its_attention(make_command):
     obs = synthetic_observation(50)
     _, info = small_adapter(return_attention=True).adapt(obs, make_command())
-    assert info["attention"].shape == (37, 50) and info["sink"].shape == (37,)
-    total = info["attention"].sum(1) + info["sink"]
+    assert info.attention.shape == (37, 50) and info.sink.shape == (37,)
+    total = info.attention.sum(1) + info.sink
     np.testing.assert_allclose(total[obs.query_mask], 1.0, rtol=1e-5)
-    assert np.all(total[~obs.query_mask] == 0) and np.all(info["attention"][:, ~obs.points_mask] == 0)
-    assert "attention" not in small_adapter().adapt(obs, make_command())[1]  # off by default: the fused kernel
+    assert np.all(total[~obs.query_mask] == 0) and np.all(info.attention[:, ~obs.points_mask] == 0)
+    assert small_adapter().adapt(obs, make_command())[1].attention is None  # off by default: the fused kernel
 
 
 def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
@@ -142,8 +142,8 @@ def test_a_memory_student_sees_a_point_out_of_view_carried_by_the_command_the_wb
             _, info = student.adapt(first if k == 0 else empty, make_command(vx=0.8))
             if told:   # a filter stopped the base: the odometry must follow what was executed
                 student.executed(WBCCommand((0.0, 0.0), 0.0, 1.0, base.joint_pos[12:20]))
-        assert info["n_remembered"] == 1 and info["points_mask"].sum() == 1
-        seen[told] = info["points"][info["points_mask"]][0]
+        assert info.n_remembered == 1 and info.points_mask.sum() == 1
+        seen[told] = info.points[info.points_mask][0]
     np.testing.assert_allclose(seen[True][:2], [0.9, 0.2], atol=1e-6)       # stopped: the point stays
     assert abs(seen[False][0] - 0.9) > 0.01                                  # its own command moved it
 
@@ -167,8 +167,8 @@ def test_a_compiled_student_matches_the_eager_one_step_by_step(encoder, runtime,
     rng = np.random.default_rng(4)
     for n in (60, 60, 60, 90, 60):
         obs = synthetic_observation(n, rng)
-        a = eager.adapt(obs, make_command())[1]["raw"]
-        b = compiled.adapt(obs, make_command())[1]["raw"]
+        a = eager.adapt(obs, make_command())[1].raw
+        b = compiled.adapt(obs, make_command())[1].raw
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
     assert not compiled.runtime_step.failed
     assert _compiled_count(compiled) == {"torchscript": 2, "onnx": 1}[runtime]
@@ -186,8 +186,8 @@ def test_a_student_whose_compilation_fails_runs_eagerly(runtime, target, make_co
     compiled.policy.load_state_dict(eager.policy.state_dict())
     obs = synthetic_observation(40)
     with pytest.warns(UserWarning, match="failed"):
-        b = compiled.adapt(obs, make_command())[1]["raw"]
-    np.testing.assert_array_equal(b, eager.adapt(obs, make_command())[1]["raw"])
+        b = compiled.adapt(obs, make_command())[1].raw
+    np.testing.assert_array_equal(b, eager.adapt(obs, make_command())[1].raw)
     assert compiled.runtime_step.failed
 
 
@@ -201,8 +201,8 @@ def test_a_warmed_up_student_has_its_graph_and_starts_the_episode_clean(runtime,
     compiled.warm_up(first, make_command())
     assert _compiled_count(compiled) == 1 and compiled.hidden is None
     eager.reset(first)  # the state warm_up leaves: reset to its observation
-    compiled_raw = compiled.adapt(second, make_command())[1]["raw"]
-    np.testing.assert_allclose(compiled_raw, eager.adapt(second, make_command())[1]["raw"], rtol=1e-5, atol=1e-6)
+    compiled_raw = compiled.adapt(second, make_command())[1].raw
+    np.testing.assert_allclose(compiled_raw, eager.adapt(second, make_command())[1].raw, rtol=1e-5, atol=1e-6)
     assert _compiled_count(compiled) == 1
 
 
@@ -221,22 +221,22 @@ def test_a_student_with_deploy_points_reads_that_many_valid_points_and_replays_a
     adapter.reset(obs)
     infos = [adapter.adapt(obs, make_command())[1] for _ in range(3)]
     for info in infos:
-        assert info["points"].shape == (32, 3) and info["points_mask"].all()
+        assert info.points.shape == (32, 3) and info.points_mask.all()
         rows = {tuple(p) for p in obs.points[obs.points_mask]}
-        assert all(tuple(p) in rows for p in info["points"])
-    assert not np.array_equal(infos[0]["points"], infos[1]["points"])  # a fresh draw per step
+        assert all(tuple(p) in rows for p in info.points)
+    assert not np.array_equal(infos[0].points, infos[1].points)  # a fresh draw per step
     adapter.reset(obs)
     again = adapter.adapt(obs, make_command())[1]
-    np.testing.assert_array_equal(again["points"], infos[0]["points"])
-    np.testing.assert_array_equal(again["raw"], infos[0]["raw"])
+    np.testing.assert_array_equal(again.points, infos[0].points)
+    np.testing.assert_array_equal(again.raw, infos[0].raw)
     # the same network on exactly those points gives the same command
     whole = small_adapter()
     whole.policy.load_state_dict(adapter.policy.state_dict())
-    seen = dataclasses.replace(obs, points=infos[0]["points"], points_mask=infos[0]["points_mask"])
+    seen = dataclasses.replace(obs, points=infos[0].points, points_mask=infos[0].points_mask)
     whole.reset(seen)
-    np.testing.assert_allclose(whole.adapt(seen, make_command())[1]["raw"], infos[0]["raw"], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(whole.adapt(seen, make_command())[1].raw, infos[0].raw, rtol=1e-6, atol=1e-7)
     small = synthetic_observation(20)
-    assert "points" not in small_adapter(points=32).adapt(small, make_command())[1]
+    assert small_adapter(points=32).adapt(small, make_command())[1].points is None
     with pytest.raises(ValueError, match="points"):
         small_adapter(points=0)
 
@@ -287,7 +287,7 @@ def test_the_shipped_student_loads_with_the_dagger_chain_that_made_it(make_comma
         obs = synthetic_observation(1024)
         adapter.reset(obs)
         out, info = adapter.adapt(obs, make_command())
-        assert np.all(np.isfinite(out.as_vector())) and not info["fallback"]
+        assert np.all(np.isfinite(out.as_vector())) and not info.fallback
 
 
 def test_a_previous_input_student_reads_the_hold_command_first_then_what_was_executed(make_command, monkeypatch):
@@ -338,9 +338,9 @@ def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(
         blind = ik(cmd).as_vector()
         for adapter in (plain, scaled):
             adapter.reset(obs)
-        raw = plain.adapt(obs, cmd)[1]["raw"]
+        raw = plain.adapt(obs, cmd)[1].raw
         out, info = scaled.adapt(obs, cmd)
-        np.testing.assert_allclose(info["raw"], raw, rtol=1e-6, atol=1e-7)   # the network's own output
+        np.testing.assert_allclose(info.raw, raw, rtol=1e-6, atol=1e-7)   # the network's own output
         expected = CommandLimits().clip(blind + gain * (raw - blind) if scaled_here else raw)
         if cmd is standing:
             expected[0:3] = 0.0                                               # the still-base rule
@@ -377,7 +377,7 @@ def test_one_compiled_graph_follows_the_number_of_valid_points_and_active_querie
         qmask = np.zeros(37, dtype=bool)
         qmask[:active] = True
         obs = dataclasses.replace(obs, query_mask=qmask)
-        a = eager.adapt(obs, make_command())[1]["raw"]
-        b = compiled.adapt(obs, make_command())[1]["raw"]
+        a = eager.adapt(obs, make_command())[1].raw
+        b = compiled.adapt(obs, make_command())[1].raw
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6, err_msg=f"valid {valid}, active {active}")
     assert _compiled_count(compiled) == 1 and not compiled.runtime_step.failed

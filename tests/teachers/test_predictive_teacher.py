@@ -10,7 +10,7 @@ import pytest
 from recal.digit import Command, DigitKinematics, DigitSimulator, Scene
 from recal.digit.collision import protected_geometry
 from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT, PathFollower
-from recal.evaluations.episodes import _arms_at
+from recal.evaluations.tasks import arms_at_targets
 from recal.evaluations.methods import make_adapter
 from recal.teachers import (AnalyticReachTeacher, LocomotionTeacher, PredictiveLocomotionTeacher,
                             PredictiveTeacherConfig)
@@ -34,7 +34,7 @@ def _extent(kin):
     """(width across the arms, depth front to back) [m] of Digit's protected primitives with
     the hands at LEFT, RIGHT."""
     geo = protected_geometry(None)
-    geo.update(kin.to_pinocchio(_arms_at(kin, LEFT, RIGHT)), jacobians=False)
+    geo.update(kin.to_pinocchio(arms_at_targets(kin, LEFT, RIGHT)), jacobians=False)
     V = geo.vertices[geo.vertex_mask]
     r = np.repeat(geo.radii, geo.vertex_mask.sum(axis=1))
     return float(np.max(V[:, 1] + r) - np.min(V[:, 1] - r)), float(np.max(V[:, 0] + r) - np.min(V[:, 0] - r))
@@ -59,7 +59,7 @@ def _walk(scene: Scene, adapter, steps: int = 1000):
     """Frozen arms, a path follower at 0.5 m/s straight to GOAL. Returns (final pose (x, y, z,
     yaw), any collision, largest |yaw| within 0.3 m of the doorway plane)."""
     sim = DigitSimulator(scene)
-    sim.reset((0.0, 0.0, 1.0, 0.0), _arms_at(adapter.kin, LEFT, RIGHT))
+    sim.reset((0.0, 0.0, 1.0, 0.0), arms_at_targets(adapter.kin, LEFT, RIGHT))
     follower = PathFollower(np.array([[0.0, 0.0], GOAL]), speed=0.5)
     obs = sim.observation()
     adapter.reset(obs)
@@ -115,7 +115,7 @@ def test_predictive_teacher_falls_back_to_the_one_step_teacher(kin):
         command = Command((0.6, 0.0), 0.1, 1.0, NOMINAL_RIGHT + (0.0, 0.0, 0.05 * np.sin(k / 10)), NOMINAL_LEFT)
         a, info = predictive.adapt(obs, command, sim.privileged(result))
         b, _ = one_step.adapt(obs, command, sim.privileged(result))
-        assert info["predictive_result"].fallback and info["predictive_result"].reason.startswith("late:")
+        assert info.predictive_result.fallback and info.predictive_result.reason.startswith("late:")
         np.testing.assert_allclose(a.v, b.v, atol=1e-12)
         assert abs(a.omega - b.omega) < 1e-12
         np.testing.assert_allclose(a.u, b.u, atol=1e-12)

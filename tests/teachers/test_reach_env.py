@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from recal.digit import Command, HeldObjects, Scene, standing_configuration
-from recal.evaluations.episodes import make_episode
+from recal.evaluations.tasks import make_episode
 from recal.teachers.reach_env import (
     ACTION_DIM,
     OBS_DIM,

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from recal.digit import CommandAdapter, DigitKinematics, DigitSimulator
-from recal.evaluations.episodes import make_episode
+from recal.evaluations.tasks import make_episode
 from recal.evaluations.methods import make_adapter
 from recal.teachers.reach_env import ACTION_DIM, ReachEnv, ResidualConfig
 from recal.teachers.rl_reach import RLReachTeacher, build_actor, export_checkpoint
@@ -75,7 +75,7 @@ def test_the_teacher_sees_what_the_environment_trained_it_on(kin):
         np.testing.assert_allclose(teacher.last_observation, env_obs, atol=1e-6)
         result = sim.step(wbc)
         obs = sim.observation()
-        env_obs, _, done, _ = env.step(torch.from_numpy(info["action"].astype(np.float32))[None])
+        env_obs, _, done, _ = env.step(torch.from_numpy(info.action.astype(np.float32))[None])
         env_obs = env_obs["policy"][0].numpy()
         if done[0]:  # the environment moved on to its next episode
             break

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from recal.digit import Observation, WBCCommand, standing_configuration
-from recal.digit.shield import ShieldConfig, ShieldedAdapter
+from recal.digit.adapters import AdapterInfo
 from recal.digit.types import HELD_OBJECT_DIM
+from recal.teachers.shield import ShieldConfig, ShieldedAdapter
 from recal.safety import EndEffectorFilterConfig
 
 Q0 = standing_configuration()
@@ -24,7 +25,7 @@ class Constant:
         self.resets += 1
 
     def adapt(self, observation, command, privileged):
-        return self.cmd, {"inner": True}
+        return self.cmd, AdapterInfo()
 
 
 def wall(x, y=(-0.8, 0.8), z=(-0.9, 0.8), step=0.05):
@@ -48,10 +49,10 @@ def test_command_into_a_wall_is_slowed_and_stops_before_it():
     for _ in range(200):
         obs = observation(cloud - np.float32([travelled, 0.0, 0.0]))
         out, info = shield.adapt(obs, None, None)
-        assert info["feasible"] is True and info["inner"] == {"inner": True}
+        assert info.feasible is True and isinstance(info.inner, AdapterInfo) and info.proposed is shield.inner.cmd
         speeds.append(out.v[0])
-        if info["base_result"] is not None:
-            barriers.append(info["base_result"].min_barrier)
+        if info.base_result is not None:
+            barriers.append(info.base_result.min_barrier)
         # The WBC's lagged velocity (the shield's own tracking model) moves the robot.
         travelled += shield.velocity[0] * 0.02
     assert speeds[0] == pytest.approx(0.8)                       # far away: unchanged
@@ -69,7 +70,7 @@ def test_no_points_passes_the_command_unchanged():
     assert inner.resets == 1
     out, info = shield.adapt(obs, None, None)
     np.testing.assert_array_equal(out.as_vector(), inner.cmd.as_vector())
-    assert info["feasible"] is True and info["base_result"] is None
+    assert info.feasible is True and info.base_result is None
 
 
 def test_far_points_pass_the_command_unchanged():
@@ -78,7 +79,7 @@ def test_far_points_pass_the_command_unchanged():
     shield.reset(obs)
     out, info = shield.adapt(obs, None, None)
     np.testing.assert_allclose(out.as_vector(), shield.inner.cmd.as_vector())
-    assert info["feasible"] is True
+    assert info.feasible is True
 
 
 def test_nan_points_are_ignored():
@@ -93,13 +94,13 @@ def test_nan_points_are_ignored():
     cmd = a.inner.cmd
     out_a, _ = a.shield(cmd, Q0, clean, None, held)
     out_b, info_b = b.shield(cmd, Q0, dirty, None, held)
-    assert info_b["n_ignored_points"] == 7
+    assert info_b.n_ignored_points == 7
     np.testing.assert_allclose(out_a.as_vector(), out_b.as_vector(), atol=1e-9)
     assert out_a.v[0] < cmd.v[0] - 0.1                           # the wall itself does slow it
     masked = np.ones(len(dirty), bool)
     masked[len(clean):] = False                                  # masked-out NaN rows: dropped, not counted
     out_c, info_c = b.shield(cmd, Q0, dirty, masked, held)
-    assert info_c["n_ignored_points"] == 0 and np.isfinite(out_c.as_vector()).all()
+    assert info_c.n_ignored_points == 0 and np.isfinite(out_c.as_vector()).all()
 
 
 def test_boxed_in_is_reported_infeasible_with_a_finite_command():
@@ -109,7 +110,7 @@ def test_boxed_in_is_reported_infeasible_with_a_finite_command():
     obs = observation(ring.astype(np.float32))
     shield.reset(obs)
     out, info = shield.adapt(obs, None, None)
-    assert info["feasible"] is False
+    assert info.feasible is False
     assert np.isfinite(out.as_vector()).all()
 
 
@@ -118,7 +119,7 @@ def test_arm_filter_option_moves_the_arm_targets_and_stays_feasible():
     obs = observation(wall(2.0))
     shield.reset(obs)
     out, info = shield.adapt(obs, None, None)
-    assert "arm_result" in info and info["feasible"] is True
+    assert info.arm_result is not None and info.feasible is True
     np.testing.assert_allclose(out.u, Q0[12:], atol=1e-3)         # targets = current arms: no motion
 
 
@@ -148,12 +149,12 @@ def test_arm_filter_stops_a_crouch_above_a_table_under_the_hands():
         seen = table + np.array([0.0, 0.0, config.start_height - shield.height])
         out, info = shield.adapt(observation(seen.astype(np.float32)), None, None)
         # both filters keep the same clearance: the base has nothing to undo and stands still
-        assert info["feasible"] is True
+        assert info.feasible is True
         np.testing.assert_array_equal(out.v, [0.0, 0.0])
         assert out.omega == 0.0
         heights.append(shield.height)
         # the exact clearance of the arms, hands and boxes at this step's pose and height
-        barriers.append(info["arm_result"].min_barrier)
+        barriers.append(info.arm_result.min_barrier)
         assert out.eta == pytest.approx(shield.height)   # the height sent is the one the WBC reaches
     drop = config.start_height - min(heights)
     assert drop > 0.02                                   # it did crouch toward the table ...
@@ -177,7 +178,7 @@ def test_held_boxes_are_protected_grown_by_the_held_inflation():
 
 
 def test_floor_columns_stand_below_what_is_seen_at_leg_height_only():
-    from recal.digit.shield import FloorColumns
+    from recal.teachers.shield import FloorColumns
 
     columns = FloorColumns(source=(0.3, 1.3), levels=(0.05, 0.15), cell=0.05)
     floor = -1.0                                              # pelvis 1 m above the floor
@@ -206,7 +207,7 @@ def test_a_crate_seen_only_from_above_keeps_the_feet_out_of_it_with_the_columns(
 
     from recal.digit import DigitKinematics
     from recal.digit.collision import protected_geometry
-    from recal.digit.shield import FloorColumns
+    from recal.teachers.shield import FloorColumns
     from recal.safety import PrimitiveObstacles, compute_distances
 
     # a crate 0.4 m high, its front face 0.45 m ahead: only its top is in the cloud (a forward

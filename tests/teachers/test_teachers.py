@@ -10,7 +10,7 @@ from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
 from recal.evaluations.runner import run_episode
 from recal.teachers.blind import Blind
 from recal.teachers.locomotion import LocomotionTeacher, LocomotionTeacherConfig
-from recal.teachers.predictive import PredictiveLocomotionTeacher, PredictiveTeacherConfig
+from recal.teachers.predictive import PredictiveInfo, PredictiveLocomotionTeacher, PredictiveTeacherConfig
 from recal.teachers.reach import AnalyticReachTeacher, ReachTeacherConfig
 
 
@@ -66,7 +66,7 @@ def test_locomotion_teachers_pass_the_command_through_in_free_space(kin, make):
         obs = sim.observation()
     np.testing.assert_array_equal(wbc.v, command.v)
     assert wbc.omega == command.omega
-    assert not getattr(info.get("predictive_result"), "fallback", False)
+    assert not (isinstance(info, PredictiveInfo) and info.predictive_result.fallback)
 
 
 def test_locomotion_teacher_avoids_what_blind_hits_on_hard_scenes(kin):

@@ -1,0 +1,91 @@
+"""The control loop: a ``CollisionAwareWBC`` driving a simulator at the control rate.
+
+One step (DESIGN.md section 3)::
+
+    observation o_t, contacts of the last step
+    c_t   = commands.command(t, base pose)              the upstream command (teleop, planner, skill)
+    c^_t  = controller.step(o_t, c_t, privileged)        the adapter: blind, teacher, student, shield
+    sim.step(c^_t)                                       the blind WBC and the physics
+    o_t+1 = sim.observation()
+
+Evaluation, data collection, the demo, the figures and the benchmarks all run their episodes
+through :func:`run_control_loop`; what they do with a step (metrics, a recorded trace, a
+timing) is theirs. The observation of step t is read once, after step t-1: the sensors draw
+their noise and dropout from the simulator's generator, so a second read would change the
+episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator, Protocol, runtime_checkable
+
+import numpy as np
+
+from .adapters import AdapterInfo, CollisionAwareWBC
+from .types import Command, Observation, PrivilegedScene, WBCCommand
+
+
+@runtime_checkable
+class CommandSource(Protocol):
+    """The upstream command over an episode: ``command(t, base_pose)`` at time t [s] with the
+    measured pelvis pose (x, y, z, yaw) in the world (a path follower steers by it), and
+    ``done()`` once the source has nothing more to ask (the end of its path)."""
+
+    def command(self, t: float, base_pose: np.ndarray) -> Command: ...
+
+    def done(self) -> bool: ...
+
+
+class Simulator(Protocol):
+    """What the loop needs of a simulator (``DigitSimulator``, ``LeggedSimulator``)."""
+
+    def observation(self) -> Observation: ...
+
+    def privileged(self, contacts=None) -> PrivilegedScene: ...
+
+    def contacts(self): ...
+
+    def step(self, command: WBCCommand): ...
+
+    def state(self): ...
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """One control step as the loop ran it.
+
+    observation: what the adapter saw; command: the upstream c_t; wbc_command: the c^_t the
+    WBC tracked; info: the adapter's report; result: the contacts at the end of the step (a
+    ``StepResult``; ``fallen`` on the legged simulator); next_observation: o_t+1."""
+
+    index: int
+    t: float
+    observation: Observation
+    command: Command
+    wbc_command: WBCCommand
+    info: AdapterInfo
+    result: object
+    next_observation: Observation
+
+
+def run_control_loop(sim: Simulator, controller: CollisionAwareWBC, commands: CommandSource,
+                     steps: int) -> Iterator[ControlStep]:
+    """Run up to ``steps`` control steps (of the controller's WBC period), yielding each one.
+
+    ``controller.wbc`` must be the simulator's WBC (the simulator calls it in ``step``). The
+    controller's adapter is reset with the first observation. The loop stops early when
+    ``commands.done()`` after a step, or when the robot fell (a legged WBC's ``result.fallen``).
+    """
+    observation = sim.observation()
+    controller.reset(observation)
+    result = sim.contacts()
+    for k in range(steps):
+        t = k * controller.control_dt
+        command = commands.command(t, sim.state().base_pose)
+        wbc_command = controller.step(observation, command, sim.privileged(result))
+        result = sim.step(wbc_command)
+        seen, observation = observation, sim.observation()
+        yield ControlStep(k, t, seen, command, wbc_command, controller.last_info, result, observation)
+        if commands.done() or getattr(result, "fallen", False):
+            return

@@ -1,0 +1,38 @@
+"""Digit's safety filters, built one way for every teacher and the shield.
+
+A filter protects Digit's primitives (``protected``: names of ``SPEC.collisions``, all of them
+by default) plus the held boxes, grown by ``held_inflation`` [m]. The end-effector filter
+moves the eight arm joints (``ARM_JOINT_NAMES``) toward the two hand targets and keeps the
+arms near the standing posture; ``use_height`` adds the pelvis height as a virtual decision.
+Each filter gets its own :class:`recal.safety.ProtectedGeometry` (a geometry caches the
+configuration it was last updated at, and the two filters update at different ones).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter, EndEffectorFilterConfig
+
+from .collision import ALL_GEOMETRY, protected_geometry
+from .kinematics import DigitKinematics, standing_configuration
+from .spec import ARM_JOINT_NAMES
+
+HANDS = ("left_hand", "right_hand")
+
+
+def base_velocity_filter(kin: DigitKinematics, held: np.ndarray | None, config: BaseFilterConfig,
+                         protected: tuple[str, ...] = ALL_GEOMETRY, held_inflation: float = 0.0) -> BaseVelocityFilter:
+    """The base-velocity CBF filter on Digit's ``protected`` primitives and the held boxes."""
+    geometry = protected_geometry(held, protected, (kin.model, kin.geometry), held_inflation)
+    return BaseVelocityFilter(geometry, config)
+
+
+def end_effector_filter(kin: DigitKinematics, held: np.ndarray | None, config: EndEffectorFilterConfig,
+                        use_height: bool, protected: tuple[str, ...] = ALL_GEOMETRY,
+                        held_inflation: float = 0.0) -> EndEffectorFilter:
+    """The differential-IK filter of Digit's arms (and, with ``use_height``, its pelvis height)
+    toward the hand targets, protecting ``protected`` and the held boxes."""
+    geometry = protected_geometry(held, protected, (kin.model, kin.geometry), held_inflation)
+    return EndEffectorFilter(geometry, list(ARM_JOINT_NAMES), list(HANDS), config=config, use_height=use_height,
+                             posture=standing_configuration()[12:])

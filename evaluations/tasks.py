@@ -1,0 +1,216 @@
+"""The five tasks as objects: what kind of motion, what the command source asks, what counts.
+
+Locomotion (``adaptive-arm``, ``frozen-arm``, ``carrying``): a path follower steers the base
+through a cluttered area; Dev is the planar velocity error; the record says how much of the
+path was covered (``progress``). Reach (``reach``, ``reach-held``): the base is asked to stand
+still while the hands go to goals in furniture; Dev is the hand-to-target distance; the record
+says how far the base drifted (the targets are in the base frame, so the hand error alone would
+not show a base that walked away).
+
+A task makes its episodes (:meth:`Task.episode`, a deterministic function of level and seed)
+and scores one step (:meth:`Task.deviation`); everything that differs between the kinds lives
+here, so nothing else tests a task's name.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from recal.digit import Command, DigitKinematics, HandIK, HeldObjects, Scene, standing_configuration
+from recal.digit.queries import hand_poses
+from recal.digit.wbc import RobotState
+
+from .commands import (
+    CARRY_LEFT,
+    CARRY_RIGHT,
+    NOMINAL_LEFT,
+    NOMINAL_RIGHT,
+    REACH_START_LEFT,
+    REACH_START_RIGHT,
+    FixedHands,
+    PathFollower,
+    ReachTrajectory,
+    SwayingHands,
+    locomotion_command,
+    reach_command,
+)
+from .locomotion_scenes import LEVELS, generate_locomotion_scene
+from .metrics import SAFE_CLEARANCE, locomotion_deviation, reach_deviation
+from .reach_scenes import generate_reach_scene
+
+#: Half-extents of the carried box [m]; its width (y) is set by the hands.
+CARRY_BOX = (0.14, None, 0.12)
+#: Query rows of the two hands (``recal.digit.QUERY_NAMES``): left, right.
+HAND_QUERIES = [5, 8]
+
+
+@dataclass
+class Episode:
+    """One episode: its scene, held objects, start state and upstream command. It is the
+    control loop's ``CommandSource`` (``command(t, base_pose)``, ``done()``)."""
+
+    task: str
+    level: str
+    seed: int
+    scene: Scene
+    held: HeldObjects
+    start_pose: np.ndarray  # (x, y, z, yaw)
+    start_q: np.ndarray  # (20,)
+    duration: float  # [s]
+    command: Callable[[float, np.ndarray], Command]  # (t, base_pose) -> Command
+    done: Callable[[], bool]
+    spec: "Task"
+    progress: Callable[[], float] = lambda: 1.0  # fraction of the reference path covered
+
+
+def arms_at_targets(kin: DigitKinematics, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The standing configuration with the arms where the IK puts the hands at the targets."""
+    ik = HandIK(kin)
+    for _ in range(5):
+        u = ik.solve(np.stack([left, right]))
+    q = standing_configuration()
+    q[12:] = u
+    return q
+
+
+@dataclass(frozen=True)
+class Task(ABC):
+    """One task of the evaluation. ``index`` is its place in the seed of its episodes' draws
+    (so adding a task never changes another's episodes)."""
+
+    name: str
+    index: int
+
+    kind = ""  # "locomotion" or "reach"
+
+    @property
+    def safe_clearance(self) -> float:
+        """Closer than this [m] to an obstacle, a step is "near contact" and has no Dev."""
+        return SAFE_CLEARANCE[self.kind]
+
+    def _rng(self, level: str, seed: int) -> np.random.Generator:
+        return np.random.default_rng([seed, self.index, LEVELS.index(level), 5])
+
+    @abstractmethod
+    def episode(self, level: str, seed: int, kin: DigitKinematics) -> Episode:
+        """The episode of ``level`` and ``seed`` (deterministic)."""
+
+    @abstractmethod
+    def deviation(self, state: RobotState, observation, command: Command) -> float:
+        """Dev of one step: ``state`` and ``observation`` after it, the upstream ``command``."""
+
+    @abstractmethod
+    def outcome(self, episode: Episode, base_drift: float) -> dict:
+        """Record fields of the task beside CF and Dev: ``progress`` and ``base_drift_m``."""
+
+
+@dataclass(frozen=True)
+class LocomotionTask(Task):
+    """Walk a reference path through clutter. ``hands``: "swaying" (adaptive-arm: the hand
+    targets move, the collision layer may move the arms), "fixed" (frozen arms at a random
+    pose) or "carrying" (frozen around a bimanual box)."""
+
+    hands: str = "swaying"
+
+    kind = "locomotion"
+
+    @property
+    def frozen_arms(self) -> bool:
+        """Whether the upstream command keeps the arms where they are."""
+        return self.hands != "swaying"
+
+    def episode(self, level: str, seed: int, kin: DigitKinematics) -> Episode:
+        rng = self._rng(level, seed)
+        loco = generate_locomotion_scene(level, seed, self.name)
+        follower = PathFollower(loco.path, speed=float(rng.uniform(0.5, 0.8)))
+        if self.hands == "swaying":
+            hands = SwayingHands(amplitude=rng.uniform([0.03, 0.02, 0.03], [0.1, 0.08, 0.1]),
+                                 frequency=float(rng.uniform(0.15, 0.4)), phase=float(rng.uniform(0, 2 * np.pi)))
+        elif self.hands == "fixed":
+            spread = rng.uniform(-0.03, 0.05)
+            lift = rng.uniform(-0.02, 0.1)
+            hands = FixedHands(NOMINAL_LEFT + (0.0, spread, lift), NOMINAL_RIGHT + (0.0, -spread, lift))
+        else:
+            hands = FixedHands(CARRY_LEFT, CARRY_RIGHT)
+        left, right = hands(0.0)
+        q0 = arms_at_targets(kin, left, right)
+        held = HeldObjects()
+        if self.hands == "carrying":
+            kin.update(q0)
+            poses = hand_poses(kin)
+            held = held.attach_bimanual((poses["left_hand"], poses["right_hand"]), CARRY_BOX, mass=2.0)
+        frozen = self.frozen_arms
+        d = loco.path[1] - loco.path[0]
+        start = np.array([loco.path[0, 0], loco.path[0, 1], 1.0, np.arctan2(d[1], d[0])])
+        duration = min(30.0, follower.length / follower.speed + 4.0)
+        return Episode(self.name, level, seed, loco.scene, held, start, q0, duration,
+                       lambda t, pose: locomotion_command(follower, hands, pose, t, frozen),
+                       lambda: follower.done, self, lambda: follower.progress / follower.length)
+
+    def deviation(self, state: RobotState, observation, command) -> float:
+        """|v - v_cmd| [m/s]: the measured planar base velocity, in the base frame, against the
+        upstream command."""
+        c, s = np.cos(state.base_pose[3]), np.sin(state.base_pose[3])
+        vx, vy = state.base_vel[:2]
+        return locomotion_deviation((c * vx + s * vy, -s * vx + c * vy), command.v)
+
+    def outcome(self, episode: Episode, base_drift: float) -> dict:
+        return {"progress": float(episode.progress()), "base_drift_m": None}
+
+
+@dataclass(frozen=True)
+class ReachTask(Task):
+    """Stand still and reach goals in a cabinet or shelf; ``held_box``: a box in each hand."""
+
+    held_box: bool = False
+
+    kind = "reach"
+
+    def episode(self, level: str, seed: int, kin: DigitKinematics) -> Episode:
+        rng = self._rng(level, seed)
+        reach = generate_reach_scene(level, seed, held_object=self.held_box, kin=kin)
+        start_targets = np.stack([REACH_START_LEFT, REACH_START_RIGHT])
+        trajectory = ReachTrajectory(start_targets, reach.goals, delay=0.5, duration=float(rng.uniform(2.0, 3.0)))
+        q0 = arms_at_targets(kin, REACH_START_LEFT, REACH_START_RIGHT)
+        duration = trajectory.delay + trajectory.duration + 1.5
+        return Episode(self.name, level, seed, reach.scene, reach.held, np.array([0.0, 0.0, 1.0, 0.0]), q0, duration,
+                       lambda t, pose: reach_command(trajectory, t), lambda: False, self)
+
+    def deviation(self, state: RobotState, observation, command) -> float:
+        """The mean hand-to-target distance [m] of both hands."""
+        return reach_deviation(observation.queries[HAND_QUERIES], np.stack([command.hand_left, command.hand_right]))
+
+    def outcome(self, episode: Episode, base_drift: float) -> dict:
+        return {"progress": None, "base_drift_m": base_drift}
+
+
+#: Every task by name, in the order of the tables (and of their seeds' draws).
+TASKS: dict[str, Task] = {t.name: t for t in (
+    LocomotionTask("adaptive-arm", 0, hands="swaying"),
+    LocomotionTask("frozen-arm", 1, hands="fixed"),
+    LocomotionTask("carrying", 2, hands="carrying"),
+    ReachTask("reach", 3),
+    ReachTask("reach-held", 4, held_box=True),
+)}
+TASK_NAMES = tuple(TASKS)
+LOCOMOTION_TASKS = tuple(n for n, t in TASKS.items() if t.kind == "locomotion")
+REACH_TASKS = tuple(n for n, t in TASKS.items() if t.kind == "reach")
+
+
+def get_task(name: str) -> Task:
+    """The task called ``name``; a ValueError naming the field otherwise."""
+    if name not in TASKS:
+        raise ValueError(f"task: expected one of {TASK_NAMES}, got {name!r}")
+    return TASKS[name]
+
+
+def make_episode(task: str, level: str, seed: int, kin: DigitKinematics | None = None) -> Episode:
+    """The episode of ``task`` at ``level`` and scene ``seed``: a deterministic function of the three."""
+    spec = get_task(task)
+    if level not in LEVELS:
+        raise ValueError(f"level: expected one of {LEVELS}, got {level!r}")
+    return spec.episode(level, seed, kin or DigitKinematics())

@@ -1,0 +1,109 @@
+"""The fixed episodes of the replay test, and how their reference was recorded.
+
+Every method of ``recal eval`` on every task it applies to, at Easy and Hard, scene seed 0,
+servo WBC: 84 episodes. Per episode the reference keeps the record ``recal eval`` writes
+(timing fields dropped) and a trace of every 10th control step: the pelvis pose (x, y, z,
+yaw) and the 20 joint positions after the step. A refactor that changes behaviour changes
+the trace long before it changes a CF.
+
+The reference (``data/replay_reference.json.gz``) was recorded at commit 2536daf, before the
+architecture redesign of issue 37, by ``python tests/evaluations/replay_cases.py OUT`` with
+that commit's code on the path (``_record_old``: its ``runner.play`` wrapped to record the
+trace), with the predictive teacher's wall-clock budget lifted (``budget_ms`` = inf) so that
+the planner never hands over to its fallback because the machine was busy.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REFERENCE = Path(__file__).parent / "data" / "replay_reference.json.gz"
+LEVELS = ("easy", "hard")
+SEED = 0
+TRACE_EVERY = 10
+#: Record fields that measure the machine, not the episode.
+TIMING_FIELDS = ("wall_s",)
+METHODS = ("blind", "teacher", "teacher-mpc", "teacher-rl", "recal", "pointnet", "voxel", "recal+shield",
+           "blind+shield")
+TASKS = ("adaptive-arm", "frozen-arm", "carrying", "reach", "reach-held")
+
+
+def cases() -> list[tuple[str, str, str]]:
+    """(method, task, level) of every replayed episode (teacher-rl is a reach teacher)."""
+    return [(m, t, lv) for m in METHODS for t in TASKS for lv in LEVELS
+            if m != "teacher-rl" or t.startswith("reach")]
+
+
+def case_key(method: str, task: str, level: str) -> str:
+    return f"{method}/{task}/{level}"
+
+
+def clean_record(record: dict) -> dict:
+    """The record without its timing fields, json round-tripped (as the reference is stored)."""
+    return json.loads(json.dumps({k: v for k, v in record.items() if k not in TIMING_FIELDS}))
+
+
+def load_reference() -> dict:
+    with gzip.open(REFERENCE, "rt") as fh:
+        return json.load(fh)
+
+
+def _record_old(method: str, task: str, level: str) -> dict:
+    """One case with the pre-redesign runner (``run_episode`` + its ``play`` generator)."""
+    import recal.evaluations.runner as runner
+
+    trace: list[list[float]] = []
+    original = runner.play
+
+    def play(episode, sim, adapter):
+        for k, item in enumerate(original(episode, sim, adapter)):
+            if k % TRACE_EVERY == 0:
+                trace.append([float(x) for x in np.concatenate([sim.state().base_pose, sim.joint_positions()])])
+            yield item
+
+    runner.play = play
+    try:
+        record = runner.run_episode(task, level, SEED, method)
+    finally:
+        runner.play = original
+    return {"record": clean_record(record), "trace": trace}
+
+
+def replay(method: str, task: str, level: str) -> dict:
+    """One case with the current code: the record ``recal eval`` writes and the trace. The
+    predictive teacher's wall-clock budget is lifted (as it was when the reference was
+    recorded), so the replay does not depend on the machine's load."""
+    import recal.evaluations.runner as runner
+    from recal.evaluations.methods import EvalConfig
+
+    trace: list[list[float]] = []
+
+    def on_step(step, sim):
+        if step.index % TRACE_EVERY == 0:
+            trace.append([float(x) for x in np.concatenate([sim.state().base_pose, sim.joint_positions()])])
+
+    record = runner.run_episode(task, level, SEED, method, config=EvalConfig(planner_budget_ms=float("inf")),
+                                on_step=on_step)
+    return {"record": clean_record(record), "trace": trace}
+
+
+def main(out: str) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    reference = {}
+    for method, task, level in cases():
+        reference[case_key(method, task, level)] = _record_old(method, task, level)
+        print(case_key(method, task, level), reference[case_key(method, task, level)]["record"]["cf"], flush=True)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    with gzip.open(out, "wt") as fh:
+        json.dump(reference, fh)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
