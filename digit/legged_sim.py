@@ -1,10 +1,11 @@
 """The legged simulation mode: the full closed-chain Digit V3 walking under ``LeggedWBC``.
 
 ``LeggedSimulator`` loads the third-party MJCF from the asset folder (``recal.digit.legged``;
-the fast model by default, the one the policy was trained on) and offers the scene API of
-``DigitSimulator``: obstacles from a ``Scene``, held boxes, the contact report by body region,
-egocentric sensing and the observation / privileged views. Unlike the servoed stand-in the
-robot walks for real and can fall; falls are detected and reported.
+the fast model by default, the one the policy was trained on) and is a ``Simulator``
+(:mod:`recal.digit.sim_base`) like ``DigitSimulator``: obstacles from a ``Scene``, held boxes,
+the contact report by body region, egocentric sensing and the observation / privileged views.
+Unlike the servoed stand-in the robot walks for real and can fall; falls are detected and
+reported.
 
 Changes made to the XML when it is loaded, and why:
 
@@ -251,7 +252,7 @@ class LeggedSimulator(Simulator):
         if q is not None:
             raise ValueError("q: the legged simulator starts from the XML's loop-closed standing configuration")
 
-    def _place(self, base_pose: np.ndarray, q: None) -> None:
+    def _place(self, base_pose: np.ndarray, q: np.ndarray | None) -> None:
         self.data.qpos[:] = RESET_QPOS
         self.data.qpos[:2] = base_pose[:2]
         yaw = base_pose[3]
@@ -308,8 +309,10 @@ class LeggedSimulator(Simulator):
     def _contact_region(self, robot_geom: int, position: np.ndarray) -> str:
         """The torso body's contacts below ``TORSO_HIPS_SPLIT`` (base frame) count as "hips"."""
         region = super()._contact_region(robot_geom, position)
-        if region == "torso" and (self.base_rotation().T @ (position - self.data.xpos[self.base_id]))[2] < TORSO_HIPS_SPLIT:
-            return "hips"
+        if region == "torso":
+            height = (self.base_rotation().T @ (position - self.data.xpos[self.base_id]))[2]  # base frame [m]
+            if height < TORSO_HIPS_SPLIT:
+                return "hips"
         return region
 
     def _step_result(self, collisions: tuple[Contact, ...], foot_contacts: tuple[Contact, ...]) -> LeggedStepResult:

@@ -114,7 +114,8 @@ class Simulator(ABC):
 
     @abstractmethod
     def _geom_regions(self) -> np.ndarray:
-        """Index into ``REGIONS`` of each geom that can touch the environment, -1 for the others."""
+        """Index into ``REGIONS`` of each robot or held-object geom that can touch the environment;
+        -1 for the environment's geoms and for robot geoms without contacts."""
 
     @abstractmethod
     def _check_joints(self, q: np.ndarray | None) -> np.ndarray | None:
