@@ -120,7 +120,7 @@ class ArmBarrierRows:
         point_map: A(p) of any point (used where the step has no vertex maps).
     """
 
-    def __init__(self, geometry: ProtectedGeometry, config: "EndEffectorFilterConfig", point_map: PointMap) -> None:
+    def __init__(self, geometry: ProtectedGeometry, config: EndEffectorFilterConfig, point_map: PointMap) -> None:
         self.geometry, self.config, self.point_map = geometry, config, point_map
 
     def compute_qp_inequalities(self, step: ArmStep) -> BarrierRows:
@@ -172,7 +172,7 @@ class FilterConstants:
     read-only otherwise (the arrays are shared by every step)."""
 
     revision: int  # the geometry's revision they were built for
-    config: "EndEffectorFilterConfig"  # the config they were built for
+    config: EndEffectorFilterConfig  # the config they were built for
     protected: np.ndarray  # (G,) bool: primitives with barrier rows
     protected_index: np.ndarray  # their indices
     moves: np.ndarray  # (G, n_arm) 1.0 where the arm joint moves the primitive
