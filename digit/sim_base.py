@@ -149,6 +149,8 @@ class Simulator(ABC):
         self.floor_id = m.geom(FLOOR).id if self.scene.floor else -1
         self.geom_names = [m.geom(i).name or f"{m.body(m.geom_bodyid[i]).name}#{i}" for i in range(m.ngeom)]
         self.geom_region = self._geom_regions()
+        # the region of each geom by name (None: not the robot), as the contact loop reads it
+        self._region_names = [REGIONS[r] if r >= 0 else None for r in self.geom_region.tolist()]
         self._floor_geoms = self._intended_floor_geoms()
         self.sensors = None
         if self.config.sensors is not None:
@@ -210,26 +212,26 @@ class Simulator(ABC):
         Robot self-contacts are not reported; floor contacts of the feet are intended.
         """
         d, m = self.data, self.model
+        region_of = self._region_names
         collisions, feet = [], []
         force = np.zeros(6)
         for i in range(d.ncon):
             con = d.contact[i]
             g1, g2 = con.geom1, con.geom2
-            r1, r2 = self.geom_region[g1] >= 0, self.geom_region[g2] >= 0
-            if r1 == r2:
+            if (region_of[g1] is None) == (region_of[g2] is None):
                 continue  # robot-robot, or neither is the robot
-            robot, other = (g1, g2) if r1 else (g2, g1)
+            robot, other = (g1, g2) if region_of[g1] is not None else (g2, g1)
             mujoco.mj_contactForce(m, d, i, force)
-            region = self._contact_region(robot, con.pos)
+            position = con.pos.copy()
             intended = other == self.floor_id and robot in self._floor_geoms
-            c = Contact(region, self.geom_names[robot], self.geom_names[other], float(np.linalg.norm(force[:3])),
-                        con.pos.copy(), intended)
+            c = Contact(self._contact_region(robot, position), self.geom_names[robot], self.geom_names[other],
+                        float(np.linalg.norm(force[:3])), position, intended)
             (feet if intended else collisions).append(c)
         return self._step_result(tuple(collisions), tuple(feet))
 
     def _contact_region(self, robot_geom: int, position: np.ndarray) -> str:
         """The region a contact at ``position`` [m, world] on ``robot_geom`` counts for."""
-        return REGIONS[self.geom_region[robot_geom]]
+        return self._region_names[robot_geom]
 
     def _step_result(self, collisions: tuple[Contact, ...], foot_contacts: tuple[Contact, ...]) -> StepResult:
         return StepResult(collisions, foot_contacts)
