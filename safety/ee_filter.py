@@ -405,12 +405,13 @@ class EndEffectorFilter:
         return A, smax
 
     def _bounds(self, k: FilterConstants, step: ArmStep):
-        """(lb, ub, umax = max(|lb|, |ub|)) of the step x: the velocity limits, the position
-        limits and the extra sources' bounds intersected; outside a position limit, moving
+        """(lb, ub, umax = max(|lb|, |ub|)) of the step x: the velocity limits (with the extra
+        sources' bounds) and the position limits intersected; outside a position limit, moving
         back in is allowed and moving further out is not (:func:`row_kernel.step_box`)."""
         v = k.velocity_limits.compute_qp_bounds(step)
-        lo, hi = intersected_bounds(v.lower, v.upper, (k.position_limits,) + self._extra_bounds, step)
-        return row_kernel.step_box(lo, hi)
+        lo, hi = intersected_bounds(v.lower, v.upper, self._extra_bounds, step)
+        p = k.position_limits.compute_qp_bounds(step)
+        return row_kernel.step_box(lo, hi, p.lower, p.upper)
 
     def _remainder(self, x: np.ndarray, growth: float = 1.0, pad: float = 0.0, cap: np.ndarray | None = None) -> np.ndarray:
         """E per primitive [m]: ``R/2 (sum of s_i over the arm joints moving it)^2`` with
@@ -534,7 +535,7 @@ class EndEffectorFilter:
             thin = np.minimum(band, 1.5 * self._last_moved + c.lazy_band)
             if np.all(thin.take(idx) > 0.5 * band.take(idx)):
                 thin = band  # hardly thinner: not worth a second solve when it fails
-        step = step._replace(vertex_maps=A, max_displacement=smax)
+        step = ArmStep(q, z, None, A, smax)
         pairs, rows, qp_rows, solved, x, feasible, slack, qp_ms, t_dist = self._solve(k, step, H, g, lb, ub, prims, cloud,
                                                                                       thin, e_rows)
         moved = self._moved(x, A) if A is not None and has_cloud else None  # only the lazy band reads it
@@ -580,7 +581,7 @@ class EndEffectorFilter:
             geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, k.protected, band
         )
         t_dist = time.perf_counter()
-        step = step._replace(pairs=pairs)
+        step = ArmStep(step.q, step.height, pairs, step.vertex_maps, step.max_displacement)
         rows = k.barrier.compute_qp_inequalities(step)
         extra = collected_rows(self._extra_rows, step, self.nx)
         qp_rows = stacked(rows, extra)

@@ -217,16 +217,17 @@ def remainder_bounds(moves, lever, x, growth, pad, cap):
 
 
 @nb.njit(cache=True)
-def step_box(lower, upper):
-    """The per-step box (lb, ub, umax = max(|lb|, |ub|)) from the intersected velocity and
-    position bounds ``lower = max(-v dt, q_min - q)``, ``upper = min(v dt, q_max - q)``: where
-    they cross (outside a position limit), moving back in is allowed and moving further out is
-    not (below the lower limit the step moves back at most v dt; above the upper limit the box
-    is the one displacement back to it)."""
-    n = lower.shape[0]
+def step_box(velocity_lower, velocity_upper, position_lower, position_upper):
+    """The per-step box (lb, ub, umax = max(|lb|, |ub|)) of the velocity bounds ``-v dt <= x
+    <= v dt`` and the position bounds ``q_min - q <= x <= q_max - q`` intersected: where they
+    cross (outside a position limit), moving back in is allowed and moving further out is not
+    (below the lower limit the step moves back at most v dt; above the upper limit the box is
+    the one displacement back to it)."""
+    n = velocity_lower.shape[0]
     lb, ub, umax = np.empty(n), np.empty(n), np.empty(n)
     for i in range(n):
-        lo, hi = lower[i], upper[i]
+        lo = max(velocity_lower[i], position_lower[i])
+        hi = min(velocity_upper[i], position_upper[i])
         lo = min(lo, max(hi, -abs(lo)))
         lo = min(lo, hi)
         lb[i], ub[i], umax[i] = lo, hi, max(abs(lo), abs(hi))
@@ -308,7 +309,7 @@ def warm_up() -> None:
     coal_witnesses(np.zeros((1, 3, 3)), f1, f1)
     qp.warm_up()
     remainder_bounds(np.ones((1, 1)), f1, f1, 1.0, 0.0, f1)
-    step_box(f1, f1)
+    step_box(f1, f1, f1, f1)
     all_finite(f1)
     all_finite(f3)
     tightened(f1, f1, i1, i1)
