@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from recal.digit import WBCCommand
+from recal.digit.adapters import AdapterInfo
 from recal.learning import (ChunkDataset, DAggerCollector, DistillConfig, DistillationTrainer, RecurrentPolicy,
                             ShardWriter, barrier_loss, barrier_record, teacher_rows, unsafe_steps)
 from recal.learning.dataset import INACTIVE_ROW
@@ -51,7 +52,7 @@ def test_the_base_filters_command_meets_its_recorded_rows():
     wall = PrimitiveObstacles([coal.Box(0.2, 4.0, 4.0)], [np.array([0.35, 0.0, 0.0])], ["wall"])
     res = flt.filter(np.zeros(0), [1.0, 0.3, 0.0], wall)
     assert res.rows is not None and len(res.rows.h) > 0
-    G, h = teacher_rows({"base_result": res})
+    G, h = teacher_rows(AdapterInfo(base_result=res))
     record = barrier_record(G, h, cmd(*res.command), 8)
     slack = record[:, 12] - record[:, :12] @ cmd(*res.command)
     assert slack.min() >= -1e-6 and slack.min() < 1e-4      # it brakes onto its binding row, not past it
@@ -127,7 +128,7 @@ class RowTeacher:
     def adapt(self, observation, command, privileged):
         class Result:
             rows = RowTeacher.rows
-        return WBCCommand((0.2, 0.0), 0.0, command.eta, observation.joint_pos[12:20]), {"base_result": Result()}
+        return WBCCommand((0.2, 0.0), 0.0, command.eta, observation.joint_pos[12:20]), AdapterInfo(base_result=Result())
 
 
 def test_the_collector_records_the_teachers_rows_at_its_label(tmp_path, make_command):
