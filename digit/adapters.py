@@ -53,6 +53,10 @@ class AdapterInfo:
 
     base_result: FilterResult | None = None
     arm_result: EndEffectorResult | None = None
+    #: why this step's command came from a fallback path rather than the adapter's own answer
+    #: (``"late: ..."``, ``"qp: ..."`` for a horizon plan; a non-finite network output), None
+    #: when it did not; the evaluation counts them by the word before the colon
+    fallback_reason: str | None = None
 
     @property
     def feasible(self) -> bool:

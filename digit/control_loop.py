@@ -23,7 +23,8 @@ from typing import Iterator, Protocol, runtime_checkable
 import numpy as np
 
 from .adapters import AdapterInfo, CollisionAwareWBC
-from .types import Command, Observation, PrivilegedScene, WBCCommand
+from .sim_base import Simulator, StepResult
+from .types import Command, Observation, WBCCommand
 
 
 @runtime_checkable
@@ -37,27 +38,13 @@ class CommandSource(Protocol):
     def done(self) -> bool: ...
 
 
-class Simulator(Protocol):
-    """What the loop needs of a simulator (``DigitSimulator``, ``LeggedSimulator``)."""
-
-    def observation(self) -> Observation: ...
-
-    def privileged(self, contacts=None) -> PrivilegedScene: ...
-
-    def contacts(self): ...
-
-    def step(self, command: WBCCommand): ...
-
-    def state(self): ...
-
-
 @dataclass(frozen=True)
 class ControlStep:
     """One control step as the loop ran it.
 
     observation: what the adapter saw; command: the upstream c_t; wbc_command: the c^_t the
-    WBC tracked; info: the adapter's report; result: the contacts at the end of the step (a
-    ``StepResult``; ``fallen`` on the legged simulator); next_observation: o_t+1."""
+    WBC tracked; info: the adapter's report; result: the contacts at the end of the step (and
+    whether the robot fell); next_observation: o_t+1."""
 
     index: int
     t: float
@@ -65,7 +52,7 @@ class ControlStep:
     command: Command
     wbc_command: WBCCommand
     info: AdapterInfo
-    result: object
+    result: StepResult
     next_observation: Observation
 
 
@@ -75,7 +62,7 @@ def run_control_loop(sim: Simulator, controller: CollisionAwareWBC, commands: Co
 
     ``controller.wbc`` must be the simulator's WBC (the simulator calls it in ``step``). The
     controller's adapter is reset with the first observation. The loop stops early when
-    ``commands.done()`` after a step, or when the robot fell (a legged WBC's ``result.fallen``).
+    ``commands.done()`` after a step, or when the robot fell (``result.fallen``).
     """
     observation = sim.observation()
     controller.reset(observation)
@@ -87,5 +74,5 @@ def run_control_loop(sim: Simulator, controller: CollisionAwareWBC, commands: Co
         result = sim.step(wbc_command)
         seen, observation = observation, sim.observation()
         yield ControlStep(k, t, seen, command, wbc_command, controller.last_info, result, observation)
-        if commands.done() or getattr(result, "fallen", False):
+        if commands.done() or result.fallen:
             return

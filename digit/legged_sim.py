@@ -126,12 +126,6 @@ class LeggedSimConfig(SimConfig):
 
 
 @dataclass(frozen=True)
-class LeggedStepResult(StepResult):
-    """A ``StepResult`` plus ``fallen``: the fall condition holds at the end of the step."""
-
-    fallen: bool = False
-
-
 def _obstacle_geom(body, o: Obstacle) -> None:
     kind = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
             "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE}[o.kind]
@@ -177,7 +171,7 @@ class LeggedSimulator(Simulator):
     ``reset`` places the robot in the XML's loop-closed standing configuration at (x, y, yaw),
     at rest: the z of ``base_pose`` is ignored (that configuration fixes the base at 1.0 m) and
     ``q`` is not supported (the closed-chain legs have no free choice of joint angles).
-    ``step`` and ``contacts`` return a ``LeggedStepResult``: intended contacts are the feet's and
+    ``step`` and ``contacts`` return a ``StepResult``: intended contacts are the feet's and
     the XML's toe-rod pairs' with the floor, and torso contacts below ``TORSO_HIPS_SPLIT``
     count as "hips".
     """
@@ -315,8 +309,8 @@ class LeggedSimulator(Simulator):
                 return "hips"
         return region
 
-    def _step_result(self, collisions: tuple[Contact, ...], foot_contacts: tuple[Contact, ...]) -> LeggedStepResult:
-        return LeggedStepResult(collisions, foot_contacts, self.fallen())
+    def _step_result(self, collisions: tuple[Contact, ...], foot_contacts: tuple[Contact, ...]) -> StepResult:
+        return StepResult(collisions, foot_contacts, self.fallen())
 
     # ---------------------------------------------------------------- model mismatch
     def full_query_points(self) -> tuple[np.ndarray, np.ndarray]:

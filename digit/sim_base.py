@@ -75,10 +75,12 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class StepResult:
-    """Contacts at the end of a control step: unintended ``collisions`` and intended foot-floor."""
+    """Contacts at the end of a control step: unintended ``collisions`` and intended foot-floor;
+    ``fallen``: the robot fell (only a simulator that can fall, the legged one, sets it)."""
 
     collisions: tuple[Contact, ...]
     foot_contacts: tuple[Contact, ...]
+    fallen: bool = False
 
 
 class Simulator(ABC):

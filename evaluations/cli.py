@@ -42,7 +42,7 @@ def _eval_config(args):
                                rl_teacher=getattr(args, "rl_teacher", None),
                                legged_assets=getattr(args, "legged_assets", None),
                                wbc=getattr(args, "wbc", None), chest_pitch=getattr(args, "chest_pitch", None),
-                               planner_budget_ms=getattr(args, "planner_budget_ms", None))
+                               realtime=getattr(args, "realtime", None) or None)
 
 
 def _add_config_flags(parser, students: bool = True, wbc: bool = True) -> None:
@@ -56,9 +56,10 @@ def _add_config_flags(parser, students: bool = True, wbc: bool = True) -> None:
     parser.add_argument("--rl-teacher", default=None, metavar="CKPT",
                         help="the RL reach teacher's checkpoint (default: $RECAL_RL_TEACHER, else the package's "
                              "teachers/checkpoints/reach_rl.pt)")
-    parser.add_argument("--planner-budget-ms", type=float, default=None, metavar="MS",
-                        help="the predictive teacher's wall-clock budget per step before its one-step fallback "
-                             "takes over (default: 15; inf: results independent of the machine's load)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="run the predictive teacher under its wall-clock budget (15 ms per step, then the "
+                             "one-step filter), as on a robot; by default its work is bounded by its configuration "
+                             "alone, so results do not depend on how busy the machine is")
     if wbc:
         parser.add_argument("--legged-assets", default=None, metavar="DIR",
                             help="the legged WBC's checkpoint and MJCF folder (default: $RECAL_LEGGED_ASSETS)")

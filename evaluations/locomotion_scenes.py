@@ -58,6 +58,10 @@ class LocomotionScene:
     level: str
     seed: int
     offsets: np.ndarray  # the feasible lateral offsets found by the check, per path sample
+    #: whether a collision-free track exists (the feasibility check found one; every scene the
+    #: generator returns is passable, a hand-built blocked scene says False): a correct stop
+    #: in front of an impassable scene is a success, a stop on a passable one is a stall
+    passable: bool = True
 
     @property
     def obstacles(self) -> list[Obstacle]:

@@ -22,7 +22,7 @@ tasks it applies to, and which student checkpoint it loads. The registry :data:`
   ``<checkpoint dir>/<encoder>-s<s>.pt``. The table averages a student's seeds.
 
 Configuration is explicit: an :class:`EvalConfig` (checkpoint folder, student runtime, RL
-teacher, legged-WBC assets, WBC, chest camera) is built once from the command line and handed
+teacher, legged-WBC assets, WBC, chest camera, real-time planning) is built once from the command line and handed
 to every worker with its episodes. The environment variables ``RECAL_CHECKPOINT_DIR``,
 ``RECAL_STUDENT_RUNTIME``, ``RECAL_RL_TEACHER`` and ``RECAL_LEGGED_ASSETS`` are read only by
 :meth:`EvalConfig.from_env`, as the defaults of the flags the CLI does not get.
@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 import json
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -63,9 +63,11 @@ class EvalConfig:
     the RL reach teacher's checkpoint (None: the package's); legged_assets: the folder of the
     legged WBC's third-party checkpoint and MJCF (None: ``digit.legged``'s own default);
     wbc: "servo" or "legged"; chest_pitch [deg down]: the chest camera of the perceiving
-    methods that have no checkpoint of their own (None: the default rig); planner_budget_ms:
-    the predictive teacher's wall-clock budget per step (None: its config's; ``inf`` makes its
-    episodes independent of the machine's load)."""
+    methods that have no checkpoint of their own (None: the default rig); realtime: run the
+    predictive teacher under its wall-clock budget per step (``PredictiveFilterConfig.budget_ms``,
+    the one-step filter taking over when it is spent), as on a robot. Off by default: its work
+    per step is then bounded by its configuration alone (SQP iterations, route candidates), so
+    the same seeds give the same table and the same labels on a quiet or a busy machine."""
 
     checkpoint_dir: Path | None = None
     student_runtime: str = "eager"
@@ -73,7 +75,7 @@ class EvalConfig:
     legged_assets: Path | None = None
     wbc: str = "servo"
     chest_pitch: float | None = None
-    planner_budget_ms: float | None = None
+    realtime: bool = False
 
     def __post_init__(self):
         from recal.learning.student import RUNTIMES
@@ -86,8 +88,6 @@ class EvalConfig:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, Path(value))
-        if self.planner_budget_ms is not None and not self.planner_budget_ms > 0:
-            raise ValueError(f"planner_budget_ms: expected a positive budget, got {self.planner_budget_ms}")
 
     @classmethod
     def from_env(cls, environ: dict | None = None, **given) -> EvalConfig:
@@ -169,9 +169,8 @@ def _teacher_mpc(task, kin, config, checkpoint):
     from recal.teachers.predictive import PredictiveLocomotionTeacher, PredictiveTeacherConfig
 
     teacher_config = PredictiveTeacherConfig()
-    if config.planner_budget_ms is not None:
-        teacher_config = replace(teacher_config, planner=replace(teacher_config.planner_config(),
-                                                                 budget_ms=config.planner_budget_ms))
+    if not config.realtime:  # its work bounded by its configuration, not by the clock
+        teacher_config = replace(teacher_config, planner=replace(teacher_config.planner_config(), budget_ms=None))
     return PredictiveLocomotionTeacher(kin, frozen_arms=task.frozen_arms, config=teacher_config)
 
 

@@ -14,6 +14,15 @@ Definitions (also in the README):
   distance [m] over both hands, to the upstream targets. None if no step was safe.
 - **Progress** (locomotion): the fraction of the reference path covered when the episode
   ends (1.0 = reached the end); a filter that stalls in front of an obstacle scores low.
+- **Success** (the task done, not only no contact): locomotion - collision-free and the path
+  completed (progress at least ``STALL_PROGRESS``), or, in a scene where nothing can pass
+  (``passable`` False: no collision-free track exists), stopped short without contact (a
+  *correct stop*); a stall on a passable path is a failure. Reach - collision-free and every
+  hand within the goal tolerance of its goal at the end (``final_hand_error_m``: the larger
+  of the two hands' distances to their goals). The tolerance is ``REACH_GOAL_TOLERANCE``
+  (5 cm), or, where the goal is tight (the analytic reach teacher, keeping its clearance,
+  ends farther than that), the teacher's own final error plus ``REACH_TEACHER_SLACK``: what
+  can be reached with the clearance kept. ``goal_tolerance_m`` in the record says which.
 - **Contact force by region**: the summed contact force [N] of each body region, averaged over
   the steps in which that region touches something; also its peak and the time in contact.
 """
@@ -31,6 +40,11 @@ SAFE_CLEARANCE = {"locomotion": 0.05, "reach": 0.02}  # [m]: closer is "near con
 #: a locomotion episode that ends short of this fraction of its reference path stopped making
 #: progress (stalled in front of an obstacle, or boxed in): finished runs end above 0.98
 STALL_PROGRESS = 0.95
+#: [m]: a reaching hand this close to its goal at the end has reached it
+REACH_GOAL_TOLERANCE = 0.05
+#: [m]: where the teacher ends farther than the tolerance (a goal it cannot reach with its
+#: clearance kept), a method may end this much farther than the teacher
+REACH_TEACHER_SLACK = 0.01
 #: Regions of the paper's force figure (hands count with arms, feet with legs).
 FORCE_REGIONS = {"torso": "torso", "hips": "hips", "arms": "arms", "hands": "arms", "legs": "legs",
                  "feet": "legs", "held_object": "held_object"}
@@ -92,6 +106,36 @@ def reach_deviation(hands: np.ndarray, targets: np.ndarray) -> float:
 
 
 assert set(FORCE_REGIONS) == set(REGIONS)
+
+
+def final_hand_error(hands: np.ndarray, goals: np.ndarray) -> float:
+    """The larger distance [m] of the two hands (2, 3) to their goals (2, 3) (base frame)."""
+    return float(np.max(np.linalg.norm(np.asarray(hands) - np.asarray(goals), axis=1)))
+
+
+def goal_tolerance(teacher_final_error: float | None) -> float:
+    """The reach goal tolerance [m] of an episode whose analytic teacher ended
+    ``teacher_final_error`` [m] from the goal (None: unknown, the plain tolerance)."""
+    if teacher_final_error is None:
+        return REACH_GOAL_TOLERANCE
+    return max(REACH_GOAL_TOLERANCE, float(teacher_final_error) + REACH_TEACHER_SLACK)
+
+
+def reach_success(record: dict, tolerance: float = REACH_GOAL_TOLERANCE) -> bool:
+    """Collision-free and every hand within ``tolerance`` [m] of its goal at the end."""
+    return bool(record["cf"]) and record["final_hand_error_m"] <= tolerance
+
+
+def correct_stop(record: dict) -> bool:
+    """A locomotion episode in a scene nothing can pass that stopped short without contact."""
+    return not record.get("passable", True) and bool(record["cf"]) and stalled(record)
+
+
+def locomotion_success(record: dict) -> bool:
+    """Collision-free and the path completed, or a correct stop in front of an impassable scene."""
+    if not record["cf"]:
+        return False
+    return not stalled(record) if record.get("passable", True) else correct_stop(record)
 
 
 def stalled(record: dict) -> bool:

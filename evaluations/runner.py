@@ -25,7 +25,7 @@ from recal.safety.distances import compute_distances
 from .locomotion_scenes import LEVELS
 from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, is_student, make_adapter, parse_method,
                       sensors_for, student_provenance)
-from .metrics import EpisodeMetrics
+from .metrics import EpisodeMetrics, correct_stop, goal_tolerance
 from .tasks import TASK_NAMES, Episode, make_episode
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
@@ -91,11 +91,17 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     start = sim.state().base_pose[:2].copy()
     drift = 0.0
     t0 = time.perf_counter()
+    last = None
+    fallbacks: dict[str, int] = {}
     for step in play(episode, sim, adapter):
+        last = step
+        if step.info.fallback_reason:
+            kind = step.info.fallback_reason.partition(":")[0]
+            fallbacks[kind] = fallbacks.get(kind, 0) + 1
         state = sim.state()
         drift = max(drift, float(np.hypot(*(state.base_pose[:2] - start))))
         metrics.add(step.result, monitor(), spec.deviation(state, step.next_observation, step.command))
-        fell = bool(getattr(step.result, "fallen", False))
+        fell = step.result.fallen
         if fell:
             metrics.collided = True
         if on_step is not None:
@@ -105,11 +111,27 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
         record["chest_pitch"] = config.chest_pitch
     record.update(metrics.record())
     record["fell"] = fell
-    record.update(spec.outcome(episode, drift))
+    record["fallbacks"] = fallbacks  # steps whose command came from a fallback path, by reason
+    record.update(spec.outcome(episode, sim.observation() if last is None else last.next_observation, drift))
+    tolerance = None
+    if spec.kind == "reach":
+        own = method == "teacher" and config.wbc == "servo"  # the reference is this very run
+        tolerance = goal_tolerance(record["final_hand_error_m"] if own else teacher_final_error(task, level, seed))
+        record["goal_tolerance_m"] = tolerance
+    record["success"] = int(spec.success(record, tolerance))
+    record["correct_stop"] = correct_stop(record) if spec.kind == "locomotion" else None
     record["wall_s"] = time.perf_counter() - t0
     if is_student(method):
         record["student"] = student_provenance(method, config)
     return record
+
+
+@functools.lru_cache(maxsize=256)
+def teacher_final_error(task: str, level: str, seed: int) -> float:
+    """How close [m] the analytic reach teacher's hands end to their goals in this episode
+    (servo WBC): what can be reached with its clearance kept, the reference of the reach goal
+    tolerance (``metrics.goal_tolerance``). Played once per episode and process."""
+    return run_episode(task, level, seed, "teacher")["final_hand_error_m"]
 
 
 def _job_key(job, config: EvalConfig) -> str:

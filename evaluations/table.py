@@ -1,6 +1,8 @@
-"""The results table, laid out like Table I of the paper: rows level x method, columns
-task x {CF, Dev}. Cells give the mean over episodes; Dev is the mean of the per-episode
-Dev over episodes that had any safe step.
+"""The results table, laid out like Table I of the paper with success first: rows level x
+method, columns task x {Success, CF, Dev}. Cells give the mean over episodes; Dev is the mean
+of the per-episode Dev over episodes that had any safe step. Success (``metrics``) counts the
+task done: the path completed (or a correct stop where nothing can pass), the hands at their
+goals; records written before it existed show "-".
 
 A student evaluated at several training seeds (methods ``recal@0``, ``recal@1``, ...) is one
 row, ``recal (3 seeds)``: CF is the mean over seeds of each seed's CF, +- the standard
@@ -103,12 +105,18 @@ def cell_statistics(records: list[dict]) -> dict:
     out = {}
     for key, rs in groups.items():
         cf = np.array([r["cf"] for r in rs], dtype=float)
+        success = [r["success"] for r in rs if r.get("success") is not None]
+        final = [r["final_hand_error_m"] for r in rs if r.get("final_hand_error_m") is not None]
         devs = [r["dev"] for r in rs if r["dev"] is not None]
         drift = [r["base_drift_m"] for r in rs if r.get("base_drift_m") is not None]
         out[key] = {
             "drift": float(np.mean(drift)) if drift else None,
             "drift_max": float(np.max(drift)) if drift else None,
             "cf": float(cf.mean()),
+            # success only where every record has it (a mix of old and new records is not a rate)
+            "success": float(np.mean(success)) if success and len(success) == len(rs) else None,
+            "final_error": float(np.median(final)) if final else None,
+            "correct_stops": sum(bool(r.get("correct_stop")) for r in rs),
             "cf_se": float(cf.std(ddof=1) / np.sqrt(len(cf))) if len(cf) > 1 else 0.0,
             "dev": float(np.mean(devs)) if devs else None,
             "n": len(rs),
@@ -128,12 +136,19 @@ def method_rows(methods: list[str]) -> dict[str, list[str]]:
 def merge_seeds(cells: list[dict]) -> dict:
     """One cell from the same cell of several training seeds: CF mean and spread over seeds."""
     if len(cells) == 1:
-        return dict(cells[0], cf_seed_std=None)
+        return dict(cells[0], cf_seed_std=None, success_seed_std=None)
     cf = np.array([c["cf"] for c in cells])
+    success = [c["success"] for c in cells]
+    has_success = all(x is not None for x in success)
+    finals = [c["final_error"] for c in cells if c.get("final_error") is not None]
     devs = [c["dev"] for c in cells if c["dev"] is not None]
     drift = [c["drift"] for c in cells if c.get("drift") is not None]
     drift_max = [c["drift_max"] for c in cells if c.get("drift_max") is not None]
     return {"cf": float(cf.mean()), "cf_seed_std": float(cf.std(ddof=1)), "dev": float(np.mean(devs)) if devs else None,
+            "success": float(np.mean(success)) if has_success else None,
+            "success_seed_std": float(np.std(success, ddof=1)) if has_success else None,
+            "final_error": float(np.mean(finals)) if finals else None,
+            "correct_stops": sum(c.get("correct_stops", 0) for c in cells),
             "drift": float(np.mean(drift)) if drift else None, "drift_max": max(drift_max) if drift_max else None,
             "n": sum(c["n"] for c in cells), "stalled": sum(c["stalled"] for c in cells), "seeds": len(cells)}
 
@@ -169,18 +184,23 @@ def format_table(records: list[dict], command: str | None = None) -> str:
     if command:
         lines.append(f"`{command}`")
         lines.append("")
-    header = "| Level | Method | " + " | ".join(f"{TASK_TITLES[t]} CF | Dev" for t in tasks) + " |"
+    header = "| Level | Method | " + " | ".join(f"{TASK_TITLES[t]} Success | CF | Dev" for t in tasks) + " |"
     lines.append(header)
-    lines.append("|" + "---|" * (2 + 2 * len(tasks)))
+    lines.append("|" + "---|" * (2 + 3 * len(tasks)))
+
+    def rate(value, spread):
+        return "-" if value is None else f"{value:.2f}" + ("" if spread is None else f" ± {spread:.2f}")
+
     for level in levels:
         for label, members in rows.items():
             cells = []
             for t in tasks:
                 s = cell(t, level, members)
                 if s is None:
-                    cells += ["-", "-"]
+                    cells += ["-", "-", "-"]
                     continue
-                cells.append(f"{s['cf']:.2f}" + ("" if s["cf_seed_std"] is None else f" ± {s['cf_seed_std']:.2f}"))
+                cells.append(rate(s["success"], s["success_seed_std"]))
+                cells.append(rate(s["cf"], s["cf_seed_std"]))
                 cells.append("-" if s["dev"] is None else f"{s['dev']:.3f}")
             lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
     n = sorted({s["n"] for s in stats.values()})
@@ -190,8 +210,11 @@ def format_table(records: list[dict], command: str | None = None) -> str:
                           "collision-free"}
     falls = {m: sum(bool(r.get("fell")) for r in records if r["method"] == m) for m in methods}
     lines.append("")
-    lines.append(f"Episodes per cell: {', '.join(map(str, n))}. CF: collision-free success; Dev: planar velocity "
-                 "error [m/s] (locomotion) or hand-to-target distance [m] (reach), over safe steps only "
+    lines.append(f"Episodes per cell: {', '.join(map(str, n))}. Success: the task done - collision-free and the "
+                 f"path completed (at least {STALL_PROGRESS:.0%} of it, or a correct stop where nothing can pass), "
+                 "or collision-free with both hands within the goal tolerance at the end (5 cm, or the analytic "
+                 "teacher's own final error + 1 cm where the goal is tight). CF: collision-free; Dev: planar "
+                 "velocity error [m/s] (locomotion) or hand-to-target distance [m] (reach), over safe steps only "
                  "(no contact, clearance above 0.05 m in locomotion, 0.02 m in reach). WBC: "
                  + "; ".join(wbc_text[w] for w in wbcs) + ".")
     if any(len(ms) > 1 for ms in rows.values()):
@@ -203,14 +226,28 @@ def format_table(records: list[dict], command: str | None = None) -> str:
     loco = [t for t in tasks if any(r.get("progress") is not None for r in records if r["task"] == t)]
     if loco:
         lines.append("")
-        lines.append(f"Stalled locomotion episodes (ended short of {STALL_PROGRESS:.0%} of the path), of each cell's:")
+        lines.append(f"Stalled locomotion episodes (ended short of {STALL_PROGRESS:.0%} of the path), of each cell's; "
+                     "in brackets the correct stops among them (a scene nothing can pass, no contact):")
         lines.append("")
         lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in loco) + " |")
         lines.append("|" + "---|" * (2 + len(loco)))
         for level in levels:
             for label, members in rows.items():
-                cells = [("-" if (s := cell(t, level, members)) is None else f"{s['stalled']}/{s['n']}")
-                         for t in loco]
+                cells = [("-" if (s := cell(t, level, members)) is None else f"{s['stalled']}/{s['n']}"
+                          + (f" ({s['correct_stops']} correct)" if s.get("correct_stops") else "")) for t in loco]
+                lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
+    finals = [t for t in tasks if any(r.get("final_hand_error_m") is not None for r in records if r["task"] == t)]
+    if finals:
+        lines.append("")
+        lines.append("Final hand error in the reach tasks: the median over episodes of the larger distance [m] "
+                     "of the two hands to their goals at the end:")
+        lines.append("")
+        lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in finals) + " |")
+        lines.append("|" + "---|" * (2 + len(finals)))
+        for level in levels:
+            for label, members in rows.items():
+                cells = [("-" if (s := cell(t, level, members)) is None or s["final_error"] is None
+                          else f"{s['final_error']:.3f}") for t in finals]
                 lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
     reach = [t for t in tasks if any(r.get("base_drift_m") is not None for r in records if r["task"] == t)]
     if reach:

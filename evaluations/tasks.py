@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from recal.digit import Command, DigitKinematics, HandIK, HeldObjects, Scene, standing_configuration
+from recal.digit import Command, DigitKinematics, HandIK, HeldObjects, Observation, Scene, standing_configuration
 from recal.digit.queries import hand_poses
 from recal.digit.wbc import RobotState
 
@@ -39,7 +39,8 @@ from .commands import (
     reach_command,
 )
 from .locomotion_scenes import LEVELS, generate_locomotion_scene
-from .metrics import SAFE_CLEARANCE, locomotion_deviation, reach_deviation
+from .metrics import (REACH_GOAL_TOLERANCE, SAFE_CLEARANCE, final_hand_error, locomotion_deviation, locomotion_success,
+                      reach_deviation, reach_success)
 from .reach_scenes import generate_reach_scene
 
 #: Half-extents of the carried box [m]; its width (y) is set by the hands.
@@ -65,6 +66,8 @@ class Episode:
     done: Callable[[], bool]
     spec: "Task"
     progress: Callable[[], float] = lambda: 1.0  # fraction of the reference path covered
+    goals: np.ndarray | None = None  # reach: (2, 3) left, right hand goals in the base frame
+    passable: bool = True  # locomotion: a collision-free track exists (the generator's check)
 
 
 def arms_at_targets(kin: DigitKinematics, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -104,8 +107,14 @@ class Task(ABC):
         """Dev of one step: ``state`` and ``observation`` after it, the upstream ``command``."""
 
     @abstractmethod
-    def outcome(self, episode: Episode, base_drift: float) -> dict:
-        """Record fields of the task beside CF and Dev: ``progress`` and ``base_drift_m``."""
+    def outcome(self, episode: Episode, final: Observation, base_drift: float) -> dict:
+        """Record fields of the task beside CF and Dev, from the episode and its last
+        observation: ``progress``, ``passable`` (locomotion), ``final_hand_error_m`` and
+        ``base_drift_m`` (reach)."""
+
+    @abstractmethod
+    def success(self, record: dict, goal_tolerance: float | None = None) -> bool:
+        """Whether the episode of ``record`` did its task (see :mod:`.metrics`)."""
 
 
 @dataclass(frozen=True)
@@ -149,7 +158,8 @@ class LocomotionTask(Task):
         duration = min(30.0, follower.length / follower.speed + 4.0)
         return Episode(self.name, level, seed, loco.scene, held, start, q0, duration,
                        lambda t, pose: locomotion_command(follower, hands, pose, t, frozen),
-                       lambda: follower.done, self, lambda: follower.progress / follower.length)
+                       lambda: follower.done, self, lambda: follower.progress / follower.length,
+                       passable=loco.passable)
 
     def deviation(self, state: RobotState, observation, command) -> float:
         """|v - v_cmd| [m/s]: the measured planar base velocity, in the base frame, against the
@@ -158,8 +168,11 @@ class LocomotionTask(Task):
         vx, vy = state.base_vel[:2]
         return locomotion_deviation((c * vx + s * vy, -s * vx + c * vy), command.v)
 
-    def outcome(self, episode: Episode, base_drift: float) -> dict:
-        return {"progress": float(episode.progress()), "base_drift_m": None}
+    def outcome(self, episode: Episode, final: Observation, base_drift: float) -> dict:
+        return {"progress": float(episode.progress()), "passable": bool(episode.passable), "base_drift_m": None}
+
+    def success(self, record: dict, goal_tolerance: float | None = None) -> bool:
+        return locomotion_success(record)
 
 
 @dataclass(frozen=True)
@@ -178,14 +191,19 @@ class ReachTask(Task):
         q0 = arms_at_targets(kin, REACH_START_LEFT, REACH_START_RIGHT)
         duration = trajectory.delay + trajectory.duration + 1.5
         return Episode(self.name, level, seed, reach.scene, reach.held, np.array([0.0, 0.0, 1.0, 0.0]), q0, duration,
-                       lambda t, pose: reach_command(trajectory, t), lambda: False, self)
+                       lambda t, pose: reach_command(trajectory, t), lambda: False, self,
+                       goals=np.asarray(reach.goals, dtype=float))
 
     def deviation(self, state: RobotState, observation, command) -> float:
         """The mean hand-to-target distance [m] of both hands."""
         return reach_deviation(observation.queries[HAND_QUERIES], np.stack([command.hand_left, command.hand_right]))
 
-    def outcome(self, episode: Episode, base_drift: float) -> dict:
-        return {"progress": None, "base_drift_m": base_drift}
+    def outcome(self, episode: Episode, final: Observation, base_drift: float) -> dict:
+        return {"progress": None, "base_drift_m": base_drift,
+                "final_hand_error_m": final_hand_error(final.queries[HAND_QUERIES], episode.goals)}
+
+    def success(self, record: dict, goal_tolerance: float | None = None) -> bool:
+        return reach_success(record, REACH_GOAL_TOLERANCE if goal_tolerance is None else goal_tolerance)
 
 
 #: Every task by name, in the order of the tables (and of their seeds' draws).

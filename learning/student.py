@@ -238,7 +238,7 @@ class StudentAdapter:
         raw = out[0].numpy().astype(np.float64)  # numpy from here: a torch op costs several numpy ones
         info.raw = raw
         if not np.isfinite(raw).all() or not all(np.isfinite(h.numpy()).all() for h in hidden):
-            info.fallback = True
+            info.fallback, info.fallback_reason = True, "non-finite: the network's output or state"
             self.hidden = None
             return self.safe_command(observation, command), info
         self.hidden = hidden

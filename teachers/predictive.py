@@ -85,4 +85,5 @@ class PredictiveLocomotionTeacher(LocomotionTeacher):
                                         fallback_nominal=fallback)
         info.base_result = result.base
         info.predictive_result = result
+        info.fallback_reason = result.reason if result.fallback else None
         return result.command

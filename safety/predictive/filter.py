@@ -204,6 +204,8 @@ class PredictiveBaseFilter:
         return _Plan(U.reshape(N, 3), poses, route, min_barrier, iterations, n_rows, max_slack)
 
     def _check_time(self, t0: float, stage: str) -> None:
+        if self.config.budget_ms is None:
+            return
         ms = (time.perf_counter() - t0) * 1e3
         if ms > self.config.budget_ms:
             raise _Late(f"late: {ms:.1f} ms > {self.config.budget_ms:.1f} ms budget ({stage})")

@@ -76,7 +76,7 @@ def _record_old(method: str, task: str, level: str) -> dict:
 
 def replay(method: str, task: str, level: str) -> dict:
     """One case with the current code: the record ``recal eval`` writes and the trace. The
-    predictive teacher's wall-clock budget is lifted (as it was when the reference was
+    predictive teacher plans without its wall-clock budget (as when the reference was
     recorded), so the replay does not depend on the machine's load."""
     import recal.evaluations.runner as runner
     from recal.evaluations.methods import EvalConfig
@@ -87,8 +87,7 @@ def replay(method: str, task: str, level: str) -> dict:
         if step.index % TRACE_EVERY == 0:
             trace.append([float(x) for x in np.concatenate([sim.state().base_pose, sim.joint_positions()])])
 
-    record = runner.run_episode(task, level, SEED, method, config=EvalConfig(planner_budget_ms=float("inf")),
-                                on_step=on_step)
+    record = runner.run_episode(task, level, SEED, method, config=EvalConfig(realtime=False), on_step=on_step)
     return {"record": clean_record(record), "trace": trace}
 
 

@@ -64,6 +64,7 @@ def _differences(got, want, path=""):
 @pytest.mark.parametrize("case", cases(), ids=lambda c: case_key(*c))
 def test_an_episode_replays_as_recorded(case, replays, reference):
     got, want = replays[case_key(*case)], reference[case_key(*case)]
-    assert not _differences(got["record"], want["record"])
+    # the fields recorded then (a record may have gained fields since: success, final hand error)
+    assert not _differences({k: got["record"].get(k) for k in want["record"]}, want["record"])
     assert len(got["trace"]) == len(want["trace"])
     np.testing.assert_allclose(np.array(got["trace"]), np.array(want["trace"]), rtol=0, atol=TRACE_TOLERANCE)
