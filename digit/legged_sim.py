@@ -125,7 +125,6 @@ class LeggedSimConfig(SimConfig):
     held_gravcomp: bool = True
 
 
-@dataclass(frozen=True)
 def _obstacle_geom(body, o: Obstacle) -> None:
     kind = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
             "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE}[o.kind]
