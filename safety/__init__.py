@@ -5,6 +5,9 @@ One control step: :class:`ProtectedGeometry` (the robot's convex primitives at q
 (base frame) -> :func:`barrier_rows` (discrete-time CBF rows, linear in the decision) -> a QP
 (:func:`solve_qp`, DAQP by default) in :class:`BaseVelocityFilter` (planar base velocity) or
 :class:`EndEffectorFilter` (differential IK of the hands) -> a :class:`FilterResult`.
+Each filter assembles its QP from row and bound sources (:mod:`recal.safety.rows`: a
+:class:`RowSource` emits a :class:`Constraint` ``G x <= h``, a :class:`BoundSource` emits
+:class:`Bounds`); a new constraint is a small class passed as one of the filter's ``sources``.
 :class:`PredictiveBaseFilter` plans the base command over a horizon (CasADi SQP) and keeps the
 one-step filter as its first-step check and fallback.
 :func:`check_barrier_trajectory` verifies a recorded trajectory in your own tests.
@@ -19,6 +22,7 @@ from .obstacles import PointCloudObstacles, PrimitiveObstacles
 from .predictive import PredictiveBaseFilter, PredictiveFilterConfig, PredictiveResult
 from .qp import QPSolution, solve_qp
 from .result import EndEffectorResult, FilterResult
+from .rows import BoundSource, Bounds, Constraint, RowSource
 from .verification import BarrierReport, barrier_history, check_barrier_trajectory, worst_violation
 
 __all__ = [
@@ -26,7 +30,10 @@ __all__ = [
     "BarrierRows",
     "BaseFilterConfig",
     "BaseVelocityFilter",
+    "BoundSource",
+    "Bounds",
     "CLOUD",
+    "Constraint",
     "EndEffectorFilter",
     "EndEffectorFilterConfig",
     "EndEffectorResult",
@@ -39,6 +46,7 @@ __all__ = [
     "PrimitiveObstacles",
     "ProtectedGeometry",
     "QPSolution",
+    "RowSource",
     "barrier_gradient",
     "barrier_history",
     "barrier_rows",

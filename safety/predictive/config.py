@@ -37,9 +37,12 @@ class PredictiveFilterConfig:
     dense_nodes: int = 5  # rows on every node up to this one, then on every other node (and the last)
     rows_per_node: int = 16
     pairs_per_obstacle: int = 6  # per node: the primitives nearest to each obstacle
-    budget_ms: float = 15.0  # past this the one-step filter takes over
+    # [ms] of wall-clock time per call, past which the one-step filter takes over (a robot's
+    # control loop); None: no clock, the work per call is bounded by this configuration alone
+    # (sqp_iterations, the route candidates), so the answer does not depend on the machine's load
+    budget_ms: float | None = 15.0
     solver: str = "daqp"  # CasADi conic plugin
-    # route selection (see module docstring)
+    # route selection (see recal.safety.predictive.routes)
     route: bool = True
     route_margin: float = 0.005  # [m] above d_min for a reference pose to count as clear
     lateral_offsets: tuple[float, ...] = (0.15, 0.3, 0.5, 0.75, 1.0, 1.3, 1.6)  # [m], both sides
