@@ -138,6 +138,17 @@ def locomotion_success(record: dict) -> bool:
     return not stalled(record) if record.get("passable", True) else correct_stop(record)
 
 
+def recorded_success(record: dict) -> int | None:
+    """A record's success: as recorded, or, for a locomotion record written before success
+    was (it has CF and progress, and every generated scene is passable), derived from those;
+    None for an older reach record (its final hand error was not recorded)."""
+    if record.get("success") is not None:
+        return int(record["success"])
+    if record.get("progress") is not None:
+        return int(locomotion_success(record))
+    return None
+
+
 def stalled(record: dict) -> bool:
     """Whether a locomotion episode record ended with progress below ``STALL_PROGRESS`` (False
     for reach episodes, which have no path)."""

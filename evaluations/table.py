@@ -2,7 +2,8 @@
 method, columns task x {Success, CF, Dev}. Cells give the mean over episodes; Dev is the mean
 of the per-episode Dev over episodes that had any safe step. Success (``metrics``) counts the
 task done: the path completed (or a correct stop where nothing can pass), the hands at their
-goals; records written before it existed show "-".
+goals; a locomotion record written before it existed has it derived from its CF and progress,
+an older reach record shows "-".
 
 A student evaluated at several training seeds (methods ``recal@0``, ``recal@1``, ...) is one
 row, ``recal (3 seeds)``: CF is the mean over seeds of each seed's CF, +- the standard
@@ -19,7 +20,7 @@ import numpy as np
 
 from .tasks import TASKS
 from .locomotion_scenes import LEVELS
-from .metrics import STALL_PROGRESS, stalled
+from .metrics import STALL_PROGRESS, recorded_success, stalled
 
 TASK_TITLES = {"adaptive-arm": "Adaptive-arm loco.", "frozen-arm": "Frozen-arm loco.", "carrying": "Object carrying",
                "reach": "Stationary reach", "reach-held": "Reach w/ held obj."}
@@ -105,7 +106,7 @@ def cell_statistics(records: list[dict]) -> dict:
     out = {}
     for key, rs in groups.items():
         cf = np.array([r["cf"] for r in rs], dtype=float)
-        success = [r["success"] for r in rs if r.get("success") is not None]
+        success = [x for x in map(recorded_success, rs) if x is not None]
         final = [r["final_hand_error_m"] for r in rs if r.get("final_hand_error_m") is not None]
         devs = [r["dev"] for r in rs if r["dev"] is not None]
         drift = [r["base_drift_m"] for r in rs if r.get("base_drift_m") is not None]

@@ -78,8 +78,10 @@ def test_a_students_training_seeds_share_one_row_with_their_spread_and_teachers(
                  "progress": 1.0} for s in range(4)]
     table = format_table(records)
     spread = np.std([1.0, 0.5, 0.25], ddof=1)
-    assert f"| Hard | recal (3 seeds) | - | {np.mean([1.0, 0.5, 0.25]):.2f} ± {spread:.2f} |" in table
-    assert "| Hard | teacher | - | 1.00 |" in table
+    # records from before success: a locomotion one's is derived (CF, and the path completed)
+    mean = f"{np.mean([1.0, 0.5, 0.25]):.2f} ± {spread:.2f}"
+    assert f"| Hard | recal (3 seeds) | {mean} | {mean} |" in table
+    assert "| Hard | teacher | 1.00 | 1.00 |" in table
     assert "recal@1: `recal-s1.pt` (training seed 1), labelled by LocomotionTeacher" in table
     assert "| Hard | recal (3 seeds) | 0/12 |" in table
 

@@ -73,8 +73,8 @@ def test_recal_table_writes_merged_results_and_table(tmp_path, capsys):
     assert table.startswith("Students on the tilted rig.\n\n`recal table --results")
     assert "Episodes per cell: 2." in table
     # seed 0 scores 0.5, seed 1 scores 1.0: mean 0.75, standard deviation over seeds 0.35
-    assert "| Hard | recal-c30 (2 seeds) | - | 0.75 ± 0.35 |" in table  # no success in these records: "-"
-    assert "| Hard | teacher | - | 1.00 |" in table
+    assert "| Hard | recal-c30 (2 seeds) | 0.75 ± 0.35 | 0.75 ± 0.35 |" in table  # success derived: all paths done
+    assert "| Hard | teacher | 1.00 | 1.00 |" in table
     with pytest.raises(SystemExit):
         main(["table", "--results", str(first), "--rename", "recal", "--out", str(out)])
     assert "rename: expected OLD=NEW" in capsys.readouterr().err
