@@ -83,7 +83,7 @@ def test_the_teacher_sees_what_the_environment_trained_it_on(kin):
 
 
 def test_teacher_rl_is_a_reach_method(kin):
-    with pytest.raises(ValueError, match="reach teacher"):
+    with pytest.raises(ValueError, match="'teacher-rl' is a reach method"):
         make_adapter("teacher-rl", "adaptive-arm", kin)
 
 
@@ -100,23 +100,23 @@ def test_actions_are_clipped_to_the_residual_range(kin):
     assert np.all(big.u - teacher.io.blind.u <= c.arm_scale * c.action_clip + 1e-12)
 
 
-def test_collect_can_take_its_reach_labels_from_the_rl_teacher(tmp_path, monkeypatch):
+def test_collect_can_take_its_reach_labels_from_the_rl_teacher(tmp_path):
     from recal.evaluations.collect import run_collect
+    from recal.evaluations.methods import EvalConfig
 
     path = tmp_path / "reach_rl.pt"
     export_checkpoint(str(path), _random_actor().state_dict(), MODEL, ResidualConfig(), {})
-    monkeypatch.setenv("RECAL_RL_TEACHER", str(path))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         manifest = run_collect("reach", "easy", 1, seed=4, workers=1, out=tmp_path / "data", progress=False,
-                               reach_teacher="teacher-rl")
+                               reach_teacher="teacher-rl", config=EvalConfig(rl_teacher=path))
     finally:
         torch.set_num_threads(threads)
     assert manifest["failed"] == [] and manifest["teachers"] == ["RLReachTeacher"]
-    monkeypatch.setenv("RECAL_RL_TEACHER", str(tmp_path / "missing.pt"))
     with pytest.raises(ValueError, match="teacher-rl"):
-        run_collect("reach", "easy", 1, out=tmp_path / "data2", progress=False, reach_teacher="teacher-rl")
+        run_collect("reach", "easy", 1, out=tmp_path / "data2", progress=False, reach_teacher="teacher-rl",
+                    config=EvalConfig(rl_teacher=tmp_path / "missing.pt"))
 
 
 def test_training_checkpoints_resumes_and_exports_a_loadable_teacher(tmp_path, kin):
@@ -143,13 +143,12 @@ def test_training_checkpoints_resumes_and_exports_a_loadable_teacher(tmp_path, k
     assert teacher.meta["steps"] == 32 and export.with_suffix(".json").exists()
 
 
-def test_the_shipped_teacher_loads_with_the_command_that_made_it(kin, monkeypatch):
+def test_the_shipped_teacher_loads_with_the_command_that_made_it(kin):
     import json
 
-    from recal.evaluations.methods import rl_teacher_path
+    from recal.evaluations.methods import EvalConfig
 
-    monkeypatch.delenv("RECAL_RL_TEACHER", raising=False)
-    path = rl_teacher_path()
+    path = EvalConfig().rl_teacher_path()
     assert path.is_file() and path.stat().st_size < 5e6
     record = json.loads(path.with_suffix(".json").read_text())
     assert record["runs"][0]["command"].startswith("recal train reach-teacher") and record["steps"] > 0

@@ -109,7 +109,7 @@ def test_the_reach_teacher_with_a_label_margin_reaches_less_close_to_the_shelf(k
 
     clearance = {}
     for margin in (0.0, 0.03):
-        monkeypatch.setattr(runner, "make_adapter", lambda method, task, kin, m=margin: make_teacher(task, kin, m))
+        monkeypatch.setattr(runner, "make_adapter", lambda method, task, kin, config, m=margin: make_teacher(task, kin, m))
         r = run_episode("reach-held", "hard", 0, "teacher", kin)
         assert r["cf"] == 1
         clearance[margin] = r["min_distance"]
