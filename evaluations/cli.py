@@ -17,6 +17,10 @@ def _cmd_demo(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print_demo(report)
+    if args.video:
+        from recal.evaluations.demo import write_demo_video
+
+        print(f"\n  video: {write_demo_video(Path(args.video), task=args.task, level=args.level, seed=args.seed)}")
     return 0
 
 
@@ -237,6 +241,31 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_render(args) -> int:
+    """``recal render`` (an episode to a video or a still) and ``recal view`` (MuJoCo's viewer)."""
+    from recal.evaluations import render
+
+    overlays = tuple(o for o in args.overlays.split(",") if o) if args.overlays != "none" else ()
+    if args.command == "view":
+        try:
+            record = render.view_episode(args.task, args.level, args.seed, args.method, overlays, _eval_config(args))
+        except RuntimeError as exc:  # no display: one line, not a traceback
+            print(f"recal view: {exc}", file=sys.stderr)
+            return 1
+        if record is not None:
+            print(json.dumps({k: record[k] for k in ("task", "level", "method", "seed", "cf", "dev")}))
+        return 0
+    config = render.RenderConfig(width=args.width, height=args.height, stride=args.stride, overlays=overlays,
+                                 max_steps=args.max_steps, backend=args.backend)
+    summary = render.render_episode(args.task, args.level, args.seed, args.method, args.out, config,
+                                    _eval_config(args))
+    record = summary.pop("record")
+    if record is not None:
+        summary.update({k: record[k] for k in ("cf", "dev")})
+    print(json.dumps(summary))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recal", description="Collision-aware command adaptation for Digit V3.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -246,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--level", default="hard")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    demo.add_argument("--video", default=None, metavar="DIR",
+                      help="also write DIR/demo.mp4 (DIR/demo.gif without recal[render]): blind and RECAL side by side")
     demo.set_defaults(func=_cmd_demo)
 
     ev = sub.add_parser("eval", help="run methods x tasks x levels and write results.json and table.md")
@@ -431,6 +462,28 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                        help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")
     bench.set_defaults(func=_cmd_bench)
+
+    for name, help_ in (("render", "an episode as a video (.mp4, .gif) or its closest approach as a .png, headless "
+                                   "(MuJoCo offscreen through EGL or OSMesa; a matplotlib sketch without GL)"),
+                        ("view", "an episode in MuJoCo's interactive viewer, at real time (needs a display)")):
+        rend = sub.add_parser(name, help=help_)
+        rend.add_argument("--task", default="adaptive-arm", help="adaptive-arm, frozen-arm, carrying, reach, reach-held")
+        rend.add_argument("--level", default="hard", help="easy, medium or hard")
+        rend.add_argument("--seed", type=int, default=0, help="the scene seed (recal eval's episode seeds)")
+        rend.add_argument("--method", default="recal+shield", help="a method of recal eval (blind, teacher, recal, ...)")
+        rend.add_argument("--overlays", default="cloud,barriers,targets,command",
+                          help="comma-separated: cloud (perceived points), barriers (nearest pairs, coloured by h), "
+                               "targets (hand targets), command (upstream and executed velocity); or none")
+        if name == "render":
+            rend.add_argument("--out", required=True, help="FILE.mp4 (needs recal[render]), FILE.gif or FILE.png")
+            rend.add_argument("--width", type=int, default=640)
+            rend.add_argument("--height", type=int, default=480)
+            rend.add_argument("--stride", type=int, default=2, help="control steps per frame (2: 25 fps)")
+            rend.add_argument("--max-steps", type=int, default=None, help="stop the episode after N control steps")
+            rend.add_argument("--backend", choices=["auto", "gl", "sketch"], default="auto",
+                              help="auto: MuJoCo offscreen where GL opens, else the sketch")
+        _add_config_flags(rend)
+        rend.set_defaults(func=_cmd_render)
     return parser
 
 

@@ -254,6 +254,18 @@ class MujocoFrames:
         mujoco.mjr_readPixels(self._rgb, None, self.viewport, self.mjr)
         return np.flipud(self._rgb).copy()  # OpenGL's rows run bottom to top
 
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) pixel (column, row) of world points in the last frame drawn (pinhole model of
+        the free camera: the model's vertical field of view, the frame's aspect)."""
+        cam = self.scene.camera[0]
+        pos, forward, up = np.array(cam.pos), np.array(cam.forward), np.array(cam.up)
+        right = np.cross(forward, up)
+        d = np.asarray(points, float) - pos
+        depth = d @ forward
+        f = 0.5 * self.config.height / np.tan(np.radians(self.model.vis.global_.fovy) / 2)
+        return np.stack([0.5 * self.config.width + f * (d @ right) / depth,
+                         0.5 * self.config.height - f * (d @ up) / depth], axis=1)
+
     def close(self) -> None:
         self.mjr.free()
         self._context.free()
