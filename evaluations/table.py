@@ -57,7 +57,8 @@ def renamed(method: str, rename: dict[str, str]) -> str:
 
 
 def merge_records(record_lists: list[list[dict]], rename: dict[str, str] | None = None) -> list[dict]:
-    """One list with each episode once (first-seen order), methods renamed by ``rename``.
+    """One list with each episode once (first-seen order), methods renamed by ``rename``; a
+    locomotion record written before success gains it, derived (``metrics.recorded_success``).
 
     The same episode (:func:`recal.evaluations.runner.record_key`: task, level, method, seed,
     WBC, chest camera) met again is dropped when its result is the same (the fields in
@@ -71,6 +72,8 @@ def merge_records(record_lists: list[list[dict]], rename: dict[str, str] | None 
     for records in record_lists:
         for r in records:
             r = dict(r, method=renamed(r["method"], rename))
+            if r.get("success") is None and recorded_success(r) is not None:
+                r["success"] = recorded_success(r)  # a locomotion record from before success
             key = record_key(r)
             seen = merged.get(key)
             if seen is None:
