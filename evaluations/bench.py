@@ -126,29 +126,71 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
 
     ``mpc_ms_p50/p99``: every call; ``mpc_planning_ms_p50/p99``: the calls that solved a QP
     (an obstacle in the way of the command); ``mpc_fallback_rate``: share of calls that fell
-    back to the one-step filter (late or failed)."""
+    back to the one-step filter (late or failed).
+
+    ``mpc_backends``: the horizon QPs those episodes solved, recorded, then solved again by
+    each backend (``recal.safety.predictive.HORIZON_QP_BACKENDS``) with the same warm starts:
+    per backend ``mpc_ms_p50/p99`` per QP solve, ``iterations_p50/max``, ``max_violation`` of
+    a row or bound, ``failures`` and ``max_command_difference`` of the first command step
+    against DAQP's; ``mpc_default_backend``: the fastest whose answers violate no row by more
+    than ``ROW_TOLERANCE`` (1e-6)."""
+    from recal.safety.predictive.horizon_bench import compare_backends
+
+    total, planning, fallbacks, recorder = _play_predictive(tasks, seed)
+    planning = planning or [float("nan")]
+    out = {"mpc_ms_p50": float(np.percentile(total, 50)), "mpc_ms_p99": float(np.percentile(total, 99)),
+           "mpc_planning_ms_p50": float(np.percentile(planning, 50)),
+           "mpc_planning_ms_p99": float(np.percentile(planning, 99)),
+           "mpc_fallback_rate": fallbacks / len(total), "mpc_calls": len(total)}
+    if recorder.problems:
+        comparison = compare_backends(recorder.config, recorder.problems, recorder.warm_starts)
+        out.update(mpc_backends=comparison["backends"], mpc_default_backend=comparison["default"],
+                   mpc_backend_problems=comparison["problems"])
+    return out
+
+
+def record_horizon_problems(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"), seed: int = 0):
+    """The horizon QPs (and warm starts) the predictive teacher solves over one Hard episode of
+    each task: a :class:`~recal.safety.predictive.RecordingHorizonQP` whose ``problems``,
+    ``warm_starts`` and ``config`` hold them (how tests/safety/data/horizon_qps.npz was made)."""
+    return _play_predictive(tasks, seed)[3]
+
+
+def _play_predictive(tasks: tuple[str, ...], seed: int):
+    """Play one Hard episode per task with the predictive teacher, its horizon QPs recorded:
+    (filter-call times [ms], those that planned or fell back, fallbacks, the recorder)."""
     from recal.digit import DigitKinematics
     from recal.evaluations.tasks import make_episode
     from recal.evaluations.runner import make_simulator, play
+    from recal.safety.predictive import RecordingHorizonQP
     from recal.teachers.predictive import PredictiveLocomotionTeacher
+
+    recorder: RecordingHorizonQP | None = None
+
+    class RecordingTeacher(PredictiveLocomotionTeacher):
+        """The teacher with every predictive filter it builds solving through ``recorder``."""
+
+        def _build(self, held: np.ndarray) -> None:
+            nonlocal recorder
+            super()._build(held)
+            if recorder is None:
+                recorder = RecordingHorizonQP(self.predictive.qp)
+            recorder.inner = self.predictive.qp
+            self.predictive.qp = recorder
 
     kin = DigitKinematics()
     total, planning, fallbacks = [], [], 0
     for task in tasks:
         episode = make_episode(task, "hard", seed, kin)
         sim = make_simulator(episode, "teacher-mpc", seed)
-        teacher = PredictiveLocomotionTeacher(kin, frozen_arms=episode.spec.frozen_arms)
+        teacher = RecordingTeacher(kin, frozen_arms=episode.spec.frozen_arms)
         for step in play(episode, sim, teacher):
             res = step.info.predictive_result
             total.append(res.total_ms)
             if res.iterations or res.fallback:
                 planning.append(res.total_ms)
             fallbacks += res.fallback
-    planning = planning or [float("nan")]
-    return {"mpc_ms_p50": float(np.percentile(total, 50)), "mpc_ms_p99": float(np.percentile(total, 99)),
-            "mpc_planning_ms_p50": float(np.percentile(planning, 50)),
-            "mpc_planning_ms_p99": float(np.percentile(planning, 99)),
-            "mpc_fallback_rate": fallbacks / len(total), "mpc_calls": len(total)}
+    return total, planning, fallbacks, recorder
 
 
 def bench_shield(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "reach", "reach-held"), seed: int = 0) -> dict:

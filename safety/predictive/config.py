@@ -41,7 +41,9 @@ class PredictiveFilterConfig:
     # control loop); None: no clock, the work per call is bounded by this configuration alone
     # (sqp_iterations, the route candidates), so the answer does not depend on the machine's load
     budget_ms: float | None = 15.0
-    solver: str = "daqp"  # CasADi conic plugin
+    # the horizon QP's backend (recal.safety.predictive.horizon_qp.HORIZON_QP_BACKENDS): "daqp" or
+    # "qpoases" through CasADi's conic, "osqp" natively; DAQP is the default, see horizon_qp
+    solver: str = "daqp"
     # route selection (see recal.safety.predictive.routes)
     route: bool = True
     route_margin: float = 0.005  # [m] above d_min for a reference pose to count as clear

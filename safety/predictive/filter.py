@@ -5,11 +5,13 @@ reach; if the reference keeps every barrier, the command passes (no QP); otherwi
 reference itself is blocked, a route (:mod:`.routes`); then SQP iterations, each a
 linearisation of the rollout and cost (:class:`~.horizon_model.HorizonModel`) and of the
 distances at the iterate's poses (:func:`~.horizon_model.horizon_distances`) and one QP
-(:class:`~.horizon_qp.HorizonQP`).
+(:class:`~.horizon_qp.HorizonQP`, the backend ``config.solver`` names, warm-started from the
+previous step's answer shifted by the control period).
 
 Safety and real time. Only the first command is applied, and it goes through the one-step
 base filter (its rows, acceleration limits and lag margin), so the one-step guarantee is kept
-exactly. When the planner fails (QP infeasible, solver error) or runs past ``budget_ms``, the
+exactly. When the planner fails (QP infeasible, solver error, an answer that violates a row of
+its QP by more than :data:`~.horizon_qp.ROW_TOLERANCE`) or runs past ``budget_ms``, the
 one-step filter filters ``fallback_nominal`` instead, and the result says so
 (``fallback=True`` and a ``reason``). No exception leaves :meth:`PredictiveBaseFilter.filter`
 for a solver failure.
@@ -29,7 +31,7 @@ from ..obstacles import ObstacleBounds, PrimitiveObstacles
 from ..validation import checked_vector
 from .config import PredictiveFilterConfig, PredictiveResult
 from .horizon_model import HorizonModel, HorizonPairs, horizon_distances
-from .horizon_qp import HorizonQP
+from .horizon_qp import ROW_TOLERANCE, HorizonAnswer, HorizonProblem, HorizonQP, HorizonWarmStart, make_horizon_qp
 from .routes import RouteSearch
 
 
@@ -58,7 +60,7 @@ def _model(config: PredictiveFilterConfig) -> HorizonModel:
 
 @lru_cache(maxsize=8)
 def _qp(config: PredictiveFilterConfig) -> HorizonQP:
-    return HorizonQP(config)
+    return make_horizon_qp(config)
 
 
 class PredictiveBaseFilter:
@@ -91,6 +93,7 @@ class PredictiveBaseFilter:
     def reset(self) -> None:
         """Forget the warm start and the route (a new episode)."""
         self._plan: np.ndarray | None = None
+        self._answer: HorizonAnswer | None = None  # the last step's first QP answer (warm start)
         self.routes.reset()
 
     # ------------------------------------------------------------------ main
@@ -130,7 +133,7 @@ class PredictiveBaseFilter:
             except _Late as late:
                 reason, plan = str(late), None
         elif not reason.startswith("late"):
-            self._plan = None  # a failed plan is no warm start; an unfinished one keeps the last
+            self._plan = self._answer = None  # a failed plan is no warm start; an unfinished one keeps the last
         mpc_ms = (time.perf_counter() - t0) * 1e3
         if plan is None:
             base = self.base_filter.filter(q, u_fb, obstacles, u_prev, w0)
@@ -146,6 +149,7 @@ class PredictiveBaseFilter:
         """The plan (raises _Failed when it cannot be used)."""
         c = self.config
         N, nodes = c.horizon, c.nodes
+        previous_answer, self._answer = self._answer, None  # a warm start for the next step only
         U_nom, ref, tangents, v_ref = self._reference(u_nom, w0)
         b = np.concatenate([u_prev, np.zeros(3 * N - 3)])
         accel_ok = bool(np.all(np.abs(self.qp.difference @ U_nom - b) <= self._accel + 1e-9))
@@ -174,6 +178,7 @@ class PredictiveBaseFilter:
             routes.drop()
         turned = (routes.current is None) != (previous_route is None) or (
             routes.current is not None and routes.current.heading != previous_route.heading)
+        warm = self._warm_start(previous_answer, turned)
         U = self._initial_guess(U_nom, ref, u_prev, turned)
         iterations, n_rows, min_barrier, max_slack = 0, 0, float("inf"), 0.0
         poses = None
@@ -187,12 +192,19 @@ class PredictiveBaseFilter:
             pairs, req, slot = self._slots(pairs, req)
             rows = np.einsum("pi,pij->pj", pairs.gradient, JP.reshape(N, 3, 3 * N)[pairs.node])
             DU = self.qp.difference @ U - b
-            dU, slack, status = self.qp.solve(
+            problem = HorizonProblem(
                 Jr.T @ Jr + 1e-6 * np.eye(3 * N), Jr.T @ r, -self._accel - DU, self._accel - DU,
                 np.maximum(-self._vmax - U, -c.trust_region), np.minimum(self._vmax - U, c.trust_region),
                 rows, req - pairs.distance, slot)
-            if dU is None:
-                raise _Failed(f"qp: {status} (SQP iteration {it}, {pairs.size} barrier rows)")
+            answer = self.qp.solve(problem, warm if it == 0 else None)
+            if answer.dU is None:
+                raise _Failed(f"qp: {answer.status} (SQP iteration {it}, {pairs.size} barrier rows)")
+            if not answer.violation.amount <= ROW_TOLERANCE:
+                raise _Failed(f"violation: {answer.violation.where} by {answer.violation.amount:.1e} > "
+                              f"{ROW_TOLERANCE:.0e} ({self.qp.name}, SQP iteration {it}, {pairs.size} barrier rows)")
+            if it == 0:
+                self._answer = answer
+            dU, slack = answer.dU, answer.slack
             U = U + dU
             poses = poses + (JP @ dU).reshape(N, 3)  # first-order prediction at the new iterate
             iterations, n_rows, max_slack = it + 1, pairs.size, float(slack.max(initial=0.0))
@@ -202,6 +214,13 @@ class PredictiveBaseFilter:
         if poses is None:
             poses = self.model.rollout(U, w0)
         return _Plan(U.reshape(N, 3), poses, route, min_barrier, iterations, n_rows, max_slack)
+
+    def _warm_start(self, previous: HorizonAnswer | None, route_changed: bool) -> HorizonWarmStart | None:
+        """The last step's first QP answer shifted by one control period (None without one, or
+        on a new route, where the previous steps' commands say nothing of the next ones)."""
+        if previous is None or previous.solution is None or route_changed or self._plan is None:
+            return None
+        return self.qp.layout.shifted(previous.solution, min(1.0, self.config.control_dt / self.config.step))
 
     def _check_time(self, t0: float, stage: str) -> None:
         if self.config.budget_ms is None:

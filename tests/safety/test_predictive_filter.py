@@ -20,7 +20,7 @@ from recal.safety import (
     compute_distances,
 )
 from recal.safety.obstacles import ObstacleBounds
-from recal.safety.predictive import horizon_distances
+from recal.safety.predictive import HorizonAnswer, horizon_distances
 from recal.safety.toy_models import single_primitive
 
 from safety_scenes import se2_step, world_to_base
@@ -120,7 +120,7 @@ def test_predictive_filter_bad_inputs_raise_value_error_naming_the_argument():
 
 def test_predictive_filter_falls_back_to_the_one_step_filter_when_the_qp_fails(monkeypatch):
     flt = PredictiveBaseFilter(_body(), CONFIG)
-    monkeypatch.setattr(flt.qp, "solve", lambda *a, **k: (None, None, "forced failure"))
+    monkeypatch.setattr(flt.qp, "solve", lambda *a, **k: HorizonAnswer.failed("forced failure"))
     obstacles = _wall(1.6, x=0.6)
     res = flt.filter(np.zeros(0), [0.5, 0.0, 0.0], obstacles, previous_command=[0.5, 0.0, 0.0],
                      fallback_nominal=[0.5, 0.2, 0.0])
