@@ -256,7 +256,8 @@ def _cmd_render(args) -> int:
             print(json.dumps({k: record[k] for k in ("task", "level", "method", "seed", "cf", "dev")}))
         return 0
     config = render.RenderConfig(width=args.width, height=args.height, stride=args.stride, overlays=overlays,
-                                 max_steps=args.max_steps, backend=args.backend)
+                                 max_steps=args.max_steps, backend=args.backend, azimuth=args.azimuth,
+                                 elevation=args.elevation, distance=args.distance)
     summary = render.render_episode(args.task, args.level, args.seed, args.method, args.out, config,
                                     _eval_config(args))
     record = summary.pop("record")
@@ -482,6 +483,10 @@ def build_parser() -> argparse.ArgumentParser:
             rend.add_argument("--max-steps", type=int, default=None, help="stop the episode after N control steps")
             rend.add_argument("--backend", choices=["auto", "gl", "sketch"], default="auto",
                               help="auto: MuJoCo offscreen where GL opens, else the sketch")
+            rend.add_argument("--azimuth", type=float, default=35.0,
+                              help="the chase camera's azimuth [deg] from behind the robot (90: from its left)")
+            rend.add_argument("--elevation", type=float, default=-28.0, help="[deg], negative looks down")
+            rend.add_argument("--distance", type=float, default=3.6, help="from the pelvis [m]")
         _add_config_flags(rend)
         rend.set_defaults(func=_cmd_render)
     return parser

@@ -227,6 +227,7 @@ class MujocoFrames:
         vis.global_.offheight = max(vis.global_.offheight, config.height)
         self.scene = mujoco.MjvScene(self.model, maxgeom=self.model.ngeom + 4096)
         self.option = mujoco.MjvOption()
+        self.option.geomgroup[3] = 1  # held objects (group 3, hidden by MuJoCo's default groups 0-2)
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.camera.distance = config.distance
