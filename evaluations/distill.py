@@ -4,7 +4,10 @@ Builds ``RecurrentPolicy(encoder)``, ``ChunkDataset(data)`` and a ``Distillation
 (``learning.distill``: weighted Huber loss, truncated BPTT over 64-step chunks, cosine
 learning rate), trains to ``iterations`` and writes into ``out``:
 
-    checkpoint.pt     the trainer's checkpoint (model, normaliser, optimiser, iteration): --resume continues it
+    checkpoint.pt     the trainer's latest checkpoint (model, normaliser, optimiser, iteration and the
+                      trainer's generators and lanes), written every ``checkpoint_every`` iterations,
+                      on Ctrl-C or SIGTERM and at the end: --resume continues it exactly (the
+                      resumed run's loss curve and weights are the uninterrupted run's, bit for bit)
     distill.json      the command line, the data manifest hash and summary, the final loss
     metrics.csv       per-iteration loss, learning rate, gradient norm (the trainer's log)
 
@@ -63,7 +66,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     import torch
 
     from recal.learning import ChunkDataset, DistillConfig, DistillationTrainer, RecurrentPolicy, load_checkpoint
-    from recal.learning.checkpoint import export_checkpoint
+    from recal.learning.checkpoint import checkpoint_encoder, export_checkpoint
+    from recal.learning.distill import LATEST_CHECKPOINT
     from recal.learning.policy import ENCODERS
     from recal.learning.recal_encoder import add_relative_values
 
@@ -71,6 +75,12 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {encoder!r}")
     if iterations < 1:
         raise ValueError(f"iterations: must be at least 1, got {iterations}")
+    for name, value, least in (("batch_size", batch_size, 1), ("threads", threads, 1),
+                               ("checkpoint_every", checkpoint_every, 0), ("seed", seed, 0)):
+        if value < least:
+            raise ValueError(f"{name}: must be at least {least}, got {value}")
+    if train_points is not None and train_points < 1:
+        raise ValueError(f"train_points: must be at least 1, got {train_points}")
     if not math.isfinite(stationary_base_weight) or stationary_base_weight < 0:
         raise ValueError(f"stationary_base_weight: must be finite and >= 0, got {stationary_base_weight}")
     for name, value in (("barrier_weight", barrier_weight), ("barrier_margin", barrier_margin)):
@@ -82,8 +92,10 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"out: {out_dir} is a file, not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "checkpoint.pt"
+    path = out_dir / LATEST_CHECKPOINT
     dataset = ChunkDataset(data.split(","))
     t0 = time.perf_counter()
     if path.exists():
@@ -102,15 +114,19 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         if init:
             ckpt = load_checkpoint(init)
             spec, state = ckpt["policy_spec"], ckpt["model"]
-            if spec["encoder"] != encoder:
-                raise ValueError(f"init: {init} holds a {spec['encoder']!r} student, not {encoder!r}")
+            if checkpoint_encoder(ckpt) != encoder:
+                raise ValueError(f"init: {init} holds a {checkpoint_encoder(ckpt)!r} student, not {encoder!r}")
             if relative_values and encoder == "recal" and not spec["encoder_kwargs"].get("relative_values"):
                 # a plain RECAL student grown into one with offset values (add_relative_values)
                 spec = RecurrentPolicy.from_spec(spec).spec()
                 state = add_relative_values(state, spec["encoder_kwargs"], prefix="encoder.")
                 spec["encoder_kwargs"]["relative_values"] = True
             policy = RecurrentPolicy.from_spec(spec)
-            policy.load_state_dict(state)
+            try:
+                policy.load_state_dict(state)
+            except RuntimeError as exc:
+                raise ValueError(f"init: {init} holds weights that do not fit its policy_spec "
+                                 f"({str(exc).splitlines()[0]})") from exc
         else:
             kwargs = ({"distance_bias": bool(distance_bias), "relative_values": bool(relative_values)}
                       if encoder == "recal" else None)

@@ -4,9 +4,13 @@ One module owns the format, so the trainer that writes it, the adapter that depl
 commands that export or average it agree on one set of keys:
 
     format               CHECKPOINT_FORMAT, checked on every load
+    encoder              the student's encoder ("recal", "pointnet", "voxel"; older files: in
+                         ``policy_spec`` only, ``checkpoint_encoder`` reads either)
     model                the policy's state dict (normaliser buffers included)
     policy_spec          ``RecurrentPolicy.spec()``: what ``RecurrentPolicy.from_spec`` rebuilds
     optimizer            AdamW state (training checkpoints only; an exported student drops it)
+    trainer_state        the trainer's generators, lanes and carried LSTM state (training
+                         checkpoints only: ``DistillationTrainer.trainer_state``, an exact resume)
     iteration            gradient steps taken
     config               ``asdict(DistillConfig)``
     normalizer           the running normaliser's state dict
@@ -35,6 +39,8 @@ import torch
 from .policy import RecurrentPolicy
 
 CHECKPOINT_FORMAT = "recal-student"
+#: What only a trainer reads: an exported or averaged student drops it.
+TRAINING_KEYS = ("optimizer", "trainer_state")
 
 
 def training_checkpoint(policy: RecurrentPolicy, optimizer: torch.optim.Optimizer, iteration: int, config,
@@ -44,6 +50,7 @@ def training_checkpoint(policy: RecurrentPolicy, optimizer: torch.optim.Optimize
     must deploy with)."""
     return {
         "format": CHECKPOINT_FORMAT,
+        "encoder": policy.spec()["encoder"],
         "model": policy.state_dict(),
         "policy_spec": policy.spec(),
         "optimizer": optimizer.state_dict(),
@@ -61,11 +68,27 @@ def training_checkpoint(policy: RecurrentPolicy, optimizer: torch.optim.Optimize
 
 
 def load_checkpoint(path: str, map_location: str = "cpu") -> dict:
-    """A student checkpoint dict, checked for its format."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    """A student checkpoint dict, checked for its format. A missing, empty, truncated or
+    foreign file raises ValueError naming it (torch's own errors on such files range from
+    EOFError to RuntimeError and UnpicklingError)."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no checkpoint file there")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # any unreadable file is the same bad input to the user
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"{path}: not a readable checkpoint (empty, truncated or not a torch file: {reason})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    if not isinstance(ckpt.get("policy_spec"), dict) or "model" not in ckpt:
+        raise ValueError(f"{path}: a {CHECKPOINT_FORMAT} checkpoint without its policy_spec or model")
     return ckpt
+
+
+def checkpoint_encoder(ckpt: dict) -> str:
+    """The encoder of a loaded checkpoint (its ``encoder`` key, or its policy spec's in files
+    written before the key existed)."""
+    return str(ckpt.get("encoder", ckpt["policy_spec"].get("encoder")))
 
 
 def record_path(path: str | Path) -> Path:
@@ -96,7 +119,8 @@ def export_checkpoint(checkpoint: str, path: str, record: dict | None = None) ->
     """Write ``checkpoint`` without its optimiser state to ``path`` (and ``record`` as json
     beside it): the deployable student, a third of the size, which a trainer cannot resume."""
     ckpt = load_checkpoint(checkpoint)
-    ckpt.pop("optimizer", None)
+    for key in TRAINING_KEYS:
+        ckpt.pop(key, None)
     return save_checkpoint(ckpt, path, record)
 
 
@@ -125,6 +149,6 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
     model = {key: (torch.stack([c["model"][key] for c in ckpts]).mean(dim=0)
                    if torch.is_floating_point(value) and not key.startswith("normalizer.") else value.clone())
              for key, value in last["model"].items()}
-    out = {key: value for key, value in last.items() if key != "optimizer"}
+    out = {key: value for key, value in last.items() if key not in TRAINING_KEYS}
     out.update(model=model, averaged_from=[str(p) for p in paths])
     return out

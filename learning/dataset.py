@@ -82,6 +82,18 @@ def _atomic_write_bytes(path: str, write) -> None:
     os.replace(tmp, path)
 
 
+def remove_orphan_temporaries(out_dir: str) -> list[str]:
+    """Delete the temporary files a killed writer left in ``out_dir`` (``shard-*.pt.tmp.<pid>``,
+    ``manifest-*.json.tmp.<pid>``: written, never renamed, so never part of the data); returns
+    their paths. Call it before any writer of the folder starts: it cannot tell a dead
+    writer's temporary from a live one's."""
+    found = sorted(glob.glob(os.path.join(out_dir, "shard-*.pt.tmp.*")) +
+                   glob.glob(os.path.join(out_dir, "manifest-*.json.tmp.*")))
+    for path in found:
+        os.remove(path)
+    return found
+
+
 def _write_json(path: str, data: dict) -> None:
     def write(tmp):
         with open(tmp, "w") as fh:
@@ -398,6 +410,12 @@ class ChunkDataset(Dataset):
         self.data_dir, self.chunk_len, self.max_open_shards = data_dir, int(chunk_len), int(max_open_shards)
         self.manifest = load_manifest(data_dir)
         self.episodes = self.manifest["episodes"]
+        if not self.episodes:
+            raise ValueError(f"data: {data_dir} holds no finished episode")
+        for e in self.episodes:  # a missing shard is named now, not at the iteration that first reads it
+            name = self._shard_path(e)
+            if not os.path.isfile(name):
+                raise ValueError(f"data: shard {name} is in the manifest but not on disk")
         self.barrier_rows = int(self.manifest.get("barrier_rows", 0))
         # (episode index, chunk position, first step in shard, steps in chunk)
         self.index: list[tuple[int, int, int, int]] = []
@@ -417,12 +435,19 @@ class ChunkDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def _shard_path(self, episode: dict) -> str:
+        return os.path.join(episode.get("dir", self.data_dir), episode["shard"])
+
     def _shard(self, episode: dict) -> dict[str, torch.Tensor]:
-        name = os.path.join(episode.get("dir", self.data_dir), episode["shard"])
+        name = self._shard_path(episode)
         if name in self._open:
             self._open.move_to_end(name)
             return self._open[name]
-        data = torch.load(name, mmap=True, weights_only=True)
+        try:
+            data = torch.load(name, mmap=True, weights_only=True)
+        except Exception as exc:  # truncated or foreign: torch raises anything from EOFError to RuntimeError
+            raise ValueError(f"data: shard {name} is unreadable (truncated or not a shard: "
+                             f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from exc
         self._open[name] = data
         while len(self._open) > self.max_open_shards:
             self._open.popitem(last=False)

@@ -19,6 +19,16 @@ next of the same episode and zeroed when a lane starts a new episode. The learni
 follows a cosine from ``lr`` to ``lr_min`` over ``total_iterations`` (then stays at lr_min);
 it is a function of the iteration alone, so a resumed run continues the same schedule.
 
+Exact resume: a training checkpoint holds, beside the weights and the optimiser, the trainer's
+state (``trainer_state``: the numpy and torch generators, torch's global generator, the episode
+queue, each lane's remaining chunks and the carried LSTM state), so a run resumed from any of
+its checkpoints draws the same batches and takes the same steps as one never stopped: its loss
+curve and final weights are the uninterrupted run's, bit for bit (tests). The latest checkpoint
+(``LATEST_CHECKPOINT`` in the log folder) is written with every periodic one and when a SIGINT
+or SIGTERM arrives (at the end of the iteration under way, so it never holds half an update);
+a resumed trainer drops the logged rows past its iteration, so ``metrics.csv`` holds every
+iteration once.
+
 Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imitation loss
 prices an error toward an obstacle as it prices one away from it, and the teacher's command
 sits on its binding barrier rows, so a close imitation still crosses them (recal-c30 seed 0
@@ -48,6 +58,8 @@ from __future__ import annotations
 import csv
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass
 
@@ -64,6 +76,8 @@ from .policy import RecurrentPolicy
 #: How far (command units) an executed command must lie outside a teacher row to make its step
 #: an unsafe one (``unsafe_steps``).
 UNSAFE_TOL = 0.01
+#: The trainer's latest checkpoint in its log folder: what ``recal distill --resume`` continues.
+LATEST_CHECKPOINT = "checkpoint.pt"
 
 
 def label_weight(blind_vector, teacher_vector, gain: float = 4.0, base_scale: float = 0.1,
@@ -178,6 +192,65 @@ class _CsvLog:
                 w.writeheader()
             w.writerow(row)
 
+    def keep_until(self, iteration: int) -> None:
+        """Drop the rows past ``iteration`` and a torn last row: a run stopped after its last
+        checkpoint had logged them, and its resume logs those iterations again."""
+        if not os.path.exists(self.path):
+            return
+        with open(self.path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            fields, rows = reader.fieldnames, [r for r in reader if _row_iteration(r) is not None]
+        kept = [r for r in rows if _row_iteration(r) <= iteration]
+        if not kept or not fields:
+            os.remove(self.path)
+            self.fields = None
+            return
+        tmp = f"{self.path}.tmp.{os.getpid()}"
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=fields)
+            w.writeheader()
+            w.writerows(kept)
+        os.replace(tmp, self.path)
+        self.fields = list(fields)
+
+
+def _row_iteration(row: dict) -> int | None:
+    """A logged row's iteration, None for a row cut short by a kill mid-write."""
+    if any(v is None or v == "" for v in row.values()):
+        return None
+    try:
+        return int(row["iteration"])
+    except (KeyError, ValueError):
+        return None
+
+
+class _DeferredInterrupt:
+    """SIGINT and SIGTERM while training take effect at the end of the iteration under way, so
+    the checkpoint written then holds a whole update (a second signal acts at once, as usual).
+    Only in the main thread, where Python runs signal handlers."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> "_DeferredInterrupt":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.received = signum
+        self._restore()
+
+    def _restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+
 
 class DistillationTrainer:
     """Runner in the rsl_rl manner: owns the optimiser, the lanes, logs and checkpoints.
@@ -209,9 +282,21 @@ class DistillationTrainer:
         if log_dir is not None:
             os.makedirs(log_dir, exist_ok=True)
             self._csv = _CsvLog(os.path.join(log_dir, "metrics.csv"))
+
+    @property
+    def latest_path(self) -> str | None:
+        """Where the latest checkpoint goes (``LATEST_CHECKPOINT`` in the log folder; None: no folder)."""
+        return None if self.log_dir is None else os.path.join(self.log_dir, LATEST_CHECKPOINT)
+
+    def _open_logs(self) -> None:
+        """Trim the logs to this trainer's iteration (a resumed run logs the rest again) and open
+        TensorBoard (optional) with the events past it purged."""
+        if self._csv is not None:
+            self._csv.keep_until(self.iteration)
+        if self.log_dir is not None and self._tb is None:
             try:
                 from torch.utils.tensorboard import SummaryWriter
-                self._tb = SummaryWriter(log_dir)
+                self._tb = SummaryWriter(self.log_dir, purge_step=self.iteration + 1 if self.iteration else None)
             except ImportError:  # tensorboard is optional; the CSV log is always written
                 self._tb = None
 
@@ -266,39 +351,54 @@ class DistillationTrainer:
         return loss, hidden
 
     def learn(self, num_iterations: int) -> dict[str, float]:
-        """Run ``num_iterations`` more gradient steps; returns the last logged metrics."""
+        """Run ``num_iterations`` more gradient steps; returns the last logged metrics. A SIGINT
+        or SIGTERM ends the iteration under way, writes the latest checkpoint and raises
+        ``KeyboardInterrupt``."""
         c = self.config
         if self.policy.normalizer.count.item() == 0:
             self.fit_normalizer()
+        self._open_logs()
         self.policy.train()
         metrics: dict[str, float] = {}
         start = self.iteration
         bar = tqdm(range(start, start + num_iterations), disable=not c.progress, desc="distill")
-        for it in bar:
-            t0 = time.perf_counter()
-            lr = cosine_lr(it, c.total_iterations, c.lr, c.lr_min)
-            for g in self.optimizer.param_groups:
-                g["lr"] = lr
-            batch = self._next_batch()
-            loss, hidden = self.loss(batch, self._hidden)
-            self._hidden = tuple(h.detach() for h in hidden)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), c.grad_clip)
-            self.optimizer.step()
-            self.iteration = it + 1
-            metrics = {"iteration": self.iteration, "loss": loss.item(), "lr": lr, "grad_norm": float(grad_norm),
-                       "steps": int(batch["mask"].sum()), "seconds": time.perf_counter() - t0}
-            if c.barrier_weight > 0.0:
-                metrics["barrier_loss"] = self.last_barrier_loss  # unweighted; inside "loss" times the weight
-            if c.progress:
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-            if c.log_every and self.iteration % c.log_every == 0:
-                self._log(metrics)
-            if self.log_dir and c.checkpoint_every and self.iteration % c.checkpoint_every == 0:
-                self.save(os.path.join(self.log_dir, f"model_{self.iteration}.pt"))
+        with _DeferredInterrupt() as interrupt:
+            for it in bar:
+                metrics = self._step(it)
+                if c.progress:
+                    bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                if c.log_every and self.iteration % c.log_every == 0:
+                    self._log(metrics)
+                if self.log_dir and c.checkpoint_every and self.iteration % c.checkpoint_every == 0:
+                    self.save(os.path.join(self.log_dir, f"model_{self.iteration}.pt"))
+                    self.save(self.latest_path)
+                if interrupt.received is not None:
+                    bar.close()
+                    where = f"; saved {self.save(self.latest_path)}" if self.log_dir else ""
+                    raise KeyboardInterrupt(f"interrupted at iteration {self.iteration}{where}")
         if self._tb is not None:
             self._tb.flush()
+        return metrics
+
+    def _step(self, it: int) -> dict[str, float]:
+        """One gradient step at iteration ``it``; its metrics."""
+        c = self.config
+        t0 = time.perf_counter()
+        lr = cosine_lr(it, c.total_iterations, c.lr, c.lr_min)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        batch = self._next_batch()
+        loss, hidden = self.loss(batch, self._hidden)
+        self._hidden = tuple(h.detach() for h in hidden)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), c.grad_clip)
+        self.optimizer.step()
+        self.iteration = it + 1
+        metrics = {"iteration": self.iteration, "loss": loss.item(), "lr": lr, "grad_norm": float(grad_norm),
+                   "steps": int(batch["mask"].sum()), "seconds": time.perf_counter() - t0}
+        if c.barrier_weight > 0.0:
+            metrics["barrier_loss"] = self.last_barrier_loss  # unweighted; inside "loss" times the weight
         return metrics
 
     def _log(self, metrics: dict) -> None:
@@ -312,35 +412,76 @@ class DistillationTrainer:
 
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self) -> dict:
-        return training_checkpoint(self.policy, self.optimizer, self.iteration, self.config, self.data_hash,
+        ckpt = training_checkpoint(self.policy, self.optimizer, self.iteration, self.config, self.data_hash,
                                    self.dataset.manifest)
+        ckpt["trainer_state"] = self.trainer_state()
+        return ckpt
+
+    def trainer_state(self) -> dict:
+        """What the next iterations draw from besides the weights and the optimiser: the
+        generators, the episode queue, the lanes and the carried LSTM state."""
+        return {
+            "numpy_rng": self._rng.bit_generator.state,
+            "torch_rng": self._torch_rng.get_state(),
+            "torch_global_rng": torch.get_rng_state(),
+            "queue": [int(k) for k in self._queue],  # plain ints: a weights-only load reads no numpy
+            "lanes": [[int(k) for k in lane] for lane in self._lanes],
+            "hidden": None if self._hidden is None else [h.detach().cpu() for h in self._hidden],
+            "last_barrier_loss": self.last_barrier_loss,
+        }
 
     def save(self, path: str) -> str:
         """Write a plain ``torch.save`` dict (atomically) and return the path."""
         return save_checkpoint(self.checkpoint(), path)
 
     def load(self, path: str, strict_data: bool = False) -> None:
-        """Restore model, normaliser, optimiser and iteration from a checkpoint.
+        """Restore model, normaliser, optimiser, iteration and, from a checkpoint that has it,
+        the trainer's state (``trainer_state``: the run goes on exactly as if never stopped).
 
-        The lanes restart at fresh episodes. strict_data: refuse a checkpoint trained on
-        other data (its manifest hash differs); otherwise the difference is allowed (e.g.
-        DAgger data grew) and recorded in ``self.resumed_from_hash``.
+        A checkpoint without it (older ones) restarts the lanes at fresh episodes. strict_data:
+        refuse a checkpoint trained on other data (its manifest hash differs); otherwise the
+        difference is allowed (e.g. DAgger data grew) and recorded in ``self.resumed_from_hash``;
+        the trainer's state is then not restored (its lanes index the other data's chunks).
         """
         ckpt = load_checkpoint(path, self.config.device)
         if strict_data and ckpt["data_manifest_hash"] != self.data_hash:
             raise ValueError(f"data_manifest_hash: checkpoint {ckpt['data_manifest_hash']} != data {self.data_hash}")
-        self.policy.load_state_dict(ckpt["model"])
-        self.policy.normalizer.load_state_dict(ckpt["normalizer"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
+        try:
+            self.policy.load_state_dict(ckpt["model"])
+            self.policy.normalizer.load_state_dict(ckpt["normalizer"])
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+        except KeyError as exc:
+            raise ValueError(f"{path}: not a training checkpoint (no {exc}; an exported student cannot be "
+                             "resumed, start from it with --init)") from exc
+        except RuntimeError as exc:
+            raise ValueError(f"{path}: holds another network than this trainer's ({str(exc).splitlines()[0]})") from exc
         self.iteration = int(ckpt["iteration"])
         self.resumed_from_hash = ckpt["data_manifest_hash"]
         self._hidden = None
+        self._queue = []
         self._lanes = [[] for _ in range(self.config.batch_size)]
+        state = ckpt.get("trainer_state")
+        if state is not None and ckpt["data_manifest_hash"] == self.data_hash \
+                and len(state["lanes"]) == self.config.batch_size:
+            self._restore_state(state)
+
+    def _restore_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state["numpy_rng"]
+        self._torch_rng.set_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_global_rng"])
+        self._queue = [int(k) for k in state["queue"]]
+        self._lanes = [[int(k) for k in lane] for lane in state["lanes"]]
+        hidden = state["hidden"]
+        self._hidden = None if hidden is None else tuple(h.to(self.config.device) for h in hidden)
+        self.last_barrier_loss = float(state["last_barrier_loss"])
 
     @classmethod
     def resume(cls, path: str, dataset: ChunkDataset, log_dir: str | None = None, **overrides) -> "DistillationTrainer":
         """A trainer rebuilt from a checkpoint (its policy spec and config, ``overrides`` applied)."""
         ckpt = load_checkpoint(path)
+        if "config" not in ckpt or "optimizer" not in ckpt:
+            raise ValueError(f"{path}: not a training checkpoint (an exported student cannot be resumed, start "
+                             "from it with --init)")
         # Checkpoints from before stationary_base_weight existed trained without it.
         config = DistillConfig(**{"stationary_base_weight": 1.0, **ckpt["config"], **overrides})
         trainer = cls(RecurrentPolicy.from_spec(ckpt["policy_spec"]), dataset, config, log_dir)

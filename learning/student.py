@@ -162,7 +162,10 @@ class StudentAdapter:
         ``recal collect`` does); ``memory_config(path)`` says which one it is."""
         ckpt = load_checkpoint(path)
         policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
-        policy.load_state_dict(ckpt["model"])
+        try:
+            policy.load_state_dict(ckpt["model"])
+        except RuntimeError as exc:  # weights of another network than the spec says
+            raise ValueError(f"{path}: its weights do not fit its policy_spec ({str(exc).splitlines()[0]})") from exc
         kwargs.setdefault("points", ckpt.get("deploy_points"))
         kwargs.setdefault("deflection_gain", ckpt.get("deflection_gain", 1.0))
         kwargs.setdefault("walking_gain", ckpt.get("walking_gain", 1.0))

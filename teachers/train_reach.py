@@ -5,7 +5,17 @@ The loop is rsl-rl's ``OnPolicyRunner`` with its PPO and a recurrent actor-criti
 training starts from the blind pipeline). The runner prints each iteration (steps per second,
 losses, rewards, ETA), writes TensorBoard logs and ``model_<it>.pt`` checkpoints to ``out``;
 ``resume`` continues from the latest one up to the requested total of environment steps
-(fresh episodes, the sampling weights of this invocation). Every invocation is appended to
+(fresh episodes, the sampling weights of this invocation).
+
+Checkpoints after every iteration (``keep_latest``): besides rsl-rl's every ``save_interval``
+iterations, the latest finished iteration is always on disk as ``model_<it>.pt`` (the one
+before it removed unless it is an interval one), so a kill or Ctrl-C (SIGTERM too) loses at
+most the iteration under way. A resume restores exactly what the checkpoint holds: actor and
+critic (their observation normalisers included), the optimiser and the adaptive learning rate,
+and the iteration count. What it does not restore is the environment: the episodes in flight
+(their simulators, the residual's low-pass, the LSTM states) and the rollout's random draws.
+The resumed run starts fresh episodes seeded by the iteration, so from its first iteration on
+it is a different (equally valid) sample of training than the uninterrupted run's. Every invocation is appended to
 ``train_runs.jsonl`` when it starts and when it ends; ``train.json`` sums them up; every finished
 training episode's record goes to ``episodes.jsonl`` (CF by task and level as training goes). ``export``
 writes the deployable actor (``RLReachTeacher.load``) with a json of how it was made beside it.
@@ -20,7 +30,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -66,6 +79,32 @@ def latest_checkpoint(out: Path) -> Path | None:
     return max(found)[1] if found else None
 
 
+def keep_latest(runner, out_dir: Path, save_interval: int) -> None:
+    """Make ``runner`` write ``out_dir/model_<it>.pt`` after every iteration, before the
+    iteration is logged (so a kill never leaves a logged iteration that no checkpoint holds),
+    atomically, and remove the one it wrote the iteration before unless rsl-rl keeps that one
+    (``it % save_interval == 0``). Files from before this run are left alone."""
+    log = runner.logger.log
+    written: list[Path] = []
+
+    def save_then_log(*args, **kwargs):
+        it = runner.current_learning_iteration
+        path = out_dir / f"model_{it}.pt"
+        tmp = out_dir / f"model_{it}.pt.tmp.{os.getpid()}"
+        runner.save(str(tmp))
+        os.replace(tmp, path)
+        if written and written[-1] != path and int(written[-1].stem.split("_")[1]) % save_interval:
+            written[-1].unlink(missing_ok=True)
+        written.append(path)
+        return log(*args, **kwargs)
+
+    runner.logger.log = save_then_log
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+
 def _runs(log: Path) -> tuple[list[dict], float]:
     """Every invocation in ``train_runs.jsonl`` (the first and each resume: the commands that made
     the weights), with its wall time: start to end, or to the next start for a stopped run."""
@@ -103,7 +142,11 @@ def run_train(episodes: Callable, steps: int, seed: int, out: str, num_envs: int
         raise ValueError(f"out: {out_dir} already holds checkpoints (pass --resume to continue)")
     start = 0
     if checkpoint is not None:
-        start = int(torch.load(checkpoint, map_location="cpu", weights_only=False)["iter"]) + 1
+        try:
+            start = int(torch.load(checkpoint, map_location="cpu", weights_only=False)["iter"]) + 1
+        except Exception as exc:  # empty, truncated or foreign: the user's file, named
+            raise ValueError(f"resume: {checkpoint} is not a readable rsl-rl checkpoint ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
     torch.manual_seed(seed + start)
     # A resumed run draws fresh episodes (seeded by the iteration), not the first ones again.
     env = ReachEnv(episodes, num_envs, env_config, seed=seed * 100_003 + start, episode_log=out_dir / "episodes.jsonl")
@@ -125,9 +168,17 @@ def run_train(episodes: Callable, steps: int, seed: int, out: str, num_envs: int
     with open(log, "a") as fh:
         fh.write(json.dumps({"event": "start", "command": command, "iteration": start, "target": iterations,
                              "time": time.time(), "env_config": asdict(env_config)}) + "\n")
+    keep_latest(runner, out_dir, cfg["save_interval"])
     t0 = time.perf_counter()
     if iterations > start:
-        runner.learn(iterations - start)
+        # SIGTERM ends the run as Ctrl-C does: rsl-rl closes its logs, the CLI prints one line
+        main_thread = threading.current_thread() is threading.main_thread()  # where handlers can be set
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+        try:
+            runner.learn(iterations - start)
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGTERM, previous)
     wall = time.perf_counter() - t0
     with open(log, "a") as fh:
         fh.write(json.dumps({"event": "end", "iteration": iterations, "wall_s": wall, "time": time.time()}) + "\n")

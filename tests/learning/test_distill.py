@@ -200,3 +200,89 @@ def test_averaging_checkpoints_means_the_weights_and_refuses_another_normaliser(
         average_checkpoints([first, third])
     with pytest.raises(ValueError, match="at least two"):
         average_checkpoints([first])
+
+
+RESUME_CONFIG = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=6, normalizer_chunks=8,
+                              log_every=1, checkpoint_every=3, progress=False, train_points=16, previous_noise=0.01)
+
+
+def _logged(run) -> list[tuple[str, str, str, str]]:
+    """(iteration, loss, lr, grad_norm) of every metrics.csv row, as written (exact text)."""
+    with open(run / "metrics.csv") as fh:
+        return [(r["iteration"], r["loss"], r["lr"], r["grad_norm"]) for r in csv.DictReader(fh)]
+
+
+def _uninterrupted(data, initial, run) -> DistillationTrainer:
+    policy = small_policy()
+    policy.load_state_dict(initial)
+    trainer = DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(run))
+    trainer.learn(6)
+    return trainer
+
+
+def _assert_same_weights(a: DistillationTrainer, b: DistillationTrainer) -> None:
+    for (name, x), y in zip(a.policy.state_dict().items(), b.policy.state_dict().values()):
+        assert torch.equal(x, y), name
+
+
+def test_a_killed_run_resumed_from_its_latest_checkpoint_equals_the_uninterrupted_run_bit_for_bit(data_dir, tmp_path):
+    data = ChunkDataset(data_dir)
+    initial = small_policy().state_dict()
+    whole = _uninterrupted(data, initial, tmp_path / "whole")
+
+    policy = small_policy()
+    policy.load_state_dict(initial)
+    killed = DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(tmp_path / "killed"))
+    killed.learn(5)  # then "killed": the latest checkpoint is iteration 3's, the log holds 1..5
+    assert torch.load(killed.latest_path, weights_only=True)["iteration"] == 3
+    resumed = DistillationTrainer.resume(killed.latest_path, data, log_dir=str(tmp_path / "killed"))
+    assert resumed.iteration == 3
+    resumed.learn(3)
+
+    assert [row[0] for row in _logged(tmp_path / "killed")] == ["1", "2", "3", "4", "5", "6"]  # each iteration once
+    assert _logged(tmp_path / "killed") == _logged(tmp_path / "whole")
+    _assert_same_weights(resumed, whole)
+    # and the optimiser's moments, so a further resume stays on the same curve
+    for x, y in zip(resumed.optimizer.state_dict()["state"].values(), whole.optimizer.state_dict()["state"].values()):
+        assert all(torch.equal(x[k], y[k]) for k in x)
+
+
+def test_ctrl_c_saves_the_finished_iteration_and_the_resume_goes_on_bit_for_bit(data_dir, tmp_path):
+    import signal
+
+    data = ChunkDataset(data_dir)
+    initial = small_policy().state_dict()
+    whole = _uninterrupted(data, initial, tmp_path / "whole")
+
+    policy = small_policy()
+    policy.load_state_dict(initial)
+    trainer = DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(tmp_path / "run"))
+    draw = trainer._next_batch
+    calls = []
+
+    def interrupted_draw():
+        calls.append(1)
+        if len(calls) == 2:  # Ctrl-C arrives during the second iteration
+            signal.raise_signal(signal.SIGINT)
+        return draw()
+
+    trainer._next_batch = interrupted_draw
+    with pytest.raises(KeyboardInterrupt, match="iteration 2"):
+        trainer.learn(6)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert torch.load(trainer.latest_path, weights_only=True)["iteration"] == 2
+    resumed = DistillationTrainer.resume(trainer.latest_path, data, log_dir=str(tmp_path / "run"))
+    resumed.learn(4)
+    assert _logged(tmp_path / "run") == _logged(tmp_path / "whole")
+    _assert_same_weights(resumed, whole)
+
+
+def test_a_torn_last_log_row_is_dropped_on_resume(data_dir, tmp_path):
+    data = ChunkDataset(data_dir)
+    trainer = DistillationTrainer(small_policy(), data, RESUME_CONFIG, log_dir=str(tmp_path))
+    trainer.learn(3)
+    with open(tmp_path / "metrics.csv", "a") as fh:
+        fh.write("4,0.12")  # a kill in the middle of writing iteration 4's row
+    resumed = DistillationTrainer.resume(trainer.latest_path, data, log_dir=str(tmp_path))
+    resumed.learn(1)
+    assert [row[0] for row in _logged(tmp_path)] == ["1", "2", "3", "4"]
