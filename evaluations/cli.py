@@ -1,4 +1,11 @@
-"""The ``recal`` command: demo, eval, table, collect, distill, average, imitation, figures and bench."""
+"""The ``recal`` command: demo, eval, table, collect, distill, average, imitation, figures and bench.
+
+One error path for every subcommand (``main``): bad input (a ``ValueError``, an ``OSError`` such
+as a missing or unreadable file) prints one line, ``recal <command>: error: <message>``, naming
+the file or field, and exits 2 (``SystemExit``, as argparse does for a bad flag); Ctrl-C prints one line and exits 130 (workers ignore SIGINT and
+the parent stops them). ``--debug`` shows the traceback instead. Anything else is a bug and keeps
+its traceback.
+"""
 
 from __future__ import annotations
 
@@ -354,7 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "DAgger rounds)")
     dist.add_argument("--out", required=True)
     dist.add_argument("--iterations", type=int, required=True, help="total iterations (also the cosine schedule's length)")
-    dist.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt up to --iterations")
+    dist.add_argument("--resume", action="store_true",
+                      help="continue OUT/checkpoint.pt (kept every --checkpoint-every iterations and on Ctrl-C or "
+                           "SIGTERM) exactly, up to --iterations; without one, start afresh")
     dist.add_argument("--batch-size", type=int, default=16, help="lanes of 64-step chunks per iteration")
     dist.add_argument("--lr", type=float, default=1e-4)
     dist.add_argument("--lr-min", type=float, default=1e-5)
@@ -396,7 +405,9 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--init", default=None,
                       help="start from this student checkpoint's weights and normaliser (fresh optimiser and "
                            "schedule), e.g. the previous DAgger round's student")
-    dist.add_argument("--checkpoint-every", type=int, default=1000, help="also keep OUT/model_<it>.pt every N iterations (0: never)")
+    dist.add_argument("--checkpoint-every", type=int, default=1000,
+                      help="write OUT/checkpoint.pt and keep OUT/model_<it>.pt every N iterations (0: only on "
+                           "Ctrl-C, SIGTERM and at the end)")
     dist.add_argument("--export", default=None,
                       help="also write a deployable copy (no optimiser state) here, with a json of the commands beside it")
     dist.set_defaults(func=_cmd_distill)
@@ -463,6 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                        help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")
     bench.set_defaults(func=_cmd_bench)
+    _add_debug_flag(parser)
 
     for name, help_ in (("render", "an episode as a video (.mp4, .gif) or its closest approach as a .png, headless "
                                    "(MuJoCo offscreen through EGL or OSMesa; a matplotlib sketch without GL)"),
@@ -492,14 +504,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_debug_flag(parser: argparse.ArgumentParser) -> None:
+    """``--debug`` on the command and on every subcommand (``recal eval ... --debug`` reads as
+    well as ``recal --debug eval ...``): show the traceback of an error instead of one line."""
+    parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="on an error, show the Python traceback instead of one line")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _add_debug_flag(sub)
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (an OSError's names its file)."""
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]  # recorded by collect and distill
+    name = f"recal {args.command}"
+    debug = getattr(args, "debug", False)
     try:
         return args.func(args)
-    except ValueError as exc:  # bad input: a clear message naming the field, not a traceback
-        parser.exit(2, f"recal: error: {exc}\n")
+    except KeyboardInterrupt as exc:
+        if debug:
+            raise
+        detail = _one_line(exc) if str(exc) else ""
+        print(f"{name}: interrupted" + (f" ({detail})" if detail else ""), file=sys.stderr)
+        sys.exit(130)
+    except (ValueError, OSError) as exc:  # bad input: a clear message naming the file or field
+        if debug:
+            raise
+        print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

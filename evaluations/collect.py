@@ -170,11 +170,37 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
 def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None,
                   sensors=None, label_margin=0.0, barrier_rows=0, config=None) -> None:
+    from .runner import ignore_interrupts
+
+    ignore_interrupts()  # the parent answers Ctrl-C and terminates the workers
     try:
         _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors,
                       label_margin, barrier_rows, config)
     except BaseException:
         q.put(("exit", index, traceback.format_exc()))
+
+
+def _gather(q, procs, report, failures: list) -> None:
+    """Pass the workers' reports on until every worker has exited (or died: its exit code is
+    then a failure)."""
+    running = set(range(len(procs)))
+    while running:
+        try:
+            msg = q.get(timeout=5.0)
+        except queue.Empty:
+            dead = {i for i in running if not procs[i].is_alive()}
+            if dead and q.empty():
+                for i in dead:
+                    failures.append((("worker", i), f"worker {i} exited with code {procs[i].exitcode}"))
+                running -= dead
+            continue
+        if msg[0] == "exit":
+            running.discard(msg[1])
+            if msg[2]:
+                failures.append((("worker", msg[1]), msg[2]))
+                print(f"collect: worker {msg[1]} crashed:\n{msg[2]}", file=sys.stderr)
+        else:
+            report(msg)
 
 
 def _memory_for(student: str | None, memory: bool) -> dict | None:
@@ -231,8 +257,9 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
 
     task_list = _expand(tasks, TASK_NAMES, "tasks")
     level_list = _expand(levels, LEVELS, "levels")
-    if episodes < 1 or workers < 1:
-        raise ValueError("episodes, workers: must be at least 1")
+    from .runner import check_grid, output_folder
+
+    check_grid(episodes, seed, workers)
     if student is not None and not os.path.isfile(student):
         raise ValueError(f"student: no checkpoint at {student!r}")
     if not 0.0 <= beta <= 1.0:
@@ -254,8 +281,10 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     check_available(reach_teacher, config)
     memory_dict = _memory_for(student, memory)
     sensors_dict = _sensors_for(student, chest_pitch)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(Path(out))
+    from recal.learning.dataset import remove_orphan_temporaries
+
+    remove_orphan_temporaries(str(out))  # a killed run's half-written files; no writer of ours runs yet
     jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)]
     done = done_episodes(out)
     from recal.digit.sensors import SensorConfig
@@ -307,26 +336,15 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()
-            running = set(range(workers))
-            while running:
-                try:
-                    msg = q.get(timeout=5.0)
-                except queue.Empty:
-                    dead = {i for i in running if not procs[i].is_alive()}
-                    if dead and q.empty():
-                        for i in dead:
-                            failures.append((("worker", i), f"worker {i} exited with code {procs[i].exitcode}"))
-                        running -= dead
-                    continue
-                if msg[0] == "exit":
-                    running.discard(msg[1])
-                    if msg[2]:
-                        failures.append((("worker", msg[1]), msg[2]))
-                        print(f"collect: worker {msg[1]} crashed:\n{msg[2]}", file=sys.stderr)
-                else:
-                    report(msg)
-            for p in procs:
-                p.join()
+            try:
+                _gather(q, procs, report, failures)
+            except BaseException:  # Ctrl-C (the workers ignore it) or a crash here: stop them too
+                for p in procs:
+                    p.terminate()
+                raise
+            finally:
+                for p in procs:
+                    p.join()
     manifest = load_manifest(str(out)) if glob.glob(str(out / "manifest-*.json")) else {"episodes": []}
     record = {"command": "recal collect", "tasks": task_list, "levels": level_list, "episodes": episodes,
               "seed": seed, "workers": workers, "student": student, "beta": beta if student else 1.0,

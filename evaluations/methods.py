@@ -340,6 +340,40 @@ def check_available(method: str, config: EvalConfig = EvalConfig()) -> None:
         if not path.is_file():
             raise ValueError(f"method: {method!r} needs a student checkpoint at {path} (train one with "
                              f"`recal distill --export`, or pass --checkpoint-dir with a folder holding {path.name})")
+        encoder = _checkpoint_encoder(str(path), path.stat().st_mtime_ns)
+        if encoder != spec.encoder:
+            raise ValueError(f"method: {method!r} runs a {spec.encoder!r} student, but {path} holds a {encoder!r} "
+                             f"one (a {encoder}.pt renamed?)")
+
+
+@functools.lru_cache(maxsize=16)
+def _checkpoint_encoder(path: str, mtime_ns: int) -> str:
+    """The encoder of the checkpoint at ``path`` (read once per file version: every episode
+    checks it); a missing, truncated or foreign file raises ValueError naming it."""
+    del mtime_ns  # part of the key only: a rewritten checkpoint is read anew
+    from recal.learning.checkpoint import checkpoint_encoder, load_checkpoint
+
+    return checkpoint_encoder(load_checkpoint(path))
+
+
+def check_wbc(config: EvalConfig) -> None:
+    """Raise ValueError now, once, if ``config.wbc`` cannot be built: the legged WBC's assets
+    unset, missing or not what they should be (its checkpoint loaded, its MJCF parsed), rather
+    than in every worker at every episode."""
+    if config.wbc != "legged":
+        return
+    import mujoco
+
+    from recal.digit.legged import CHECKPOINT_FILE, load_actor, model_path, resolve_assets
+
+    try:
+        folder = resolve_assets(config.legged_assets)
+        load_actor(folder / CHECKPOINT_FILE)
+        mujoco.MjModel.from_xml_path(str(model_path(folder)))
+    except Exception as exc:  # whatever a fake file makes torch or MuJoCo raise, it is bad input
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"legged_assets: {text}" if "legged assets" not in text
+                         else text.replace("legged assets", "legged_assets", 1)) from exc
 
 
 def make_adapter(method: str, task: str | Task, kin: DigitKinematics, config: EvalConfig = EvalConfig()):

@@ -10,6 +10,8 @@ from __future__ import annotations
 import functools
 import json
 import multiprocessing as mp
+import os
+import signal
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -23,9 +25,10 @@ from recal.digit.collision import WorldObstacles, protected_geometry
 from recal.safety.distances import compute_distances
 
 from .locomotion_scenes import LEVELS
-from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, is_student, make_adapter, parse_method,
-                      sensors_for, student_provenance)
+from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, is_student, make_adapter,
+                      parse_method, sensors_for, student_provenance)
 from .metrics import EpisodeMetrics, correct_stop, goal_tolerance
+from .results_file import ResultsFile
 from .tasks import TASK_NAMES, Episode, make_episode
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
@@ -160,6 +163,34 @@ def _worker(job, config: EvalConfig):
     return run_episode(task, level, seed, method, config=config)
 
 
+def ignore_interrupts() -> None:
+    """A worker's initializer: Ctrl-C reaches the whole process group, and the parent alone
+    answers it (it terminates the workers), so one line is printed, not one traceback each."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def check_grid(episodes: int, seed: int, workers: int) -> None:
+    """Refuse a bad ``episodes``, ``seed`` or ``workers`` before anything runs, naming it."""
+    for name, value, least in (("episodes", episodes, 1), ("seed", seed, 0), ("workers", workers, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise ValueError(f"{name}: must be an integer of at least {least}, got {value!r}")
+
+
+def output_folder(out: Path) -> Path:
+    """``out`` made a folder one can write into; ValueError naming it otherwise (a file there,
+    no permission), before any episode runs."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"out: cannot create {out} ({exc.strerror or exc})") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"out: {out} is not writable")
+    return out
+
+
 def _expand(names: str, allowed: tuple[str, ...], field: str, check=None) -> list[str]:
     """A comma list (or ``all``) checked against ``allowed``, or by ``check`` when given."""
     items = list(allowed) if names == "all" else [n.strip() for n in names.split(",") if n.strip()]
@@ -176,42 +207,36 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
     """Run the grid, resuming from ``out/results.jsonl``; write results.json. Every episode is
     built with ``config`` (a student with cameras other than ``config.chest_pitch`` is
     refused before any episode runs)."""
+    check_grid(episodes, seed, workers)
     method_list = _expand(methods, METHOD_NAMES, "methods", check=parse_method)
+    check_wbc(config)  # once here: a worker would raise it at every episode
     for m in method_list:
         check_available(m, config)
         sensors_for(m, config)  # a chest_pitch a student was not trained with: refused now
     task_list = _expand(tasks, TASK_NAMES, "tasks")
     level_list = _expand(levels, LEVELS, "levels")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    log = out / "results.jsonl"
-    done = {}
-    if log.exists():
-        for line in log.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                done[record_key(r)] = r
     jobs = [(t, l, m, seed * 10000 + k) for m in method_list for t in task_list for l in level_list
             for k in range(episodes) if applies(m, t)]
     if not jobs:
         raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")
-    todo = [j for j in jobs if _job_key(j, config) not in done]
+    out = output_folder(out)
     worker = functools.partial(_worker, config=config)
-    with open(log, "a") as fh, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes") as bar:
-        if workers > 1 and todo:
-            with mp.get_context("fork").Pool(workers) as pool:
-                for record in pool.imap_unordered(worker, todo, chunksize=1):
-                    done[record_key(record)] = record
-                    fh.write(json.dumps(record) + "\n")
-                    fh.flush()
+    with ResultsFile(out / "results.jsonl") as results:
+        done = {record_key(r): r for r in results.records}
+        todo = [j for j in jobs if _job_key(j, config) not in done]
+        with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes") as bar:
+            if workers > 1 and todo:
+                with mp.get_context("fork").Pool(workers, initializer=ignore_interrupts) as pool:
+                    for record in pool.imap_unordered(worker, todo, chunksize=1):
+                        done[record_key(record)] = record
+                        results.append(record)
+                        bar.update()
+            else:
+                for job in todo:
+                    record = worker(job)
+                    done[_job_key(job, config)] = record
+                    results.append(record)
                     bar.update()
-        else:
-            for job in todo:
-                record = worker(job)
-                done[_job_key(job, config)] = record
-                fh.write(json.dumps(record) + "\n")
-                fh.flush()
-                bar.update()
     records = [done[_job_key(j, config)] for j in jobs]
     (out / "results.json").write_text(json.dumps(records, indent=1))
     return records

@@ -30,19 +30,37 @@ TASK_TITLES = {"adaptive-arm": "Adaptive-arm loco.", "frozen-arm": "Frozen-arm l
 VOLATILE_FIELDS = ("wall_s",)
 
 
+#: The fields every record must have: what names its episode (``runner.record_key``).
+RECORD_FIELDS = ("task", "level", "method", "seed")
+
+
 def load_records(path: str | Path) -> list[dict]:
-    """The records of ``recal eval``: a results.json (a list), a results.jsonl (one per line), or
-    a folder holding either (results.json preferred)."""
+    """The records of ``recal eval``: a results.json (a list), a results.jsonl (one per line; a
+    torn last line dropped with a warning, ``results_file``), or a folder holding either
+    (results.json preferred). A file that is no list of records, holds none, or has a record
+    without one of ``RECORD_FIELDS`` raises ValueError naming the file (and record and field)."""
+    from .results_file import read_records
+
     path = Path(path)
     if path.is_dir():
         path = path / "results.json" if (path / "results.json").exists() else path / "results.jsonl"
     if not path.exists():
         raise ValueError(f"results: {path} does not exist")
-    text = path.read_text()
-    records = ([json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl"
-               else json.loads(text))
-    if not isinstance(records, list) or not all(isinstance(r, dict) and "method" in r for r in records):
+    if path.suffix == ".jsonl":
+        records = read_records(path)
+    else:
+        try:
+            records = json.loads(path.read_text())
+        except ValueError as exc:
+            raise ValueError(f"results: {path} is not JSON ({exc})") from exc
+    if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
         raise ValueError(f"results: {path} is not a list of evaluation records")
+    if not records:
+        raise ValueError(f"results: {path} holds no records")
+    for k, r in enumerate(records):
+        missing = [f for f in RECORD_FIELDS if f not in r]
+        if missing:
+            raise ValueError(f"results: {path} record {k} has no {missing[0]!r} (not a recal eval record)")
     return records
 
 

@@ -56,6 +56,16 @@ def test_collect_resumes_without_duplicating(data):
     assert runs[-1]["collected_episodes"] == 0
 
 
+def test_a_resumed_collection_removes_the_temporary_files_of_a_killed_one(data):
+    out, _ = data
+    orphans = [out / "shard-w0-00007.pt.tmp.4242", out / "shard-w3-00000.pt.tmp.17", out / "manifest-w1.json.tmp.99"]
+    for path in orphans:
+        path.write_bytes(b"half a file")
+    run_collect("reach", "easy", 1, seed=3, workers=1, out=out, progress=False)
+    assert not any(path.exists() for path in orphans)
+    assert len(load_manifest(str(out))["episodes"]) == 1   # the data itself untouched
+
+
 @pytest.fixture(scope="module")
 def distilled(data, tmp_path_factory):
     out, _ = data
