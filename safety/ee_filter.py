@@ -504,6 +504,8 @@ class EndEffectorFilter:
         if not all_finite(targets):
             raise ValueError("hand_targets: contains NaN or infinite values")
         z = float(q[self.height_q]) if self.height_q is not None else float(current_height)
+        if not np.isfinite(z):  # only current_height can be: q was checked above
+            raise ValueError(f"current_height: must be finite, got {current_height}")
         if height is not None and not np.isfinite(height):
             raise ValueError("height: must be finite")
         z_nom = z if height is None else float(height)
