@@ -10,10 +10,31 @@ qpOASES from its own last one. DAQP's plugin does not report its iterations (Non
 
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
+from contextlib import contextmanager
+
 import numpy as np
 
 from .config import PredictiveFilterConfig
 from .horizon_qp import HorizonAnswer, HorizonProblem, HorizonQP, HorizonWarmStart
+
+
+@contextmanager
+def _stdout_silenced():
+    """The process's stdout (file descriptor 1) sent to /dev/null: qpOASES prints its licence
+    banner when its solver is built, whatever its print level, which would break ``--json`` output."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)  # C's buffered stdout goes to /dev/null too, not out later
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 class CasadiHorizonQP(HorizonQP):
@@ -35,7 +56,8 @@ class CasadiHorizonQP(HorizonQP):
         opts: dict = {"error_on_fail": False}
         if config.solver == "qpoases":
             opts.update(printLevel="none")
-        self.solver = ca.conic("horizon_qp", config.solver, {"h": self._sp_h, "a": self._sp_a}, opts)
+        with _stdout_silenced():
+            self.solver = ca.conic("horizon_qp", config.solver, {"h": self._sp_h, "a": self._sp_a}, opts)
         self._ca = ca
 
     def solve(self, problem: HorizonProblem, warm_start: HorizonWarmStart | None = None) -> HorizonAnswer:

@@ -22,9 +22,10 @@ infinite bounds.
 
 Backends (``PredictiveFilterConfig.solver``, :data:`HORIZON_QP_BACKENDS`): ``"daqp"`` and
 ``"qpoases"`` through CasADi's ``conic`` (:mod:`.horizon_casadi`), ``"osqp"`` natively with
-its CSC structure and a warm start (:mod:`.horizon_osqp`). Each answer carries the largest
-violation of its rows and bounds; the filter never uses an answer that violates one by more
-than :data:`ROW_TOLERANCE`.
+its CSC structure and a warm start (:mod:`.horizon_osqp`). DAQP is the default: on real horizon
+QPs it is exact and no other backend is clearly faster (the measurements and the rule are in
+:mod:`.horizon_bench`). Each answer carries the largest violation of its rows and bounds; the
+filter never uses an answer that violates one by more than :data:`ROW_TOLERANCE`.
 """
 
 from __future__ import annotations

@@ -97,14 +97,18 @@ def test_osqp_answer_does_not_depend_on_the_problems_solved_before_it(recorded):
     np.testing.assert_allclose(first.dU, again.dU, rtol=0, atol=1e-12)  # rounding apart
 
 
-def test_default_backend_is_the_fastest_exact_one():
+def test_default_backend_is_the_fastest_exact_one_by_more_than_the_noise():
     def run(name, ms, violation):
         answer = HorizonAnswer(np.zeros(3), np.zeros(1), "ok", 1, RowViolation(violation, "barrier row 0"), None)
         return BackendRun(name, (answer,), np.array([ms]), np.array([1]))
 
     runs = {"daqp": run("daqp", 2.0, 1e-12), "osqp": run("osqp", 1.0, 1e-5), "qpoases": run("qpoases", 3.0, 0.0)}
     assert default_backend(runs) == "daqp"
-    runs["osqp"] = run("osqp", 1.0, 1e-7)
+    runs["osqp"] = run("osqp", 1.0, 1e-7)  # exact and twice as fast
+    assert default_backend(runs) == "osqp"
+    runs["osqp"] = run("osqp", 1.8, 1e-7)  # exact, 10 % faster: within the timing noise
+    assert default_backend(runs) == "daqp"
+    runs["daqp"] = run("daqp", 2.0, 1e-5)  # an incumbent that violates a row always gives way
     assert default_backend(runs) == "osqp"
 
 
