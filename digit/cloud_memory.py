@@ -37,11 +37,10 @@ class CloudMemoryConfig:
     thinning cell; radius [m]: horizontal distance from the base beyond which remembered points
     are dropped (the filters' detection ranges are 0.4 to 0.6 m).
 
-    The horizon is 6 s, not 2: a bar at pelvis height closer than ~0.4 m in front is in the
-    band between the two cameras' fields of view, and a shielded robot that waits in front of
-    one (the filter slows it there) forgot it after 2 s and then hit it with a hand. Replayed,
-    4 of the 5 first traced Hard frozen-arm failures of the shielded RECAL student (seeds 0,
-    7, 8, 17, 22) were gone with 6 s; seed 8 still hits a bar no camera saw where it hit."""
+    The horizon is seconds, not a step or two: a bar at pelvis height closer than ~0.4 m in
+    front is in the band between the two cameras' fields of view, and a robot the filter slows
+    in front of it must not forget it while it waits (the replays that set 6 s:
+    docs/experiments.md)."""
 
     horizon: float = 6.0
     dt: float = 0.02

@@ -18,8 +18,7 @@ Still base (``still_base=True``, the default): when the upstream command asks th
 stand still (v = omega = 0: the stationary reaches), the output keeps that base command and
 only the height and arms are adapted. The teacher of those steps is the end-effector filter,
 which never moves the base; a student that drives its own states carries locomotion-style base
-deflections into reaches (measured on an earlier student over 6 Easy and Hard reach
-episodes: lateral commands up to 0.14 m/s, bases 0.12-0.52 m from their spot at the end).
+deflections into reaches, and the base wanders from its spot (docs/experiments.md).
 
 Remembered cloud: a student distilled on data collected with a cloud memory (the checkpoint's
 ``cloud_memory``, from the data manifest) sees its observations through a
@@ -119,8 +118,8 @@ class StudentAdapter:
     (output - blind), before the clip: one g, or one per command component (v_x, v_y, omega,
     eta, the 8 arm joints); students with ``blind_input`` only; 1: the network's output as it
     is. A regression student shrinks the teacher's deflections toward their mean; g > 1 undoes
-    some of that (on every step, walking too, g = 1.1 cost the shipped student Hard
-    adaptive-arm: 0.78 against 0.88). ``load`` takes it from the checkpoint's
+    some of that. Stand-still steps only: applied on the walking steps too, it lost Hard
+    adaptive-arm (docs/experiments.md). ``load`` takes it from the checkpoint's
     ``deflection_gain`` (absent: 1). walking_gain: the same on the walking steps (any other
     command); one per component lets the arms' deflection grow while the base's stays as it is.
     ``load`` takes it from the checkpoint's ``walking_gain`` (absent: 1).

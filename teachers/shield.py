@@ -122,26 +122,24 @@ class ShieldConfig:
     arms: an end-effector filter config to also filter the arm targets and the height (None:
     base only); its height step and range are replaced by the reference WBC's height rate and
     range (the filter's height must be the executed one), and the base filter then uses the
-    smaller of the two clearances: with the base's 6 cm, an arm the arm filter lets reach
-    within 3 cm of a shelf made the base step infeasible, and the base's safest command
-    backed the whole robot away from the shelf (at up to 1.2 m/s, during a stationary reach).
+    smaller of the two clearances: otherwise an arm the arm filter lets come closer than the
+    base's clearance makes the base step infeasible, and the base's safest command backs the
+    whole robot away from what the arm reaches into.
     memory: remember the clouds of the last seconds (:class:`CloudMemory`; None: the current
-    cloud only). On Hard locomotion (recal student, 8 episodes each) it raised the shielded
-    CF from 0.625 to 0.875 (adaptive-arm); the obstacles the arms hit are beside the robot,
-    seen only before it reached them. The shield's memory keeps 12 s (a student's keeps what
-    its data had, 6 s): a robot the shield slows in front of a crate stands there for seconds,
-    the crate's near face below the pelvis camera's view leaves the memory after 6 s, and the
-    next step put a foot into it (Hard frozen-arm seed 42: collision-free with 12 s). Walking,
-    the memory's radius drops points long before either horizon.
+    cloud only): the obstacles the arms hit are beside the robot, seen only before it reached
+    them. The shield keeps 12 s (a student keeps what its data had): a robot the shield slows
+    in front of an obstacle may stand there for seconds, and a face below the cameras' view
+    must stay remembered until the feet have passed it. Walking, the memory's radius drops
+    points long before either horizon.
     wbc: the tracking model used to estimate the executed base velocity (lag margin).
     protected: the Digit primitives that get barrier rows (held boxes are always added).
     columns: the floor-column prior on the cloud (:class:`FloorColumns`; None: the cloud as
     perceived).
     held_inflation: growth of the held boxes' protected volume [m]. The box's far corners are
     the points farthest out along the arm (the arm servo's lag moves them most), and they meet
-    the thin board edges a depth cloud samples worst: in the Easy held-box reach of seed 28 the
-    edge the box touched lay 3 cm inside its nearest cloud point, and 2 cm turned that episode
-    collision-free (1 cm, the reach teacher's on exact geometry, did not).
+    the thin board edges a depth cloud samples worst, so the box grows by more than the reach
+    teacher's 1 cm on exact geometry: a cloud point can lie centimetres from the edge it samples.
+    The measurements behind these defaults: docs/experiments.md, "Evidence behind the defaults".
     """
 
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
@@ -180,15 +178,10 @@ class ShieldedAdapter:
     info: a :class:`ShieldInfo`. An inner adapter that implements ``TracksExecutedCommand``
     (a student with cloud memory or a previous-command input) is told the filtered command.
 
-    Cost, measured (``ShieldedAdapter.shield`` on the 1024-point sensor cloud of a Hard
-    adaptive-arm / reach episode, 200 steps, one core of a busy 2-core machine): base filter
-    p50 0.65 / 1.7 ms; with the arm filter p50 1.1 / 2.6 ms. With the cloud memory (a Hard
-    adaptive-arm episode: about 300 remembered points, at most 1300) the base shield took p50
-    0.83 ms, p99 5.2 ms with both cores busy. ``recal bench shield`` (the shield behind the
-    blind command, one Hard episode per task, memory and floor columns, quiet machine): base
-    only p50 0.70 ms, p99 1.0 ms; with the arm filter p50 2.0 ms, p99 2.6 ms. Fast enough for
-    50 Hz either way; the arm filter stays opt-in because it is not minimal intervention (see
-    module docstring).
+    Cost: a few milliseconds per step at most (``recal bench shield``; the numbers in
+    docs/experiments.md), well inside the 20 ms control period, with or without the arm filter.
+    The arm filter stays opt-in because it is not minimal intervention (see the module
+    docstring).
     """
 
     name = "shield"
