@@ -34,6 +34,29 @@ import numpy as np
 
 
 @nb.njit(cache=True)
+def _lexicographic_cells(points, inv, key):
+    """Sorted order of the points by cell index triple (x, then y, then z), for lattices too
+    large for one int64 key; ``key`` (N,) is overwritten with each point's cell rank."""
+    n = points.shape[0]
+    ix, iy, iz = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    for i in range(n):
+        ix[i] = np.int64(np.floor(points[i, 0] * inv))
+        iy[i] = np.int64(np.floor(points[i, 1] * inv))
+        iz[i] = np.int64(np.floor(points[i, 2] * inv))
+    # three stable sorts, least significant first: one lexicographic order
+    order = np.argsort(iz, kind="mergesort")
+    order = order[np.argsort(iy[order], kind="mergesort")]
+    order = order[np.argsort(ix[order], kind="mergesort")]
+    rank = -1
+    for j in range(n):
+        i = order[j]
+        if j == 0 or ix[i] != ix[order[j - 1]] or iy[i] != iy[order[j - 1]] or iz[i] != iz[order[j - 1]]:
+            rank += 1
+        key[i] = rank
+    return order
+
+
+@nb.njit(cache=True)
 def sort_cells(points: np.ndarray, cell_size: float):
     """Points (N, 3) sorted by cubic cell of side ``cell_size`` (the cells of the lattice of
     multiples of ``cell_size``).
@@ -50,28 +73,34 @@ def sort_cells(points: np.ndarray, cell_size: float):
         lx, ly, lz = min(lx, x), min(ly, y), min(lz, z)
         hx, hy, hz = max(hx, x), max(hy, y), max(hz, z)
     inv = 1.0 / cell_size
-    # cells of the global lattice (multiples of cell_size), numbered from the lowest corner's
+    # cells of the global lattice (multiples of cell_size), numbered from the lowest corner's.
+    # The extents are checked in float64 first: a far point (|x| / cell_size beyond 2^62) or a
+    # lattice with more cells than an int64 holds would wrap the integer key
     bx, by, bz = np.floor(lx * inv), np.floor(ly * inv), np.floor(lz * inv)
-    sx = np.int64(np.floor(hx * inv) - bx) + 1
-    sy = np.int64(np.floor(hy * inv) - by) + 1
-    sz = np.int64(np.floor(hz * inv) - bz) + 1
+    fx, fy, fz = np.floor(hx * inv) - bx + 1.0, np.floor(hy * inv) - by + 1.0, np.floor(hz * inv) - bz + 1.0
     key = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        key[i] = np.int64(np.floor(points[i, 0] * inv) - bx) + sx * (
-            np.int64(np.floor(points[i, 1] * inv) - by) + sy * np.int64(np.floor(points[i, 2] * inv) - bz))
-    if sx * sy * sz <= 8 * n + 4096:
-        # counting sort (stable) over the dense cell range
-        count = np.zeros(sx * sy * sz + 1, dtype=np.int64)
-        for i in range(n):
-            count[key[i] + 1] += 1
-        for b in range(1, len(count)):
-            count[b] += count[b - 1]
-        order = np.empty(n, dtype=np.int64)
-        for i in range(n):
-            order[count[key[i]]] = i
-            count[key[i]] += 1
+    if n > 0 and not (fx * fy * fz < 4.0e18):
+        if not (max(abs(lx), abs(ly), abs(lz), abs(hx), abs(hy), abs(hz)) * inv < 4.0e18):
+            raise ValueError("points: a coordinate / cell_size exceeds the int64 cell lattice")
+        order = _lexicographic_cells(points, inv, key)
     else:
-        order = np.argsort(key, kind="mergesort")
+        sx, sy, sz = np.int64(fx), np.int64(fy), np.int64(fz)
+        for i in range(n):
+            key[i] = np.int64(np.floor(points[i, 0] * inv) - bx) + sx * (
+                np.int64(np.floor(points[i, 1] * inv) - by) + sy * np.int64(np.floor(points[i, 2] * inv) - bz))
+        if sx * sy * sz <= 8 * n + 4096:
+            # counting sort (stable) over the dense cell range
+            count = np.zeros(sx * sy * sz + 1, dtype=np.int64)
+            for i in range(n):
+                count[key[i] + 1] += 1
+            for b in range(1, len(count)):
+                count[b] += count[b - 1]
+            order = np.empty(n, dtype=np.int64)
+            for i in range(n):
+                order[count[key[i]]] = i
+                count[key[i]] += 1
+        else:
+            order = np.argsort(key, kind="mergesort")
     sorted_points = np.empty((3, n))
     start = np.empty(n + 1, dtype=np.int64)
     centre = np.empty((3, n))

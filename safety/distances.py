@@ -79,7 +79,7 @@ class PairDistances:
 
     geometry: np.ndarray  # (P,) int, index into ProtectedGeometry
     obstacle: np.ndarray  # (P,) int, index into PrimitiveObstacles, or CLOUD
-    point_index: np.ndarray  # (P,) int, index into the cloud's valid points, -1 for primitives
+    point_index: np.ndarray  # (P,) int, row of the caller's cloud array (``points``), -1 for primitives
     distance: np.ndarray  # (P,) [m]
     robot_point: np.ndarray  # (P, 3)
     obstacle_point: np.ndarray  # (P, 3)
@@ -149,6 +149,137 @@ def _concat(parts: list[PairDistances], n_ignored: int) -> PairDistances:
 _REQUEST = coal.DistanceRequest()  # default request: signed distance, no tolerance to tune
 
 
+@nb.njit(cache=True)
+def point_cylinder_distance(p, centre, axis, radius, half_length):
+    """Exact signed distance [m] from point p (3,) to the solid cylinder (centre, unit axis,
+    radius, half-length), and the unit normal from the cylinder to the point (the direction
+    in which moving p increases the distance fastest; inside: toward the nearest face)."""
+    rel = p - centre
+    a = rel[0] * axis[0] + rel[1] * axis[1] + rel[2] * axis[2]
+    w = rel - a * axis
+    rho = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if rho > 1e-15:
+        radial = w / rho
+    else:  # on the axis: any direction across it
+        helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        radial = helper - (helper @ axis) * axis
+        radial /= np.sqrt(radial @ radial)
+    cap = axis if a >= 0.0 else -axis
+    out_r, out_a = rho - radius, abs(a) - half_length
+    if out_r > 0.0 and out_a > 0.0:  # beyond the rim: distance to the circle edge
+        d = np.sqrt(out_r * out_r + out_a * out_a)
+        return d, (out_r * radial + out_a * cap) / d
+    if out_r >= out_a:  # beside the curved face (or inside, nearer to it than to a cap)
+        return out_r, radial
+    return out_a, cap
+
+
+@nb.njit(cache=True)
+def _cylinder_support(n, centre, axis, cyl_radius, half_length):
+    """max over the solid cylinder of n^T b (n unit)."""
+    na = n @ axis
+    return n @ centre + half_length * abs(na) + cyl_radius * np.sqrt(max(0.0, 1.0 - na * na))
+
+
+@nb.njit(cache=True)
+def _nearest_on_cylinder(p, centre, axis, cyl_radius, half_length):
+    """The point of the solid cylinder nearest to p (p itself inside)."""
+    rel = p - centre
+    a = rel @ axis
+    w = rel - a * axis
+    rho = np.sqrt(w @ w)
+    a = min(max(a, -half_length), half_length)
+    if rho > cyl_radius:
+        w = w * (cyl_radius / rho)
+    return centre + a * axis + w
+
+
+@nb.njit(cache=True)
+def core_cylinder_distance(core, radius, rotation, position, half_extents, centre, axis, cyl_radius, half_length,
+                           guess):
+    """Signed distance [m] between a primitive ``core (+) ball(radius)`` and a solid cylinder,
+    never above the exact one, with its normal n (cylinder -> primitive) and the index of the
+    core vertex that supports it. The core: vertices (K, 3), equally the clamp box
+    ``|R^T (x - t)| <= H`` (``rotation``, ``position``, ``half_extents``; base frame).
+
+    For convex sets, ``sd(A, B) = max_{|n| = 1} f(n)`` with ``f(n) = min_{a in A} n^T a -
+    max_{b in B} n^T b`` (the gap, or minus the overlap, along n), separated or not: every f(n)
+    is a lower bound and the optimal n attains it. Here ``min_A n^T a = min_k n^T v_k - r`` and
+    ``max_B n^T b = n^T c + l |n^T u| + rho sqrt(1 - (n^T u)^2)`` (axis u, half-length l, radius
+    rho). f is taken at a few candidate normals, the largest kept: ``guess`` (Coal's), each
+    vertex's exact point-cylinder normal, the axis both ways, and the direction of the nearest
+    pair found by alternating projections between core and cylinder (separated shapes). A
+    sphere (K = 1) is exact. Coal's own GJK answer overestimates by up to its tolerance (about
+    2e-6 m) and its EPA normals on penetration can point the wrong way.
+    """
+    k = core.shape[0]
+    if k == 1:
+        d, n = point_cylinder_distance(core[0], centre, axis, cyl_radius, half_length)
+        return d - radius, n, 0
+    cands = np.empty((k + 4, 3))
+    cands[0] = guess
+    for v in range(k):
+        cands[v + 1] = point_cylinder_distance(core[v], centre, axis, cyl_radius, half_length)[1]
+    cands[k + 1], cands[k + 2] = axis, -axis
+    # alternating projections from the core's centre: converges to a nearest pair when apart
+    x = position.copy()
+    b = x
+    for _ in range(64):
+        b = _nearest_on_cylinder(x, centre, axis, cyl_radius, half_length)
+        local = rotation.T @ (b - position)
+        for i in range(3):
+            local[i] = min(max(local[i], -half_extents[i]), half_extents[i])
+        x_new = position + rotation @ local
+        step = x_new - x
+        x = x_new
+        if step @ step < 1e-30:
+            break
+    cands[k + 3] = x - b
+    best, best_n, best_v = -np.inf, np.zeros(3), 0
+    for c in range(k + 4):
+        n = cands[c]
+        norm = np.sqrt(n @ n)
+        if not norm > 1e-12:
+            continue
+        n = n / norm
+        lo, arg = np.inf, 0
+        for v in range(k):
+            t = n @ core[v]
+            if t < lo:
+                lo, arg = t, v
+        f = lo - radius - _cylinder_support(n, centre, axis, cyl_radius, half_length)
+        if f > best:
+            best, best_n, best_v = f, n, arg
+    return best, best_n, best_v
+
+
+def certified_distance(geometry: ProtectedGeometry, g: int, shape, transform, coal_result=None,
+                       rotation: np.ndarray | None = None, position: np.ndarray | None = None) -> tuple:
+    """(signed distance, robot point, obstacle point, normal obstacle -> robot) of primitive g
+    and an obstacle ``shape`` at ``transform`` (base frame), never above the exact distance by
+    more than rounding: Coal's for the shapes it answers exactly, :func:`core_cylinder_distance`
+    for a coal.Cylinder. The primitive is at the geometry's last update, or at ``rotation``,
+    ``position`` when given. ``coal_result``: Coal's result for the same pair and pose if
+    already computed (its normal is a candidate)."""
+    if rotation is None:
+        rotation, position = geometry.rotations[g], geometry.positions[g]
+    if coal_result is None:
+        coal_result = coal.DistanceResult()
+        d = coal.distance(geometry.shapes[g], coal.Transform3s(rotation, position), shape, transform, _REQUEST,
+                          coal_result)
+        if type(shape) is not coal.Cylinder:
+            return d, coal_result.getNearestPoint1(), coal_result.getNearestPoint2(), -np.asarray(coal_result.normal)
+    rotation, position = np.ascontiguousarray(rotation, dtype=float), np.ascontiguousarray(position, dtype=float)
+    core = position + geometry.local_vertices[g][geometry.vertex_mask[g]] @ rotation.T
+    R = transform.getRotation()
+    d, n, v = core_cylinder_distance(np.ascontiguousarray(core), float(geometry.radii[g]), rotation, position,
+                                     geometry.local_half_extents[g], np.ascontiguousarray(transform.getTranslation()),
+                                     np.ascontiguousarray(R[:, 2]), float(shape.radius), float(shape.halfLength),
+                                     -np.asarray(coal_result.normal, dtype=float))
+    p = core[v] - geometry.radii[g] * n
+    return float(d), p, p - d * n, n
+
+
 def primitive_distances(
     geometry: ProtectedGeometry,
     obstacles: PrimitiveObstacles,
@@ -170,6 +301,13 @@ def primitive_distances(
     for k, (g, o) in enumerate(zip(gi.tolist(), oi.tolist())):
         res.clear()
         dk = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
+        if type(oshapes[o]) is coal.Cylinder:  # Coal's GJK / EPA answer is not exact here
+            dk, p1, p2, n = certified_distance(geometry, g, oshapes[o], otfs[o], res)
+            if dk <= detection_range:
+                kept.append(k)
+                d.append(dk)
+                w.append((p1, p2, -n))  # as Coal's: normal robot -> obstacle
+            continue
         if dk <= detection_range:
             kept.append(k)
             d.append(dk)
@@ -249,7 +387,7 @@ def cloud_distances(
         geometry.positions, geometry.local_half_extents, geometry.radii, geometry.kinds == BOX,
         _band_array(geometry, band), float(detection_range), _CULL_SLACK, cluster_size is not None,
         int(max_points_per_geometry or 0))
-    return PairDistances(g, np.full(len(g), CLOUD, dtype=np.int64), cells.order.take(pos), d, robot,
+    return PairDistances(g, np.full(len(g), CLOUD, dtype=np.int64), cloud.source_rows(cells.order.take(pos)), d, robot,
                          cells.points.take(pos, axis=1).T, normal, core, cloud.n_ignored,
                          tau if cluster_size is not None else None)
 

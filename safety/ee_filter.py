@@ -42,13 +42,12 @@ from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
 
-import coal
 import numpy as np
 import pinocchio as pin
 
 from .barriers import BarrierRows, PointMap, barrier_rows, binding_pairs, discrete_gamma, reference_barrier
 from . import cloud_kernel, row_kernel
-from .distances import CLOUD, PairDistances, compute_distances
+from .distances import CLOUD, PairDistances, certified_distance, compute_distances
 from .geometry import ProtectedGeometry, all_finite
 from .obstacles import split_obstacles
 from .qp import safest_command, solve_qp, solve_qp_lazy
@@ -698,9 +697,7 @@ class EndEffectorFilter:
                 R, t, _ = self.geometry.poses_at(q_next, self.data, dz_virtual)
             for k in failed:  # the plane bound failed: exact distance
                 gi, oi = int(pairs.geometry[k]), int(pairs.obstacle[k])
-                tf = coal.Transform3s(R[gi], t[gi])
-                d = coal.distance(self.geometry.shapes[gi], tf, prims.shapes[oi], prims.transforms[oi],
-                                  coal.DistanceRequest(), coal.DistanceResult())
+                d = certified_distance(self.geometry, gi, prims.shapes[oi], prims.transforms[oi], None, R[gi], t[gi])[0]
                 ok[k] = d - c.d_min >= floor[k]
             if ok.all():
                 return x

@@ -199,13 +199,30 @@ class CloudCells(NamedTuple):
     cell_size: float
 
 
+#: [m] a cloud coordinate beyond this is not a measurement (no depth sensor reaches 1000 km):
+#: such rows are dropped and counted like non-finite ones
+FAR_COORDINATE = 1.0e6
+
+
+@nb.njit(cache=True)
+def all_within(points, limit):
+    """Whether every entry of ``points`` is finite with ``|x| <= limit`` (one pass, no copy)."""
+    for v in points.ravel():
+        if not abs(v) <= limit:  # NaN compares false
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class PointCloudObstacles:
     """A point cloud (N, 3) in the base frame with a validity mask (N,).
 
-    Rows that are masked out or contain NaN/inf are dropped at construction; ``n_ignored``
-    counts the non-finite rows among the valid ones (what a filter reports as ignored points).
-    ``ValueError`` names ``points`` or ``mask`` on a wrong shape.
+    Rows that are masked out, contain NaN/inf or a coordinate beyond ``FAR_COORDINATE``
+    (1e6 m) are dropped at construction; ``n_ignored`` counts the non-finite or far rows among
+    the valid ones (what a filter reports as ignored points). ``valid_points`` are the kept
+    rows in order and ``source_index`` (M,) their row numbers in ``points`` (what
+    ``PairDistances.point_index`` holds). ``ValueError`` names ``points`` or ``mask`` on a
+    wrong shape.
     """
 
     points: np.ndarray
@@ -214,6 +231,7 @@ class PointCloudObstacles:
     n_ignored: int = field(init=False)
     valid_points: np.ndarray = field(init=False, repr=False)
     _cells: dict = field(init=False, repr=False, default_factory=dict)
+    _source_index: np.ndarray | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points)
@@ -228,18 +246,32 @@ class PointCloudObstacles:
             if mask.shape != (len(pts),):
                 raise ValueError(f"mask: expected shape ({len(pts)},), got {mask.shape}")
             mask = mask.astype(bool)
-        pts = pts.astype(np.float64, copy=False)
-        if self.mask is None and np.isfinite(pts).all():
+        pts = np.ascontiguousarray(pts, dtype=np.float64)
+        source = None  # identity: every row kept
+        if self.mask is None and all_within(pts, FAR_COORDINATE):
             # the common case, no per-row test (20x slower); a private copy: the filters must
             # not see later edits of the caller's array
             n_ignored, valid = 0, pts.copy()
         else:
-            finite = np.isfinite(pts).all(axis=1)
-            n_ignored = int(len(pts) - np.count_nonzero(finite)) if self.mask is None else int(np.count_nonzero(mask & ~finite))
-            valid = pts[mask & finite]
+            usable = (np.abs(pts) <= FAR_COORDINATE).all(axis=1)
+            n_ignored = int(len(pts) - np.count_nonzero(usable)) if self.mask is None else int(np.count_nonzero(mask & ~usable))
+            source = np.flatnonzero(mask & usable)
+            valid = pts[source]
         object.__setattr__(self, "n_ignored", n_ignored)
         object.__setattr__(self, "valid_points", np.ascontiguousarray(valid))
         object.__setattr__(self, "_cells", {})
+        object.__setattr__(self, "_source_index", source)
+
+    @property
+    def source_index(self) -> np.ndarray:
+        """(M,) int64: the row of ``points`` that each valid point came from."""
+        if self._source_index is None:
+            return np.arange(len(self.valid_points))
+        return self._source_index
+
+    def source_rows(self, valid_index: np.ndarray) -> np.ndarray:
+        """Indices into ``valid_points`` mapped to rows of the caller's ``points``."""
+        return valid_index if self._source_index is None else self._source_index.take(valid_index)
 
     def grid(self, cell_size: float) -> CloudCells:
         """The valid points sorted by cubic cell of side ``cell_size`` [m], with each cell's
@@ -255,9 +287,13 @@ class PointCloudObstacles:
         return len(self.valid_points)
 
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "PointCloudObstacles":
-        """The same valid points seen from another frame: ``x' = R x + t``."""
+        """The same valid points seen from another frame: ``x' = R x + t`` (its
+        ``source_index`` still names rows of this cloud's ``points``)."""
         p = self.valid_points @ np.asarray(rotation, float).T + np.asarray(translation, float)
-        return PointCloudObstacles(p, None, self.name)
+        out = PointCloudObstacles(p, None, self.name)
+        if self._source_index is not None or out._source_index is not None:
+            object.__setattr__(out, "_source_index", self.source_rows(out.source_index))
+        return out
 
 
 def split_obstacles(obstacles) -> tuple[PrimitiveObstacles | None, PointCloudObstacles | None]:
