@@ -15,6 +15,14 @@ kind          core vertices (local frame)          radius
 ``box``       the 8 corners ``(+-hx, +-hy, +-hz)``      0
 ============  ===================================  ======================
 
+Frames: a primitive's placement is its pose in its parent joint's frame. A capsule's local z
+axis runs along the link, its segment from ``(0, 0, -half_length)`` to ``(0, 0, +half_length)``;
+coal's ``Capsule(radius, length)`` takes the full length ``2 half_length``
+(:func:`recal.safety.enclosing.capsule_between` places one between two points). Any robot
+description (URDF, MJCF, a Pinocchio collision model with meshes and cylinders) is turned
+into such primitives, each enclosing its source, by :meth:`ProtectedGeometry.from_urdf`,
+:meth:`~ProtectedGeometry.from_mjcf` or :meth:`~ProtectedGeometry.from_collision_model`.
+
 Held objects (a box carried in a hand, or one box carried with both hands) are extra boxes
 attached rigidly to a frame with :meth:`ProtectedGeometry.attach_box`.
 """
@@ -53,9 +61,10 @@ class PrimitiveSpec:
     parent_joint: int
     placement_joint: np.ndarray
     held: bool = False
+    link: str = ""  # the link (parent frame) it belongs to, where the geometry model says
 
 
-def _spec_from_coal(name: str, shape, parent_joint: int, placement: pin.SE3) -> PrimitiveSpec:
+def _spec_from_coal(name: str, shape, parent_joint: int, placement: pin.SE3, link: str = "") -> PrimitiveSpec:
     if isinstance(shape, coal.Capsule):
         kind, size = CAPSULE, (float(shape.radius), float(shape.halfLength))
     elif isinstance(shape, coal.Box):
@@ -65,9 +74,10 @@ def _spec_from_coal(name: str, shape, parent_joint: int, placement: pin.SE3) -> 
     else:
         raise ValueError(
             f"geometry '{name}': only coal.Capsule, coal.Box and coal.Sphere are supported for "
-            f"protected robot parts, got {type(shape).__name__}"
+            f"protected robot parts, got {type(shape).__name__} (ProtectedGeometry.from_collision_model "
+            "encloses meshes and cylinders in primitives)"
         )
-    return PrimitiveSpec(name, kind, size, int(parent_joint), np.array(placement.homogeneous))
+    return PrimitiveSpec(name, kind, size, int(parent_joint), np.array(placement.homogeneous), link=link)
 
 
 def _coal_shape(spec: PrimitiveSpec):
@@ -111,7 +121,8 @@ class ProtectedGeometry:
             if name not in objects:
                 raise ValueError(f"names: geometry '{name}' is not in the geometry model")
             g = objects[name]
-            specs.append(_spec_from_coal(name, g.geometry, g.parentJoint, g.placement))
+            link = model.frames[g.parentFrame].name if 0 <= g.parentFrame < len(model.frames) else ""
+            specs.append(_spec_from_coal(name, g.geometry, g.parentJoint, g.placement, link))
         self._robot_specs = specs
         self._held: list[PrimitiveSpec] = []
         self._q: np.ndarray | None = None
@@ -119,6 +130,40 @@ class ProtectedGeometry:
         self._rebuild()
 
     # ----------------------------------------------------------------- construction
+    @classmethod
+    def from_collision_model(cls, model: pin.Model, geometry_model: pin.GeometryModel, overrides=None,
+                             default=None) -> "ProtectedGeometry":
+        """Protect any robot: every collision object of ``geometry_model`` (meshes,
+        cylinders, primitives) enclosed in a sphere, capsule or box
+        (:func:`recal.safety.enclosing.enclosing_geometry_model`; ``overrides`` per link
+        name, a :class:`~recal.safety.enclosing.LinkOverride`: skip, kind, inflation, user
+        primitives). A free-flyer root joint is locked at identity: the root link's frame is
+        the base frame. ``fit_report`` lists each primitive with its volume overhead."""
+        from .enclosing import enclosing_geometry_model, fixed_base
+
+        model, geometry_model = fixed_base(model, geometry_model)
+        primitives, report = enclosing_geometry_model(model, geometry_model, overrides, default)
+        geometry = cls(model, primitives)
+        geometry.geometry_model = primitives
+        geometry.fit_report = report
+        return geometry
+
+    @classmethod
+    def from_urdf(cls, path: str, package_dirs=(), overrides=None, default=None) -> "ProtectedGeometry":
+        """:meth:`from_collision_model` of a URDF's collision geometry (``package_dirs``:
+        where ``package://`` mesh paths resolve). Fixed base at the root link."""
+        model = pin.buildModelFromUrdf(str(path))
+        geometry_model = pin.buildGeomFromUrdf(model, str(path), pin.COLLISION, package_dirs=[str(d) for d in package_dirs])
+        return cls.from_collision_model(model, geometry_model, overrides, default)
+
+    @classmethod
+    def from_mjcf(cls, path: str, overrides=None, default=None) -> "ProtectedGeometry":
+        """:meth:`from_collision_model` of an MJCF's geoms (a free joint is locked: fixed
+        base at the root body)."""
+        model = pin.buildModelFromMJCF(str(path))
+        geometry_model = pin.buildGeomFromMJCF(model, str(path), pin.COLLISION)
+        return cls.from_collision_model(model, geometry_model, overrides, default)
+
     def attach_box(
         self,
         name: str,
