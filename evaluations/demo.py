@@ -28,7 +28,7 @@ def print_demo(report: dict) -> None:
         print("  (recal: the shipped student, distilled from the teachers and refined by DAgger rounds (its commands in "
               "learning/checkpoints/recal.json); recal+shield: the same "
               "student behind the base CBF filter on the perceived cloud. Measured over 50 episodes per cell in "
-              "evaluations/results/students/)")
+              "the repository's evaluations/results/students/)")
     for method, r in report.items():
         dev = "-" if r["dev"] is None else f"{r['dev']:.3f} m/s"
         print(f"\n  {method:12s} collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "

@@ -138,3 +138,12 @@ def test_links_and_the_picture_exist():
             assert (ROOT / target).exists(), target
     picture = ROOT / "docs/images/reach-held-hard.png"
     assert picture.stat().st_size < 300_000
+
+
+def test_the_docs_links_exist():
+    docs = sorted((ROOT / "docs").glob("*.md"))
+    assert {"experiments.md", "protocol.md", "students.md", "robot.md", "safety.md"} <= {d.name for d in docs}
+    for doc in docs:
+        for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" not in target:
+                assert (doc.parent / target).exists(), f"{doc.name}: {target}"
