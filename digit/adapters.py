@@ -21,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+import numpy as np
+
 from .types import Command, Observation, PrivilegedScene, WBCCommand
 from .wbc import BlindWBC, RobotState, WBCAction
 
@@ -57,6 +59,9 @@ class AdapterInfo:
     #: (``"late: ..."``, ``"qp: ..."`` for a horizon plan; a non-finite network output), None
     #: when it did not; the evaluation counts them by the word before the colon
     fallback_reason: str | None = None
+    #: the obstacle that keeps the upstream base command from being followed this step
+    #: (:func:`blocking_obstacle`), None when the command is followed
+    blocked_by: str | None = None
 
     @property
     def feasible(self) -> bool:
@@ -64,6 +69,30 @@ class AdapterInfo:
         is then the safest one: brake and back off); True when every filter that ran met them,
         or none ran."""
         return all(r is None or r.feasible for r in (self.base_result, self.arm_result))
+
+
+#: A commanded planar motion of which less than this fraction is executed is held back.
+HELD_BACK = 0.1
+#: [m/s]: slower commands ask for no motion to be held back from.
+STILL_SPEED = 0.05
+
+
+def blocking_obstacle(upstream: np.ndarray, result: FilterResult | None) -> str | None:
+    """The obstacle that stops the upstream base command ``upstream`` (v_x, v_y, ...) this step:
+    the base filter's ``result`` let less than ``HELD_BACK`` of the commanded planar motion
+    through (measured along it) with a barrier row of that obstacle binding. None when the
+    command is followed, asks for no motion, or no barrier row holds it back (an acceleration
+    limit braking is not a block). This is what tells an upstream planner "blocked" from
+    "slow": the command cannot be followed further without breaking a barrier."""
+    v = np.asarray(upstream, dtype=float)[:2]
+    speed = float(np.hypot(*v))
+    if result is None or speed < STILL_SPEED:
+        return None
+    along = float(np.dot(np.asarray(result.command, dtype=float)[:2], v)) / speed
+    if along >= HELD_BACK * speed:
+        return None
+    pairs = result.active_pairs
+    return str(pairs[0][1]) if pairs else None
 
 
 @runtime_checkable

@@ -149,6 +149,22 @@ def recorded_success(record: dict) -> int | None:
     return None
 
 
+#: Control steps at the end of an episode that say whether it ended blocked (1 s at 50 Hz).
+BLOCKED_WINDOW = 50
+
+
+def blocked_outcome(blocked_by: list[str | None], record: dict) -> dict:
+    """``blocked_steps``: the steps whose adapter reported the command blocked (its base filter
+    held the commanded motion back with a barrier row binding); ``blocked``: a stalled episode
+    whose adapter said so on at least half of its last ``BLOCKED_WINDOW`` steps (it stopped
+    because it could not go on, and said why, rather than slowly); ``blocked_by``: the obstacle
+    it named most often there."""
+    tail = [b.partition("[")[0] for b in blocked_by[-BLOCKED_WINDOW:] if b is not None]  # cloud[i]: the cloud
+    is_blocked = stalled(record) and 2 * len(tail) >= min(BLOCKED_WINDOW, len(blocked_by))
+    return {"blocked_steps": sum(b is not None for b in blocked_by), "blocked": bool(is_blocked),
+            "blocked_by": max(set(tail), key=tail.count) if is_blocked else None}
+
+
 def stalled(record: dict) -> bool:
     """Whether a locomotion episode record ended with progress below ``STALL_PROGRESS`` (False
     for reach episodes, which have no path)."""

@@ -27,7 +27,7 @@ from recal.safety.distances import compute_distances
 from .locomotion_scenes import LEVELS
 from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, is_student, make_adapter,
                       parse_method, sensors_for, student_provenance)
-from .metrics import EpisodeMetrics, correct_stop, goal_tolerance
+from .metrics import EpisodeMetrics, blocked_outcome, correct_stop, goal_tolerance
 from .results_file import ResultsFile
 from .tasks import TASK_NAMES, Episode, make_episode
 
@@ -96,8 +96,10 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     t0 = time.perf_counter()
     last = None
     fallbacks: dict[str, int] = {}
+    blocked: list[str | None] = []
     for step in play(episode, sim, adapter):
         last = step
+        blocked.append(step.info.blocked_by)
         if step.info.fallback_reason:
             kind = step.info.fallback_reason.partition(":")[0]
             fallbacks[kind] = fallbacks.get(kind, 0) + 1
@@ -123,6 +125,7 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
         record["goal_tolerance_m"] = tolerance
     record["success"] = int(spec.success(record, tolerance))
     record["correct_stop"] = correct_stop(record) if spec.kind == "locomotion" else None
+    record.update(blocked_outcome(blocked, record))
     record["wall_s"] = time.perf_counter() - t0
     if is_student(method):
         record["student"] = student_provenance(method, config)

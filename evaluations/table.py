@@ -139,6 +139,7 @@ def cell_statistics(records: list[dict]) -> dict:
             "success": float(np.mean(success)) if success and len(success) == len(rs) else None,
             "final_error": float(np.median(final)) if final else None,
             "correct_stops": sum(bool(r.get("correct_stop")) for r in rs),
+            "blocked": sum(bool(r.get("blocked")) for r in rs),
             "cf_se": float(cf.std(ddof=1) / np.sqrt(len(cf))) if len(cf) > 1 else 0.0,
             "dev": float(np.mean(devs)) if devs else None,
             "n": len(rs),
@@ -171,6 +172,7 @@ def merge_seeds(cells: list[dict]) -> dict:
             "success_seed_std": float(np.std(success, ddof=1)) if has_success else None,
             "final_error": float(np.mean(finals)) if finals else None,
             "correct_stops": sum(c.get("correct_stops", 0) for c in cells),
+            "blocked": sum(c.get("blocked", 0) for c in cells),
             "drift": float(np.mean(drift)) if drift else None, "drift_max": max(drift_max) if drift_max else None,
             "n": sum(c["n"] for c in cells), "stalled": sum(c["stalled"] for c in cells), "seeds": len(cells)}
 
@@ -189,6 +191,11 @@ def _students_note(records: list[dict]) -> list[str]:
         parts.append(f"{method}: `{info['checkpoint']}` (training seed {info.get('training_seed')}), labelled by {teachers}"
                      + ("" if runtime == "eager" else f", its network in the {runtime} runtime"))
     return ["", "Students and the teachers that labelled their data: " + "; ".join(parts) + "."]
+
+
+def _stall_note(cell: dict) -> str:
+    notes = [f"{cell[k]} {word}" for k, word in (("blocked", "blocked"), ("correct_stops", "correct")) if cell.get(k)]
+    return f" ({', '.join(notes)})" if notes else ""
 
 
 def format_table(records: list[dict], command: str | None = None) -> str:
@@ -249,14 +256,16 @@ def format_table(records: list[dict], command: str | None = None) -> str:
     if loco:
         lines.append("")
         lines.append(f"Stalled locomotion episodes (ended short of {STALL_PROGRESS:.0%} of the path), of each cell's; "
-                     "in brackets the correct stops among them (a scene nothing can pass, no contact):")
+                     "in brackets how many of them the method reported blocked (its filter held the command back "
+                     "against an obstacle through the last second) and the correct stops (a scene nothing can pass, "
+                     "no contact):")
         lines.append("")
         lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in loco) + " |")
         lines.append("|" + "---|" * (2 + len(loco)))
         for level in levels:
             for label, members in rows.items():
                 cells = [("-" if (s := cell(t, level, members)) is None else f"{s['stalled']}/{s['n']}"
-                          + (f" ({s['correct_stops']} correct)" if s.get("correct_stops") else "")) for t in loco]
+                          + _stall_note(s)) for t in loco]
                 lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
     finals = [t for t in tasks if any(r.get("final_hand_error_m") is not None for r in records if r["task"] == t)]
     if finals:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from recal.digit import Command, Observation, PrivilegedScene, WBCCommand
-from recal.digit.adapters import AdapterInfo, check_plan_from
+from recal.digit.adapters import AdapterInfo, blocking_obstacle, check_plan_from
 from recal.digit.filters import base_velocity_filter, end_effector_filter
 from recal.digit.ik import HandIK
 from recal.digit.kinematics import DigitKinematics, standing_configuration
@@ -169,6 +169,7 @@ class LocomotionTeacher:
         info = self._new_info()
         q_next = self._arm_step(observation.joint_pos, command, obstacles, info)
         base = self._base_step(self.kin.to_pinocchio(q_next), command, obstacles, privileged, info)
+        info.blocked_by = blocking_obstacle(command.v, info.base_result)
         self.previous = base.copy()
         return WBCCommand(base[:2], base[2], command.eta, self.arms), info
 

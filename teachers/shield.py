@@ -54,7 +54,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from recal.digit.adapters import AdapterInfo, CommandAdapter, TracksExecutedCommand
+from recal.digit.adapters import AdapterInfo, CommandAdapter, TracksExecutedCommand, blocking_obstacle
 from recal.digit.cloud_memory import CloudMemory, CloudMemoryConfig
 from recal.digit.collision import ALL_GEOMETRY
 from recal.digit.filters import base_velocity_filter, end_effector_filter
@@ -293,6 +293,7 @@ class ShieldedAdapter:
             base_cmd, omega = base.command[:2], float(base.command[2])
         self.odometry.executed(base_cmd, omega, eta)
         info.base_result = base
+        info.blocked_by = blocking_obstacle(command.v, base)
         info.n_points = len(cloud)
         info.shield_ms = (time.perf_counter() - t0) * 1e3
         return WBCCommand(base_cmd, omega, eta, u), info
