@@ -168,7 +168,23 @@ def open_gl_context(width: int, height: int):
             return name, context
         except Exception as exc:  # a missing library, an import refused by another platform
             reasons.append(f"{name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+    alone = [name for name in order[1:] if _opens_alone(name)]
+    if alone:
+        reasons.append(f"{alone[0]} opens in a fresh process: run with MUJOCO_GL={alone[0]}")
     return None, "; ".join(reasons)
+
+
+def _opens_alone(backend: str) -> bool:
+    """Whether ``backend`` opens a context in a fresh Python process (where no other platform
+    was bound first)."""
+    import subprocess
+
+    code = f"import mujoco.{backend} as m; c = m.GLContext(16, 16); c.make_current(); c.free()"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    try:
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
 
 
 def add_overlay_geoms(scene, overlay: Overlay) -> None:
@@ -309,6 +325,7 @@ class SketchFrames:
     above and from the side, with the same overlays."""
 
     backend = "sketch"
+    reason: str | None = None  # why no GL context opened, when the sketch stands in for one
 
     def __init__(self, model, config: RenderConfig):
         import mujoco
@@ -377,6 +394,9 @@ def open_frames(model, config: RenderConfig):
             return MujocoFrames(model, config, backend, context)
         if config.backend == "gl":
             raise RuntimeError(f"no headless OpenGL context opened ({context})")
+        sketch = SketchFrames(model, config)
+        sketch.reason = context  # why GL did not open, for the caller's summary
+        return sketch
     return SketchFrames(model, config)
 
 
@@ -473,8 +493,12 @@ def render_episode(task: str, level: str, seed: int, method: str, out, config: R
         writer.close()
         if "frames" in state:
             state["frames"].close()
-    backend = state["frames"].backend if "frames" in state else None
-    return {"out": str(writer.path), "frames": writer.count, "backend": backend, "record": record}
+    frames = state.get("frames")
+    summary = {"out": str(writer.path), "frames": writer.count, "backend": frames.backend if frames else None,
+               "record": record}
+    if getattr(frames, "reason", None):
+        summary["no_gl"] = frames.reason
+    return summary
 
 
 def display_available() -> bool:
@@ -545,7 +569,8 @@ def render_side_by_side(task: str, level: str, seed: int, methods, out, config: 
         episode = make_episode(task, level, seed, kin)
         sim = make_simulator(episode, method, seed, eval_config)
         adapter = make_adapter(method, episode.spec, kin, eval_config)
-        lanes.append({"sim": sim, "steps": play(episode, sim, adapter), "frames": None, "last": None})
+        lanes.append({"sim": sim, "steps": play(episode, sim, adapter), "frames": None, "last": None,
+                      "method": method})
     writer = FrameWriter(out, fps=1.0 / (lanes[0]["sim"].config.control_dt * config.stride))
     try:
         for index in itertools.count():
@@ -561,7 +586,7 @@ def render_side_by_side(task: str, level: str, seed: int, methods, out, config: 
                     lane["frames"] = open_frames(lane["sim"].model, config)
                     lane["overlay"] = OverlayBuilder(lane["sim"], config.overlays)
                 if index % config.stride == 0:
-                    lane["last"] = lane["frames"](lane["sim"], lane["overlay"](step))
+                    lane["last"] = _labelled(lane["frames"](lane["sim"], lane["overlay"](step)), lane["method"])
             if not alive:
                 break
             if index % config.stride == 0:
@@ -576,3 +601,12 @@ def render_side_by_side(task: str, level: str, seed: int, methods, out, config: 
     backends = {lane["frames"].backend for lane in lanes if lane["frames"] is not None}
     return {"out": str(writer.path), "frames": writer.count, "backend": ",".join(sorted(backends)),
             "methods": list(methods)}
+
+
+def _labelled(frame: np.ndarray, text: str) -> np.ndarray:
+    """The frame with ``text`` in its top-left corner (Pillow's default font)."""
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(frame)
+    ImageDraw.Draw(image).text((6, 4), text, fill=(255, 255, 255))
+    return np.asarray(image)

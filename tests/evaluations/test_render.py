@@ -143,3 +143,34 @@ def test_view_without_a_display_says_so_in_one_line(monkeypatch, capsys):
     assert main(["view", "--method", "blind"]) == 1
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "no display" in err and "recal render" in err
+
+
+def test_view_plays_in_the_viewer_until_it_is_closed(monkeypatch):
+    import mujoco
+    import mujoco.viewer
+
+    class FakeViewer:  # launch_passive's handle, as far as view_episode uses it
+        def __init__(self, model, data):
+            self.user_scn = mujoco.MjvScene(model, maxgeom=2000)
+            self.syncs = 0
+
+        def is_running(self):
+            return self.syncs < 3
+
+        def lock(self):
+            import contextlib
+
+            return contextlib.nullcontext()
+
+        def sync(self):
+            self.syncs += 1
+            assert self.user_scn.ngeom > 0  # the overlay is in the user scene
+
+        def close(self):
+            pass
+
+    opened = []
+    monkeypatch.setattr(render, "display_available", lambda: True)
+    monkeypatch.setattr(mujoco.viewer, "launch_passive", lambda m, d: opened.append(FakeViewer(m, d)) or opened[-1])
+    assert render.view_episode("frozen-arm", "hard", 0, "blind") is None  # closed before the end
+    assert len(opened) == 1 and opened[0].syncs == 3
