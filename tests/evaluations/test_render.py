@@ -174,3 +174,13 @@ def test_view_plays_in_the_viewer_until_it_is_closed(monkeypatch):
     monkeypatch.setattr(mujoco.viewer, "launch_passive", lambda m, d: opened.append(FakeViewer(m, d)) or opened[-1])
     assert render.view_episode("frozen-arm", "hard", 0, "blind") is None  # closed before the end
     assert len(opened) == 1 and opened[0].syncs == 3
+
+
+def test_side_by_side_puts_each_method_in_its_own_half(tmp_path):
+    _gl_or_skip()
+    out = tmp_path / "pair.gif"
+    summary = render.render_side_by_side("frozen-arm", "hard", 0, ["blind", "teacher"], out,
+                                         render.RenderConfig(stride=5, max_steps=10, **SMALL))
+    from PIL import Image
+
+    assert summary["frames"] == 2 and Image.open(out).size == (2 * SMALL["width"], SMALL["height"])
