@@ -1,6 +1,6 @@
 """The README stays true: every code block in it runs (or, marked not run with a reason, its
 ``recal`` lines still parse), it opens with the two set-up commands, it stays short, and its
-links and picture exist."""
+links and picture exist. The python blocks of docs/ run too."""
 
 from __future__ import annotations
 
@@ -147,3 +147,17 @@ def test_the_docs_links_exist():
         for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", doc.read_text()):
             if "://" not in target:
                 assert (doc.parent / target).exists(), f"{doc.name}: {target}"
+
+
+DOCS = [doc for doc in sorted((ROOT / "docs").glob("*.md"))
+        if any(block[0] == "python" for block in fenced_blocks(doc.read_text()))]
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=[d.name for d in DOCS])
+def test_docs_python_blocks_run_in_order(doc, tmp_path, monkeypatch):
+    """A page's blocks share one namespace, as a reader runs them top to bottom."""
+    monkeypatch.chdir(tmp_path)
+    namespace = {"__name__": "docs"}
+    for language, code, _, line in fenced_blocks(doc.read_text()):
+        if language == "python":
+            exec(compile(code, f"docs/{doc.name}:{line}", "exec"), namespace)
