@@ -53,7 +53,8 @@ from .obstacles import split_obstacles
 from .qp import safest_command, solve_qp, solve_qp_lazy
 from .result import EndEffectorResult
 from .row_kernel import joint_vertex_maps
-from .rows import Bounds, collected_rows, intersected_bounds, split_sources, stacked
+from .rows import Bounds, Constraint, collected_rows, intersected_bounds, split_sources, stacked
+from .self_collision import SelfCollisionPairs, SelfCollisionRows
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,7 @@ class FilterConstants:
     barrier: ArmBarrierRows
     hessian: np.ndarray  # (nx, nx) the cost's constant part: damping, posture and height weights
     hands: HandConstants
+    self_rows: SelfCollisionRows | None = None  # the self-collision barriers, if the filter has them
 
 
 class EndEffectorFilter:
@@ -201,6 +203,10 @@ class EndEffectorFilter:
         sources: extra row / bound sources (:mod:`recal.safety.rows`), read with an
             :class:`ArmStep`: their rows join the barrier rows (exact in x), their bounds the
             joint limits.
+        self_collision: :class:`~recal.safety.self_collision.SelfCollisionPairs`: barrier
+            rows keeping the arm-moved primitives (and held boxes) ``d_min`` from the rest of
+            the robot, checked at the step's exact kinematics like the obstacle rows (None:
+            no self-collision rows).
     """
 
     def __init__(
@@ -214,8 +220,10 @@ class EndEffectorFilter:
         posture: np.ndarray | None = None,
         use_height: bool = True,
         sources=(),
+        self_collision: SelfCollisionPairs | None = None,
     ) -> None:
         self.geometry = geometry
+        self.self_collision = self_collision
         self._extra_rows, self._extra_bounds = split_sources(sources)
         self.config = config or EndEffectorFilterConfig()
         cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
@@ -346,6 +354,9 @@ class EndEffectorFilter:
             position_limits=JointPositionLimits(self.arm_q, q_lo, q_hi, self.use_height),
             barrier=ArmBarrierRows(g, c, self.point_map()),
             hessian=H0, hands=self._hand_constants(),
+            self_rows=None if self.self_collision is None else SelfCollisionRows(
+                g, self.self_collision, protected & (moves.any(axis=1) | g.held), c.gamma, c.detection_range,
+                self.point_map()),
         )
 
     def _hand_constants(self) -> HandConstants:
@@ -519,7 +530,7 @@ class EndEffectorFilter:
         has_cloud = cloud is not None and len(cloud) > 0
         have_obstacles = (prims is not None and len(prims) > 0) or has_cloud
         e_max = self._remainder(umax)
-        if have_obstacles:
+        if have_obstacles or k.self_rows is not None:
             A, smax = self._vertex_maps(k, umax, e_max)
             band = smax.max(axis=1) + 1e-6
         else:
@@ -537,18 +548,21 @@ class EndEffectorFilter:
             if np.all(thin.take(idx) > 0.5 * band.take(idx)):
                 thin = band  # hardly thinner: not worth a second solve when it fails
         step = ArmStep(q, z, None, A, smax)
+        self_rows = None if k.self_rows is None else k.self_rows.compute_qp_inequalities(step)
         pairs, rows, qp_rows, solved, x, feasible, slack, qp_ms, t_dist = self._solve(k, step, H, g, lb, ub, prims, cloud,
-                                                                                      thin, e_rows)
+                                                                                      thin, e_rows, self_rows)
         moved = self._moved(x, A) if A is not None and has_cloud else None  # only the lazy band reads it
         if thin is not band and not self._band_covers(moved, thin, pairs):
             pairs, rows, qp_rows, solved, x, feasible, slack, ms, t_dist = self._solve(k, step, H, g, lb, ub, prims,
-                                                                                       cloud, band, e_rows)
+                                                                                       cloud, band, e_rows, self_rows)
             moved = self._moved(x, A)
             qp_ms += ms
         self._last_moved = moved
         t_check = time.perf_counter()
         if len(pairs) and not self._linear_step_is_exact(x, rows, pairs):
             x = self._exact_step(q, x, pairs, prims, rows)
+        if self_rows is not None:
+            x = self._self_safe_step(q, x, pairs, prims, rows, k.self_rows)
         self._last_step = x
         check_ms = (time.perf_counter() - t_check) * 1e3
         q_next = q.copy()
@@ -560,7 +574,8 @@ class EndEffectorFilter:
             command=x,
             feasible=bool(feasible),
             name_active_pairs=partial(binding_pairs, tuple(geo.names), pairs, solved, x.copy(), prims, cloud, slack),
-            min_barrier=float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
+            min_barrier=min(float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
+                            k.self_rows.min_barrier() if self_rows is not None else float("inf")),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
             distance_ms=(t_dist - t0) * 1e3 + check_ms,
@@ -573,10 +588,11 @@ class EndEffectorFilter:
             reach_hands=partial(self._hand_positions, q_next),
         )
 
-    def _solve(self, k: FilterConstants, step: ArmStep, H, g, lb, ub, prims, cloud, band, e_rows=None):
+    def _solve(self, k: FilterConstants, step: ArmStep, H, g, lb, ub, prims, cloud, band, e_rows=None, self_rows=None):
         """Distances with ``band``, the rows and the QP: (pairs, barrier rows, every QP row
-        (the barrier rows, then the extra sources'), the barrier rows as solved (tightened by
-        ``e_rows`` per primitive), x, feasible, slack, qp_ms, the time the distances were done)."""
+        (the barrier rows, then the extra sources', then the self-collision rows), the barrier
+        rows as solved (tightened by ``e_rows`` per primitive), x, feasible, slack, qp_ms, the
+        time the distances were done)."""
         c, geo = self.config, self.geometry
         pairs = compute_distances(
             geo, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry, k.protected, band
@@ -585,6 +601,9 @@ class EndEffectorFilter:
         step = ArmStep(step.q, step.height, pairs, step.vertex_maps, step.max_displacement)
         rows = k.barrier.compute_qp_inequalities(step)
         extra = collected_rows(self._extra_rows, step, self.nx)
+        if self_rows is not None:
+            extra = self_rows if extra is None else Constraint(np.vstack([extra.G, self_rows.G]),
+                                                               np.concatenate([extra.h, self_rows.h]), "extra")
         qp_rows = stacked(rows, extra)
         h = rows.h
         if e_rows is not None and len(h):
@@ -611,6 +630,27 @@ class EndEffectorFilter:
         if not all_finite(x):
             x = np.where(np.isfinite(x), x, 0.0)
         return pairs, rows, qp_rows, solved, x, feasible, slack, qp_ms, t_dist
+
+    def _self_safe_step(self, q, x, pairs, prims, rows, self_rows: SelfCollisionRows) -> np.ndarray:
+        """Halve the step until the self pairs meet their condition at its exact kinematics
+        (:meth:`SelfCollisionRows.step_is_safe`); a halved step is checked against the
+        obstacles again (:meth:`_exact_step`)."""
+        for _ in range(self.config.backtracking_steps + 1):
+            if not x.any():
+                return x
+            q_next = q.copy()
+            q_next[self.arm_q] += x[: self.n_arm]
+            dz = x[self.n_arm] if self.use_height else 0.0
+            if self.height_q is not None:
+                q_next[self.height_q] += dz
+                dz = 0.0
+            R, t, _ = self.geometry.poses_at(q_next, self.data, dz)
+            if self_rows.step_is_safe(R, t):
+                return x
+            x = 0.5 * x
+            if len(pairs):
+                x = self._exact_step(q, x, pairs, prims, rows)
+        return np.zeros_like(x)
 
     def _moved(self, x: np.ndarray, A: np.ndarray) -> np.ndarray:
         """Per primitive, the most any core vertex moves over the step x: ``|A(v) x| + E(x)``
