@@ -3,6 +3,10 @@
 One control step (50 Hz) = the WBC's action held over ``physics_dt`` substeps (500 Hz).
 Contacts are real MuJoCo contacts with real forces: a collision stalls or deflects the robot.
 Foot-floor contacts are intended and reported apart from collisions.
+The robot's geoms do not collide with each other in MuJoCo (contact bits), so an arm driven
+into the torso or hips passes through: such an overlap is found geometrically
+(``mj_geomDistance``) and reported as a collision of the arm's region with the torso geom as
+its obstacle (force 0: no physical contact is modelled).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from .model import (
 from .scene import Scene
 from .sim_base import REGIONS, SimConfig, Simulator
 from .spec import ACTUATED_JOINTS, HAND_POINT, SPEC
-from .types import Obstacle
+from .types import Contact, Obstacle
 from .wbc import BlindWBC, RobotState, ServoWBC, WBCAction
 
 
@@ -91,6 +95,54 @@ class DigitSimulator(Simulator):
         self.knee_qpos = np.array([m.jnt_qposadr[jid(f"{s}_knee")] for s in ("left", "right")])
         self.base_act = np.array([m.actuator(n).id for n in BASE_JOINTS])
         self.joint_act = np.array([m.actuator(n).id for n in ACTUATED_JOINTS])
+
+    def _arm_torso_pairs(self) -> np.ndarray:
+        """(P, 2) geom ids: every arm / hand geom against every torso / hips geom, but the
+        geoms of one body or of a body and its parent, and pairs within 5 mm of each other at
+        the standing pose (the upper arms rest against the torso by design)."""
+        m, regions = self.model, self.geom_region
+        standing = mujoco.MjData(m)
+        standing.qpos[self.joint_qpos] = standing_configuration()
+        standing.qpos[self.tarsus_qpos] = -standing.qpos[self.knee_qpos]
+        mujoco.mj_kinematics(m, standing)
+        arm = [g for g in range(m.ngeom) if regions[g] >= 0 and REGIONS[regions[g]] in ("arms", "hands")]
+        body = [g for g in range(m.ngeom) if regions[g] >= 0 and REGIONS[regions[g]] in ("torso", "hips")]
+        pairs = []
+        for a in arm:
+            for b in body:
+                ba, bb = m.geom_bodyid[a], m.geom_bodyid[b]
+                if ba == bb or m.body_parentid[ba] == bb or m.body_parentid[bb] == ba:
+                    continue
+                if mujoco.mj_geomDistance(m, standing, a, b, 0.01, None) < 0.005:
+                    continue
+                pairs.append((a, b))
+        return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+    def contacts(self):
+        """:meth:`Simulator.contacts`, plus arm-torso overlaps as collisions (module docstring)."""
+        result = super().contacts()
+        pairs = getattr(self, "_self_pairs", None)
+        if pairs is None or getattr(self, "_self_pairs_model", None) is not self.model:
+            pairs = self._self_pairs = self._arm_torso_pairs()
+            self._self_pairs_model = self.model
+        if not len(pairs):
+            return result
+        m, d = self.model, self.data
+        # bounding spheres first: mj_geomDistance only for the pairs that can overlap
+        gap = np.linalg.norm(d.geom_xpos[pairs[:, 0]] - d.geom_xpos[pairs[:, 1]], axis=1)
+        near = np.flatnonzero(gap < m.geom_rbound[pairs[:, 0]] + m.geom_rbound[pairs[:, 1]])
+        if not len(near):
+            return result
+        found = []
+        fromto = np.zeros(6)
+        for a, b in pairs[near].tolist():
+            if mujoco.mj_geomDistance(m, d, a, b, 0.01, fromto) < 0.0:
+                position = 0.5 * (fromto[:3] + fromto[3:])
+                found.append(Contact(self._contact_region(a, position), self.geom_names[a], self.geom_names[b], 0.0,
+                                     position))
+        if not found:
+            return result
+        return self._step_result(result.collisions + tuple(found), result.foot_contacts)
 
     def _geom_regions(self) -> np.ndarray:
         """The spec's collision geoms by their region; held boxes as "held_object"."""
