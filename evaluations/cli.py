@@ -36,7 +36,7 @@ def _cmd_eval(args) -> int:
     from recal.evaluations.table import format_table
 
     records = run_eval(args.methods, args.tasks, args.levels, args.episodes, args.seed, args.workers, Path(args.out),
-                       _eval_config(args))
+                       _eval_config(args), backend=args.backend, address=args.address)
     table = format_table(records, "recal " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     (Path(args.out) / "table.md").write_text(table)
     print(table)
@@ -54,6 +54,16 @@ def _eval_config(args):
                                legged_assets=getattr(args, "legged_assets", None),
                                wbc=getattr(args, "wbc", None), chest_pitch=getattr(args, "chest_pitch", None),
                                realtime=getattr(args, "realtime", None) or None)
+
+
+def _add_backend_flags(parser) -> None:
+    """Where the episodes run (``recal.evaluations.backends``)."""
+    parser.add_argument("--backend", choices=["local", "ray"], default="local",
+                        help="local processes (--workers of them), or Ray tasks (--workers at a time; pip install "
+                             "-e '.[ray]'); the same results and the same resume either way")
+    parser.add_argument("--address", default=None, metavar="ADDR",
+                        help="with --backend ray: the cluster to join ('auto', or ray://HEAD:10001); default: start "
+                             "a local Ray instance with --workers CPUs")
 
 
 def _add_config_flags(parser, students: bool = True, wbc: bool = True) -> None:
@@ -108,6 +118,7 @@ def _cmd_collect(args) -> int:
                            student=args.student, beta=args.beta, argv=args.argv, reach_teacher=args.reach_teacher,
                            loco_teacher=args.loco_teacher, memory=args.memory, chest_pitch=args.chest_pitch,
                            label_margin=args.label_margin, barrier_rows=args.barrier_rows,
+                           backend=args.backend, address=args.address,
                            config=_eval_config(args))
     summary = {"out": args.out, "counts": manifest.get("counts"), "failed": manifest["failed"],
                "seed_rule": manifest.get("seed_rule")}
@@ -297,7 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--workers", type=int, default=2)
-    ev.add_argument("--out", required=True)
+    ev.add_argument("--out", required=True,
+                    help="the results folder: resumed from its results.jsonl (a line cut short by a kill is run "
+                         "again); one recal eval at a time, a second on the same folder refuses, naming its lock")
     ev.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                     help="the blind WBC: the servoed stand-in, or the learned legged policy (--legged-assets)")
     ev.add_argument("--chest-pitch", type=float, default=None, metavar="DEG",
@@ -305,6 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(blind+shield; default 30); students always get the cameras of their data, and "
                          "a different DEG for one is refused")
     _add_config_flags(ev)
+    _add_backend_flags(ev)
     ev.set_defaults(func=_cmd_eval)
 
     tab = sub.add_parser("table", help="merge the results of several evaluations into one results.json and table.md")
@@ -351,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "its own cameras")
     col.add_argument("--out", required=True, help="the data folder (resumed if it holds finished episodes)")
     _add_config_flags(col, students=False, wbc=False)
+    _add_backend_flags(col)
     col.set_defaults(func=_cmd_collect)
 
     dist = sub.add_parser("distill", help="train a student on collected data; writes OUT/checkpoint.pt and distill.json")

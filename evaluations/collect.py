@@ -41,6 +41,7 @@ merged ``manifest.json`` lists, under ``collection``, those that added episodes.
 
 from __future__ import annotations
 
+import functools
 import glob
 import json
 import multiprocessing as mp
@@ -180,6 +181,18 @@ def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teache
         q.put(("exit", index, traceback.format_exc()))
 
 
+def _collect_share(item, **kwargs) -> list[tuple]:
+    """One worker's share as a Ray task: ``item`` = (index, jobs); its reports, returned at the
+    end (the shards are in ``out`` already)."""
+    index, jobs = item
+    messages: list[tuple] = []
+    try:
+        _collect_jobs(index, jobs, report=messages.append, **kwargs)
+    except BaseException:
+        messages.append(("exit", index, traceback.format_exc()))
+    return messages
+
+
 def _gather(q, procs, report, failures: list) -> None:
     """Pass the workers' reports on until every worker has exited (or died: its exit code is
     then a failure)."""
@@ -238,7 +251,8 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 out: str | Path = "runs/data", student: str | None = None, beta: float = 0.0,
                 progress: bool = True, argv: list[str] | None = None, reach_teacher: str = "teacher",
                 loco_teacher: str = "teacher", memory: bool = False, chest_pitch: float | None = None,
-                label_margin: float = 0.0, barrier_rows: int = DEFAULT_BARRIER_ROWS, config=None) -> dict:
+                label_margin: float = 0.0, barrier_rows: int = DEFAULT_BARRIER_ROWS, config=None,
+                backend: str = "local", address: str | None = None) -> dict:
     """Collect (or resume collecting) the grid into ``out``; returns the merged manifest
     (also written to ``out/manifest.json`` with a ``collection`` record). ``chest_pitch``
     [deg down]: another tilt of the chest camera (recorded in the manifests' ``sensors``).
@@ -247,7 +261,10 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     ``barrier_rows``: how many of the teacher's barrier rows (base and arm filters,
     ``teacher_rows``) each step records, the least slack first (``recal distill
     --barrier-weight`` trains on them; 0: none). ``config``: the ``EvalConfig`` the teachers
-    are built with (the RL teacher's checkpoint, the planner's budget)."""
+    are built with (the RL teacher's checkpoint, the planner's budget). ``backend``: "local"
+    processes or "ray" (each worker's share a Ray task on the cluster at ``address``, writing
+    its shards into ``out``, which every node must see; :mod:`.backends`): the same shards
+    for the same ``workers`` either way."""
     from recal.learning import load_manifest
     from tqdm import tqdm
 
@@ -325,7 +342,21 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
                 bar.update()
                 print(f"collect: episode {episode_id(*job)} failed:\n{detail}", file=sys.stderr)
 
-        if todo and workers == 1:
+        if todo and backend == "ray":
+            from .backends import Backend
+
+            share = functools.partial(_collect_share, out=str(out), student=student, beta=beta,
+                                      reach_teacher=reach_teacher, loco_teacher=loco_teacher, memory=memory_dict,
+                                      sensors=sensors_dict, label_margin=label_margin, barrier_rows=barrier_rows,
+                                      config=config)
+            for messages in Backend("ray", workers, address).map_unordered(share, list(enumerate(shares))):
+                for msg in messages:
+                    if msg[0] == "exit":
+                        if msg[2]:
+                            failures.append((("worker", msg[1]), msg[2]))
+                    else:
+                        report(msg)
+        elif todo and workers == 1:
             _collect_jobs(0, shares[0], str(out), student, beta, report, reach_teacher, loco_teacher, memory_dict,
                           sensors_dict, label_margin, barrier_rows, config)
         elif todo:

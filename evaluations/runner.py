@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import json
-import multiprocessing as mp
 import os
 import signal
 import time
@@ -24,6 +23,7 @@ from recal.digit import (CollisionAwareWBC, CommandAdapter, ControlStep, DigitKi
 from recal.digit.collision import WorldObstacles, protected_geometry
 from recal.safety.distances import compute_distances
 
+from .backends import Backend
 from .locomotion_scenes import LEVELS
 from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, is_student, make_adapter,
                       parse_method, sensors_for, student_provenance)
@@ -206,11 +206,14 @@ def _expand(names: str, allowed: tuple[str, ...], field: str, check=None) -> lis
 
 
 def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path,
-             config: EvalConfig = EvalConfig()) -> list[dict]:
+             config: EvalConfig = EvalConfig(), backend: str = "local", address: str | None = None) -> list[dict]:
     """Run the grid, resuming from ``out/results.jsonl``; write results.json. Every episode is
     built with ``config`` (a student with cameras other than ``config.chest_pitch`` is
-    refused before any episode runs)."""
+    refused before any episode runs). ``backend``: "local" (``workers`` processes) or "ray"
+    (``workers`` tasks at a time on the Ray cluster at ``address``, or on a local instance;
+    :mod:`.backends`): the records and the resume are the same either way."""
     check_grid(episodes, seed, workers)
+    where = Backend(backend, workers, address)
     method_list = _expand(methods, METHOD_NAMES, "methods", check=parse_method)
     check_wbc(config)  # once here: a worker would raise it at every episode
     for m in method_list:
@@ -228,18 +231,10 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
         done = {record_key(r): r for r in results.records}
         todo = [j for j in jobs if _job_key(j, config) not in done]
         with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes") as bar:
-            if workers > 1 and todo:
-                with mp.get_context("fork").Pool(workers, initializer=ignore_interrupts) as pool:
-                    for record in pool.imap_unordered(worker, todo, chunksize=1):
-                        done[record_key(record)] = record
-                        results.append(record)
-                        bar.update()
-            else:
-                for job in todo:
-                    record = worker(job)
-                    done[_job_key(job, config)] = record
-                    results.append(record)
-                    bar.update()
+            for record in where.map_unordered(worker, todo, initializer=ignore_interrupts):
+                done[record_key(record)] = record
+                results.append(record)
+                bar.update()
     records = [done[_job_key(j, config)] for j in jobs]
     (out / "results.json").write_text(json.dumps(records, indent=1))
     return records
