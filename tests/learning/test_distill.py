@@ -212,12 +212,19 @@ def _logged(run) -> list[tuple[str, str, str, str]]:
         return [(r["iteration"], r["loss"], r["lr"], r["grad_norm"]) for r in csv.DictReader(fh)]
 
 
-def _uninterrupted(data, initial, run) -> DistillationTrainer:
+def _trainer(data, initial, run) -> DistillationTrainer:
+    """A fresh trainer of ``RESUME_CONFIG`` from the weights ``initial``, logging into ``run``."""
     policy = small_policy()
     policy.load_state_dict(initial)
-    trainer = DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(run))
-    trainer.learn(6)
-    return trainer
+    return DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(run))
+
+
+def _runs(data, run, other) -> tuple[DistillationTrainer, DistillationTrainer]:
+    """(an uninterrupted 6-iteration run in ``run``, a fresh trainer from the same weights in ``other``)."""
+    initial = small_policy().state_dict()
+    whole = _trainer(data, initial, run)
+    whole.learn(6)
+    return whole, _trainer(data, initial, other)
 
 
 def _assert_same_weights(a: DistillationTrainer, b: DistillationTrainer) -> None:
@@ -227,12 +234,7 @@ def _assert_same_weights(a: DistillationTrainer, b: DistillationTrainer) -> None
 
 def test_a_killed_run_resumed_from_its_latest_checkpoint_equals_the_uninterrupted_run_bit_for_bit(data_dir, tmp_path):
     data = ChunkDataset(data_dir)
-    initial = small_policy().state_dict()
-    whole = _uninterrupted(data, initial, tmp_path / "whole")
-
-    policy = small_policy()
-    policy.load_state_dict(initial)
-    killed = DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(tmp_path / "killed"))
+    whole, killed = _runs(data, tmp_path / "whole", tmp_path / "killed")
     killed.learn(5)  # then "killed": the latest checkpoint is iteration 3's, the log holds 1..5
     assert torch.load(killed.latest_path, weights_only=True)["iteration"] == 3
     resumed = DistillationTrainer.resume(killed.latest_path, data, log_dir=str(tmp_path / "killed"))
@@ -251,12 +253,7 @@ def test_ctrl_c_saves_the_finished_iteration_and_the_resume_goes_on_bit_for_bit(
     import signal
 
     data = ChunkDataset(data_dir)
-    initial = small_policy().state_dict()
-    whole = _uninterrupted(data, initial, tmp_path / "whole")
-
-    policy = small_policy()
-    policy.load_state_dict(initial)
-    trainer = DistillationTrainer(policy, data, RESUME_CONFIG, log_dir=str(tmp_path / "run"))
+    whole, trainer = _runs(data, tmp_path / "whole", tmp_path / "run")
     draw = trainer._next_batch
     calls = []
 
