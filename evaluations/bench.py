@@ -331,3 +331,47 @@ class _TimedAdapter:
         result = self.inner.adapt(observation, command, privileged)
         self.times.append(time.perf_counter() - t0)
         return result
+
+
+def bench_backends(episodes: int = 6, seed: int = 0) -> dict:
+    """Episodes per wall-clock second of ``recal eval`` (the analytic teacher, Easy reach: short
+    episodes, so the backend's own cost shows; the teacher is its own reach reference, so no
+    reference episode is played beside it) with the local backend at 1 and 2 workers and the Ray backend
+    at 1 and 2, each from an empty results folder, Ray's start-up excluded (a local instance is
+    started first); ``ray_overhead_ms_per_episode``: Ray at 1 worker against local at 1, per
+    episode. None for Ray without the ray extra."""
+    import tempfile
+    from pathlib import Path
+
+    from recal.evaluations.runner import run_eval
+
+    def rate(backend: str, workers: int) -> float:
+        with tempfile.TemporaryDirectory() as out:
+            t0 = time.perf_counter()
+            run_eval("teacher", "reach", "easy", episodes, seed, workers, Path(out), backend=backend)
+            return episodes / (time.perf_counter() - t0)
+
+    out: dict = {"episodes": episodes}
+    rate("local", 1)  # warm up: imports, kernels
+    for workers in (1, 2):
+        out[f"local_{workers}_episodes_per_s"] = rate("local", workers)
+    try:
+        import ray
+    except ImportError:
+        ray = None
+    if ray is None:
+        out.update(ray_1_episodes_per_s=None, ray_2_episodes_per_s=None, ray_overhead_ms_per_episode=None)
+        return out
+    from recal.evaluations.backends import connect_ray
+
+    started = not ray.is_initialized()
+    connect_ray(2, None)
+    try:
+        rate("ray", 2)  # warm up the Ray workers (their imports)
+        for workers in (1, 2):
+            out[f"ray_{workers}_episodes_per_s"] = rate("ray", workers)
+    finally:
+        if started:
+            ray.shutdown()
+    out["ray_overhead_ms_per_episode"] = 1e3 * (1.0 / out["ray_1_episodes_per_s"] - 1.0 / out["local_1_episodes_per_s"])
+    return out

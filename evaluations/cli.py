@@ -243,6 +243,10 @@ def _cmd_bench(args) -> int:
         from recal.evaluations.bench import bench_eval
 
         result = bench_eval()
+    elif args.target == "backends":
+        from recal.evaluations.bench import bench_backends
+
+        result = bench_backends()
     elif args.target == "shield":
         from recal.evaluations.bench import bench_shield
 
@@ -484,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     rt.set_defaults(func=_cmd_train)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as one JSON object")
-    bench.add_argument("target", choices=["sim", "safety", "eval", "student", "shield", "reach-env"])
+    bench.add_argument("target", choices=["sim", "safety", "eval", "student", "shield", "reach-env", "backends"])
     bench.add_argument("--json", action="store_true", help="compact single-line JSON")
     bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                        help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")
