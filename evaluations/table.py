@@ -252,46 +252,29 @@ def format_table(records: list[dict], command: str | None = None) -> str:
     if "legged" in wbcs:
         lines.append("Falls: " + ", ".join(f"{m} {k}" for m, k in falls.items()) + ".")
     lines.extend(_students_note(records))
-    loco = [t for t in tasks if any(r.get("progress") is not None for r in records if r["task"] == t)]
-    if loco:
-        lines.append("")
-        lines.append(f"Stalled locomotion episodes (ended short of {STALL_PROGRESS:.0%} of the path), of each cell's; "
-                     "in brackets how many of them the method reported blocked (its filter held the command back "
-                     "against an obstacle through the last second) and the correct stops (a scene nothing can pass, "
-                     "no contact):")
-        lines.append("")
-        lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in loco) + " |")
-        lines.append("|" + "---|" * (2 + len(loco)))
+    def side_table(title: str, columns: list[str], text) -> None:
+        """A level x method table of one quantity per task (``text(cell)``; "-" where no cell)."""
+        if not columns:
+            return
+        lines.extend(["", title, "", "| Level | Method | " + " | ".join(TASK_TITLES[t] for t in columns) + " |",
+                      "|" + "---|" * (2 + len(columns))])
         for level in levels:
             for label, members in rows.items():
-                cells = [("-" if (s := cell(t, level, members)) is None else f"{s['stalled']}/{s['n']}"
-                          + _stall_note(s)) for t in loco]
+                cells = [("-" if (s := cell(t, level, members)) is None else text(s)) for t in columns]
                 lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
-    finals = [t for t in tasks if any(r.get("final_hand_error_m") is not None for r in records if r["task"] == t)]
-    if finals:
-        lines.append("")
-        lines.append("Final hand error in the reach tasks: the median over episodes of the larger distance [m] "
-                     "of the two hands to their goals at the end:")
-        lines.append("")
-        lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in finals) + " |")
-        lines.append("|" + "---|" * (2 + len(finals)))
-        for level in levels:
-            for label, members in rows.items():
-                cells = [("-" if (s := cell(t, level, members)) is None or s["final_error"] is None
-                          else f"{s['final_error']:.3f}") for t in finals]
-                lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
-    reach = [t for t in tasks if any(r.get("base_drift_m") is not None for r in records if r["task"] == t)]
-    if reach:
-        lines.append("")
-        lines.append("Base drift in the reach tasks (the base is asked to stand still; the hand targets are in the "
-                     "base frame, so Dev alone would not show a base that moves away): mean / largest planar "
-                     "distance [m] of the base from its start, per episode, of each cell's:")
-        lines.append("")
-        lines.append("| Level | Method | " + " | ".join(TASK_TITLES[t] for t in reach) + " |")
-        lines.append("|" + "---|" * (2 + len(reach)))
-        for level in levels:
-            for label, members in rows.items():
-                cells = [("-" if (s := cell(t, level, members)) is None or s["drift"] is None
-                          else f"{s['drift']:.3f} / {s['drift_max']:.3f}") for t in reach]
-                lines.append(f"| {level.capitalize()} | {label} | " + " | ".join(cells) + " |")
+
+    def having(field: str) -> list[str]:
+        return [t for t in tasks if any(r.get(field) is not None for r in records if r["task"] == t)]
+
+    side_table(f"Stalled locomotion episodes (ended short of {STALL_PROGRESS:.0%} of the path), of each cell's; "
+               "in brackets how many of them the method reported blocked (its filter held the command back "
+               "against an obstacle through the last second) and the correct stops (a scene nothing can pass, "
+               "no contact):", having("progress"), lambda s: f"{s['stalled']}/{s['n']}" + _stall_note(s))
+    side_table("Final hand error in the reach tasks: the median over episodes of the larger distance [m] "
+               "of the two hands to their goals at the end:", having("final_hand_error_m"),
+               lambda s: "-" if s["final_error"] is None else f"{s['final_error']:.3f}")
+    side_table("Base drift in the reach tasks (the base is asked to stand still; the hand targets are in the "
+               "base frame, so Dev alone would not show a base that moves away): mean / largest planar "
+               "distance [m] of the base from its start, per episode, of each cell's:", having("base_drift_m"),
+               lambda s: "-" if s["drift"] is None else f"{s['drift']:.3f} / {s['drift_max']:.3f}")
     return "\n".join(lines) + "\n"
