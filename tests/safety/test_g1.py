@@ -35,15 +35,16 @@ def _min_h(geo, q, obstacles, d_min, mask=None) -> float:
     return np.inf if not len(pairs) else float(pairs.distance.min() - d_min)
 
 
-def _obstacle(rng):
+def _obstacle(rng, scale: float = 1.0):
+    """A box, sphere, capsule or cylinder; sizes [m] times ``scale``."""
     kind = rng.integers(4)
     if kind == 0:
-        return coal.Box(*rng.uniform(0.05, 0.8, 3))
+        return coal.Box(*(scale * rng.uniform(0.05, 0.8, 3)))
     if kind == 1:
-        return coal.Sphere(rng.uniform(0.05, 0.3))
+        return coal.Sphere(scale * rng.uniform(0.05, 0.3))
     if kind == 2:
-        return coal.Capsule(rng.uniform(0.03, 0.2), rng.uniform(0.1, 1.0))
-    return coal.Cylinder(rng.uniform(0.03, 0.3), rng.uniform(0.1, 1.5))
+        return coal.Capsule(scale * rng.uniform(0.03, 0.2), scale * rng.uniform(0.1, 1.0))
+    return coal.Cylinder(scale * rng.uniform(0.03, 0.3), scale * rng.uniform(0.1, 1.5))
 
 
 def test_every_collision_object_is_enclosed_with_its_overhead_reported(g1):
@@ -68,8 +69,10 @@ def test_g1_base_filter_keeps_every_barrier_nonnegative(g1, dt):
     rate), the robot started 0 to 10 cm outside the margin; 8 filtered steps of exact SE(2)."""
     geo, q = g1
     flt = BaseVelocityFilter(geo, BaseFilterConfig(dt=dt, v_max=(1.0, 1.0, 1.0), detection_range=1.0))
-    worst = np.inf
-    for seed in range(SCENES):
+    worst, ran = np.inf, 0
+    for seed in range(2 * SCENES):  # until SCENES of them started safe
+        if ran == SCENES:
+            break
         rng = np.random.default_rng(seed)
         heading = rng.uniform(-np.pi, np.pi)
         direction = np.array([np.cos(heading), np.sin(heading)])
@@ -80,6 +83,7 @@ def test_g1_base_filter_keeps_every_barrier_nonnegative(g1, dt):
         h0 = _min_h(geo, q, obstacles, flt.config.d_min)
         if h0 < 0.0:
             continue
+        ran += 1
         pose = np.zeros(3)
         shift = max(0.0, h0 - rng.uniform(0.0, 0.1))
         pose[:2] = direction * shift  # closer along the approach (a lower bound on the gap)
@@ -95,7 +99,8 @@ def test_g1_base_filter_keeps_every_barrier_nonnegative(g1, dt):
             h = _min_h(geo, q, world_to_base(obstacles, pose), flt.config.d_min)
             assert h >= -TOL, (seed, h)
             worst = min(worst, h)
-    print(f"G1 base dt={dt}: min h {worst:.2e}")
+    assert ran == SCENES, ran
+    print(f"G1 base dt={dt}: {ran} scenes, min h {worst:.2e}")
 
 
 @pytest.mark.parametrize("dt", PERIODS)
@@ -110,20 +115,26 @@ def test_g1_end_effector_filter_keeps_every_barrier_nonnegative(g1, dt):
     model = geo.model
     data = model.createData()
     arm_q = flt.arm_q
-    worst = np.inf
-    for seed in range(SCENES):
+    worst, ran = np.inf, 0
+    for seed in range(2 * SCENES):  # until SCENES of them started safe
+        if ran == SCENES:
+            break
         rng = np.random.default_rng(seed)
         q = q0.copy()
         q[arm_q] += rng.uniform(-0.3, 0.3, len(arm_q))
         pin.framesForwardKinematics(model, data, q)
         hand = data.oMf[model.getFrameId(G1_HANDS[0])].translation.copy()
         target = hand + rng.uniform(-0.3, 0.3, 3)
-        T = np.eye(4)
-        T[:3, :3] = random_rotation(rng)
-        T[:3, 3] = hand + rng.uniform(0.3, 0.7) * (target - hand) + rng.normal(0.0, 0.03, 3)
-        obstacles = PrimitiveObstacles([_obstacle(rng)], [T])
-        if _min_h(geo, q, obstacles, cfg.d_min, mask) < 0.0:
+        for _ in range(50):  # an obstacle on the way that leaves the start safe
+            T = np.eye(4)
+            T[:3, :3] = random_rotation(rng)
+            T[:3, 3] = hand + rng.uniform(0.3, 0.7) * (target - hand) + rng.normal(0.0, 0.03, 3)
+            obstacles = PrimitiveObstacles([_obstacle(rng, 0.3)], [T])
+            if _min_h(geo, q, obstacles, cfg.d_min, mask) >= 0.0:
+                break
+        else:
             continue
+        ran += 1
         for _ in range(5):
             res = flt.filter(q, None, target[None], obstacles)
             assert np.all(np.isfinite(res.arm_joint_targets))
@@ -132,7 +143,8 @@ def test_g1_end_effector_filter_keeps_every_barrier_nonnegative(g1, dt):
             h = _min_h(geo, q, obstacles, cfg.d_min, mask)
             assert h >= -TOL, (seed, h)
             worst = min(worst, h)
-    print(f"G1 arm dt={dt}: min h {worst:.2e}")
+    assert ran == SCENES, ran
+    print(f"G1 arm dt={dt}: {ran} scenes, min h {worst:.2e}")
 
 
 def test_g1_brakes_smoothly_toward_a_wall_at_1_m_per_s(g1):
