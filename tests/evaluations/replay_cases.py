@@ -11,6 +11,10 @@ architecture redesign of issue 37, by ``python tests/evaluations/replay_cases.py
 that commit's code on the path (``_record_old``: its ``runner.play`` wrapped to record the
 trace), with the predictive teacher's wall-clock budget lifted (``budget_ms`` = inf) so that
 the planner never hands over to its fallback because the machine was busy.
+
+Re-recorded for issue 38 (self-collision rows on by default for Digit's arm filter, arm-torso
+overlaps reported by the servo simulator, certified cylinder distances) with the current code
+by ``python tests/evaluations/replay_cases.py --current`` (:func:`rerecord`).
 """
 
 from __future__ import annotations
@@ -104,5 +108,31 @@ def main(out: str) -> None:
         json.dump(reference, fh)
 
 
+def rerecord(out: Path = REFERENCE) -> list[str]:
+    """Record the reference again with the current code (:func:`replay` per case), for a change
+    meant to alter behaviour; returns (and prints) the cases whose CF or min_distance moved,
+    with both values."""
+    import torch
+
+    torch.set_num_threads(1)
+    old = load_reference() if Path(out).exists() else {}
+    reference, changed = {}, []
+    for method, task, level in cases():
+        key = case_key(method, task, level)
+        reference[key] = replay(method, task, level)
+        new, was = reference[key]["record"], old.get(key, {}).get("record", {})
+        if (new.get("cf"), new.get("min_distance")) != (was.get("cf"), was.get("min_distance")):
+            changed.append(f"{key}: cf {was.get('cf')} -> {new.get('cf')}, "
+                           f"min_distance {was.get('min_distance')} -> {new.get('min_distance')}")
+            print(changed[-1], flush=True)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    with gzip.open(out, "wt") as fh:
+        json.dump(reference, fh)
+    return changed
+
+
 if __name__ == "__main__":
-    main(sys.argv[1])
+    if sys.argv[1:] == ["--current"]:
+        rerecord()
+    else:
+        main(sys.argv[1])
