@@ -13,6 +13,7 @@ and :mod:`.horizon_osqp` the backends), :mod:`.routes` (which way around an obst
 and :mod:`.filter` (:class:`PredictiveBaseFilter`, which assembles them).
 """
 
+from .backends import make_horizon_qp
 from .config import PredictiveFilterConfig, PredictiveResult
 from .filter import PredictiveBaseFilter
 from .horizon_model import HorizonModel, HorizonPairs, first_clear, horizon_distances
@@ -27,7 +28,6 @@ from .horizon_qp import (
     RecordingHorizonQP,
     RowViolation,
     load_horizon_problems,
-    make_horizon_qp,
     save_horizon_problems,
 )
 from .routes import Route, RouteSearch

@@ -31,7 +31,8 @@ from ..obstacles import ObstacleBounds, PrimitiveObstacles
 from ..validation import checked_vector
 from .config import PredictiveFilterConfig, PredictiveResult
 from .horizon_model import HorizonModel, HorizonPairs, horizon_distances
-from .horizon_qp import ROW_TOLERANCE, HorizonAnswer, HorizonProblem, HorizonQP, HorizonWarmStart, make_horizon_qp
+from .backends import make_horizon_qp
+from .horizon_qp import ROW_TOLERANCE, HorizonAnswer, HorizonProblem, HorizonQP, HorizonWarmStart
 from .routes import RouteSearch
 
 

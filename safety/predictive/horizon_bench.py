@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .backends import make_horizon_qp
 from .config import PredictiveFilterConfig
 from .horizon_qp import (
     HORIZON_QP_BACKENDS,
@@ -28,7 +29,6 @@ from .horizon_qp import (
     HorizonLayout,
     HorizonProblem,
     HorizonWarmStart,
-    make_horizon_qp,
 )
 
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from .config import PredictiveFilterConfig
 
-#: the backends :func:`make_horizon_qp` builds
+#: the backends :func:`recal.safety.predictive.backends.make_horizon_qp` builds
 HORIZON_QP_BACKENDS = ("daqp", "osqp", "qpoases")
 
 #: [m for a barrier row, m/s or rad/s for the box and acceleration rows]: an answer that violates
@@ -238,19 +238,6 @@ class RecordingHorizonQP(HorizonQP):
         self.warm_starts.append(None if warm_start is None else HorizonWarmStart(warm_start.x.copy(),
                                                                                  warm_start.y.copy()))
         return self.inner.solve(problem, warm_start)
-
-
-def make_horizon_qp(config: PredictiveFilterConfig) -> HorizonQP:
-    """The backend ``config.solver`` names (see :data:`HORIZON_QP_BACKENDS`)."""
-    if config.solver == "osqp":
-        from .horizon_osqp import OsqpHorizonQP
-
-        return OsqpHorizonQP(config)
-    if config.solver in ("daqp", "qpoases"):
-        from .horizon_casadi import CasadiHorizonQP
-
-        return CasadiHorizonQP(config)
-    raise ValueError(f"config.solver: expected one of {HORIZON_QP_BACKENDS}, got {config.solver!r}")
 
 
 def save_horizon_problems(path: str | Path, problems: list[HorizonProblem],
