@@ -14,7 +14,10 @@ the planner never hands over to its fallback because the machine was busy.
 
 Re-recorded for issue 38 (self-collision rows on by default for Digit's arm filter, arm-torso
 overlaps reported by the servo simulator, certified cylinder distances) with the current code
-by ``python tests/evaluations/replay_cases.py --current`` (:func:`rerecord`).
+by ``python tests/evaluations/replay_cases.py --current`` (:func:`rerecord`), then once more
+with every case in a fresh process (:func:`replay_all`), as the test replays them: an episode
+replayed after others in one process differed in its last digits (1e-11 m), and one of them
+(teacher, Hard adaptive-arm) by 0.3 mm/s of Dev.
 """
 
 from __future__ import annotations
@@ -95,6 +98,28 @@ def replay(method: str, task: str, level: str) -> dict:
     return {"record": clean_record(record), "trace": trace}
 
 
+def _replay_case(case: tuple[str, str, str]) -> tuple[str, dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    return case_key(*case), replay(*case)
+
+
+def replay_all(workers: int = 2) -> dict[str, dict]:
+    """Every case with the current code, each in a fresh process forked from a clean server.
+
+    A process is not yet a clean slate between episodes (issue 42: an episode's distance
+    queries change a later episode's last digits, which the dynamics can grow into
+    millimetres), so an episode replayed after others could differ from the same episode
+    alone: each case runs alone, as the reference was recorded."""
+    import multiprocessing as mp
+
+    context = mp.get_context("forkserver")
+    context.set_forkserver_preload(["recal.evaluations.runner", "torch"])
+    with context.Pool(workers, maxtasksperchild=1) as pool:
+        return dict(pool.imap_unordered(_replay_case, cases(), chunksize=1))
+
+
 def main(out: str) -> None:
     import torch
 
@@ -116,10 +141,10 @@ def rerecord(out: Path = REFERENCE) -> list[str]:
 
     torch.set_num_threads(1)
     old = load_reference() if Path(out).exists() else {}
-    reference, changed = {}, []
+    replayed, reference, changed = replay_all(), {}, []
     for method, task, level in cases():
         key = case_key(method, task, level)
-        reference[key] = replay(method, task, level)
+        reference[key] = replayed[key]
         new, was = reference[key]["record"], old.get(key, {}).get("record", {})
         if (new.get("cf"), new.get("min_distance")) != (was.get("cf"), was.get("min_distance")):
             changed.append(f"{key}: cf {was.get('cf')} -> {new.get('cf')}, "

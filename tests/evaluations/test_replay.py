@@ -6,12 +6,10 @@ if/elif) must pass this unchanged; a change that is meant to alter behaviour re-
 reference and says so in its commit.
 """
 
-import multiprocessing as mp
-
 import numpy as np
 import pytest
 
-from replay_cases import case_key, cases, load_reference, replay
+from replay_cases import case_key, cases, load_reference, replay_all
 
 #: Joint angles [rad] and pelvis pose [m, rad] may differ by floating-point rounding only: the
 #: same maths in another order of operations (a QP's rows assembled by other code) differs in
@@ -22,17 +20,9 @@ TRACE_TOLERANCE = 1e-6
 RECORD_TOLERANCE = 1e-6
 
 
-def _replay(case):
-    import torch
-
-    torch.set_num_threads(1)
-    return case_key(*case), replay(*case)
-
-
 @pytest.fixture(scope="module")
 def replays():
-    with mp.get_context("fork").Pool(2) as pool:
-        return dict(pool.imap_unordered(_replay, cases(), chunksize=1))
+    return replay_all()
 
 
 @pytest.fixture(scope="module")
