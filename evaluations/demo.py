@@ -31,7 +31,8 @@ def print_demo(report: dict) -> None:
               "the repository's evaluations/results/students/)")
     for method, r in report.items():
         dev = "-" if r["dev"] is None else f"{r['dev']:.3f} m/s"
-        print(f"\n  {method:12s} collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "
+        print(f"\n  {method:12s} success: {'yes' if r.get('success') else 'no '}   "
+              f"collision-free: {'yes' if r['cf'] else 'no '}   Dev: {dev}   "
               f"min clearance: {max(0.0, r['min_distance']):.3f} m   time in contact: {r['time_in_contact_s']:.2f} s")
         if r["force_mean_by_region"]:
             for region, force in sorted(r["force_mean_by_region"].items()):
