@@ -51,7 +51,17 @@ class Backend:
             return _ray_map(fn, jobs, self.workers, self.address)
         if self.workers == 1:
             return map(fn, jobs)
+        if _ray_running():
+            raise ValueError("backend: this process runs Ray, and forking local workers from it is unsafe "
+                             "(use --backend ray, or --workers 1)")
         return _pool_map(fn, jobs, self.workers, initializer)
+
+
+def _ray_running() -> bool:
+    import sys
+
+    ray = sys.modules.get("ray")
+    return ray is not None and ray.is_initialized()
 
 
 def _pool_map(fn, jobs, workers, initializer) -> Iterator:
