@@ -381,7 +381,8 @@ class SketchFrames:
         return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
     def close(self) -> None:
-        pass
+        """Nothing to release: each frame's figure is made and dropped within that frame (the
+        MuJoCo renderer beside it frees its GL context here)."""
 
 
 def open_frames(model, config: RenderConfig):
