@@ -136,7 +136,10 @@ def bench_mpc(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-arm", "carrying"
     than ``ROW_TOLERANCE`` (1e-6)."""
     from recal.safety.predictive.horizon_bench import compare_backends
 
-    total, planning, fallbacks, recorder = _play_predictive(tasks, seed)
+    # timed without the recorder (copying every QP inside the timed calls would count as
+    # planning time), then played again to record the QPs the backends are compared on
+    total, planning, fallbacks, _ = _play_predictive(tasks, seed, record=False)
+    recorder = _play_predictive(tasks, seed)[3]
     planning = planning or [float("nan")]
     out = {"mpc_ms_p50": float(np.percentile(total, 50)), "mpc_ms_p99": float(np.percentile(total, 99)),
            "mpc_planning_ms_p50": float(np.percentile(planning, 50)),
@@ -156,9 +159,10 @@ def record_horizon_problems(tasks: tuple[str, ...] = ("adaptive-arm", "frozen-ar
     return _play_predictive(tasks, seed)[3]
 
 
-def _play_predictive(tasks: tuple[str, ...], seed: int):
-    """Play one Hard episode per task with the predictive teacher, its horizon QPs recorded:
-    (filter-call times [ms], those that planned or fell back, fallbacks, the recorder)."""
+def _play_predictive(tasks: tuple[str, ...], seed: int, record: bool = True):
+    """Play one Hard episode per task with the predictive teacher, its horizon QPs recorded
+    when ``record``: (filter-call times [ms], those that planned or fell back, fallbacks, the
+    recorder or None)."""
     from recal.digit import DigitKinematics
     from recal.evaluations.tasks import make_episode
     from recal.evaluations.runner import make_simulator, play
@@ -173,6 +177,8 @@ def _play_predictive(tasks: tuple[str, ...], seed: int):
         def _build(self, held: np.ndarray) -> None:
             nonlocal recorder
             super()._build(held)
+            if not record:
+                return
             if recorder is None:
                 recorder = RecordingHorizonQP(self.predictive.qp)
             recorder.inner = self.predictive.qp

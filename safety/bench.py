@@ -10,6 +10,12 @@ Measured on whatever machine runs it (single-threaded numpy is assumed; set
 * ``ee_filter_primitives_ms_p50`` vs ``mink_ms_p50``: one identical 3-link arm problem with
   three primitive obstacles (our filter; mink 1.3.0 ``solve_ik`` with a FrameTask, a
   PostureTask, configuration and velocity limits and its CollisionAvoidanceLimit, DAQP);
+* ``g1_arm_ms_p50`` vs ``g1_arm_mink_ms_p50`` (and their ratio ``g1_arm_over_mink``): the
+  Unitree G1's left arm (7 joints, its URDF's collision meshes enclosed in primitives; the same
+  primitives handed to MuJoCo) reaching through a board and around a ball, ours against mink
+  1.3.0 as above; ``g1_arm_min_margin_m`` / ``g1_arm_mink_min_margin_m``: smallest Coal
+  distance above d_min over the run (negative: the margin was lost). None without
+  ``example-robot-data``;
 * ``braking_min_margin_m`` / ``mink_braking_min_margin_m``: a sphere commanded at 1 m/s toward
   a wall at dt = 20 ms; smallest distance above d_min reached (negative: crossed).
 
@@ -27,7 +33,7 @@ import pinocchio as pin
 
 from .base_filter import BaseFilterConfig, BaseVelocityFilter
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
-from .geometry import ProtectedGeometry
+from .geometry import KIND_NAMES, ProtectedGeometry
 from .obstacles import PointCloudObstacles, PrimitiveObstacles
 from .toy_models import neutral_arms, planar_arm, single_primitive, toy_humanoid, toy_humanoid_arm_joints
 
@@ -214,6 +220,136 @@ def mink_braking_min_margin(dt: float = BRAKING_DT, seconds: float = 2.5) -> flo
     return float(worst)
 
 
+# ---------------------------------------------------------------------------- the G1 arm
+# the G1's left arm (7 joints, every other joint held) reaches through a board and around a ball:
+# targets 0.3 m beyond the board, beside the ball, back in front of the chest (pelvis frame)
+_G1_ARM_TARGETS = np.array([[0.62, 0.22, 0.12], [0.45, 0.42, 0.05], [0.30, 0.30, 0.25], [0.55, 0.05, 0.0]])
+_G1_OBSTACLES = (("box", (0.40, 0.22, 0.10), (0.01, 0.20, 0.20)), ("sphere", (0.32, 0.45, 0.05), (0.06,)))
+_G1_VELOCITY_SCALE = 0.1  # of the URDF's 22 to 37 rad/s: about Digit's arm speeds
+
+
+def g1_arm_problem():
+    """The G1 side-by-side's set-up: (geometry of the left arm's primitives, joint names, hand
+    frame, start configuration, obstacles). The shoulder-pitch link is left out of both
+    filters' pairs: mink drops pairs between a body whose parent is welded to the world and
+    the world's geoms, so keeping it in ours would make the problems differ."""
+    from .robots import G1_ARM_JOINTS, G1_HANDS, g1_arms_forward, g1_geometry
+
+    full = g1_geometry()
+    joints = list(G1_ARM_JOINTS[:7])
+    model = full.model
+    arm_ids = {model.getJointId(n) for n in joints[1:]}
+    names = [s.name for s in full._robot_specs if s.parent_joint in arm_ids]
+    geometry = ProtectedGeometry(model, full.geometry_model, names)
+    shapes = [coal.Box(*(2 * np.asarray(s))) if k == "box" else coal.Sphere(s[0]) for k, _, s in _G1_OBSTACLES]
+    obstacles = PrimitiveObstacles(shapes, [np.asarray(p, float) for _, p, _ in _G1_OBSTACLES],
+                                   [f"obs{k}" for k in range(len(shapes))])
+    return geometry, joints, G1_HANDS[0], g1_arms_forward(model), obstacles
+
+
+def _g1_arm_mjcf(geometry: ProtectedGeometry, joints: list[str], hand: str, q: np.ndarray) -> str:
+    """The same arm for MuJoCo: the shoulder mounted where Pinocchio puts it at ``q``, one
+    hinge body per arm joint at Pinocchio's joint placements, the same primitives as geoms."""
+    model = geometry.model
+    data = model.createData()
+    pin.forwardKinematics(model, data, q)
+
+    def num(values) -> str:
+        return " ".join(f"{float(v):.17g}" for v in values)
+
+    def pose(M: pin.SE3) -> str:
+        x, y, z, w = pin.Quaternion(M.rotation).coeffs()
+        return f'pos="{num(M.translation)}" quat="{num((w, x, y, z))}"'
+
+    def geoms(joint: int) -> str:
+        out = []
+        for spec in geometry._robot_specs:
+            if spec.name not in geometry.names or spec.parent_joint != joint:
+                continue
+            kind = KIND_NAMES[spec.kind]
+            out.append(f'<geom name="{spec.name}" type="{kind}" size="{num(spec.size)}" '
+                       f'{pose(pin.SE3(spec.placement_joint))}/>')
+        return "".join(out)
+
+    ids = [model.getJointId(n) for n in joints]
+    axes = {"JointModelRX": "1 0 0", "JointModelRY": "0 1 0", "JointModelRZ": "0 0 1"}
+    hand_frame = model.frames[model.getFrameId(hand)]
+    body = f'<site name="hand" {pose(hand_frame.placement)}/>'
+    for j in reversed(ids):
+        jm, i = model.joints[j], model.joints[j].idx_q
+        lo, hi = model.lowerPositionLimit[i], model.upperPositionLimit[i]
+        body = (f'<body name="{model.names[j]}" {pose(model.jointPlacements[j])}>'
+                '<inertial pos="0 0 0" mass="0.5" diaginertia="1e-3 1e-3 1e-3"/>'
+                f'<joint name="{model.names[j]}" type="hinge" axis="{axes[jm.shortname()]}" range="{num((lo, hi))}" '
+                f'limited="true"/>{geoms(j)}{body}</body>')
+    mount = data.oMi[model.parents[ids[0]]]
+    obstacles = "".join(f'<geom name="obs{k}" type="{kind}" pos="{p[0]} {p[1]} {p[2]}" size="{" ".join(map(str, s))}"/>'
+                        for k, (kind, p, s) in enumerate(_G1_OBSTACLES))
+    return (f'<mujoco><compiler angle="radian"/><worldbody>{obstacles}<body name="mount" {pose(mount)}>'
+            f'<geom name="mount" type="sphere" size="0.01" contype="0" conaffinity="0"/>{body}</body>'
+            '</worldbody></mujoco>')
+
+
+def _clearance(geometry: ProtectedGeometry, q: np.ndarray, obstacles: PrimitiveObstacles) -> float:
+    """The smallest Coal distance between the protected primitives at ``q`` and the obstacles [m]."""
+    from .distances import primitive_distances
+
+    geometry.update(q, jacobians=False)
+    return float(np.min(primitive_distances(geometry, obstacles, 10.0).distance))
+
+
+def g1_arm_ours(steps: int, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3):
+    """Our end-effector filter on the G1 arm problem: (call times [ms], min distance - d_min [m])."""
+    geometry, joints, hand, q, obstacles = g1_arm_problem()
+    model = geometry.model
+    arm_q = [model.joints[model.getJointId(n)].idx_q for n in joints]
+    cfg = EndEffectorFilterConfig(dt=dt, d_min=d_min, detection_range=detection, posture_weight=1e-3,
+                                  joint_velocity_scale=_G1_VELOCITY_SCALE)
+    flt = EndEffectorFilter(geometry, joints, [hand], use_height=False, config=cfg, posture=q[arm_q])
+    times, worst = [], np.inf
+    for k in range(steps):
+        t0 = time.perf_counter()
+        res = flt.filter(q, None, _G1_ARM_TARGETS[(k // 50) % len(_G1_ARM_TARGETS)][None, :], obstacles)
+        times.append((time.perf_counter() - t0) * 1e3)
+        q = q.copy()
+        q[arm_q] = res.arm_joint_targets
+        worst = min(worst, _clearance(geometry, q, obstacles) - d_min)
+    return times, float(worst)
+
+
+def g1_arm_mink(steps: int, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3):
+    """mink 1.3.0 on the same G1 arm, primitives and obstacles (FrameTask, PostureTask,
+    configuration, velocity and collision limits, DAQP): (call times [ms], min distance - d_min
+    [m], measured with Coal on our primitives at mink's configurations)."""
+    import mink
+    import mujoco
+
+    geometry, joints, hand, q, obstacles = g1_arm_problem()
+    model = geometry.model
+    arm_q = [model.joints[model.getJointId(n)].idx_q for n in joints]
+    mj = mujoco.MjModel.from_xml_string(_g1_arm_mjcf(geometry, joints, hand, q))
+    cfg = mink.Configuration(mj, q[arm_q].copy())
+    task = mink.FrameTask("hand", "site", position_cost=1.0, orientation_cost=0.0)
+    posture = mink.PostureTask(mj, cost=1e-3)
+    posture.set_target_from_configuration(cfg)
+    speed = {n: float(model.velocityLimit[model.joints[model.getJointId(n)].idx_v]) * _G1_VELOCITY_SCALE for n in joints}
+    limits = [mink.ConfigurationLimit(mj), mink.VelocityLimit(mj, speed),
+              mink.CollisionAvoidanceLimit(mj, [(list(geometry.names), [f"obs{k}" for k in range(len(_G1_OBSTACLES))])],
+                                           minimum_distance_from_collisions=d_min,
+                                           collision_detection_distance=detection)]
+    times, worst = [], np.inf
+    for k in range(steps):
+        t0 = time.perf_counter()
+        task.set_target(mink.SE3.from_translation(_G1_ARM_TARGETS[(k // 50) % len(_G1_ARM_TARGETS)]))
+        vel = mink.solve_ik(cfg, [task, posture], dt, "daqp", damping=1e-4, limits=limits)
+        times.append((time.perf_counter() - t0) * 1e3)
+        cfg.integrate_inplace(vel, dt)
+        q = q.copy()
+        q[arm_q] = cfg.q
+        worst = min(worst, _clearance(geometry, q, obstacles) - d_min)
+    return times, float(worst)
+
+
 # ---------------------------------------------------------------------------- entry point
 def run_benchmark(
     robot: tuple[pin.Model, pin.GeometryModel] | None = None,
@@ -289,6 +425,25 @@ def run_benchmark(
     except ImportError:
         out["mink_ms_p50"] = None
         out["mink_braking_min_margin_m"] = None
+    out.update(_g1_side_by_side(iterations))
+    return out
+
+
+def _g1_side_by_side(iterations: int) -> dict:
+    """The G1 arm fields (None where example-robot-data or mink is not installed)."""
+    out = dict.fromkeys(("g1_arm_ms_p50", "g1_arm_min_margin_m", "g1_arm_mink_ms_p50", "g1_arm_mink_min_margin_m",
+                         "g1_arm_over_mink"))
+    try:
+        times, out["g1_arm_min_margin_m"] = g1_arm_ours(iterations)
+    except ModuleNotFoundError:
+        return out
+    out["g1_arm_ms_p50"] = _percentiles(times[10:])[0]
+    try:
+        times, out["g1_arm_mink_min_margin_m"] = g1_arm_mink(iterations)
+    except ImportError:
+        return out
+    out["g1_arm_mink_ms_p50"] = _percentiles(times[10:])[0]
+    out["g1_arm_over_mink"] = out["g1_arm_ms_p50"] / out["g1_arm_mink_ms_p50"]
     return out
 
 

@@ -184,3 +184,52 @@ def test_g1_hand_target_inside_the_torso_stops_at_the_clearance(g1):
         worst = min(worst, flt.constants().self_rows.min_barrier())
     assert worst >= -1e-4
     assert worst < 0.005  # it got there: stopped at the clearance, not short of it
+
+
+def test_g1_arm_benchmark_twin_for_mujoco_has_the_same_kinematics_and_primitives():
+    """The mink side of ``recal bench safety`` runs on a MuJoCo model written from ours: every
+    primitive's pose and the hand site must match Pinocchio's at any arm configuration, or the
+    side-by-side compares two different problems."""
+    mujoco = pytest.importorskip("mujoco")
+    from recal.safety.bench import _g1_arm_mjcf, g1_arm_problem
+
+    geometry, joints, hand, q, _ = g1_arm_problem()
+    model = geometry.model
+    arm_q = [model.joints[model.getJointId(n)].idx_q for n in joints]
+    mj = mujoco.MjModel.from_xml_string(_g1_arm_mjcf(geometry, joints, hand, q))
+    data, pdata = mujoco.MjData(mj), model.createData()
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        qq = q.copy()
+        qq[arm_q] += rng.uniform(-0.6, 0.6, len(arm_q))
+        data.qpos[:] = qq[arm_q]
+        mujoco.mj_kinematics(mj, data)
+        geometry.update(qq, jacobians=False)
+        for i, name in enumerate(geometry.names):
+            gid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, name)
+            np.testing.assert_allclose(data.geom_xpos[gid], geometry.positions[i], atol=1e-12)
+            np.testing.assert_allclose(data.geom_xmat[gid].reshape(3, 3), geometry.rotations[i], atol=1e-12)
+        pin.framesForwardKinematics(model, pdata, qq)
+        np.testing.assert_allclose(data.site_xpos[0], pdata.oMf[model.getFrameId(hand)].translation, atol=1e-12)
+
+
+def test_g1_arm_benchmark_problem_keeps_the_margin_and_reaches_the_free_target():
+    """Ours on the benchmark's G1 arm problem: no step below d_min (Coal, exact), and the target
+    beside the board (free of it) reached, so the margin is not kept by standing still."""
+    from recal.safety.bench import _G1_ARM_TARGETS, g1_arm_problem
+
+    geometry, joints, hand, q, obstacles = g1_arm_problem()
+    model = geometry.model
+    arm_q = [model.joints[model.getJointId(n)].idx_q for n in joints]
+    flt = EndEffectorFilter(geometry, joints, [hand], use_height=False, posture=q[arm_q],
+                            config=EndEffectorFilterConfig(d_min=0.02, detection_range=0.3, joint_velocity_scale=0.1))
+    errors = []
+    for k in range(150):
+        target = _G1_ARM_TARGETS[k // 50]
+        res = flt.filter(q, None, target[None, :], obstacles)
+        q = q.copy()
+        q[arm_q] = res.arm_joint_targets
+        assert _min_h(geometry, q, obstacles, 0.02) >= -TOL
+        errors.append(float(np.linalg.norm(res.hand_positions[0] - target)))
+    assert errors[49] > 0.2  # through the board: held at the clearance
+    assert errors[149] < 0.01  # beside it: reached
