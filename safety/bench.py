@@ -16,6 +16,8 @@ Measured on whatever machine runs it (single-threaded numpy is assumed; set
   1.3.0 as above; ``g1_arm_min_margin_m`` / ``g1_arm_mink_min_margin_m``: smallest Coal
   distance above d_min over the run (negative: the margin was lost). None without
   ``example-robot-data``;
+* ``dense_1e5_*`` / ``dense_1e6_*``: the base filter with a cloud of 1e5 / 1e6 points, fresh
+  per call, reused (a map), and reduced once to 1 cm voxel balls (see :func:`dense_cloud_costs`);
 * ``braking_min_margin_m`` / ``mink_braking_min_margin_m``: a sphere commanded at 1 m/s toward
   a wall at dt = 20 ms; smallest distance above d_min reached (negative: crossed).
 
@@ -298,56 +300,109 @@ def _clearance(geometry: ProtectedGeometry, q: np.ndarray, obstacles: PrimitiveO
     return float(np.min(primitive_distances(geometry, obstacles, 10.0).distance))
 
 
-def g1_arm_ours(steps: int, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3):
-    """Our end-effector filter on the G1 arm problem: (call times [ms], min distance - d_min [m])."""
-    geometry, joints, hand, q, obstacles = g1_arm_problem()
-    model = geometry.model
-    arm_q = [model.joints[model.getJointId(n)].idx_q for n in joints]
-    cfg = EndEffectorFilterConfig(dt=dt, d_min=d_min, detection_range=detection, posture_weight=1e-3,
-                                  joint_velocity_scale=_G1_VELOCITY_SCALE)
-    flt = EndEffectorFilter(geometry, joints, [hand], use_height=False, config=cfg, posture=q[arm_q])
-    times, worst = [], np.inf
-    for k in range(steps):
+class _G1ArmRun:
+    """One filter driving the G1 arm problem step by step: ``step(k)`` times one call [ms] and
+    applies it; ``worst`` is the smallest Coal distance above d_min so far [m]."""
+
+    def __init__(self, d_min: float) -> None:
+        self.geometry, self.joints, self.hand, self.q, self.obstacles = g1_arm_problem()
+        model = self.geometry.model
+        self.arm_q = [model.joints[model.getJointId(n)].idx_q for n in self.joints]
+        self.d_min, self.worst, self.times = d_min, np.inf, []
+
+    def step(self, k: int) -> None:
+        target = _G1_ARM_TARGETS[(k // 50) % len(_G1_ARM_TARGETS)]
         t0 = time.perf_counter()
-        res = flt.filter(q, None, _G1_ARM_TARGETS[(k // 50) % len(_G1_ARM_TARGETS)][None, :], obstacles)
-        times.append((time.perf_counter() - t0) * 1e3)
-        q = q.copy()
-        q[arm_q] = res.arm_joint_targets
-        worst = min(worst, _clearance(geometry, q, obstacles) - d_min)
-    return times, float(worst)
+        arm = self.solve(target)
+        self.times.append((time.perf_counter() - t0) * 1e3)
+        self.q = self.q.copy()
+        self.q[self.arm_q] = arm
+        self.worst = min(self.worst, _clearance(self.geometry, self.q, self.obstacles) - self.d_min)
 
 
-def g1_arm_mink(steps: int, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3):
+class G1ArmOurs(_G1ArmRun):
+    """Our end-effector filter on the G1 arm problem."""
+
+    def __init__(self, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3) -> None:
+        super().__init__(d_min)
+        cfg = EndEffectorFilterConfig(dt=dt, d_min=d_min, detection_range=detection, posture_weight=1e-3,
+                                      joint_velocity_scale=_G1_VELOCITY_SCALE)
+        self.filter = EndEffectorFilter(self.geometry, self.joints, [self.hand], use_height=False, config=cfg,
+                                        posture=self.q[self.arm_q])
+
+    def solve(self, target: np.ndarray) -> np.ndarray:
+        return self.filter.filter(self.q, None, target[None, :], self.obstacles).arm_joint_targets
+
+
+class G1ArmMink(_G1ArmRun):
     """mink 1.3.0 on the same G1 arm, primitives and obstacles (FrameTask, PostureTask,
-    configuration, velocity and collision limits, DAQP): (call times [ms], min distance - d_min
-    [m], measured with Coal on our primitives at mink's configurations)."""
-    import mink
-    import mujoco
+    configuration, velocity and collision limits, DAQP); its margin is measured with Coal on
+    our primitives at mink's configurations."""
 
-    geometry, joints, hand, q, obstacles = g1_arm_problem()
-    model = geometry.model
-    arm_q = [model.joints[model.getJointId(n)].idx_q for n in joints]
-    mj = mujoco.MjModel.from_xml_string(_g1_arm_mjcf(geometry, joints, hand, q))
-    cfg = mink.Configuration(mj, q[arm_q].copy())
-    task = mink.FrameTask("hand", "site", position_cost=1.0, orientation_cost=0.0)
-    posture = mink.PostureTask(mj, cost=1e-3)
-    posture.set_target_from_configuration(cfg)
-    speed = {n: float(model.velocityLimit[model.joints[model.getJointId(n)].idx_v]) * _G1_VELOCITY_SCALE for n in joints}
-    limits = [mink.ConfigurationLimit(mj), mink.VelocityLimit(mj, speed),
-              mink.CollisionAvoidanceLimit(mj, [(list(geometry.names), [f"obs{k}" for k in range(len(_G1_OBSTACLES))])],
-                                           minimum_distance_from_collisions=d_min,
-                                           collision_detection_distance=detection)]
-    times, worst = [], np.inf
-    for k in range(steps):
+    def __init__(self, dt: float = 0.02, d_min: float = 0.02, detection: float = 0.3) -> None:
+        import mink
+        import mujoco
+
+        super().__init__(d_min)
+        model, self.dt, self.mink = self.geometry.model, dt, mink
+        mj = mujoco.MjModel.from_xml_string(_g1_arm_mjcf(self.geometry, self.joints, self.hand, self.q))
+        self.cfg = mink.Configuration(mj, self.q[self.arm_q].copy())
+        self.task = mink.FrameTask("hand", "site", position_cost=1.0, orientation_cost=0.0)
+        self.posture = mink.PostureTask(mj, cost=1e-3)
+        self.posture.set_target_from_configuration(self.cfg)
+        speed = {n: float(model.velocityLimit[model.joints[model.getJointId(n)].idx_v]) * _G1_VELOCITY_SCALE
+                 for n in self.joints}
+        obstacles = [f"obs{k}" for k in range(len(_G1_OBSTACLES))]
+        self.limits = [mink.ConfigurationLimit(mj), mink.VelocityLimit(mj, speed),
+                       mink.CollisionAvoidanceLimit(mj, [(list(self.geometry.names), obstacles)],
+                                                    minimum_distance_from_collisions=d_min,
+                                                    collision_detection_distance=detection)]
+
+    def solve(self, target: np.ndarray) -> np.ndarray:
+        self.task.set_target(self.mink.SE3.from_translation(target))
+        vel = self.mink.solve_ik(self.cfg, [self.task, self.posture], self.dt, "daqp", damping=1e-4, limits=self.limits)
+        self.cfg.integrate_inplace(vel, self.dt)
+        return self.cfg.q
+
+
+# ---------------------------------------------------------------------------- dense clouds
+def dense_cloud_costs(sizes: tuple[int, ...] = (100_000, 1_000_000), iterations: int = 12, voxel: float = 0.01,
+                      seed: int = 0) -> dict:
+    """The base filter on the toy humanoid with a cloud of n points (the benchmark's walls and
+    table sampled n times: every point near the robot, the worst case):
+    ``dense_<n>_ms_p50`` a fresh cloud every call, its construction included (a sensor
+    stream); ``dense_<n>_reused_ms_p50`` one cloud object for every call (a map: its cells are
+    sorted once); ``dense_<n>_voxel_ms_p50`` that map reduced once to ``voxel`` [m] balls
+    (rigorous, ``PointCloudObstacles.voxel_reduced``), ``dense_<n>_voxel_points`` its size and
+    ``dense_<n>_reduce_ms`` the reduction's own cost."""
+    rng = np.random.default_rng(seed)
+    model, gmodel = toy_humanoid(height_joint=True)
+    geo = ProtectedGeometry(model, gmodel)
+    q = neutral_arms(model)
+    geo.update(q, jacobians=False)
+    flt = BaseVelocityFilter(geo, BaseFilterConfig())
+    out = {}
+
+    def p50(cloud_for_call) -> float:
+        times = []
+        for k in range(iterations):
+            t0 = time.perf_counter()
+            flt.filter(q, [0.8, 0.2 * np.sin(k), 0.5 * np.cos(k)], cloud_for_call())
+            times.append((time.perf_counter() - t0) * 1e3)
+        return _percentiles(times[2:])[0]
+
+    for n in sizes:
+        points = bench_cloud(rng, n, geometry=geo)
+        tag = f"dense_{n:.0e}".replace("+0", "").replace("+", "")
+        out[f"{tag}_ms_p50"] = p50(lambda: PointCloudObstacles(points))
+        cloud = PointCloudObstacles(points)
+        out[f"{tag}_reused_ms_p50"] = p50(lambda: cloud)
         t0 = time.perf_counter()
-        task.set_target(mink.SE3.from_translation(_G1_ARM_TARGETS[(k // 50) % len(_G1_ARM_TARGETS)]))
-        vel = mink.solve_ik(cfg, [task, posture], dt, "daqp", damping=1e-4, limits=limits)
-        times.append((time.perf_counter() - t0) * 1e3)
-        cfg.integrate_inplace(vel, dt)
-        q = q.copy()
-        q[arm_q] = cfg.q
-        worst = min(worst, _clearance(geometry, q, obstacles) - d_min)
-    return times, float(worst)
+        reduced = PointCloudObstacles(points).voxel_reduced(voxel)
+        out[f"{tag}_reduce_ms"] = (time.perf_counter() - t0) * 1e3
+        out[f"{tag}_voxel_points"] = len(reduced)
+        out[f"{tag}_voxel_ms_p50"] = p50(lambda: reduced)
+    return out
 
 
 # ---------------------------------------------------------------------------- entry point
@@ -426,24 +481,31 @@ def run_benchmark(
         out["mink_ms_p50"] = None
         out["mink_braking_min_margin_m"] = None
     out.update(_g1_side_by_side(iterations))
+    out.update(dense_cloud_costs())
     return out
 
 
 def _g1_side_by_side(iterations: int) -> dict:
-    """The G1 arm fields (None where example-robot-data or mink is not installed)."""
+    """The G1 arm fields (None where example-robot-data or mink is not installed). The two
+    run in lockstep, one call of each per step, so a change of the machine's load between
+    them cannot bias the ratio."""
     out = dict.fromkeys(("g1_arm_ms_p50", "g1_arm_min_margin_m", "g1_arm_mink_ms_p50", "g1_arm_mink_min_margin_m",
                          "g1_arm_over_mink"))
     try:
-        times, out["g1_arm_min_margin_m"] = g1_arm_ours(iterations)
+        runs = [G1ArmOurs()]
     except ModuleNotFoundError:
         return out
-    out["g1_arm_ms_p50"] = _percentiles(times[10:])[0]
     try:
-        times, out["g1_arm_mink_min_margin_m"] = g1_arm_mink(iterations)
+        runs.append(G1ArmMink())
     except ImportError:
-        return out
-    out["g1_arm_mink_ms_p50"] = _percentiles(times[10:])[0]
-    out["g1_arm_over_mink"] = out["g1_arm_ms_p50"] / out["g1_arm_mink_ms_p50"]
+        pass
+    for k in range(iterations):
+        for run in runs:
+            run.step(k)
+    out["g1_arm_ms_p50"], out["g1_arm_min_margin_m"] = _percentiles(runs[0].times[10:])[0], float(runs[0].worst)
+    if len(runs) == 2:
+        out["g1_arm_mink_ms_p50"], out["g1_arm_mink_min_margin_m"] = _percentiles(runs[1].times[10:])[0], float(runs[1].worst)
+        out["g1_arm_over_mink"] = out["g1_arm_ms_p50"] / out["g1_arm_mink_ms_p50"]
     return out
 
 

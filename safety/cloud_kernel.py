@@ -163,7 +163,8 @@ def _exact_pair(f, radius, is_box, x0, x1, x2, out_d, out_robot, out_normal, out
         n0, n1, n2 = n0 / dist, n1 / dist, n2 / dist
         d = dist - radius
     elif is_box:
-        # a box penetrated by the point: out through the nearest face
+        # a box penetrated by the point: out through the nearest face (a box's radius is 0
+        # unless the point stands for a ball: PointCloudObstacles.point_radius)
         e0, e1, e2 = f[12] - abs(l0), f[13] - abs(l1), f[14] - abs(l2)
         n0, n1, n2 = 0.0, 0.0, 0.0
         if e0 <= e1 and e0 <= e2:
@@ -172,6 +173,7 @@ def _exact_pair(f, radius, is_box, x0, x1, x2, out_d, out_robot, out_normal, out
             d, n1, q1 = -e1, (-1.0 if l1 >= 0.0 else 1.0), (f[13] if l1 >= 0.0 else -f[13])
         else:
             d, n2, q2 = -e2, (-1.0 if l2 >= 0.0 else 1.0), (f[14] if l2 >= 0.0 else -f[14])
+        d -= radius
     else:
         # a point on a segment or at a centre: any direction, local x
         n0, n1, n2 = 1.0, 0.0, 0.0

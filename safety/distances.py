@@ -382,14 +382,20 @@ def cloud_distances(
         return _empty(cloud.n_ignored)
     cells = cloud.grid(cluster_size or CULL_CELL)
     primitives = np.arange(geometry.size) if geometry_mask is None else np.flatnonzero(geometry_mask)
+    # balls of radius rho around the points: the distance of core (+) ball(r) to a ball is that
+    # of core (+) ball(r + rho) to its centre, so the kernel runs with the radii grown by rho
+    rho = cloud.point_radius
     g, pos, d, robot, normal, core, tau = cloud_pairs(
         cells.points, cells.start, cells.centre, cells.radius, primitives, geometry.rotations,
-        geometry.positions, geometry.local_half_extents, geometry.radii, geometry.kinds == BOX,
-        _band_array(geometry, band), float(detection_range), _CULL_SLACK, cluster_size is not None,
-        int(max_points_per_geometry or 0))
+        geometry.positions, geometry.local_half_extents, geometry.radii + rho if rho else geometry.radii,
+        geometry.kinds == BOX, _band_array(geometry, band), float(detection_range), _CULL_SLACK,
+        cluster_size is not None, int(max_points_per_geometry or 0))
+    obstacle = cells.points.take(pos, axis=1).T
+    if rho:  # witnesses back on the robot's surface and on the ball's (normal: obstacle -> robot)
+        robot += rho * normal
+        obstacle = obstacle + rho * normal
     return PairDistances(g, np.full(len(g), CLOUD, dtype=np.int64), cloud.source_rows(cells.order.take(pos)), d, robot,
-                         cells.points.take(pos, axis=1).T, normal, core, cloud.n_ignored,
-                         tau if cluster_size is not None else None)
+                         obstacle, normal, core, cloud.n_ignored, tau if cluster_size is not None else None)
 
 
 def compute_distances(

@@ -223,17 +223,24 @@ class PointCloudObstacles:
     rows in order and ``source_index`` (M,) their row numbers in ``points`` (what
     ``PairDistances.point_index`` holds). ``ValueError`` names ``points`` or ``mask`` on a
     wrong shape.
+
+    ``point_radius`` [m]: each point stands for a ball of this radius (distances are to the
+    balls). :meth:`voxel_reduced` sets it: a dense cloud replaced by one ball per occupied
+    voxel that contains every point of the voxel, so no distance is overestimated.
     """
 
     points: np.ndarray
     mask: np.ndarray | None = None
     name: str = "cloud"
+    point_radius: float = 0.0
     n_ignored: int = field(init=False)
     valid_points: np.ndarray = field(init=False, repr=False)
     _cells: dict = field(init=False, repr=False, default_factory=dict)
     _source_index: np.ndarray | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.point_radius) and self.point_radius >= 0.0):
+            raise ValueError(f"point_radius: expected a finite radius >= 0 [m], got {self.point_radius}")
         pts = np.asarray(self.points)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
@@ -286,11 +293,31 @@ class PointCloudObstacles:
     def __len__(self) -> int:
         return len(self.valid_points)
 
+    def voxel_reduced(self, voxel_size: float) -> "PointCloudObstacles":
+        """The cloud with the points of each occupied voxel (cube of side ``voxel_size`` [m] of
+        the global lattice) replaced by one ball: centred on their bounding box, its radius the
+        largest half-diagonal over the voxels (at most sqrt(3)/2 ``voxel_size``) plus this
+        cloud's ``point_radius``. Every point lies in its voxel's ball, so a distance to the
+        reduced cloud never exceeds the distance to the points it replaces and undercuts it by
+        at most twice the added radius: rigorous for a barrier, conservative by at most
+        sqrt(3) ``voxel_size``. It costs about what one filter call on this cloud costs (the
+        cells' sort), so it pays where a cloud is used many times (a map, a memory of past
+        clouds): every call on the reduced cloud then sees at most one point per voxel.
+        ``source_index`` names one row of each voxel (its first); ``n_ignored`` is kept."""
+        if not (np.isfinite(voxel_size) and voxel_size > 0.0):
+            raise ValueError(f"voxel_size: expected a positive size [m], got {voxel_size}")
+        cells = self.grid(voxel_size)
+        grow = float(cells.radius.max()) if len(cells.radius) else 0.0
+        out = PointCloudObstacles(np.ascontiguousarray(cells.centre.T), None, self.name, self.point_radius + grow)
+        object.__setattr__(out, "n_ignored", self.n_ignored)
+        object.__setattr__(out, "_source_index", self.source_rows(cells.order.take(cells.start[:-1])))
+        return out
+
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "PointCloudObstacles":
         """The same valid points seen from another frame: ``x' = R x + t`` (its
         ``source_index`` still names rows of this cloud's ``points``)."""
         p = self.valid_points @ np.asarray(rotation, float).T + np.asarray(translation, float)
-        out = PointCloudObstacles(p, None, self.name)
+        out = PointCloudObstacles(p, None, self.name, self.point_radius)
         if self._source_index is not None or out._source_index is not None:
             object.__setattr__(out, "_source_index", self.source_rows(out.source_index))
         return out
