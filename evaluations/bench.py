@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -9,6 +12,22 @@ import numpy as np
 from recal.digit import Command, DigitSimulator, HandIK
 from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
 from recal.evaluations.locomotion_scenes import generate_locomotion_scene
+
+
+@contextlib.contextmanager
+def busy_processes(k: int):
+    """``k`` processes that spin on a core each while the block runs (``recal bench --busy``):
+    the benchmark as it runs on a robot's shared computer. Yields their ``Popen`` handles;
+    stopped (killed) on the way out."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+        raise ValueError(f"busy: expected a count >= 0, got {k!r}")
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(k)]
+    try:
+        yield spinners
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()
 
 
 def _percentile_ms(samples: list[float], q: float) -> float:

@@ -53,7 +53,8 @@ def _eval_config(args):
                                rl_teacher=getattr(args, "rl_teacher", None),
                                legged_assets=getattr(args, "legged_assets", None),
                                wbc=getattr(args, "wbc", None), chest_pitch=getattr(args, "chest_pitch", None),
-                               realtime=getattr(args, "realtime", None) or None)
+                               realtime=getattr(args, "realtime", None) or None,
+                               threads=getattr(args, "threads", None))
 
 
 def _add_backend_flags(parser) -> None:
@@ -84,6 +85,13 @@ def _add_config_flags(parser, students: bool = True, wbc: bool = True) -> None:
     if wbc:
         parser.add_argument("--legged-assets", default=None, metavar="DIR",
                             help="the legged WBC's checkpoint and MJCF folder (default: $RECAL_LEGGED_ASSETS)")
+    _add_threads_flag(parser)
+
+
+def _add_threads_flag(parser) -> None:
+    parser.add_argument("--threads", type=int, default=1, metavar="N",
+                        help="threads of each control loop's torch, BLAS / OpenMP and numba pools (default 1: a "
+                             "control loop shares its machine; more threads only oversubscribe it)")
 
 
 def _cmd_table(args) -> int:
@@ -227,6 +235,18 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    from recal.digit.threads import threads_in_use
+    from recal.evaluations.bench import busy_processes
+
+    threads = threads_in_use()  # as main set them (--threads)
+    with busy_processes(args.busy):
+        result = _bench(args)
+    result = {"threads": threads, "busy_processes": args.busy, **result}
+    print(json.dumps(result, indent=None if args.json else 2))
+    return 0
+
+
+def _bench(args) -> dict:
     if args.target == "reach-env":
         from recal.evaluations.bench import bench_reach_env
 
@@ -259,8 +279,7 @@ def _cmd_bench(args) -> int:
         from recal.evaluations.bench import bench_safety
 
         result = bench_safety()
-    print(json.dumps(result, indent=None if args.json else 2))
-    return 0
+    return result
 
 
 def _cmd_render(args) -> int:
@@ -287,6 +306,10 @@ def _cmd_render(args) -> int:
         summary.update({k: record[k] for k in ("cf", "dev")})
     print(json.dumps(summary))
     return 0
+
+
+#: the commands that train (their own --threads sizes torch's pool) or only read files
+TRAINING_COMMANDS = ("distill", "train", "average", "table")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -492,6 +515,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="compact single-line JSON")
     bench.add_argument("--wbc", choices=["servo", "legged"], default="servo",
                        help="for sim: the blind WBC (legged needs $RECAL_LEGGED_ASSETS)")
+    bench.add_argument("--busy", type=int, default=0, metavar="K",
+                       help="run K processes that spin on a core for the whole benchmark (a loaded machine: the "
+                            "figures with the other core busy); reported as busy_processes")
+    _add_threads_flag(bench)
     bench.set_defaults(func=_cmd_bench)
     _add_debug_flag(parser)
 
@@ -547,6 +574,10 @@ def main(argv: list[str] | None = None) -> int:
     name = f"recal {args.command}"
     debug = getattr(args, "debug", False)
     try:
+        if args.command not in TRAINING_COMMANDS:  # a control loop runs here or in workers
+            from recal.digit.threads import use_threads
+
+            use_threads(getattr(args, "threads", 1))
         return args.func(args)
     except KeyboardInterrupt as exc:
         if debug:

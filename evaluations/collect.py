@@ -121,11 +121,10 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
                   config=None) -> None:
     """One worker: its own ``ShardWriter`` (``w<index>``), teacher per episode, one student;
     ``config``: the ``EvalConfig`` the teachers are built with (the RL teacher's checkpoint)."""
-    import torch
-
     from recal.digit import DigitKinematics
     from recal.digit.cloud_memory import CloudMemoryConfig, RememberedCloud
     from recal.digit.sensors import SensorConfig
+    from recal.digit.threads import use_threads
     from recal.learning import DAggerCollector, ShardWriter, StudentAdapter
     from recal.teachers.blind import Blind
 
@@ -134,7 +133,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
     config = config or EvalConfig()
 
-    torch.set_num_threads(1)  # batch-1 inference; workers are the parallelism
+    use_threads(config.threads)  # batch-1 inference; workers are the parallelism
     kin = DigitKinematics()
     sensors = SensorConfig.from_dict(sensors)
     writer = ShardWriter(out, shard_episodes=SHARD_EPISODES, max_shard_steps=MAX_SHARD_STEPS,

@@ -113,9 +113,9 @@ def plot_attention(checkpoint: str, out: Path, task: str = "adaptive-arm", level
     egocentric cloud at four moments of a locomotion episode, top view in the base frame.
     Returns, per moment, the time, clearance, and each hand's weight on the sink and on the
     points within 0.3 m of it."""
-    import torch
+    from recal.digit.threads import use_threads
 
-    torch.set_num_threads(1)  # batch-1 inference: more threads only oversubscribe
+    use_threads(1)  # batch-1 inference: more threads only oversubscribe
     trace = attention_trace(checkpoint, task, level, seed)
     return plot_attention_trace(trace, out, f"{task} {level} (seed {seed})") | {
         "checkpoint": str(checkpoint), "task": task, "level": level, "seed": seed}

@@ -67,7 +67,9 @@ class EvalConfig:
     predictive teacher under its wall-clock budget per step (``PredictiveFilterConfig.budget_ms``,
     the one-step filter taking over when it is spent), as on a robot. Off by default: its work
     per step is then bounded by its configuration alone (SQP iterations, route candidates), so
-    the same seeds give the same table and the same labels on a quiet or a busy machine."""
+    the same seeds give the same table and the same labels on a quiet or a busy machine.
+    threads: the threads of each control loop's pools (``recal.digit.threads``; one worker
+    process runs one loop)."""
 
     checkpoint_dir: Path | None = None
     student_runtime: str = "eager"
@@ -76,6 +78,7 @@ class EvalConfig:
     wbc: str = "servo"
     chest_pitch: float | None = None
     realtime: bool = False
+    threads: int = 1
 
     def __post_init__(self):
         from recal.learning.student import RUNTIMES
@@ -84,6 +87,8 @@ class EvalConfig:
             raise ValueError(f"student_runtime: expected one of {', '.join(RUNTIMES)}, got {self.student_runtime!r}")
         if self.wbc not in WBCS:
             raise ValueError(f"wbc: expected one of {WBCS}, got {self.wbc!r}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 1:
+            raise ValueError(f"threads: expected an integer >= 1, got {self.threads!r}")
         for name in ("checkpoint_dir", "rl_teacher", "legged_assets"):
             value = getattr(self, name)
             if value is not None:

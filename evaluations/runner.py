@@ -21,6 +21,7 @@ from tqdm import tqdm
 from recal.digit import (CollisionAwareWBC, CommandAdapter, ControlStep, DigitKinematics, DigitSimulator, SimConfig,
                          run_control_loop)
 from recal.digit.collision import WorldObstacles, protected_geometry
+from recal.digit.threads import use_threads
 from recal.safety.distances import compute_distances
 
 from .backends import Backend
@@ -156,12 +157,8 @@ def record_key(r: dict) -> str:
 
 
 def _worker(job, config: EvalConfig):
-    import torch
-
-    # One intra-op thread per episode: the workers are the parallelism, and the batch-1
-    # networks (legged WBC, students) gain nothing from more; on shared cores a second,
-    # spinning OpenMP thread slowed legged episodes about tenfold.
-    torch.set_num_threads(1)
+    # the workers are the parallelism: each control loop on config.threads (default 1)
+    use_threads(config.threads)
     task, level, method, seed = job
     return run_episode(task, level, seed, method, config=config)
 
