@@ -8,6 +8,11 @@ One step (DESIGN.md section 3)::
     sim.step(c^_t)                                       the blind WBC and the physics
     o_t+1 = sim.observation()
 
+An upstream command the types refuse (NaN or infinite values: ``Command`` raises
+``ValueError``) is never passed on: the step holds instead (the last valid command with zero
+velocity and turn rate: stand where you are, hands and height as last asked), and
+``ControlStep.command_fault`` says why. A source that never gave a valid command raises.
+
 Evaluation, data collection, the demo, the figures and the benchmarks all run their episodes
 through :func:`run_control_loop`; what they do with a step (metrics, a recorded trace, a
 timing) is theirs. The observation of step t is read once, after step t-1: the sensors draw
@@ -44,7 +49,8 @@ class ControlStep:
 
     observation: what the adapter saw; command: the upstream c_t; wbc_command: the c^_t the
     WBC tracked; info: the adapter's report; result: the contacts at the end of the step (and
-    whether the robot fell); next_observation: o_t+1."""
+    whether the robot fell); next_observation: o_t+1; command_fault: why the upstream command
+    was refused and held (None: it was passed on)."""
 
     index: int
     t: float
@@ -54,6 +60,13 @@ class ControlStep:
     info: AdapterInfo
     result: StepResult
     next_observation: Observation
+    command_fault: str | None = None
+
+
+def hold(command: Command) -> Command:
+    """``command`` with zero base velocity and turn rate: what the loop passes on in place of
+    a refused upstream command."""
+    return Command(np.zeros(2), 0.0, command.eta, command.hand_right, command.hand_left, command.frozen)
 
 
 def run_control_loop(sim: Simulator, controller: CollisionAwareWBC, commands: CommandSource,
@@ -67,12 +80,19 @@ def run_control_loop(sim: Simulator, controller: CollisionAwareWBC, commands: Co
     observation = sim.observation()
     controller.reset(observation)
     result = sim.contacts()
+    valid = None
     for k in range(steps):
         t = k * controller.control_dt
-        command = commands.command(t, sim.state().base_pose)
+        fault = None
+        try:
+            command = valid = commands.command(t, sim.state().base_pose)
+        except ValueError as exc:
+            if valid is None:
+                raise
+            command, fault = hold(valid), " ".join(str(exc).split())
         wbc_command = controller.step(observation, command, sim.privileged(result))
         result = sim.step(wbc_command)
         seen, observation = observation, sim.observation()
-        yield ControlStep(k, t, seen, command, wbc_command, controller.last_info, result, observation)
+        yield ControlStep(k, t, seen, command, wbc_command, controller.last_info, result, observation, fault)
         if commands.done() or result.fallen:
             return

@@ -1,4 +1,4 @@
-"""The ``recal`` command: demo, eval, table, collect, distill, average, imitation, figures and bench.
+"""The ``recal`` command: demo, eval, stress, table, collect, distill, average, imitation, figures and bench.
 
 One error path for every subcommand (``main``): bad input (a ``ValueError``, an ``OSError`` such
 as a missing or unreadable file) prints one line, ``recal <command>: error: <message>``, naming
@@ -92,6 +92,19 @@ def _add_threads_flag(parser) -> None:
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="threads of each control loop's torch, BLAS / OpenMP and numba pools (default 1: a "
                              "control loop shares its machine; more threads only oversubscribe it)")
+
+
+def _cmd_stress(args) -> int:
+    from recal.evaluations.stress import format_stress_table, plot_stress, run_stress
+
+    out = Path(args.out)
+    records = run_stress(args.methods, args.faults, args.tasks, args.level, args.episodes, args.seed, args.workers,
+                         out, _eval_config(args), backend=args.backend, address=args.address)
+    table = format_stress_table(records, "recal " + " ".join(shlex.quote(a) for a in args.argv))
+    (out / "table.md").write_text(table)
+    plot_stress(records, out / "stress.png")
+    print(table)
+    return 0
 
 
 def _cmd_table(args) -> int:
@@ -347,6 +360,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_flags(ev)
     _add_backend_flags(ev)
     ev.set_defaults(func=_cmd_eval)
+
+    st = sub.add_parser("stress", help="methods under sensor, controller and command faults: results.json, table.md "
+                                       "and stress.png (CF against fault severity)")
+    st.add_argument("--methods", default="teacher,teacher-mpc,recal,recal+shield,blind+shield")
+    st.add_argument("--faults", default="all",
+                    help="comma-separated (recal.evaluations.faults.FAULTS) or all; the fault-free episodes always run")
+    st.add_argument("--tasks", default="all")
+    st.add_argument("--level", default="hard")
+    st.add_argument("--episodes", type=int, default=20, help="per task and fault")
+    st.add_argument("--seed", type=int, default=0, help="0: the test split's seeds, as the published tables")
+    st.add_argument("--workers", type=int, default=2)
+    st.add_argument("--out", required=True, help="the results folder (resumed from its results.jsonl)")
+    st.add_argument("--wbc", choices=["servo", "legged"], default="servo")
+    st.add_argument("--chest-pitch", type=float, default=None, metavar="DEG")
+    _add_config_flags(st)
+    _add_backend_flags(st)
+    st.set_defaults(func=_cmd_stress)
 
     tab = sub.add_parser("table", help="merge the results of several evaluations into one results.json and table.md")
     tab.add_argument("--results", required=True,

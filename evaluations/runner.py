@@ -80,14 +80,24 @@ def play(episode: Episode, sim, adapter: CommandAdapter) -> Iterator[ControlStep
 
 
 def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinematics | None = None,
-                config: EvalConfig = EvalConfig(), on_step: Callable[[ControlStep, object], None] | None = None) -> dict:
+                config: EvalConfig = EvalConfig(), on_step: Callable[[ControlStep, object], None] | None = None,
+                fault=None) -> dict:
     """Play one episode and return its record (see ``metrics``). A fall (legged WBC) ends the
     episode and counts as not collision-free. ``on_step(step, sim)`` is called after every
-    control step (a trace, a figure)."""
+    control step (a trace, a figure). ``fault``: a :class:`recal.evaluations.faults.Fault`
+    injected into the episode (``recal stress``); the record then names it and counts the
+    upstream commands the loop refused (``command_faults``) and the steps a filter found no
+    command meeting its rows (``infeasible_steps``)."""
     kin = kin or DigitKinematics()
     episode = make_episode(task, level, seed, kin)
     spec = episode.spec
-    sim = make_simulator(episode, method, seed, config)
+    if fault is None:
+        sim = make_simulator(episode, method, seed, config)
+    else:
+        episode = fault.episode(episode)
+        sim = fault.simulator(make_simulator(episode, method, seed, config,
+                                             sensors=fault.sensors(sensors_for(method, config))), seed)
+    refused = infeasible = 0
     adapter = make_adapter(method, spec, kin, config)
     monitor = ClearanceMonitor(sim)
     metrics = EpisodeMetrics(sim.config.control_dt, spec.safe_clearance)
@@ -100,6 +110,8 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     blocked: list[str | None] = []
     for step in play(episode, sim, adapter):
         last = step
+        refused += step.command_fault is not None
+        infeasible += not step.info.feasible
         blocked.append(step.info.blocked_by)
         if step.info.fallback_reason:
             kind = step.info.fallback_reason.partition(":")[0]
@@ -127,6 +139,8 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     record["success"] = int(spec.success(record, tolerance))
     record["correct_stop"] = correct_stop(record) if spec.kind == "locomotion" else None
     record.update(blocked_outcome(blocked, record))
+    if fault is not None:
+        record.update(fault=fault.name, command_faults=refused, infeasible_steps=infeasible)
     record["wall_s"] = time.perf_counter() - t0
     if is_student(method):
         record["student"] = student_provenance(method, config)

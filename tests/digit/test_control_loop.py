@@ -62,3 +62,40 @@ def test_the_loop_stops_when_the_command_source_is_done():
     # done() is asked after each step; the source saw the pose at the step's start, so the loop
     # ran exactly one step past the first pose beyond 5 cm
     assert xs[-2] > 0.05 >= xs[-3]
+
+
+class Broken:
+    """COMMAND, but the velocity is NaN on the steps in ``bad`` (Command refuses it)."""
+
+    def __init__(self, bad):
+        self.bad, self.k = set(bad), -1
+
+    def command(self, t, base_pose):
+        self.k += 1
+        if self.k in self.bad:
+            return Command((float("nan"), 0.0), 0.0, 1.0, COMMAND.hand_right, COMMAND.hand_left)
+        return COMMAND
+
+    def done(self):
+        return False
+
+
+def test_a_refused_command_is_held_standing_and_named():
+    sim = DigitSimulator(Scene())
+    adapter = Recorder()
+    steps = list(run_control_loop(sim, CollisionAwareWBC(adapter, sim.wbc), Broken({5, 6, 12}), 20))
+    assert len(steps) == 20                                           # no exception, the loop went on
+    faults = [s.index for s in steps if s.command_fault is not None]
+    assert faults == [5, 6, 12]
+    assert "v" in steps[5].command_fault                              # says which field was refused
+    for k in faults:                                                  # held: stand, hands as last asked
+        held = steps[k].command
+        assert held.v.tolist() == [0.0, 0.0] and held.omega == 0.0
+        assert held.hand_right.tolist() == list(COMMAND.hand_right) and held.eta == COMMAND.eta
+    assert steps[7].command is COMMAND and steps[7].command_fault is None
+
+
+def test_a_source_that_never_gave_a_valid_command_raises():
+    sim = DigitSimulator(Scene())
+    with pytest.raises(ValueError, match="v"):
+        list(run_control_loop(sim, CollisionAwareWBC(Recorder(), sim.wbc), Broken({0}), 5))
