@@ -223,6 +223,15 @@ def _weights(text: str, names: tuple[str, ...], field: str) -> tuple[float, ...]
     return w
 
 
+def _cmd_train_student(args) -> int:
+    from recal.evaluations.pipeline import run_pipeline, stage_report
+
+    config = _eval_config(args)
+    manifest = run_pipeline(args.config, args.out, until=args.until, eval_config=config)
+    print(json.dumps({"out": args.out, "stages": stage_report(manifest)}, indent=1))
+    return 0
+
+
 def _cmd_train(args) -> int:
     from recal.evaluations.tasks import make_episode
     from recal.teachers.reach_env import ReachEnvConfig
@@ -520,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--level", default="hard")
     fig.set_defaults(func=_cmd_figures)
 
-    train = sub.add_parser("train", help="train a teacher")
+    train = sub.add_parser("train", help="train a teacher or a student")
     train_sub = train.add_subparsers(dest="teacher", required=True)
     rt = train_sub.add_parser("reach-teacher", help="the recurrent PPO reach teacher (rsl-rl) on the reach scenes; "
                                                     "writes OUT/model_<it>.pt, TensorBoard logs and train.json")
@@ -539,6 +548,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="first DAgger the actor of the rsl-rl checkpoint CK (an OUT/model_<it>.pt) toward the analytic "
                          "reach teacher (teachers.train_reach.WarmStartConfig), then PPO from it")
     rt.set_defaults(func=_cmd_train)
+    ts = train_sub.add_parser("student", help="a student from a recipe file: teacher data, distillation, DAgger rounds, "
+                                              "selection on validation scenes, export (resumable; OUT/manifest.json)")
+    ts.add_argument("--config", required=True, metavar="FILE",
+                    help="the recipe (TOML; learning/configs/recal.toml, pointnet.toml, voxel.toml)")
+    ts.add_argument("--out", required=True, help="the run folder (resumed from its manifest.json)")
+    ts.add_argument("--until", default=None, metavar="STAGE",
+                    help="stop after this stage (collect-0, distill-0, collect-1, ..., average, select, export)")
+    _add_config_flags(ts, students=False)
+    ts.set_defaults(func=_cmd_train_student)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as one JSON object")
     bench.add_argument("target", choices=["sim", "safety", "eval", "student", "shield", "reach-env", "backends"])
