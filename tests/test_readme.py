@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 TEXT = README.read_text()
 SETUP = ("python3 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/recal demo",
-         'python3 -m venv .venv && .venv/bin/pip install -e ".[test]" && .venv/bin/pytest')
+         'python3 -m venv .venv && .venv/bin/pip install -e ".[test]" -c tests/constraints.txt && .venv/bin/pytest')
 NOT_RUN = re.compile(r"<!-- readme-test: not run \((?P<reason>[^)]+)\)[^>]*-->\s*$")
 
 
@@ -78,6 +78,24 @@ def test_the_setup_commands_stay_true():
     from recal.evaluations.cli import build_parser
 
     build_parser().parse_args(["demo"])  # what the first command runs
+    assert SETUP[1] in (ROOT / ".ci" / "run").read_text()  # CI runs the README's test command
+
+
+def test_the_test_constraints_fit_the_project_ranges():
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    pins = {}
+    for line in (ROOT / "tests" / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            pins[name.strip()] = version.strip()
+    assert {"numpy", "mujoco", "coal", "pin", "daqp", "torch"} <= set(pins)
+    for text in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]:
+        req = Requirement(text)
+        if req.name in pins:
+            assert req.specifier.contains(pins[req.name]), f"{req.name}=={pins[req.name]} outside {req.specifier}"
 
 
 def test_the_readme_is_short():

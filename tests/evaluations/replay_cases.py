@@ -18,6 +18,13 @@ by ``python tests/evaluations/replay_cases.py --current`` (:func:`rerecord`), th
 with every case in a fresh process (:func:`replay_all`), as the test replays them: an episode
 replayed after others in one process differed in its last digits (1e-11 m), and one of them
 (teacher, Hard adaptive-arm) by 0.3 mm/s of Dev.
+
+Re-recorded on 2026-12-23 for a change of the libraries, not of the code: on a fresh install
+(numpy 2.4.6, mujoco 4.2.0, coal 3.0.3, pin 4.1.0, daqp 0.11.0: ``tests/constraints.txt``)
+five Hard teacher cases (teacher: adaptive-arm, frozen-arm, carrying; teacher-mpc: frozen-arm,
+carrying) moved by up to 0.8 mm of min_distance and 18 control steps, with the code of the
+previous recording (d365dcd) as with the current one; CF and success unchanged, every other
+case equal to 1e-9. The README's test command installs those versions.
 """
 
 from __future__ import annotations
