@@ -267,12 +267,11 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     from recal.learning import load_manifest
     from tqdm import tqdm
 
-    from .tasks import TASK_NAMES
-    from .locomotion_scenes import LEVELS
+    from .tasks import TASK_NAMES, expand_levels, plays
     from .runner import _expand
 
     task_list = _expand(tasks, TASK_NAMES, "tasks")
-    level_list = _expand(levels, LEVELS, "levels")
+    level_list = expand_levels(levels)
     from .runner import check_grid, output_folder
 
     check_grid(episodes, seed, workers)
@@ -301,7 +300,8 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     from recal.learning.dataset import remove_orphan_temporaries
 
     remove_orphan_temporaries(str(out))  # a killed run's half-written files; no writer of ours runs yet
-    jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)]
+    jobs = [(t, l, training_seed(seed, k)) for t in task_list for l in level_list for k in range(episodes)
+            if plays(t, l)]
     done = done_episodes(out)
     from recal.digit.sensors import SensorConfig
 

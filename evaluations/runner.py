@@ -25,12 +25,11 @@ from recal.digit.threads import use_threads
 from recal.safety.distances import compute_distances
 
 from .backends import Backend
-from .locomotion_scenes import LEVELS
 from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, is_student, make_adapter,
                       parse_method, sensors_for, student_provenance)
 from .metrics import EpisodeMetrics, blocked_outcome, correct_stop, goal_tolerance
 from .results_file import ResultsFile
-from .tasks import TASK_NAMES, Episode, make_episode
+from .tasks import TASK_NAMES, Episode, expand_levels, make_episode, plays
 
 MONITOR_RANGE = 0.3  # distances beyond this are reported as this [m]
 
@@ -231,9 +230,9 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
         check_available(m, config)
         sensors_for(m, config)  # a chest_pitch a student was not trained with: refused now
     task_list = _expand(tasks, TASK_NAMES, "tasks")
-    level_list = _expand(levels, LEVELS, "levels")
+    level_list = expand_levels(levels)
     jobs = [(t, l, m, seed * 10000 + k) for m in method_list for t in task_list for l in level_list
-            for k in range(episodes) if applies(m, t)]
+            for k in range(episodes) if applies(m, t) and plays(t, l)]
     if not jobs:
         raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")
     out = output_folder(out)

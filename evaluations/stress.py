@@ -29,12 +29,13 @@ from recal.digit.threads import use_threads
 
 from .backends import Backend
 from .faults import FAULTS, Fault, get_fault
-from .locomotion_scenes import LEVELS
 from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, needs_perception,
                       parse_method, sensors_for)
 from .results_file import ResultsFile
 from .runner import _expand, check_grid, ignore_interrupts, output_folder, record_key, run_episode
-from .tasks import TASK_NAMES
+from .locomotion_scenes import LEVELS
+from .scene_families import FAMILIES
+from .tasks import TASK_NAMES, plays
 
 #: the methods of the stress table: the teachers, the student, and the shield behind each
 STRESS_METHODS = "teacher,teacher-mpc,recal,recal+shield,blind+shield"
@@ -72,7 +73,7 @@ def stress_jobs(methods: list[str], faults: list[str], tasks: list[str], level: 
     and its faults can reach."""
     return [(t, level, m, seed * 10000 + k, f) for m in methods for f in faults for t in tasks
             for k in range(episodes)
-            if applies(m, t) and get_fault(f).not_applicable(needs_perception(m), config.wbc) is None]
+            if applies(m, t) and plays(t, level) and get_fault(f).not_applicable(needs_perception(m), config.wbc) is None]
 
 
 def run_stress(methods: str = STRESS_METHODS, faults: str = "all", tasks: str = "all", level: str = "hard",
@@ -85,8 +86,8 @@ def run_stress(methods: str = STRESS_METHODS, faults: str = "all", tasks: str = 
     if "none" not in fault_list:
         fault_list.insert(0, "none")  # the reference every fault is compared with
     task_list = _expand(tasks, TASK_NAMES, "tasks")
-    if level not in LEVELS:
-        raise ValueError(f"level: unknown {level!r} (expected one of {', '.join(LEVELS)})")
+    if level not in LEVELS + FAMILIES:
+        raise ValueError(f"level: unknown {level!r} (expected one of {', '.join(LEVELS + FAMILIES)})")
     check_wbc(config)
     for m in method_list:
         check_available(m, config)

@@ -42,6 +42,7 @@ from .locomotion_scenes import LEVELS, generate_locomotion_scene
 from .metrics import (REACH_GOAL_TOLERANCE, SAFE_CLEARANCE, final_hand_error, locomotion_deviation, locomotion_success,
                       reach_deviation, reach_success)
 from .reach_scenes import generate_reach_scene
+from .scene_families import FAMILIES, BodyExtent, generate_family_scene
 
 #: Half-extents of the carried box [m]; its width (y) is set by the hands.
 CARRY_BOX = (0.14, None, 0.12)
@@ -68,6 +69,24 @@ class Episode:
     progress: Callable[[], float] = lambda: 1.0  # fraction of the reference path covered
     goals: np.ndarray | None = None  # reach: (2, 3) left, right hand goals in the base frame
     passable: bool = True  # locomotion: a collision-free track exists (the generator's check)
+    operator_speed: float | None = None  # locomotion: the path follower's speed [m/s]
+
+
+def level_index(level: str) -> int:
+    """A level's or scene family's place in the seeds of its episodes' draws."""
+    return LEVELS.index(level) if level in LEVELS else 10 + FAMILIES.index(level)
+
+
+def body_extent(kin: DigitKinematics, q: np.ndarray, held: HeldObjects) -> BodyExtent:
+    """The floor-plane extent of the protected primitives (held boxes included) at ``q``."""
+    from recal.digit.collision import protected_geometry
+
+    geometry = protected_geometry(held, model_and_geometry=(kin.model, kin.geometry))
+    geometry.update(kin.to_pinocchio(q), jacobians=False)
+    vertices = geometry.vertices[geometry.vertex_mask]
+    radii = np.repeat(geometry.radii, geometry.vertex_mask.sum(axis=1))
+    lo, hi = (vertices[:, :2] - radii[:, None]).min(axis=0), (vertices[:, :2] + radii[:, None]).max(axis=0)
+    return BodyExtent(depth=float(hi[0] - lo[0]), width=float(hi[1] - lo[1]))
 
 
 def arms_at_targets(kin: DigitKinematics, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -96,7 +115,11 @@ class Task(ABC):
         return SAFE_CLEARANCE[self.kind]
 
     def _rng(self, level: str, seed: int) -> np.random.Generator:
-        return np.random.default_rng([seed, self.index, LEVELS.index(level), 5])
+        return np.random.default_rng([seed, self.index, level_index(level), 5])
+
+    def plays(self, level: str) -> bool:
+        """Whether this task has episodes at ``level`` (a scene family is locomotion's)."""
+        return level in LEVELS or self.kind == "locomotion"
 
     @abstractmethod
     def episode(self, level: str, seed: int, kin: DigitKinematics) -> Episode:
@@ -134,8 +157,11 @@ class LocomotionTask(Task):
 
     def episode(self, level: str, seed: int, kin: DigitKinematics) -> Episode:
         rng = self._rng(level, seed)
-        loco = generate_locomotion_scene(level, seed, self.name)
-        follower = PathFollower(loco.path, speed=float(rng.uniform(0.5, 0.8)))
+        if level in LEVELS:
+            loco, speed = generate_locomotion_scene(level, seed, self.name), (0.5, 0.8)
+        else:
+            loco = None  # the family's scene needs the arms' pose first (its gaps fit the body)
+        speed_draw = rng.uniform(0.0, 1.0)  # kept in the levels' order of draws
         if self.hands == "swaying":
             hands = SwayingHands(amplitude=rng.uniform([0.03, 0.02, 0.03], [0.1, 0.08, 0.1]),
                                  frequency=float(rng.uniform(0.15, 0.4)), phase=float(rng.uniform(0, 2 * np.pi)))
@@ -152,6 +178,9 @@ class LocomotionTask(Task):
             kin.update(q0)
             poses = hand_poses(kin)
             held = held.attach_bimanual((poses["left_hand"], poses["right_hand"]), CARRY_BOX, mass=2.0)
+        if loco is None:
+            loco, speed = generate_family_scene(level, seed, self.name, body_extent(kin, q0, held))
+        follower = PathFollower(loco.path, speed=float(speed[0] + (speed[1] - speed[0]) * speed_draw))
         frozen = self.frozen_arms
         d = loco.path[1] - loco.path[0]
         start = np.array([loco.path[0, 0], loco.path[0, 1], 1.0, np.arctan2(d[1], d[0])])
@@ -159,7 +188,7 @@ class LocomotionTask(Task):
         return Episode(self.name, level, seed, loco.scene, held, start, q0, duration,
                        lambda t, pose: locomotion_command(follower, hands, pose, t, frozen),
                        lambda: follower.done, self, lambda: follower.progress / follower.length,
-                       passable=loco.passable)
+                       passable=loco.passable, operator_speed=follower.speed)
 
     def deviation(self, state: RobotState, observation, command) -> float:
         """|v - v_cmd| [m/s]: the measured planar base velocity, in the base frame, against the
@@ -226,9 +255,31 @@ def get_task(name: str) -> Task:
     return TASKS[name]
 
 
+def expand_levels(levels: str) -> list[str]:
+    """A ``--levels`` value: ``all`` (the three levels), ``families`` (every scene family), or a
+    comma list of both kinds; a ValueError names the field otherwise."""
+    if levels == "all":
+        return list(LEVELS)
+    if levels == "families":
+        return list(FAMILIES)
+    items = [n.strip() for n in levels.split(",") if n.strip()]
+    for n in items:
+        if n not in LEVELS + FAMILIES:
+            raise ValueError(f"levels: unknown {n!r} (expected one of {', '.join(LEVELS + FAMILIES)}, all or families)")
+    return items
+
+
+def plays(task: str, level: str) -> bool:
+    """Whether ``task`` has episodes at ``level`` (a grid skips the cells it has none of)."""
+    return get_task(task).plays(level)
+
+
 def make_episode(task: str, level: str, seed: int, kin: DigitKinematics | None = None) -> Episode:
-    """The episode of ``task`` at ``level`` and scene ``seed``: a deterministic function of the three."""
+    """The episode of ``task`` at ``level`` (or a locomotion scene family,
+    :mod:`.scene_families`) and scene ``seed``: a deterministic function of the three."""
     spec = get_task(task)
-    if level not in LEVELS:
-        raise ValueError(f"level: expected one of {LEVELS}, got {level!r}")
+    if level not in LEVELS + FAMILIES:
+        raise ValueError(f"level: expected one of {LEVELS + FAMILIES}, got {level!r}")
+    if not spec.plays(level):
+        raise ValueError(f"level: {level!r} is a locomotion scene family; {task} is a reach task")
     return spec.episode(level, seed, kin or DigitKinematics())
