@@ -159,7 +159,7 @@ def _cmd_distill(args) -> int:
                          previous_noise=args.previous_noise,
                          stationary_base_weight=args.stationary_base_weight,
                          barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin,
-                         unsafe_step_weight=args.unsafe_step_weight)
+                         unsafe_step_weight=args.unsafe_step_weight, device=args.device)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
     return 0
@@ -449,6 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--lr", type=float, default=1e-4)
     dist.add_argument("--lr-min", type=float, default=1e-5)
     dist.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    dist.add_argument("--device", default="auto",
+                      help="auto (a GPU where torch sees one, else the CPU), cpu, cuda or cuda:N")
     dist.add_argument("--train-points", type=int, default=None,
                       help="random cloud points per training step (valid first; default: all); the student still "
                            "deploys on the full cloud")

@@ -52,7 +52,8 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                 init: str | None = None, distance_bias: bool = True, relative_values: bool = False,
                 previous_input: bool = False, previous_base: bool = False, previous_noise: float = 0.0,
                 stationary_base_weight: float = 10.0,
-                barrier_weight: float = 0.0, barrier_margin: float = 0.0, unsafe_step_weight: float = 1.0) -> dict:
+                barrier_weight: float = 0.0, barrier_margin: float = 0.0, unsafe_step_weight: float = 1.0,
+                device: str = "auto") -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
     blind_input, previous_input, previous_base: the student reads the blind IK command, the
@@ -61,7 +62,9 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     checkpoint whose weights and normaliser start a new run (its architecture is used);
     distance_bias, relative_values: the RECAL encoder's attention locality bias and offset values
     (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin,
-    unsafe_step_weight: the ``DistillConfig`` fields of those names.
+    unsafe_step_weight: the ``DistillConfig`` fields of those names. device: where the
+    training runs ("auto": the GPU when torch sees one, else the CPU; "cpu", "cuda", "cuda:N");
+    a resumed run continues on this device.
     """
     import torch
 
@@ -89,6 +92,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     if not math.isfinite(unsafe_step_weight) or unsafe_step_weight < 1:
         raise ValueError(f"unsafe_step_weight: must be finite and >= 1, got {unsafe_step_weight}")
 
+    device = training_device(device)
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     out_dir = Path(out)
@@ -102,7 +106,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         if not resume:
             raise ValueError(f"out: {path} exists; pass --resume to continue it or choose another --out")
         trainer = DistillationTrainer.resume(str(path), dataset, log_dir=str(out_dir), total_iterations=iterations,
-                                             progress=progress)
+                                             progress=progress, device=device)
         if trainer.policy.spec()["encoder"] != encoder:
             raise ValueError(f"encoder: {path} holds a {trainer.policy.spec()['encoder']!r} student, not {encoder!r}")
     else:
@@ -110,7 +114,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
                                train_points=train_points, stationary_base_weight=stationary_base_weight,
                                barrier_weight=barrier_weight, barrier_margin=barrier_margin,
-                               unsafe_step_weight=unsafe_step_weight, previous_noise=previous_noise)
+                               unsafe_step_weight=unsafe_step_weight, previous_noise=previous_noise, device=device)
         if init:
             ckpt = load_checkpoint(init)
             spec, state = ckpt["policy_spec"], ckpt["model"]
@@ -157,6 +161,7 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         "parameters": sum(p.numel() for p in trainer.policy.parameters()),
         "wall_s_this_run": time.perf_counter() - t0,
         "threads": threads,
+        "device": device,
         "checkpoint": str(path),
     }
     (out_dir / "distill.json").write_text(json.dumps(record, indent=1) + "\n")
@@ -169,6 +174,24 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
                                               "seed_rule": collection[0].get("seed_rule") if collection else None})
         record["export"] = export
     return record
+
+
+def training_device(device: str) -> str:
+    """``device`` resolved: "auto" is "cuda" where torch sees a GPU, else "cpu"; anything but
+    cpu, cuda or cuda:N is refused by name, and a GPU asked for where there is none too."""
+    import re
+
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cpu":
+        return device
+    if re.fullmatch(r"cuda(:\d+)?", device or ""):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device: {device!r} asked for, but torch sees no GPU here (use auto or cpu)")
+        return device
+    raise ValueError(f"device: expected auto, cpu, cuda or cuda:N, got {device!r}")
 
 
 def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None,

@@ -105,6 +105,7 @@ class StudentRecipe:
     encoder: str = "recal"
     seed: int = 0
     workers: int = 2
+    device: str = "auto"  # distillation: a GPU where torch sees one, else the CPU
     collect: CollectRecipe = field(default_factory=CollectRecipe)
     distill: DistillRecipe = field(default_factory=DistillRecipe)
     dagger: DaggerRecipe = field(default_factory=DaggerRecipe)
@@ -287,8 +288,9 @@ def _run_stage(stage: Stage, recipe: StudentRecipe, out: Path, config, progress:
                              a["iterations"], resume=True, batch_size=d.batch_size, lr=a["lr"], lr_min=a["lr_min"],
                              threads=config.threads, checkpoint_every=d.checkpoint_every, export=str(out / a["export"]),
                              progress=progress, argv=argv,
-                             train_points=d.train_points, init=None if a["init"] is None else str(out / a["init"]))
-        return {"iterations": record["iterations"], "final_loss": record["final_loss"],
+                             train_points=d.train_points, init=None if a["init"] is None else str(out / a["init"]),
+                             device=recipe.device)
+        return {"iterations": record["iterations"], "final_loss": record["final_loss"], "device": record["device"],
                 "resumed_from_iteration": record["resumed_from_iteration"]}
     if stage.kind == "average":
         from .distill import run_average

@@ -84,6 +84,9 @@ def test_five_iteration_distill_writes_a_loadable_checkpoint(data, distilled, ca
     assert record["iterations"] == 5 and np.isfinite(record["final_loss"])
     assert record["data_manifest_hash"] == ChunkDataset(str(out)).manifest_hash()
     assert "recal distill" in record["command"]
+    import torch
+
+    assert record["device"] == ("cuda" if torch.cuda.is_available() else "cpu")  # --device auto
     exported = json.loads(export.with_suffix(".json").read_text())
     assert exported["commands"][0].startswith("recal ") and exported["commands"][-1] == record["command"]
     assert export.stat().st_size < (run / "checkpoint.pt").stat().st_size   # no optimiser state
@@ -350,3 +353,18 @@ def test_recal_imitation_reports_each_cell_of_the_data(data, distilled, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["imitation", "--checkpoint", str(export), "--data", str(out), "--episodes", "-1"])
     assert exit_info.value.code == 2
+
+
+def test_a_device_is_resolved_or_refused_by_name():
+    import torch
+
+    from recal.evaluations.distill import training_device
+
+    assert training_device("cpu") == "cpu"
+    assert training_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="device: expected auto, cpu, cuda or cuda:N, got 'tpu'"):
+        training_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device: 'cuda:1' asked for, but torch sees no GPU"):
+            training_device("cuda:1")
+
