@@ -235,16 +235,23 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
             for k in range(episodes) if applies(m, t) and plays(t, l)]
     if not jobs:
         raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")
-    out = output_folder(out)
-    worker = functools.partial(_worker, config=config)
+    return play_jobs(jobs, functools.partial(_worker, config=config), output_folder(out), where,
+                     functools.partial(_job_key, config=config), record_key)
+
+
+def play_jobs(jobs: list, worker: Callable[[object], dict], out: Path, where: Backend,
+              job_key: Callable[[object], str], key: Callable[[dict], str], desc: str = "episodes") -> list[dict]:
+    """Every job's record, in the jobs' order: those already in ``out/results.jsonl`` (the
+    same ``key``) kept, the others played by ``worker`` on ``where`` and appended as they
+    finish; then all written to ``out/results.json``."""
     with ResultsFile(out / "results.jsonl") as results:
-        done = {record_key(r): r for r in results.records}
-        todo = [j for j in jobs if _job_key(j, config) not in done]
-        with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes") as bar:
+        done = {key(r): r for r in results.records}
+        todo = [j for j in jobs if job_key(j) not in done]
+        with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc) as bar:
             for record in where.map_unordered(worker, todo, initializer=ignore_interrupts):
-                done[record_key(record)] = record
+                done[key(record)] = record
                 results.append(record)
                 bar.update()
-    records = [done[_job_key(j, config)] for j in jobs]
+    records = [done[job_key(j)] for j in jobs]
     (out / "results.json").write_text(json.dumps(records, indent=1))
     return records

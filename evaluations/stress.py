@@ -18,12 +18,9 @@ below its rate without it, over the same episodes, and no episode raised.
 from __future__ import annotations
 
 import functools
-import json
 import traceback
 from collections import defaultdict
 from pathlib import Path
-
-from tqdm import tqdm
 
 from recal.digit.threads import use_threads
 
@@ -31,8 +28,7 @@ from .backends import Backend
 from .faults import FAULTS, Fault, get_fault
 from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, needs_perception,
                       parse_method, sensors_for)
-from .results_file import ResultsFile
-from .runner import _expand, check_grid, ignore_interrupts, output_folder, record_key, run_episode
+from .runner import _expand, check_grid, output_folder, play_jobs, record_key, run_episode
 from .locomotion_scenes import LEVELS
 from .scene_families import FAMILIES
 from .tasks import TASK_NAMES, plays
@@ -95,20 +91,9 @@ def run_stress(methods: str = STRESS_METHODS, faults: str = "all", tasks: str = 
     jobs = stress_jobs(method_list, fault_list, task_list, level, episodes, seed, config)
     if not jobs:
         raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")
-    out = output_folder(out)
-    where = Backend(backend, workers, address)
-    worker = functools.partial(_worker, config=config)
-    with ResultsFile(out / "results.jsonl") as results:
-        done = {stress_key(r): r for r in results.records}
-        todo = [j for j in jobs if _job_key(j, config) not in done]
-        with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="stress episodes") as bar:
-            for record in where.map_unordered(worker, todo, initializer=ignore_interrupts):
-                done[stress_key(record)] = record
-                results.append(record)
-                bar.update()
-    records = [done[_job_key(j, config)] for j in jobs]
-    (out / "results.json").write_text(json.dumps(records, indent=1))
-    return records
+    return play_jobs(jobs, functools.partial(_worker, config=config), output_folder(out),
+                     Backend(backend, workers, address), functools.partial(_job_key, config=config), stress_key,
+                     desc="stress episodes")
 
 
 # ---------------------------------------------------------------------------- the table
