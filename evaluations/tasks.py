@@ -256,17 +256,18 @@ def get_task(name: str) -> Task:
 
 
 def expand_levels(levels: str) -> list[str]:
-    """A ``--levels`` value: ``all`` (the three levels), ``families`` (every scene family), or a
-    comma list of both kinds; a ValueError names the field otherwise."""
-    if levels == "all":
-        return list(LEVELS)
-    if levels == "families":
-        return list(FAMILIES)
-    items = [n.strip() for n in levels.split(",") if n.strip()]
-    for n in items:
-        if n not in LEVELS + FAMILIES:
+    """A ``--levels`` value: a comma list of levels, scene families, ``all`` (the three levels)
+    and ``families`` (every scene family), e.g. ``all,families``; a ValueError names the field
+    otherwise."""
+    groups = {"all": LEVELS, "families": FAMILIES}
+    out: list[str] = []
+    for n in (n.strip() for n in levels.split(",")):
+        if not n:
+            continue
+        if n not in LEVELS + FAMILIES and n not in groups:
             raise ValueError(f"levels: unknown {n!r} (expected one of {', '.join(LEVELS + FAMILIES)}, all or families)")
-    return items
+        out += [m for m in groups.get(n, (n,)) if m not in out]
+    return out
 
 
 def plays(task: str, level: str) -> bool:

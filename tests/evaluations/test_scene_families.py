@@ -80,5 +80,6 @@ def test_levels_flag_expands_all_and_families():
     assert expand_levels("all") == ["easy", "medium", "hard"]
     assert expand_levels("families") == list(FAMILIES)
     assert expand_levels("hard,gap") == ["hard", "gap"]
+    assert expand_levels("all,families") == ["easy", "medium", "hard", *FAMILIES]  # a recipe's every scene
     with pytest.raises(ValueError, match="levels: unknown 'narrow'"):
         expand_levels("narrow")
