@@ -160,7 +160,8 @@ def format_stress_table(records: list[dict], command: str | None = None) -> str:
     for m in methods:
         yes = [f for f in faults if summary[m].get(f, {}).get("tolerated") is True]
         no = [f for f in faults if summary[m].get(f, {}).get("tolerated") is False]
-        lines.append(f"- **{m}**: tolerates {', '.join(yes) or 'none'}; not {', '.join(no) or 'none'}.")
+        lines.append(f"- **{m}**: tolerates {', '.join(yes) or 'none of its faults'}; "
+                     + (f"does not tolerate {', '.join(no)}." if no else "no fault it met lowered its CF."))
     lines += ["", "## Steps a filter found no command meeting its rows (feasible=False)", "",
               "| method | " + " | ".join(faults) + " |", "|---|" + "---|" * len(faults)]
     for m in methods:
