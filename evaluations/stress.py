@@ -188,6 +188,7 @@ def plot_stress(records: list[dict], out: Path) -> Path:
 
     summary = stress_summary(records)
     methods = list(dict.fromkeys(r["method"] for r in records))
+    colours = {m: f"C{i}" for i, m in enumerate(methods)}  # one colour per method in every panel
     families: dict[str, list[Fault]] = defaultdict(list)
     for f in FAULTS.values():
         if f.family != "none":
@@ -202,7 +203,7 @@ def plot_stress(records: list[dict], out: Path) -> Path:
             points = [(f.severity, summary[m][f.name]["cf"]) for f in members if f.name in summary[m]]
             if points:
                 xs, ys = zip((members[0].origin, summary[m]["none"]["cf"]), *points)
-                ax.plot(xs, ys, marker="o", label=m)
+                ax.plot(xs, ys, marker="o", label=m, color=colours[m])
         ax.set_title(family, fontsize=9)
         ax.set_xlabel(members[0].unit, fontsize=8)
         ax.set_ylim(-0.02, 1.02)
