@@ -215,6 +215,16 @@ def _expand(names: str, allowed: tuple[str, ...], field: str, check=None) -> lis
     return items
 
 
+def check_methods(methods: list[str], config: EvalConfig) -> None:
+    """Refuse, before any episode runs, what every worker would raise at each episode: the
+    WBC's missing assets, a method's missing checkpoint, a student asked for a chest camera
+    it was not trained with."""
+    check_wbc(config)
+    for m in methods:
+        check_available(m, config)
+        sensors_for(m, config)
+
+
 def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, workers: int, out: Path,
              config: EvalConfig = EvalConfig(), backend: str = "local", address: str | None = None) -> list[dict]:
     """Run the grid, resuming from ``out/results.jsonl``; write results.json. Every episode is
@@ -225,10 +235,7 @@ def run_eval(methods: str, tasks: str, levels: str, episodes: int, seed: int, wo
     check_grid(episodes, seed, workers)
     where = Backend(backend, workers, address)
     method_list = _expand(methods, METHOD_NAMES, "methods", check=parse_method)
-    check_wbc(config)  # once here: a worker would raise it at every episode
-    for m in method_list:
-        check_available(m, config)
-        sensors_for(m, config)  # a chest_pitch a student was not trained with: refused now
+    check_methods(method_list, config)
     task_list = _expand(tasks, TASK_NAMES, "tasks")
     level_list = expand_levels(levels)
     jobs = [(t, l, m, seed * 10000 + k) for m in method_list for t in task_list for l in level_list

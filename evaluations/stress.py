@@ -26,9 +26,8 @@ from recal.digit.threads import use_threads
 
 from .backends import Backend
 from .faults import FAULTS, Fault, get_fault
-from .methods import (METHOD_NAMES, EvalConfig, applies, check_available, check_wbc, needs_perception,
-                      parse_method, sensors_for)
-from .runner import _expand, check_grid, output_folder, play_jobs, record_key, run_episode
+from .methods import METHOD_NAMES, EvalConfig, applies, needs_perception, parse_method
+from .runner import _expand, check_grid, check_methods, output_folder, play_jobs, record_key, run_episode
 from .locomotion_scenes import LEVELS
 from .scene_families import FAMILIES
 from .tasks import TASK_NAMES, plays
@@ -84,10 +83,7 @@ def run_stress(methods: str = STRESS_METHODS, faults: str = "all", tasks: str = 
     task_list = _expand(tasks, TASK_NAMES, "tasks")
     if level not in LEVELS + FAMILIES:
         raise ValueError(f"level: unknown {level!r} (expected one of {', '.join(LEVELS + FAMILIES)})")
-    check_wbc(config)
-    for m in method_list:
-        check_available(m, config)
-        sensors_for(m, config)
+    check_methods(method_list, config)
     jobs = stress_jobs(method_list, fault_list, task_list, level, episodes, seed, config)
     if not jobs:
         raise ValueError(f"methods: none of {method_list} applies to the tasks {task_list}")
