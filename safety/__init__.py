@@ -8,13 +8,15 @@ One control step: :class:`ProtectedGeometry` (the robot's convex primitives at q
 Each filter assembles its QP from row and bound sources (:mod:`recal.safety.rows`: a
 :class:`RowSource` emits a :class:`Constraint` ``G x <= h``, a :class:`BoundSource` emits
 :class:`Bounds`); a new constraint is a small class passed as one of the filter's ``sources``.
-:class:`PredictiveBaseFilter` plans the base command over a horizon (CasADi SQP) and keeps the
+:class:`BatchedBaseFilter` filters N robots of one model in one compiled call (training with
+the filter in the loop). :class:`PredictiveBaseFilter` plans the base command over a horizon (CasADi SQP) and keeps the
 one-step filter as its first-step check and fallback.
 :func:`check_barrier_trajectory` verifies a recorded trajectory in your own tests.
 """
 
 from .barriers import BarrierRows, barrier_gradient, barrier_rows, base_velocity_map, discrete_gamma, lag_margin
 from .base_filter import BaseFilterConfig, BaseVelocityFilter
+from .batched_base_filter import BatchedBaseFilter, BatchedFilterResult
 from .distances import CLOUD, PairDistances, compute_distances
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
 from .geometry import ProtectedGeometry
@@ -30,6 +32,8 @@ __all__ = [
     "BarrierRows",
     "BaseFilterConfig",
     "BaseVelocityFilter",
+    "BatchedBaseFilter",
+    "BatchedFilterResult",
     "BoundSource",
     "Bounds",
     "CLOUD",

@@ -75,3 +75,33 @@ def safe_start(rng: np.random.Generator, nq: int, is_safe, tries: int = 10, boun
         if is_safe(q):
             return q
     return None
+
+
+def surface_points(rng, n, centre, normal, extent, noise):
+    """n noisy points on a square patch of side 2*extent through centre, facing normal."""
+    normal = normal / np.linalg.norm(normal)
+    a = np.cross(normal, [0.0, 0.0, 1.0] if abs(normal[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    uv = rng.uniform(-extent, extent, (n, 2))
+    return centre + uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0.0, noise, (n, 3))
+
+
+def cloud_scene(rng, around: np.ndarray, reach: float):
+    """Walls (noisy planar patches) and clutter (a few loose points) around a point."""
+    parts = []
+    for _ in range(int(rng.integers(1, 3))):
+        direction = rng.normal(size=3)
+        direction[2] *= 0.3
+        direction /= np.linalg.norm(direction)
+        centre = around + direction * rng.uniform(0.3, reach)
+        parts.append(surface_points(rng, int(rng.integers(40, 150)), centre, -direction, rng.uniform(0.1, 0.5),
+                                     rng.choice([0.0, 0.003])))
+    parts.append(around + rng.uniform(-reach, reach, (int(rng.integers(0, 20)), 3)))
+    return np.vstack(parts)
+
+
+def points_to_base(points_world, pose):
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (points_world - np.array([pose[0], pose[1], 0.0])) @ R

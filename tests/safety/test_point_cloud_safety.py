@@ -25,7 +25,7 @@ from recal.safety import (
 )
 from recal.safety.toy_models import planar_arm, single_primitive
 
-from safety_scenes import random_rotation, se2_step, safe_start
+from safety_scenes import cloud_scene, points_to_base, random_rotation, se2_step, safe_start
 
 PERIODS = [0.002, 0.01, 0.02, 0.05]
 SETTINGS = settings(max_examples=1000, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
@@ -35,36 +35,6 @@ def _cloud_min_h(geo, q, points, d_min, mask=None, z_offset=0.0):
     geo.update(q, jacobians=False, z_offset=z_offset)
     pairs = compute_distances(geo, None, PointCloudObstacles(points), 10.0, None, None, mask)
     return np.inf if len(pairs) == 0 else float(pairs.distance.min() - d_min)
-
-
-def _surface_points(rng, n, centre, normal, extent, noise):
-    """n noisy points on a square patch of side 2*extent through centre, facing normal."""
-    normal = normal / np.linalg.norm(normal)
-    a = np.cross(normal, [0.0, 0.0, 1.0] if abs(normal[2]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(normal, a)
-    uv = rng.uniform(-extent, extent, (n, 2))
-    return centre + uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0.0, noise, (n, 3))
-
-
-def _cloud_scene(rng, around: np.ndarray, reach: float):
-    """Walls (noisy planar patches) and clutter (a few loose points) around a point."""
-    parts = []
-    for _ in range(int(rng.integers(1, 3))):
-        direction = rng.normal(size=3)
-        direction[2] *= 0.3
-        direction /= np.linalg.norm(direction)
-        centre = around + direction * rng.uniform(0.3, reach)
-        parts.append(_surface_points(rng, int(rng.integers(40, 150)), centre, -direction, rng.uniform(0.1, 0.5),
-                                     rng.choice([0.0, 0.003])))
-    parts.append(around + rng.uniform(-reach, reach, (int(rng.integers(0, 20)), 3)))
-    return np.vstack(parts)
-
-
-def _to_base(points_world, pose):
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return (points_world - np.array([pose[0], pose[1], 0.0])) @ R
 
 
 @pytest.mark.parametrize("cluster_size", [None, 0.1])
@@ -82,7 +52,7 @@ def test_base_filter_keeps_every_point_beyond_d_min(cluster_size):
         model, gmodel = single_primitive(kind, size)
         gmodel.geometryObjects[0].placement = pin.SE3(random_rotation(rng), np.append(rng.uniform(-0.2, 0.2, 2), 0.0))
         geo = ProtectedGeometry(model, gmodel)
-        cloud = _cloud_scene(rng, np.zeros(3), 0.9)
+        cloud = cloud_scene(rng, np.zeros(3), 0.9)
         q = np.zeros(0)
         pose = np.zeros(3)
         h = _cloud_min_h(geo, q, cloud, cfg.d_min)
@@ -93,11 +63,11 @@ def test_base_filter_keeps_every_point_beyond_d_min(cluster_size):
         flt = BaseVelocityFilter(geo, cfg)
         prev = None
         for _ in range(steps):
-            res = flt.filter(q, nominal, PointCloudObstacles(_to_base(cloud, pose)), prev)
+            res = flt.filter(q, nominal, PointCloudObstacles(points_to_base(cloud, pose)), prev)
             assert np.all(np.isfinite(res.command))
             pose = se2_step(pose, res.command, dt)
             prev = res.command
-            h_next = _cloud_min_h(geo, q, _to_base(cloud, pose), cfg.d_min)
+            h_next = _cloud_min_h(geo, q, points_to_base(cloud, pose), cfg.d_min)
             assert h_next >= -1e-9, (seed, h_next)
             # the discrete barrier condition on the cloud's minimum (the nearest points may
             # change between steps; their minimum still decays at most geometrically)
@@ -120,7 +90,7 @@ def test_end_effector_filter_keeps_every_point_beyond_d_min():
                                       cluster_size=[None, 0.1][int(rng.integers(2))])
         flt = EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], config=cfg, use_height=True,
                                 protected_names=geo.names)
-        cloud = _cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
+        cloud = cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
         q = safe_start(rng, model.nq, lambda q: _cloud_min_h(geo, q, cloud, cfg.d_min) >= 0.0)
         if q is None:
             return  # no safe start found
@@ -188,7 +158,7 @@ def test_cloud_clusters_cover_every_point():
         gmodel.geometryObjects[0].placement = pin.SE3(random_rotation(rng), np.zeros(3))
         geo = ProtectedGeometry(model, gmodel)
         geo.update(np.zeros(0))
-        cloud = PointCloudObstacles(_cloud_scene(rng, np.zeros(3), 0.7))
+        cloud = PointCloudObstacles(cloud_scene(rng, np.zeros(3), 0.7))
         exact = compute_distances(geo, None, cloud, 0.6, None, None)
         clustered = compute_distances(geo, None, cloud, 0.6, 0.1, None)
         if len(exact) == 0:
@@ -232,7 +202,7 @@ def test_cloud_clusters_are_per_primitive():
     checked = 0
     for trial in range(6):
         centre = geo.positions[rng.integers(geo.size)]
-        cloud = PointCloudObstacles(_cloud_scene(rng, centre, 0.6))
+        cloud = PointCloudObstacles(cloud_scene(rng, centre, 0.6))
         for band in (None, 0.05):
             exact = compute_distances(geo, None, cloud, 0.5, None, None)
             clustered = compute_distances(geo, None, cloud, 0.5, cell_size, None, band=band)
@@ -267,7 +237,7 @@ def test_end_effector_lazy_band_keeps_the_barrier_and_without_clusters_the_full_
         model, gmodel = planar_arm(3, link_length=0.25, radius=0.04, spatial=True)
         model.velocityLimit[:] = 8.0  # a wide band (0.1 to 0.2 m per step), most of it unused
         geo = ProtectedGeometry(model, gmodel)
-        cloud = _cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
+        cloud = cloud_scene(rng, np.array([0.0, 0.0, 0.5]), 0.8)
         cluster = None if trial % 4 < 2 else 0.1
         base = dict(dt=0.02, posture_weight=1e-3, detection_range=0.4, cluster_size=cluster)
         filters = [EndEffectorFilter(geo, ["joint1", "joint2", "joint3"], ["hand"], use_height=False,

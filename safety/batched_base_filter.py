@@ -1,0 +1,416 @@
+"""The base velocity filter for many robots at once: N robots of one model in one compiled call.
+
+Training a policy with the filter in the loop means thousands of environments per step; one
+Python call per environment costs more than the filtering. :class:`BatchedBaseFilter` takes
+every robot's configuration, command, point cloud and previous command as arrays and runs one
+compiled (numba) loop over the robots. Each robot gets exactly what
+:class:`~recal.safety.base_filter.BaseVelocityFilter` computes for it, from the same compiled
+pieces: the joint chain (:mod:`~recal.safety.chain_kernel`), the cloud distances and clusters
+(:mod:`~recal.safety.cloud_kernel`), the barrier rows with their SE(2) remainder and lag margin
+(:mod:`~recal.safety.row_kernel`), the same bounds, the same order of retreats (acceleration
+limits first, then the safest command with ``feasible=False``). Only the QP solver differs:
+DAQP sits behind a Python call, so each robot's QP is solved by the exact dual active-set of
+:mod:`~recal.safety.dense_qp` (agreeing with quadprog to rounding, with DAQP to its 1e-6
+primal tolerance).
+
+Held objects per robot: attach every box any robot may hold to the one geometry, and give each
+robot the primitives it has (``primitive_mask``). Obstacles are point clouds (the perceiving
+robot's, or points sampled on a simulator's shapes); primitive obstacles go through Coal, one
+Python call per pair, and stay with the single filter.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from .barriers import discrete_gamma
+from .base_filter import BaseFilterConfig, _se2_phi
+from .chain_kernel import joint_poses
+from .cloud_kernel import cloud_pairs, sort_cells
+from .dense_qp import dense_qp
+from .distances import CULL_CELL, _CULL_SLACK
+from .geometry import BOX, MAX_VERTICES, ProtectedGeometry, place_primitives
+from .obstacles import FAR_COORDINATE
+from .row_kernel import vertex_rows
+
+#: active pairs kept per robot (the count says how many there were)
+MAX_ACTIVE_PAIRS = 32
+_BASE_MAP = np.zeros((0, MAX_VERTICES, 3, 3))  # vertex_rows: the base velocity map
+_SAFEST_EPS, _SAFEST_RHO = 1e-4, 1e4  # as qp.safest_command: the slack first, the command breaks ties
+
+
+@nb.njit(cache=True)
+def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag):
+    """E, smax (G, 8) and the relevance band (G,) of BaseBarrierRows.vertex_bounds."""
+    G = V.shape[0]
+    E = np.empty((G, MAX_VERTICES))
+    smax = np.empty((G, MAX_VERTICES))
+    band = np.empty(G)
+    for i in range(G):
+        top = -np.inf
+        for k in range(MAX_VERTICES):
+            rxy = math.hypot(V[i, k, 0], V[i, k, 1])
+            e = rxy * phi + v_b * dt * phi_lin
+            s = dt * (v_b + w_max * rxy) + e
+            E[i, k], smax[i, k] = e, s
+            reach = s + e
+            if lag > 0.0:
+                reach = reach + lag * (v_b + w_max * rxy)
+            if not vertex_mask[i, k]:
+                reach = 0.0
+            top = max(top, reach)
+        band[i] = top + 1e-6
+    return E, smax, band
+
+
+@nb.njit(cache=True)
+def _filter_one(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, use_mask, primitive_mask,
+                parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t,
+                local_vertices, vertex_mask, radii, half_extents, is_box,
+                dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap,
+                phi, phi_lin, v_b, w_max, active_geometry, active_point):
+    """One robot: (command (3,), feasible, slack, min barrier, rows, ignored points, active pairs)."""
+    # geometry at q (ProtectedGeometry.update)
+    T_all = joint_poses(q, parent, placement, kind, axis, q_index, scaling, offset)
+    T = np.empty((joints_used.shape[0], 4, 4))
+    for j in range(joints_used.shape[0]):
+        T[j] = T_all[joints_used[j]]
+    R, t, V = place_primitives(T, slot, place_R, place_t, local_vertices)
+    E, smax, band = _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag)
+    # the cloud's valid points (PointCloudObstacles): masked-out rows dropped, bad ones counted
+    valid = np.empty((count, 3))
+    source = np.empty(count, dtype=np.int64)
+    n_valid, n_ignored = 0, 0
+    for j in range(count):
+        if use_mask and not point_mask[j]:
+            continue
+        if abs(points[j, 0]) <= FAR_COORDINATE and abs(points[j, 1]) <= FAR_COORDINATE \
+                and abs(points[j, 2]) <= FAR_COORDINATE:
+            valid[n_valid] = points[j]
+            source[n_valid] = j
+            n_valid += 1
+        else:
+            n_ignored += 1
+    # pairs in range (distances.cloud_distances)
+    primitives = np.flatnonzero(primitive_mask)
+    if n_valid > 0:
+        order, sorted_points, start, centre, cell_radius = sort_cells(valid[:n_valid], cell)
+        g, pos, dist, robot, normal, core, tau = cloud_pairs(
+            sorted_points, start, centre, cell_radius, primitives, R, t, half_extents, radii, is_box, band,
+            detection_range, _CULL_SLACK, cluster, cap)
+    else:
+        order = np.zeros(0, dtype=np.int64)
+        g, pos = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        dist, tau = np.zeros(0), np.zeros(0)
+        robot, normal, core = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
+    n_pairs = g.shape[0]
+    # barrier rows (BaseBarrierRows.compute_qp_inequalities)
+    margin = np.zeros(1)
+    if lag > 0.0 and n_pairs > 0:
+        margin = np.empty(n_pairs)
+        for p in range(n_pairs):
+            a0 = dt * v_cur[0] + 0.0 * v_cur[1] + (-dt * core[p, 1]) * v_cur[2]
+            a1 = 0.0 * v_cur[0] + dt * v_cur[1] + (dt * core[p, 0]) * v_cur[2]
+            approach = -(normal[p, 0] * (a0 / dt) + normal[p, 1] * (a1 / dt) + normal[p, 2] * 0.0)
+            margin[p] = lag * max(approach, 0.0)
+    obstacle = np.full(n_pairs, -1, dtype=np.int64)
+    offsets = tau if (cluster and n_pairs > 0) else np.zeros(1)
+    Gm, hm, pair, row_points, vflat = vertex_rows(V, vertex_mask, g, obstacle, dist, normal, core, offsets, margin,
+                                                  d_min, gamma, E, smax, _BASE_MAP, dt)
+    m = hm.shape[0]
+    # bounds: the velocity box, the acceleration limits inside it (base_filter._within_box)
+    lb, ub = -vmax, vmax.copy()
+    lb_a, ub_a = lb.copy(), ub.copy()
+    accel = has_accel and has_prev
+    if accel:
+        for i in range(3):
+            lo, hi = max(lb[i], u_prev[i] - a_step[i]), min(ub[i], u_prev[i] + a_step[i])
+            lo, hi = min(lo, ub[i]), max(hi, lb[i])
+            lb_a[i], ub_a[i] = min(lo, hi), max(lo, hi)
+    u = np.empty(3)
+    for i in range(3):
+        u[i] = min(max(u_nom[i], lb_a[i]), ub_a[i])
+    feasible, slack = True, 0.0
+    if not _holds(Gm, hm, row_points, vflat, E, u, dt):
+        x, status = dense_qp(weights, -weights * u_nom, Gm, hm, lb_a, ub_a)
+        if status != 1 and accel:
+            x, status = dense_qp(weights, -weights * u_nom, Gm, hm, lb, ub)
+        if status == 1:
+            u = x
+        else:  # the safest command (qp.safest_command)
+            feasible = False
+            d4 = np.empty(4)
+            d4[:3] = _SAFEST_EPS * weights
+            d4[3] = _SAFEST_RHO
+            A4 = np.empty((m, 4))
+            A4[:, :3] = Gm
+            A4[:, 3] = -1.0
+            lb4, ub4 = np.empty(4), np.empty(4)
+            lb4[:3], ub4[:3] = lb, ub
+            lb4[3], ub4[3] = 0.0, 1e3
+            x4, status = dense_qp(d4, np.zeros(4), A4, hm, lb4, ub4)
+            if status == 1:
+                u, slack = x4[:3].copy(), x4[3]
+            else:
+                u = np.zeros(3)
+                slack = 0.0
+                for j in range(m):
+                    slack = max(slack, -hm[j])
+    for i in range(3):
+        if not np.isfinite(u[i]):
+            u[i] = 0.0
+    low = np.inf
+    for p in range(n_pairs):
+        low = min(low, dist[p])
+    # the pairs whose rows bind at u (barriers.binding_pairs), each (primitive, point) once
+    binding = np.zeros(n_pairs, dtype=np.bool_)
+    for j in range(m):
+        Gu = Gm[j, 0] * u[0] + Gm[j, 1] * u[1] + Gm[j, 2] * u[2]
+        if Gu >= hm[j] + slack - 1e-7 * (1.0 + abs(hm[j])):
+            binding[pair[j]] = True
+    n_active = 0
+    for p in range(n_pairs):
+        if not binding[p]:
+            continue
+        src = source[order[pos[p]]]
+        seen = False
+        for a in range(min(n_active, MAX_ACTIVE_PAIRS)):
+            if active_geometry[a] == g[p] and active_point[a] == src:
+                seen = True
+                break
+        if seen:
+            continue
+        if n_active < MAX_ACTIVE_PAIRS:
+            active_geometry[n_active], active_point[n_active] = g[p], src
+        n_active += 1
+    return u, feasible, slack, low - d_min, m, n_ignored, n_active
+
+
+@nb.njit(cache=True)
+def _holds(Gm, hm, row_points, vflat, E, u, dt):
+    """BaseBarrierRows.hold_at: every row met, with the remainder bound of u itself."""
+    m = hm.shape[0]
+    if m == 0:
+        return True
+    Gu = np.empty(m)
+    plain = True
+    for j in range(m):
+        Gu[j] = Gm[j, 0] * u[0] + Gm[j, 1] * u[1] + Gm[j, 2] * u[2]
+        if not Gu[j] <= hm[j]:
+            plain = False
+    if plain:
+        return True
+    theta = abs(u[2]) * dt
+    phi_u = math.expm1(theta) - theta
+    phi_lin_u = phi_u / theta if theta > 0.0 else 0.0
+    speed = math.hypot(u[0], u[1])
+    for j in range(m):
+        e_u = math.hypot(row_points[j, 0], row_points[j, 1]) * phi_u + speed * dt * phi_lin_u
+        v = vflat[j]
+        if not Gu[j] <= hm[j] + E[v // MAX_VERTICES, v % MAX_VERTICES] - e_u:
+            return False
+    return True
+
+
+def _batch(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables, config,
+           out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active, active_geometry,
+           active_point):
+    (parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t, local_vertices,
+     vertex_mask, radii, half_extents, is_box) = tables
+    (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b,
+     w_max) = config
+    for r in nb.prange(q.shape[0]):
+        u, feasible, slack, barrier, rows, ignored, active = _filter_one(
+            q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
+            primitive_mask[r], parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R,
+            place_t, local_vertices, vertex_mask, radii, half_extents, is_box, dt, gamma, d_min, detection_range, vmax,
+            a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b, w_max, active_geometry[r],
+            active_point[r])
+        out_u[r] = u
+        out_feasible[r], out_slack[r], out_barrier[r] = feasible, slack, barrier
+        out_rows[r], out_ignored[r], out_active[r] = rows, ignored, active
+
+
+_batch_serial = nb.njit(cache=True)(_batch)
+_batch_parallel = nb.njit(cache=True, parallel=True)(_batch)
+
+
+@dataclass(frozen=True)
+class BatchedFilterResult:
+    """What :meth:`BatchedBaseFilter.filter` returns, one row per robot (see
+    :class:`~recal.safety.result.FilterResult` for the meaning of each field).
+
+    ``command`` is a torch tensor (the nominal's dtype and device) when the nominal was one.
+    ``n_active`` counts each robot's binding (primitive, cloud point) pairs; the first
+    ``MAX_ACTIVE_PAIRS`` are in ``active_geometry`` / ``active_point`` (primitive index, row of
+    that robot's cloud), named by :meth:`active_pairs`."""
+
+    command: object  # (N, 3) [m/s, m/s, rad/s]
+    feasible: np.ndarray  # (N,) bool
+    slack: np.ndarray  # (N,) [m]
+    min_barrier: np.ndarray  # (N,) [m], inf without pairs
+    n_rows: np.ndarray  # (N,)
+    n_ignored_points: np.ndarray  # (N,)
+    n_active: np.ndarray  # (N,)
+    active_geometry: np.ndarray  # (N, MAX_ACTIVE_PAIRS)
+    active_point: np.ndarray  # (N, MAX_ACTIVE_PAIRS)
+    names: tuple  # the primitives' names
+    total_ms: float
+
+    def __len__(self) -> int:
+        return len(self.feasible)
+
+    def active_pairs(self, robot: int, cloud_name: str = "cloud") -> list[tuple[str, str]]:
+        """(primitive name, ``cloud[<row>]``) of the rows binding for ``robot``, as the single
+        filter's ``FilterResult.active_pairs`` names them."""
+        k = min(int(self.n_active[robot]), MAX_ACTIVE_PAIRS)
+        return [(self.names[g], f"{cloud_name}[{p}]")
+                for g, p in zip(self.active_geometry[robot, :k].tolist(), self.active_point[robot, :k].tolist())]
+
+
+def _array(x, name: str, shape: tuple, dtype=float) -> np.ndarray:
+    """``x`` (numpy or torch) as a C-contiguous array of ``shape`` (None: any size there)."""
+    if hasattr(x, "detach"):  # a torch tensor, on any device
+        x = x.detach().cpu().numpy()
+    a = np.ascontiguousarray(x, dtype=dtype)
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+        want = ", ".join("N" if s is None else str(s) for s in shape)
+        raise ValueError(f"{name}: expected shape ({want}), got {a.shape}")
+    return a
+
+
+class BatchedBaseFilter:
+    """:class:`~recal.safety.base_filter.BaseVelocityFilter` for N robots of one model per call.
+
+    Args:
+        geometry: the protected primitives of the model (every held box any robot may carry
+            attached; ``primitive_mask`` says which each robot has). Its model must be a tree
+            of revolute and prismatic joints (:class:`~recal.safety.chain_kernel.JointChain`).
+        config: :class:`~recal.safety.base_filter.BaseFilterConfig` (its ``solver`` is not
+            used: the batch solves its QPs with :func:`~recal.safety.dense_qp.dense_qp`).
+    """
+
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None) -> None:
+        if geometry.chain is None:
+            raise ValueError("geometry: the batched filter needs a model of revolute and prismatic joints "
+                             "(JointChain.from_model returned None for this one)")
+        self.geometry = geometry
+        self.config = config or BaseFilterConfig()
+        self._tables_revision = None
+
+    def _tables(self) -> tuple:
+        """The geometry as flat tables (rebuilt after an attach or detach)."""
+        geo = self.geometry
+        if self._tables_revision != geo.revision:
+            ch = geo.chain
+            c = np.ascontiguousarray
+            self._tables_cache = (
+                ch.parent, ch.placement, ch.kind, ch.axis, ch.q_index, ch.scaling, ch.offset,
+                c(geo.joints_used, dtype=np.int64), c(geo.geometry_joint_slot, dtype=np.int64), c(geo._place_R),
+                c(geo._place_t), c(geo.local_vertices), c(geo.vertex_mask), c(geo.radii, dtype=float),
+                c(geo.local_half_extents), c(geo.kinds == BOX))
+            self._tables_revision = geo.revision
+        return self._tables_cache
+
+    def _config_tuple(self) -> tuple:
+        c = self.config
+        vmax = np.asarray(c.v_max, float)
+        phi, phi_lin = _se2_phi(vmax[2] * c.dt)
+        a_step = np.zeros(3) if c.a_max is None else np.asarray(c.a_max, float) * c.dt
+        return (float(c.dt), float(discrete_gamma(c.alpha, c.dt)), float(c.d_min), float(c.detection_range), vmax,
+                a_step, c.a_max is not None, np.asarray(c.weights, float), float(c.tracking_lag),
+                float(c.cluster_size or CULL_CELL), c.cluster_size is not None, int(c.max_points_per_geometry or 0),
+                phi, phi_lin, float(np.hypot(vmax[0], vmax[1])), float(vmax[2]))
+
+    def filter(self, q, nominal, points, counts=None, mask=None, previous_command=None, current_velocity=None,
+               primitive_mask=None, threads: int = 1) -> BatchedFilterResult:
+        """Filter N base commands.
+
+        Args:
+            q: (N, nq) configurations of the geometry's model.
+            nominal: (N, 3) commands (v_x, v_y, omega) [m/s, m/s, rad/s] (numpy or torch).
+            points: (N, P, 3) point clouds in each robot's base frame [m], or a list of N
+                (P_i, 3) arrays (padded here). Rows with NaN, inf or a coordinate beyond 1e6 m
+                are dropped and counted, as by PointCloudObstacles.
+            counts: (N,) rows of ``points`` that are real for each robot (default all).
+            mask: (N, P) bool, the rows to use (a PointCloudObstacles mask per robot).
+            previous_command: (N, 3) last filtered commands, for the acceleration limits; a
+                row of NaN means none for that robot (its first step).
+            current_velocity: (N, 3) executed base velocities (the lag margin's; default the
+                previous command, or zero).
+            primitive_mask: (N, G) bool, the primitives each robot has (default all).
+            threads: compiled threads over the robots (1: this thread only).
+        """
+        t0 = time.perf_counter()
+        geo = self.geometry
+        is_torch = hasattr(nominal, "detach")
+        u_nom = _array(nominal, "nominal", (None, 3))
+        n = len(u_nom)
+        qs = _array(q, "q", (n, geo.model.nq))
+        if isinstance(points, (list, tuple)):
+            clouds = [_array(p, f"points[{i}]", (None, 3)) for i, p in enumerate(points)]
+            if len(clouds) != n:
+                raise ValueError(f"points: expected {n} clouds (one per robot), got {len(clouds)}")
+            size = max((len(p) for p in clouds), default=0)
+            pts = np.zeros((n, size, 3))
+            for i, p in enumerate(clouds):
+                pts[i, :len(p)] = p
+            n_rows = np.array([len(p) for p in clouds], dtype=np.int64)
+        else:
+            pts = _array(points, "points", (n, None, 3))
+            n_rows = np.full(n, pts.shape[1], dtype=np.int64)
+        if counts is not None:
+            given = _array(counts, "counts", (n,), dtype=np.int64)
+            if ((given < 0) | (given > n_rows)).any():
+                raise ValueError(f"counts: each must lie in [0, {pts.shape[1]}] (the rows of points)")
+            n_rows = given
+        use_mask = mask is not None
+        point_mask = _array(mask, "mask", (n, pts.shape[1]), dtype=bool) if use_mask else np.ones((n, 1), dtype=bool)
+        if previous_command is None:
+            u_prev, has_prev = np.zeros((n, 3)), np.zeros(n, dtype=bool)
+        else:
+            u_prev = _array(previous_command, "previous_command", (n, 3))
+            has_prev = np.isfinite(u_prev).all(axis=1)
+            if (np.isnan(u_prev).any(axis=1) & ~np.isnan(u_prev).all(axis=1)).any() or np.isinf(u_prev).any():
+                raise ValueError("previous_command: a row is finite or all NaN (none for that robot)")
+            u_prev = np.where(has_prev[:, None], u_prev, 0.0)
+        if current_velocity is None:
+            v_cur = u_prev.copy()
+        else:
+            v_cur = _array(current_velocity, "current_velocity", (n, 3))
+        for name, a in (("q", qs), ("nominal", u_nom), ("current_velocity", v_cur)):
+            bad = ~np.isfinite(a).all(axis=1)
+            if bad.any():
+                raise ValueError(f"{name}: NaN or infinite values for robots {np.flatnonzero(bad)[:8].tolist()}")
+        prims = np.ones((n, geo.size), dtype=bool) if primitive_mask is None else \
+            _array(primitive_mask, "primitive_mask", (n, geo.size), dtype=bool)
+        out_u = np.empty((n, 3))
+        out_feasible = np.empty(n, dtype=bool)
+        out_slack, out_barrier = np.empty(n), np.empty(n)
+        out_rows, out_ignored, out_active = (np.empty(n, dtype=np.int64) for _ in range(3))
+        active_geometry = np.full((n, MAX_ACTIVE_PAIRS), -1, dtype=np.int64)
+        active_point = np.full((n, MAX_ACTIVE_PAIRS), -1, dtype=np.int64)
+        args = (qs, u_nom, u_prev, has_prev, v_cur, pts, n_rows, point_mask, use_mask, prims, self._tables(),
+                self._config_tuple(), out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                active_geometry, active_point)
+        if threads <= 1:
+            _batch_serial(*args)
+        else:
+            before = nb.get_num_threads()
+            nb.set_num_threads(min(int(threads), nb.config.NUMBA_NUM_THREADS))
+            try:
+                _batch_parallel(*args)
+            finally:
+                nb.set_num_threads(before)
+        command = out_u
+        if is_torch:
+            import torch
+
+            command = torch.as_tensor(out_u, dtype=nominal.dtype, device=nominal.device)
+        return BatchedFilterResult(command, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                                   active_geometry, active_point, tuple(geo.names), (time.perf_counter() - t0) * 1e3)
