@@ -153,12 +153,7 @@ def _cmd_distill(args) -> int:
     record = run_distill(args.encoder, args.seed, args.data, args.out, args.iterations, resume=args.resume,
                          batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, threads=args.threads,
                          checkpoint_every=args.checkpoint_every, export=args.export, argv=args.argv,
-                         train_points=args.train_points, blind_input=args.blind_input, init=args.init,
-                         distance_bias=args.distance_bias, relative_values=args.relative_values,
-                         previous_input=args.previous_input, previous_base=args.previous_base,
-                         previous_noise=args.previous_noise,
-                         stationary_base_weight=args.stationary_base_weight,
-                         barrier_weight=args.barrier_weight, barrier_margin=args.barrier_margin,
+                         train_points=args.train_points, init=args.init,
                          unsafe_step_weight=args.unsafe_step_weight, device=args.device)
     print(json.dumps({k: record[k] for k in ("checkpoint", "iterations", "final_loss", "mean_loss_last_10pct",
                                              "data_manifest_hash", "wall_s_this_run")}, indent=2))
@@ -169,13 +164,8 @@ def _cmd_average(args) -> int:
     from recal.evaluations.distill import run_average
 
     checkpoints = [c.strip() for c in args.checkpoints.split(",") if c.strip()]
-    walking = None
-    if args.walking_gain is not None:
-        walking = _numbers(args.walking_gain, "walking_gain")
-        walking = walking[0] if len(walking) == 1 else list(walking)
-    record = run_average(checkpoints, args.export, argv=args.argv, deflection_gain=args.deflection_gain,
-                         walking_gain=walking)
-    print(json.dumps({k: record[k] for k in ("export", "averaged_from", "deflection_gain", "walking_gain")
+    record = run_average(checkpoints, args.export, argv=args.argv, deflection_gain=args.deflection_gain)
+    print(json.dumps({k: record[k] for k in ("export", "averaged_from", "deflection_gain")
                       if k in record}, indent=2))
     return 0
 
@@ -420,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--barrier-rows", type=int, default=48, metavar="K",  # collect.DEFAULT_BARRIER_ROWS
                      help="record at each step the K barrier rows of the teacher's filters (base velocity, arms and "
                           "height) with the least slack at its command: the constraints it met, on the WBC command "
-                          "(recal distill --barrier-weight trains on them; 0: none)")
+                          "(recal distill --unsafe-step-weight reads them; 0: none)")
     col.add_argument("--memory", action="store_true",
                      help="record remembered clouds: the current points plus the last seconds' (CloudMemory), "
                           "for students that keep what the forward cameras saw before (a memory student's DAgger "
@@ -454,33 +444,6 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--train-points", type=int, default=None,
                       help="random cloud points per training step (valid first; default: all); the student still "
                            "deploys on the full cloud")
-    dist.add_argument("--blind-input", action=argparse.BooleanOptionalAction, default=True,
-                      help="the student reads the blind IK command and adds its arm head to it (default); "
-                           "--no-blind-input: residual on the current arm joints (the first students)")
-    dist.add_argument("--distance-bias", action=argparse.BooleanOptionalAction, default=True,
-                      help="recal encoder: each attention head adds a learned -s |p - x|^2 locality bias "
-                           "(default; --no-distance-bias: the first RECAL students' plain dot-product attention)")
-    dist.add_argument("--previous-input", action=argparse.BooleanOptionalAction, default=False,
-                      help="the student reads the command executed at the previous step (the teachers' plan: a "
-                           "label is their last command plus one safe step); default off. DAgger data must record "
-                           "the executed command (recal collect does)")
-    dist.add_argument("--previous-base", action=argparse.BooleanOptionalAction, default=False,
-                      help="with --previous-input: the head adds its height and arms to the previous command instead "
-                           "of the blind one (measured: the arms drift in closed loop)")
-    dist.add_argument("--previous-noise", type=float, default=0.0,
-                      help="std of Gaussian noise on the previous-command input in training (default 0)")
-    dist.add_argument("--relative-values", action=argparse.BooleanOptionalAction, default=False,
-                      help="recal encoder: each head's value also carries [p, 1], so it returns the offset from "
-                           "the query to the points it attends to (RecalEncoder(relative_values=True); default off)")
-    dist.add_argument("--stationary-base-weight", type=float, default=10.0,
-                      help="factor on the base velocity's loss weight on steps whose command stands the base still "
-                           "(the stationary reaches; default 10; 1: the first students' weighting)")
-    dist.add_argument("--barrier-weight", type=float, default=0.0,
-                      help="weight of the barrier term: the Huber of how far the student's command lies "
-                           "outside each recorded teacher barrier row (data from recal collect --barrier-rows; "
-                           "default 0: the imitation loss alone)")
-    dist.add_argument("--barrier-margin", type=float, default=0.0,
-                      help="with --barrier-weight: rows count as violated this far inside already (command units)")
     dist.add_argument("--unsafe-step-weight", type=float, default=1.0,
                       help="factor on the loss weights of the steps where the command executed at collection "
                            "(the acting student's) lies outside one of the teacher's recorded barrier rows "
@@ -502,9 +465,6 @@ def build_parser() -> argparse.ArgumentParser:
     avg.add_argument("--deflection-gain", type=float, default=None, metavar="G",
                      help="the deployment gain on the stand-still deflection (StudentAdapter deflection_gain) "
                           "written into the average; default: the last checkpoint's")
-    avg.add_argument("--walking-gain", default=None, metavar="G[,G...]",
-                     help="the same on walking commands (StudentAdapter walking_gain): one value, or 12, one per "
-                          "command component (v_x, v_y, omega, eta, the 8 arm joints); default: the last checkpoint's")
     avg.set_defaults(func=_cmd_average)
 
     imi = sub.add_parser("imitation", help="a student's teacher-forced error against the labels of recorded data, "

@@ -259,7 +259,7 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
     (recorded in the manifests and the teacher names, e.g. ``LocomotionTeacher+0.03m``).
     ``barrier_rows``: how many of the teacher's barrier rows (base and arm filters,
     ``teacher_rows``) each step records, the least slack first (``recal distill
-    --barrier-weight`` trains on them; 0: none). ``config``: the ``EvalConfig`` the teachers
+    --unsafe-step-weight`` reads them; 0: none). ``config``: the ``EvalConfig`` the teachers
     are built with (the RL teacher's checkpoint, the planner's budget). ``backend``: "local"
     processes or "ray" (each worker's share a Ray task on the cluster at ``address``, writing
     its shards into ``out``, which every node must see; :mod:`.backends`): the same shards

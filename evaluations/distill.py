@@ -48,21 +48,12 @@ def _append_new(commands: list[str], lines) -> list[str]:
 def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, resume: bool = False,
                 batch_size: int = 16, lr: float = 1e-4, lr_min: float = 1e-5, threads: int = 1,
                 checkpoint_every: int = 1000, export: str | None = None, progress: bool = True,
-                argv: list[str] | None = None, train_points: int | None = None, blind_input: bool = True,
-                init: str | None = None, distance_bias: bool = True, relative_values: bool = False,
-                previous_input: bool = False, previous_base: bool = False, previous_noise: float = 0.0,
-                stationary_base_weight: float = 10.0,
-                barrier_weight: float = 0.0, barrier_margin: float = 0.0, unsafe_step_weight: float = 1.0,
-                device: str = "auto") -> dict:
+                argv: list[str] | None = None, train_points: int | None = None, init: str | None = None,
+                unsafe_step_weight: float = 1.0, device: str = "auto") -> dict:
     """Train (or continue training) to ``iterations``; returns the distill.json record.
 
-    blind_input, previous_input, previous_base: the student reads the blind IK command, the
-    previous executed command, and adds its head to the latter (``RecurrentPolicy``);
-    previous_noise: ``DistillConfig.previous_noise``; init: a student
-    checkpoint whose weights and normaliser start a new run (its architecture is used);
-    distance_bias, relative_values: the RECAL encoder's attention locality bias and offset values
-    (``RecalEncoder``; ignored by the other encoders); stationary_base_weight, barrier_weight, barrier_margin,
-    unsafe_step_weight: the ``DistillConfig`` fields of those names. device: where the
+    init: a student checkpoint whose weights and normaliser start a new run (its architecture
+    is used); unsafe_step_weight: ``DistillConfig.unsafe_step_weight``. device: where the
     training runs ("auto": the GPU when torch sees one, else the CPU; "cpu", "cuda", "cuda:N");
     a resumed run continues on this device.
     """
@@ -72,7 +63,6 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     from recal.learning.checkpoint import checkpoint_encoder, export_checkpoint
     from recal.learning.distill import LATEST_CHECKPOINT
     from recal.learning.policy import ENCODERS
-    from recal.learning.recal_encoder import add_relative_values
 
     if encoder not in ENCODERS:
         raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {encoder!r}")
@@ -84,11 +74,6 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
             raise ValueError(f"{name}: must be at least {least}, got {value}")
     if train_points is not None and train_points < 1:
         raise ValueError(f"train_points: must be at least 1, got {train_points}")
-    if not math.isfinite(stationary_base_weight) or stationary_base_weight < 0:
-        raise ValueError(f"stationary_base_weight: must be finite and >= 0, got {stationary_base_weight}")
-    for name, value in (("barrier_weight", barrier_weight), ("barrier_margin", barrier_margin)):
-        if not math.isfinite(value) or value < 0:
-            raise ValueError(f"{name}: must be finite and >= 0, got {value}")
     if not math.isfinite(unsafe_step_weight) or unsafe_step_weight < 1:
         raise ValueError(f"unsafe_step_weight: must be finite and >= 1, got {unsafe_step_weight}")
 
@@ -112,30 +97,20 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
     else:
         config = DistillConfig(batch_size=batch_size, lr=lr, lr_min=lr_min, total_iterations=iterations, seed=seed,
                                log_every=1, checkpoint_every=checkpoint_every, progress=progress,
-                               train_points=train_points, stationary_base_weight=stationary_base_weight,
-                               barrier_weight=barrier_weight, barrier_margin=barrier_margin,
-                               unsafe_step_weight=unsafe_step_weight, previous_noise=previous_noise, device=device)
+                               train_points=train_points, unsafe_step_weight=unsafe_step_weight, device=device)
         if init:
             ckpt = load_checkpoint(init)
             spec, state = ckpt["policy_spec"], ckpt["model"]
             if checkpoint_encoder(ckpt) != encoder:
                 raise ValueError(f"init: {init} holds a {checkpoint_encoder(ckpt)!r} student, not {encoder!r}")
-            if relative_values and encoder == "recal" and not spec["encoder_kwargs"].get("relative_values"):
-                # a plain RECAL student grown into one with offset values (add_relative_values)
-                spec = RecurrentPolicy.from_spec(spec).spec()
-                state = add_relative_values(state, spec["encoder_kwargs"], prefix="encoder.")
-                spec["encoder_kwargs"]["relative_values"] = True
-            policy = RecurrentPolicy.from_spec(spec)
+            policy = RecurrentPolicy.from_spec(spec, where=init)
             try:
                 policy.load_state_dict(state)
             except RuntimeError as exc:
                 raise ValueError(f"init: {init} holds weights that do not fit its policy_spec "
                                  f"({str(exc).splitlines()[0]})") from exc
         else:
-            kwargs = ({"distance_bias": bool(distance_bias), "relative_values": bool(relative_values)}
-                      if encoder == "recal" else None)
-            policy = RecurrentPolicy(encoder, blind_input=blind_input, encoder_kwargs=kwargs,
-                                     previous_input=previous_input, previous_base=previous_base)
+            policy = RecurrentPolicy(encoder)
         trainer = DistillationTrainer(policy, dataset, config, log_dir=str(out_dir))
     start = trainer.iteration
     metrics = trainer.learn(iterations - start) if iterations > start else {}
@@ -153,7 +128,6 @@ def run_distill(encoder: str, seed: int, data: str, out: str, iterations: int, r
         "iterations": trainer.iteration,
         "resumed_from_iteration": start if start else None,
         "init": init,
-        "blind_input": trainer.policy.blind_input,
         "config": asdict(trainer.config),
         "final_loss": metrics.get("loss", losses[-1] if losses else None),
         "mean_loss_last_10pct": sum(tail) / len(tail) if tail else None,
@@ -195,19 +169,18 @@ def training_device(device: str) -> str:
 
 
 def run_average(checkpoints: list[str], export: str, argv: list[str] | None = None,
-                deflection_gain: float | None = None, walking_gain: float | list[float] | None = None) -> dict:
+                deflection_gain: float | None = None) -> dict:
     """Write the weight average of ``checkpoints`` (``recal.learning.average_checkpoints``) to
     ``export``, with a json beside it listing the commands of every input's chain and this one.
     deflection_gain: the deployment gain the average is loaded with (``StudentAdapter``'s; None:
-    the last checkpoint's, if any), checked as the adapter checks it; walking_gain: the same for
-    walking commands (one value or one per command component)."""
+    the last checkpoint's, if any), checked as the adapter checks it."""
     import numpy as np
 
     from recal.learning import RecurrentPolicy, StudentAdapter, average_checkpoints
     from recal.learning.checkpoint import load_record, save_checkpoint
 
     averaged = average_checkpoints(checkpoints)
-    gains = {k: v for k, v in (("deflection_gain", deflection_gain), ("walking_gain", walking_gain)) if v is not None}
+    gains = {} if deflection_gain is None else {"deflection_gain": deflection_gain}
     StudentAdapter(RecurrentPolicy.from_spec(averaged["policy_spec"]), **gains)  # refuses a bad gain, naming it
     averaged.update(gains)
     commands: list[str] = []
@@ -217,10 +190,10 @@ def run_average(checkpoints: list[str], export: str, argv: list[str] | None = No
     commands.append(command)
     record = load_record(checkpoints[-1])   # the last one's distill record: its data, teachers
     record.update(commands=commands, averaged_from=list(checkpoints), command=command)
-    for name in ("deflection_gain", "walking_gain"):  # given here or the last checkpoint's: plain floats
-        if name in averaged:
-            gain = averaged[name]
-            averaged[name] = record[name] = float(gain) if np.ndim(gain) == 0 else [float(g) for g in gain]
+    if "deflection_gain" in averaged:  # given here or the last checkpoint's: plain floats
+        gain = averaged["deflection_gain"]
+        averaged["deflection_gain"] = record["deflection_gain"] = (float(gain) if np.ndim(gain) == 0
+                                                                   else [float(g) for g in gain])
     save_checkpoint(averaged, export, record)
     return {"export": export, **record}
 

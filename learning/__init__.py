@@ -17,7 +17,7 @@ Depends on ``recal.digit`` only (types and layout); labellers are any ``CommandA
 from .checkpoint import average_checkpoints, load_checkpoint
 from .dagger import DAggerCollector, hold_arms_blind, teacher_rows
 from .dataset import ChunkDataset, ShardWriter, barrier_record, load_manifest, manifest_hash, merge_manifests
-from .distill import DistillConfig, DistillationTrainer, barrier_loss, cosine_lr, label_weight, unsafe_steps
+from .distill import DistillConfig, DistillationTrainer, cosine_lr, label_weight, unsafe_steps
 from .features import (RunningNormalizer, batch_observations, collate_features, command_vector,
                        observation_arrays, step_features)
 from .pointnet_encoder import PointNetEncoder
@@ -42,7 +42,6 @@ __all__ = [
     "StudentAdapter",
     "StudentInfo",
     "VoxelEncoder",
-    "barrier_loss",
     "barrier_record",
     "batch_observations",
     "collate_features",

@@ -12,14 +12,17 @@ commands that export or average it agree on one set of keys:
     trainer_state        the trainer's generators, lanes and carried LSTM state (training
                          checkpoints only: ``DistillationTrainer.trainer_state``, an exact resume)
     iteration            gradient steps taken
-    config               ``asdict(DistillConfig)``
+    config               ``asdict(DistillConfig)`` and its format's ``version``
     normalizer           the running normaliser's state dict
     data_manifest_hash   the training data's ``manifest_hash``
     cloud_memory         the cloud memory the data was recorded with (None: current clouds only)
     sensors              the depth sensors the data was recorded with (None: the legacy rig)
 
-and optionally, set at export or averaging: ``deploy_points``, ``deflection_gain``,
-``walking_gain`` (``StudentAdapter.load`` defaults) and ``averaged_from``.
+and optionally, set at export or averaging: ``deploy_points``, ``deflection_gain``
+(``StudentAdapter.load`` defaults) and ``averaged_from``. Older files may hold ``walking_gain``
+(a removed deployment gain: ``StudentAdapter.load`` accepts 1 and refuses any other value by
+name) and removed ``policy_spec`` or ``config`` fields (``RecurrentPolicy.from_spec``,
+``DistillationTrainer.resume``: the same rule).
 
 The record beside ``model.pt`` is ``model.json`` (``record_path``): the commands that produced
 the student (``commands``), its distillation record (``distill``) and its data's collection
@@ -134,9 +137,9 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
         raise ValueError(f"checkpoints: expected at least two to average, got {len(paths)}")
     ckpts = [load_checkpoint(p) for p in paths]
     last = ckpts[-1]
-    spec = RecurrentPolicy.from_spec(last["policy_spec"]).spec()
+    spec = RecurrentPolicy.from_spec(last["policy_spec"], where=str(paths[-1])).spec()
     for path, ckpt in zip(paths, ckpts):
-        if RecurrentPolicy.from_spec(ckpt["policy_spec"]).spec() != spec:
+        if RecurrentPolicy.from_spec(ckpt["policy_spec"], where=str(path)).spec() != spec:
             raise ValueError(f"checkpoints: {path} holds another architecture than {paths[-1]}")
         if ckpt["model"].keys() != last["model"].keys():
             raise ValueError(f"checkpoints: {path} holds other weights than {paths[-1]}")

@@ -23,8 +23,7 @@ each label is the teacher's action from the state in the data.
 ``plan_from`` says which state that is: "measured" (the measured joints and height) or
 "executed" (the command the student sent, as if the teacher had: the label is then that command
 plus one safe step, consistent with teacher-acted data, where the label is the executed command
-and the next label continues from it). The default takes "executed" for a student that reads
-the previous command (``previous_input``), else "measured".
+and the next label continues from it). The default is "measured".
 
 Remembered clouds (``remember``, a ``RememberedCloud``): the recorded observation and the
 student's carry the current plus the remembered points, moved by the odometry of the commands
@@ -114,12 +113,9 @@ class DAggerCollector:
     def __init__(self, teacher: CommandAdapter, writer: ShardWriter, student: CommandAdapter | None = None,
                  beta: float = 0.0, blind: CommandAdapter | None = None,
                  rng: np.random.Generator | None = None, remember: RememberedCloud | None = None,
-                 plan_from: str | None = None):
+                 plan_from: str = "measured"):
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
-        if plan_from is None:  # a student that reads the previous command learns labels planned from it
-            previous_input = getattr(getattr(student, "policy", None), "previous_input", False)
-            plan_from = "executed" if previous_input else "measured"
         self.plan_from = check_plan_from(plan_from)
         self.teacher, self.student, self.writer = teacher, student, writer
         self.beta = 1.0 if student is None else float(beta)

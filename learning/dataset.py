@@ -35,7 +35,7 @@ from torch.utils.data import Dataset
 
 from recal.digit.types import Command, Observation
 
-from .features import PREVIOUS_KEY, WBC_DIM, hold_vector, observation_arrays
+from .features import WBC_DIM, observation_arrays
 
 FORMAT = "recal-distill-shards"
 FORMAT_VERSION = 1
@@ -396,10 +396,7 @@ class ChunkDataset(Dataset):
     (T,) bool (False on padding after an episode's end), ``episode`` (global episode index),
     ``chunk`` (position of the chunk in its episode; 0 = the LSTM state starts fresh),
     ``executed`` (T, 12): the command executed at the step (NaN where the shard did not record it),
-    ``barrier`` (T, K, 13) when any folder recorded K barrier rows (steps without: inactive rows),
-    and ``previous`` (T, 12): the command executed at the step before (an episode's first step:
-    ``hold_vector``), from the shard's ``executed`` rows, or from its labels where the folder's
-    ``manifest.json`` says the teacher acted in every collection (NaN where neither says).
+    and ``barrier`` (T, K, 13) when any folder recorded K barrier rows (steps without: inactive rows).
     data_dir: a folder or a list of folders (``load_manifest``); max_open_shards bounds how
     many memory-mapped shards stay open.
     """
@@ -427,7 +424,6 @@ class ChunkDataset(Dataset):
                 self.index.append((ei, c, e["start"] + s, min(self.chunk_len, e["length"] - s)))
             self.episode_chunks.append(chunks)
         self._open: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
-        self._teacher_acted: dict[str, bool] = {}
 
     def manifest_hash(self) -> str:
         return manifest_hash(self.manifest)
@@ -479,34 +475,6 @@ class ChunkDataset(Dataset):
         out["mask"] = mask
         if "executed" not in out:  # shards from before the key: NaN, as the writer stores "not given"
             out["executed"] = torch.full((t, WBC_DIM), float("nan"))
-        out[PREVIOUS_KEY] = self._previous(shard, self.episodes[ei], c, start, n, t)
         out["episode"] = torch.tensor(ei)
         out["chunk"] = torch.tensor(c)
-        return out
-
-    def _acted_by_teacher(self, folder: str) -> bool:
-        """Whether every collection of ``folder`` had the teacher act (its labels are then the
-        executed commands)."""
-        if folder not in self._teacher_acted:
-            try:
-                with open(os.path.join(folder, "manifest.json")) as fh:
-                    runs = json.load(fh).get("collection") or []
-            except (OSError, ValueError):
-                runs = []
-            self._teacher_acted[folder] = bool(runs) and all(r.get("acting") == "teacher" for r in runs)
-        return self._teacher_acted[folder]
-
-    def _previous(self, shard: dict, episode: dict, c: int, start: int, n: int, t: int) -> torch.Tensor:
-        """(t, 12): the executed command of the step before each of the chunk's n steps."""
-        executed = shard.get("executed")
-        if executed is None or not torch.isfinite(executed[start - (c > 0): start + n - 1]).all():
-            executed = shard["label"] if self._acted_by_teacher(episode.get("dir", self.data_dir)) else None
-        if executed is None:
-            return torch.full((t, WBC_DIM), float("nan"))
-        out = torch.zeros(t, WBC_DIM)                # padding rows: zeros (masked in the loss)
-        if c == 0:
-            out[0] = torch.from_numpy(hold_vector(shard["proprio"][start].numpy(), float(shard["command"][start][3])))
-            out[1:n] = executed[start: start + n - 1]
-        else:
-            out[:n] = executed[start - 1: start + n - 1]
         return out

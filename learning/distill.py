@@ -9,7 +9,7 @@ weights the writer stored (``label_weight``): larger where the teacher deflects 
 moves a hand away from the blind command, the rare events that matter (paper, Student
 Distillation). On steps whose command asks the base to stand still (v = omega = 0: the
 stationary reach tasks) the base components' weights are multiplied by
-``stationary_base_weight``: there the label is exactly zero, and a small velocity error that
+``STATIONARY_BASE_WEIGHT``: there the label is exactly zero, and a small velocity error that
 Huber prices low (0.05 m/s costs 0.0125) integrates into a base that walks away from its
 spot (0.05 m/s over a 12 s reach is 0.6 m).
 
@@ -29,28 +29,18 @@ or SIGTERM arrives (at the end of the iteration under way, so it never holds hal
 a resumed trainer drops the logged rows past its iteration, so ``metrics.csv`` holds every
 iteration once.
 
-Barrier term (``barrier_weight`` > 0, data recorded with barrier rows): the imitation loss
-prices an error toward an obstacle as it prices one away from it, and the teacher's command
-sits on its binding barrier rows, so a close imitation still crosses them (recal-c30 seed 0
-on the teacher's own Hard locomotion steps: 10 to 24 % of the base rows in range). The rows
-the teacher's filters met at each step (``teacher_rows``, ``barrier_record``: unit ``g``,
-``g . c <= h`` on the command in command units; the base filter's on (v_x, v_y, omega), the
-end-effector filter's on the arm targets and height) add
-
-    L_b = barrier_weight sum_{t,r} m_t Huber_beta(relu(g_tr . c^_t - h_tr + barrier_margin), 0) / sum_t m_t
-
-on the student's command c^: nothing while it keeps inside every row by ``barrier_margin``,
-a push inward otherwise: the control barrier function's own condition taught as a
-constraint, where the Huber term teaches the command. Measured (README, students table):
-it cuts those crossings on the teacher's states, but the students it trained hold back
-(stalls, hands short of their targets) rather than become collision-free alone.
-
 Unsafe-step weight (``unsafe_step_weight`` > 1, DAgger data with barrier rows): the imitation
 weights of a step are multiplied by it where the command *executed* at collection (the acting
 student's) lies more than ``UNSAFE_TOL`` outside one of the teacher's rows, i.e. where the
 student that collected the data was driving toward an obstacle. Still the imitation loss,
 toward the teacher's label: the steps that precede a student's close passes count more, no
 row is imposed on the new student's command.
+
+Removed (git history keeps them; no shipped student used them): a barrier term on the
+student's command (``barrier_weight``, ``barrier_margin``: its students held back rather than
+became collision-free), noise on a previous-command input (``previous_noise``) and a
+configurable ``stationary_base_weight``. ``DistillationTrainer.resume`` ignores them in an
+older checkpoint's config at the value still trained with and refuses any other by name.
 """
 
 from __future__ import annotations
@@ -78,6 +68,22 @@ from .policy import RecurrentPolicy
 UNSAFE_TOL = 0.01
 #: The trainer's latest checkpoint in its log folder: what ``recal distill --resume`` continues.
 LATEST_CHECKPOINT = "checkpoint.pt"
+#: Factor on the base components' loss weights on stand-still steps (module docstring): the
+#: shipped students' weighting (1 was the paper's weighting alone, the first students').
+STATIONARY_BASE_WEIGHT = 10.0
+#: The stored config's format (its ``version`` key): 2 since the removal of the fields below; a
+#: config without the key is 1, and there a missing field meant the value listed below.
+CONFIG_VERSION = 2
+#: ``DistillConfig`` fields of older checkpoints that this version no longer has: the value it
+#: still trains with (a config that stores it resumes, the field ignored) and the value a
+#: version-1 config without the field meant (checkpoints from before ``stationary_base_weight``
+#: trained with the paper's weighting alone).
+REMOVED_CONFIG_FIELDS: dict[str, tuple[float, float]] = {
+    "stationary_base_weight": (STATIONARY_BASE_WEIGHT, 1.0),
+    "barrier_weight": (0.0, 0.0),
+    "barrier_margin": (0.0, 0.0),
+    "previous_noise": (0.0, 0.0),
+}
 
 
 def label_weight(blind_vector, teacher_vector, gain: float = 4.0, base_scale: float = 0.1,
@@ -113,18 +119,6 @@ def stationary_weighting(weight: torch.Tensor, command: torch.Tensor, factor: fl
     return weight * scale
 
 
-def barrier_loss(command: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor, margin: float = 0.0,
-                 beta: float = 0.1) -> torch.Tensor:
-    """Mean over valid steps of the summed Huber of each row's violation.
-
-    command: (..., 12) WBC command vectors; rows: (..., K, 13) ``[g, h]`` with ``g . c <= h``
-    (``barrier_record``); mask: (...) bool, False on padding."""
-    excess = torch.relu(torch.einsum("...kj,...j->...k", rows[..., :-1], command) - rows[..., -1] + margin)
-    per = F.smooth_l1_loss(excess, torch.zeros_like(excess), reduction="none", beta=beta).sum(-1)
-    m = mask.to(per.dtype)
-    return (per * m).sum() / m.sum().clamp_min(1.0)
-
-
 def unsafe_steps(executed: torch.Tensor, rows: torch.Tensor, tol: float = UNSAFE_TOL) -> torch.Tensor:
     """(...) bool: steps whose executed command (..., 12) lies more than ``tol`` outside one of
     the rows (..., K, 13) ``[g, h]``, ``g . c <= h``; a NaN command (not recorded) is not unsafe."""
@@ -146,14 +140,8 @@ class DistillConfig:
     set, each training step sees a random subset of that many cloud points (valid points
     first), a cheaper step and a point-dropout augmentation (every encoder is invariant to
     the points' order and count, so the student still deploys on the full cloud);
-    stationary_base_weight: factor on the base components' loss weights on steps whose command
-    has v = omega = 0 (1: the paper's weighting alone); barrier_weight, barrier_margin: the
-    barrier term (module docstring; weight 0: the paper's loss alone); unsafe_step_weight: factor
-    on the weights of the steps where the acting student left a teacher row (module docstring;
-    1: none); previous_noise: standard
-    deviation of Gaussian noise added to the ``previous`` command input in training (a
-    previous-input student then cannot copy it and learns to correct from the observation;
-    0: none)."""
+    unsafe_step_weight: factor on the weights of the steps where the acting student left a
+    teacher row (module docstring; 1: none)."""
 
     batch_size: int = 16
     chunk_len: int = 64
@@ -170,11 +158,7 @@ class DistillConfig:
     progress: bool = True
     device: str = "cpu"
     train_points: int | None = None
-    stationary_base_weight: float = 10.0
-    barrier_weight: float = 0.0
-    barrier_margin: float = 0.0
     unsafe_step_weight: float = 1.0
-    previous_noise: float = 0.0
 
 
 class _CsvLog:
@@ -263,10 +247,9 @@ class DistillationTrainer:
                  log_dir: str | None = None):
         if len(dataset) == 0:
             raise ValueError("dataset: empty")
-        for name, reads_rows in (("barrier_weight", config.barrier_weight > 0),
-                                 ("unsafe_step_weight", config.unsafe_step_weight != 1.0)):
-            if reads_rows and not getattr(dataset, "barrier_rows", 0):
-                raise ValueError(f"{name}: the data has no barrier rows (collect it with recal collect --barrier-rows K)")
+        if config.unsafe_step_weight != 1.0 and not getattr(dataset, "barrier_rows", 0):
+            raise ValueError("unsafe_step_weight: the data has no barrier rows (collect it with recal collect "
+                             "--barrier-rows K)")
         self.policy = policy.to(config.device)
         self.dataset, self.config, self.log_dir = dataset, config, log_dir
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -277,7 +260,6 @@ class DistillationTrainer:
         self._queue: list[int] = []
         self._lanes: list[list[int]] = [[] for _ in range(config.batch_size)]
         self._hidden = None
-        self.last_barrier_loss = 0.0
         self._csv = self._tb = None
         if log_dir is not None:
             os.makedirs(log_dir, exist_ok=True)
@@ -315,9 +297,6 @@ class DistillationTrainer:
         batch = {k: torch.stack([it[k] for it in items]) for k in items[0]}
         if self.config.train_points is not None:
             batch = subsample_points(batch, self.config.train_points, self._torch_rng)
-        if self.config.previous_noise > 0.0 and "previous" in batch:
-            noise = torch.randn(batch["previous"].shape, generator=self._torch_rng) * self.config.previous_noise
-            batch = dict(batch, previous=batch["previous"] + noise)
         return {k: v.to(self.config.device) for k, v in batch.items()}
 
     @torch.no_grad()
@@ -335,19 +314,11 @@ class DistillationTrainer:
         pred, hidden = self.policy(feats, hidden, reset=batch["chunk"] == 0)
         mask = batch["mask"].to(pred.dtype).unsqueeze(-1)
         per = F.smooth_l1_loss(pred, batch["label"], reduction="none", beta=self.config.huber_beta)
-        weight = stationary_weighting(batch["weight"], batch["command"], self.config.stationary_base_weight)
+        weight = stationary_weighting(batch["weight"], batch["command"], STATIONARY_BASE_WEIGHT)
         if self.config.unsafe_step_weight != 1.0:
             unsafe = unsafe_steps(batch["executed"], batch["barrier"]).unsqueeze(-1)
             weight = weight * torch.where(unsafe, weight.new_tensor(self.config.unsafe_step_weight), weight.new_tensor(1.0))
         loss = (per * weight * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1.0)
-        if self.config.barrier_weight > 0.0:
-            if "barrier" not in batch:
-                raise ValueError("barrier_weight: the data has no barrier rows (collect it with recal collect "
-                                 "--barrier-rows K)")
-            term = barrier_loss(pred, batch["barrier"], batch["mask"], self.config.barrier_margin,
-                                self.config.huber_beta)
-            self.last_barrier_loss = float(term.detach())
-            loss = loss + self.config.barrier_weight * term
         return loss, hidden
 
     def learn(self, num_iterations: int) -> dict[str, float]:
@@ -397,23 +368,20 @@ class DistillationTrainer:
         self.iteration = it + 1
         metrics = {"iteration": self.iteration, "loss": loss.item(), "lr": lr, "grad_norm": float(grad_norm),
                    "steps": int(batch["mask"].sum()), "seconds": time.perf_counter() - t0}
-        if c.barrier_weight > 0.0:
-            metrics["barrier_loss"] = self.last_barrier_loss  # unweighted; inside "loss" times the weight
         return metrics
 
     def _log(self, metrics: dict) -> None:
         if self._csv is not None:
             self._csv.write(metrics)
         if self._tb is not None:
-            for k in ("loss", "lr", "grad_norm", "barrier_loss"):
-                if k not in metrics:
-                    continue
+            for k in ("loss", "lr", "grad_norm"):
                 self._tb.add_scalar(f"distill/{k}", metrics[k], metrics["iteration"])
 
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self) -> dict:
         ckpt = training_checkpoint(self.policy, self.optimizer, self.iteration, self.config, self.data_hash,
                                    self.dataset.manifest)
+        ckpt["config"] = {"version": CONFIG_VERSION, **ckpt["config"]}
         ckpt["trainer_state"] = self.trainer_state()
         return ckpt
 
@@ -427,7 +395,6 @@ class DistillationTrainer:
             "queue": [int(k) for k in self._queue],  # plain ints: a weights-only load reads no numpy
             "lanes": [[int(k) for k in lane] for lane in self._lanes],
             "hidden": None if self._hidden is None else [h.detach().cpu() for h in self._hidden],
-            "last_barrier_loss": self.last_barrier_loss,
         }
 
     def save(self, path: str) -> str:
@@ -473,7 +440,6 @@ class DistillationTrainer:
         self._lanes = [[int(k) for k in lane] for lane in state["lanes"]]
         hidden = state["hidden"]
         self._hidden = None if hidden is None else tuple(h.to(self.config.device) for h in hidden)
-        self.last_barrier_loss = float(state["last_barrier_loss"])
 
     @classmethod
     def resume(cls, path: str, dataset: ChunkDataset, log_dir: str | None = None, **overrides) -> "DistillationTrainer":
@@ -482,8 +448,23 @@ class DistillationTrainer:
         if "config" not in ckpt or "optimizer" not in ckpt:
             raise ValueError(f"{path}: not a training checkpoint (an exported student cannot be resumed, start "
                              "from it with --init)")
-        # Checkpoints from before stationary_base_weight existed trained without it.
-        config = DistillConfig(**{"stationary_base_weight": 1.0, **ckpt["config"], **overrides})
-        trainer = cls(RecurrentPolicy.from_spec(ckpt["policy_spec"]), dataset, config, log_dir)
+        config = DistillConfig(**{**removed_config_fields(ckpt["config"], path), **overrides})
+        trainer = cls(RecurrentPolicy.from_spec(ckpt["policy_spec"], where=path), dataset, config, log_dir)
         trainer.load(path)
         return trainer
+
+
+def removed_config_fields(config: dict, where: str = "") -> dict:
+    """A checkpoint's stored ``config`` without the fields this version removed
+    (``REMOVED_CONFIG_FIELDS``); ValueError naming the field and ``where`` (the checkpoint's
+    path) when one holds another value than the one still trained with: resuming would then
+    train with another loss than the run began with."""
+    kept = {k: v for k, v in config.items() if k != "version"}
+    old = config.get("version", 1) < CONFIG_VERSION   # there a missing field meant its old default
+    for name, (trained, missing) in REMOVED_CONFIG_FIELDS.items():
+        value = kept.pop(name) if name in kept else (missing if old else trained)
+        if value != trained:
+            stored = repr(value) if name in config else f"absent, i.e. {missing!r}"
+            raise ValueError(f"{name}: {where + ' ' if where else ''}was trained with {name}={stored}, which this "
+                             f"version no longer trains with (only {trained!r}; git history has the code)")
+    return kept

@@ -9,11 +9,8 @@ One step becomes a dict of tensors (the *feature dict*) with these keys and trai
     points_mask  (N,)      bool, False rows are padding (ignored by every encoder)
     queries      (37, 3)   robot and held-object query points, base frame [m]
     query_mask   (37,)     bool, False rows are inactive object corners
-    blind        (12,)     optional: the blind pipeline's WBC command (its IK of the hand
-                           targets), read by students built with ``blind_input=True``
-    previous     (12,)     optional: the WBC command executed at the previous step (at an
-                           episode's first step the hold command, ``hold_vector``), read by
-                           students built with ``previous_input=True``
+    blind        (12,)     the blind pipeline's WBC command (its IK of the hand targets),
+                           read by every student (``BLIND_KEY``)
 
 Batches put leading dimensions in front: (B, ...) for one step, (B, T, ...) for sequences.
 The flat vectors (proprio, command, held) are what the normaliser standardises; point sets
@@ -41,25 +38,11 @@ WBC_DIM = 12
 #: Where the current arm joints sit inside ``proprio`` (LLAPI order: legs 0-11, arms 12-19).
 ARM_SLICE = slice(12, 20)
 FEATURE_KEYS = ("proprio", "command", "held", "points", "points_mask", "queries", "query_mask")
-#: The optional feature: the blind WBC command (12,). Shards store it per step; a deployed
-#: student computes it with the blind pipeline's own IK (``HandIK``).
+#: The blind WBC command (12,), read by every student beside ``FEATURE_KEYS``. Shards store it
+#: per step; a deployed student computes it with the blind pipeline's own IK (``HandIK``).
 BLIND_KEY = "blind"
 #: Where the arm joints sit inside a WBC command vector.
 WBC_ARM_SLICE = slice(4, 12)
-#: The optional feature: the WBC command executed at the previous step (12,). The analytic
-#: teachers integrate a plan (arm joints, height, a rate-limited base command), so a label is
-#: the last executed command plus one safe step; a student that reads it need not infer that
-#: plan from the servo's lag.
-PREVIOUS_KEY = "previous"
-
-
-def hold_vector(joint_pos: np.ndarray, eta: float) -> np.ndarray:
-    """The "previous" command of an episode's first step (12,) float32: base still, height
-    ``eta``, the arms where they are (``joint_pos`` in LLAPI order)."""
-    out = np.zeros(WBC_DIM, dtype=np.float32)
-    out[3] = eta
-    out[WBC_ARM_SLICE] = np.asarray(joint_pos, dtype=np.float32)[ARM_SLICE]
-    return out
 
 
 def command_vector(command: Command) -> np.ndarray:
@@ -87,15 +70,12 @@ def observation_arrays(observation: Observation, command: Command) -> dict[str, 
     }
 
 
-def step_features(observation: Observation, command: Command, blind=None, previous=None) -> dict[str, torch.Tensor]:
+def step_features(observation: Observation, command: Command, blind=None) -> dict[str, torch.Tensor]:
     """The feature dict of one step as a batch of one: every tensor has a leading 1.
-    blind: the blind WBC command vector (12,), added under ``BLIND_KEY`` when given; previous:
-    the previous step's executed command (12,), under ``PREVIOUS_KEY``."""
+    blind: the blind WBC command vector (12,), added under ``BLIND_KEY`` when given."""
     arrays = observation_arrays(observation, command)
     if blind is not None:
         arrays[BLIND_KEY] = np.asarray(blind, dtype=np.float32).reshape(WBC_DIM)
-    if previous is not None:
-        arrays[PREVIOUS_KEY] = np.asarray(previous, dtype=np.float32).reshape(WBC_DIM)
     return {k: torch.from_numpy(np.array(v, copy=True)[None]) for k, v in arrays.items()}
 
 
@@ -136,29 +116,10 @@ def subsample_points(batch: dict[str, torch.Tensor], n: int, generator: torch.Ge
     return out
 
 
-def flat_vector(batch: dict[str, torch.Tensor], blind_input: bool = False, previous_input: bool = False) -> torch.Tensor:
-    """proprio, command and held (with ``blind_input`` the blind arm joints, with
-    ``previous_input`` the previous executed command) concatenated on the last axis:
-    (..., FLAT_DIM [+ 8] [+ 12])."""
-    parts = [batch["proprio"], batch["command"], batch["held"]]
-    if blind_input:
-        parts.append(blind_arms(batch))
-    if previous_input:
-        parts.append(previous_command(batch))
-    return torch.cat(parts, dim=-1)
-
-
-def previous_command(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The previous executed command (..., 12) from ``batch[PREVIOUS_KEY]``; a clear error when
-    it is missing or not finite (DAgger data collected before the executed command was
-    recorded has NaN there)."""
-    if PREVIOUS_KEY not in batch:
-        raise ValueError(f"{PREVIOUS_KEY}: this student reads the previous executed command; the features lack it")
-    x = batch[PREVIOUS_KEY]
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{PREVIOUS_KEY}: non-finite previous command (student-acted data recorded "
-                         "without the executed command?)")
-    return x
+def flat_vector(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """proprio, command, held and the blind arm joints concatenated on the last axis:
+    (..., FLAT_DIM + 8)."""
+    return torch.cat([batch["proprio"], batch["command"], batch["held"], blind_arms(batch)], dim=-1)
 
 
 def blind_arms(batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -172,23 +133,12 @@ def blind_arms(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     return u
 
 
-def blind_equivalent(batch: dict[str, torch.Tensor], blind_input: bool = False,
-                     previous_base: bool = False) -> torch.Tensor:
-    """The command part a residual head adds to: (v, omega, eta) of c_t and arm joints.
-
-    The base part is what a blind pipeline passes on. For the arms, ``blind_input=False``
-    takes the current arm joints (a "hold the arms" zero: the student learns the IK of the
-    hand targets itself); ``blind_input=True`` takes the blind IK solution, so in free space
-    the residual is zero and the head learns only the teacher's corrections.
-    ``previous_base=True`` takes the height and the arm joints of the previous executed
-    command instead: the head then learns the teacher's step from its plan.
-    """
+def blind_equivalent(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The command part a residual head adds to: (v, omega, eta) of c_t and the blind IK
+    solution's arm joints, what a blind pipeline passes on; in free space the residual is then
+    zero and the head learns only the teacher's corrections."""
     cmd = batch["command"]
-    if previous_base:
-        prev = previous_command(batch)
-        return torch.cat([cmd[..., 0:3], prev[..., 3:]], dim=-1)
-    arms = blind_arms(batch) if blind_input else batch["proprio"][..., ARM_SLICE]
-    return torch.cat([cmd[..., 0:4], arms], dim=-1)
+    return torch.cat([cmd[..., 0:4], blind_arms(batch)], dim=-1)
 
 
 class RunningNormalizer(nn.Module):

@@ -5,16 +5,15 @@
     c^_t  = base_t + W_h y_t                                (12,) = (v_x, v_y, omega, eta, u_1..u_8)
 
 ``base_t`` (``residual=True``, the default) is the blind-equivalent part of the command: the
-commanded (v, omega, eta), and for the arms either the blind pipeline's IK solution u^blind
-(``blind_input=True``, the default: u^blind is also an input, b_t above) or the *current* arm
-joints (``blind_input=False``, the first students: the head then has to learn the IK of the
-hand targets too). In free space the teacher passes the blind command through, so the head
+commanded (v, omega, eta) and, for the arms, the blind pipeline's IK solution u^blind (also an
+input, b_t above). In free space the teacher passes the blind command through, so the head
 only learns the corrections. The head starts near zero, so an untrained student behaves like
-the blind pipeline. ``residual=False`` predicts c^_t directly. With ``previous_input=True`` the
-command executed at the previous step is an input too: the analytic teachers integrate a plan
-(each label is their last command plus one safe step), which a student without it must infer
-from how the servoed arm lags. ``previous_base=True`` also makes it the base of the height and
-the arms (the head then learns the teacher's step; measured: the arms drift, see the README).
+the blind pipeline. ``residual=False`` predicts c^_t directly.
+
+Variants that no shipped student uses were removed (git history keeps them): the first
+students' residual on the current arm joints (``blind_input=False``), the previous executed
+command as an input (``previous_input``, ``previous_base``), the RECAL encoder without its
+distance bias or with relative values. ``from_spec`` refuses a checkpoint that needs one.
 
 The three encoders share this wrapper; only ``encoder`` changes (paper, Baselines).
 """
@@ -27,8 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import (BLIND_KEY, FEATURE_KEYS, FLAT_DIM, PREVIOUS_KEY, WBC_DIM, RunningNormalizer, blind_equivalent,
-                       flat_vector)
+from .features import BLIND_KEY, FEATURE_KEYS, FLAT_DIM, WBC_DIM, RunningNormalizer, blind_equivalent, flat_vector
 from .pointnet_encoder import PointNetEncoder
 from .recal_encoder import RecalEncoder
 from .voxel_encoder import VoxelEncoder
@@ -40,6 +38,43 @@ ENCODERS: dict[str, type[nn.Module]] = {
 }
 
 Hidden = tuple[torch.Tensor, torch.Tensor]
+
+#: The policy spec's format: 2 since the removal of the fields below (a spec without
+#: ``version`` is 1, written before it: there a missing field meant the value listed below).
+SPEC_VERSION = 2
+#: Architecture fields of older policy specs that this version no longer builds: the value the
+#: network this class builds has (a spec that stores it loads, the field ignored) and the
+#: value a version-1 spec without the field meant. Any other value is refused (``check_removed``).
+REMOVED_SPEC_FIELDS: dict[str, tuple[object, object]] = {
+    "blind_input": (True, False),        # absent: a checkpoint from before the blind input
+    "previous_input": (False, False),
+    "previous_base": (False, None),      # absent: previous_input's value (the first such students)
+}
+#: The same for the RECAL encoder's kwargs.
+REMOVED_RECAL_FIELDS: dict[str, tuple[object, object]] = {
+    "distance_bias": (True, False),      # absent: a checkpoint from before the distance bias
+    "relative_values": (False, False),
+}
+
+
+def check_removed(values: dict, fields: dict[str, tuple[object, object]], where: str = "",
+                  missing: dict | None = None) -> dict:
+    """``values`` without the removed ``fields``; ValueError naming the field (and ``where``,
+    e.g. the checkpoint's path) when one holds another value than the one still built.
+    missing: what a field not in ``values`` meant (a version-1 spec: the fields' listed values,
+    overridden by this dict); None: the value still built (a current spec never writes them)."""
+    kept = dict(values)
+    for name, (built, old_default) in fields.items():
+        if name in kept:
+            value = kept.pop(name)
+        else:
+            value = built if missing is None else missing.get(name, old_default)
+        if value != built:
+            stored = "absent" if name not in values else repr(value)
+            raise ValueError(f"{name}: {where + ' ' if where else ''}needs {name}={value!r} ({stored} in its "
+                             f"spec), a variant this version no longer builds (only {name}={built!r}; git history "
+                             "has the code)")
+    return kept
 
 
 def make_encoder(name: str, **kwargs) -> nn.Module:
@@ -53,35 +88,25 @@ class RecurrentPolicy(nn.Module):
     """Feature dict (B, T, ...) -> WBC command vectors (B, T, 12), with an LSTM state per lane.
 
     encoder: an encoder module (with ``name``, ``config``, ``out_dim``) or its name;
-    proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM; blind_input:
-    read the blind WBC command (feature ``BLIND_KEY``) and add the head to its arm joints;
-    previous_input: read the previous executed command (``PREVIOUS_KEY``); previous_base: add the
-    head's height and arms to it.
+    proj_dim: the projection before the LSTM; hidden_size, num_layers: the LSTM. Every student
+    reads the blind WBC command (feature ``BLIND_KEY``) and adds its head to it.
     """
 
     def __init__(self, encoder: nn.Module | str = "recal", proj_dim: int = 256, hidden_size: int = 256,
-                 num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None,
-                 blind_input: bool = True, previous_input: bool = False, previous_base: bool = False):
+                 num_layers: int = 2, residual: bool = True, encoder_kwargs: dict | None = None):
         super().__init__()
         if isinstance(encoder, str):
             encoder = make_encoder(encoder, **(encoder_kwargs or {}))
         self.encoder = encoder
-        self.blind_input = bool(blind_input)
-        self.previous_input = bool(previous_input)
-        if previous_base and not self.previous_input:
-            raise ValueError("previous_base: needs previous_input")
-        self.previous_base = bool(previous_base)
-        flat_dim = FLAT_DIM + (8 if self.blind_input else 0) + (WBC_DIM if self.previous_input else 0)
+        flat_dim = FLAT_DIM + 8  # + the blind command's arm joints
         self.normalizer = RunningNormalizer(flat_dim)
         self.proj = nn.Linear(encoder.out_dim + flat_dim, proj_dim)
         self.lstm = nn.LSTM(proj_dim, hidden_size, num_layers=num_layers, batch_first=True)
         self.head = nn.Linear(hidden_size, WBC_DIM)
         self.residual = bool(residual)
         self.hidden_size, self.num_layers = hidden_size, num_layers
-        self._spec = dict(encoder=encoder.name, encoder_kwargs=dict(encoder.config), proj_dim=proj_dim,
-                          hidden_size=hidden_size, num_layers=num_layers, residual=self.residual,
-                          blind_input=self.blind_input, previous_input=self.previous_input,
-                          previous_base=self.previous_base)
+        self._spec = dict(version=SPEC_VERSION, encoder=encoder.name, encoder_kwargs=dict(encoder.config), proj_dim=proj_dim,
+                          hidden_size=hidden_size, num_layers=num_layers, residual=self.residual)
         # Small head: an untrained residual student starts at the blind-equivalent command.
         nn.init.normal_(self.head.weight, std=0.01)
         nn.init.zeros_(self.head.bias)
@@ -91,22 +116,29 @@ class RecurrentPolicy(nn.Module):
         return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self._spec.items()}
 
     @classmethod
-    def from_spec(cls, spec: dict[str, Any]) -> "RecurrentPolicy":
-        spec = dict(spec)
-        spec.setdefault("blind_input", False)   # checkpoints from before the blind input
-        spec.setdefault("previous_base", spec.get("previous_input", False))  # the first previous-input students
-        if spec.get("encoder") == "recal":         # ... and from before the distance bias
-            spec["encoder_kwargs"] = {"distance_bias": False, **(spec.get("encoder_kwargs") or {})}
-        return cls(spec.pop("encoder"), encoder_kwargs=spec.pop("encoder_kwargs", None), **spec)
+    def from_spec(cls, spec: dict[str, Any], where: str = "") -> "RecurrentPolicy":
+        """The policy a ``spec()`` describes. Specs of older checkpoints load when their removed
+        fields (``REMOVED_SPEC_FIELDS``, ``REMOVED_RECAL_FIELDS``) hold the value still built;
+        otherwise ValueError naming the field and ``where`` (the checkpoint's path)."""
+        old = spec.get("version", 1) < SPEC_VERSION   # there a missing field meant its old default
+        if spec.get("version", 1) > SPEC_VERSION:
+            raise ValueError(f"version: {where + ' ' if where else ''}holds a policy spec of version "
+                             f"{spec['version']}, newer than this code's {SPEC_VERSION}")
+        spec = check_removed({k: v for k, v in spec.items() if k != "version"}, REMOVED_SPEC_FIELDS, where,
+                             missing={"previous_base": spec.get("previous_input", False)} if old else None)
+        encoder_kwargs = spec.pop("encoder_kwargs", None)
+        if spec.get("encoder") == "recal":
+            encoder_kwargs = check_removed(encoder_kwargs or {}, REMOVED_RECAL_FIELDS, where, {} if old else None)
+        return cls(spec.pop("encoder"), encoder_kwargs=encoder_kwargs, **spec)
 
     @property
     def feature_keys(self) -> tuple[str, ...]:
         """The feature-dict keys this policy reads."""
-        return FEATURE_KEYS + ((BLIND_KEY,) if self.blind_input else ()) + ((PREVIOUS_KEY,) if self.previous_input else ())
+        return FEATURE_KEYS + (BLIND_KEY,)
 
     def flat_inputs(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The un-normalised flat vector (..., normaliser dim) this policy reads."""
-        return flat_vector(batch, self.blind_input, self.previous_input)
+        return flat_vector(batch)
 
     def initial_hidden(self, batch_size: int, device=None) -> Hidden:
         shape = (self.num_layers, batch_size, self.hidden_size)
@@ -134,7 +166,7 @@ class RecurrentPolicy(nn.Module):
 
     def _output(self, y: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         out = self.head(y)
-        return out + blind_equivalent(batch, self.blind_input, self.previous_base) if self.residual else out
+        return out + blind_equivalent(batch) if self.residual else out
 
     def forward(self, batch: dict[str, torch.Tensor], hidden: Hidden | None = None,
                 reset: torch.Tensor | None = None, return_attention: bool = False):

@@ -6,19 +6,14 @@
     z_i = q_i + W_o sum_j a_ij W_v e_j,   z_i += FFN(z_i)          (per head, concatenated)
     out = MLP_c( [z_1 W_c, ..., z_37 W_c, query_mask] )            a flat vector
 
-With ``distance_bias`` (the default) each head adds ``-s_h |p_j - x_i|^2`` to the logits (``s_h = softplus``
+Distance bias: each head adds ``-s_h |p_j - x_i|^2`` to the logits (``s_h = softplus``
 of a learned scalar, starting at 1 / (2 * 0.3 m)^2): the locality prior of "which obstacle
 is near which robot point", which absolute-position dot products must otherwise learn from
 data; a head can still widen (s_h -> 0) to look at distant geometry along the motion. The
 sink gets no bias.
 
-With ``relative_values`` each head's value also carries ``[p_j, 1]`` (its last 4 dimensions,
-the sink's 0): the head returns the weighted centroid of the points it attends to and the
-weight on real points w_ih, so ``r_ih = sum_j a_ij p_j - w_ih x_i = sum_j a_ij (p_j - x_i)``,
-the offset from the query to what that head looks at, enters ``z_i`` as (r_ih, w_ih) in place
-of 4 learned value dimensions. A plain value is a function of the point's absolute position
-only; the offset is the robot-to-obstacle geometry a collision correction depends on, which
-the FFN must otherwise rebuild from the sum of absolute embeddings and ``q_i``.
+(The first students' plain dot-product attention, ``distance_bias=False``, and the offset values
+of ``relative_values=True``, which no shipped student uses, were removed; git history keeps them.)
 
 The sink is a learned key/value pair that is always valid: a query with nothing relevant
 nearby can put its attention there, so the weights over real points may sum to less than 1,
@@ -43,7 +38,6 @@ from recal.digit.types import N_QUERIES
 
 
 GEOMETRY = 5  # query/key dimensions per head that carry the distance bias
-OFFSET = 4    # value dimensions per head that carry [p, 1] with relative_values
 
 
 def elu(x: torch.Tensor) -> torch.Tensor:
@@ -73,26 +67,21 @@ class RecalEncoder(nn.Module):
     name = "recal"
 
     def __init__(self, d_model: int = 64, heads: int = 4, query_dim: int = 16, out_dim: int = 128,
-                 n_queries: int = N_QUERIES, distance_bias: bool = True, relative_values: bool = False):
+                 n_queries: int = N_QUERIES):
         super().__init__()
         if d_model % heads:
             raise ValueError(f"d_model: {d_model} is not divisible by heads={heads}")
-        self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries,
-                           distance_bias=bool(distance_bias), relative_values=bool(relative_values))
-        self.distance_bias = bool(distance_bias)
-        self.relative_values = bool(relative_values)
+        self.config = dict(d_model=d_model, heads=heads, query_dim=query_dim, out_dim=out_dim, n_queries=n_queries)
         head_dim = d_model // heads
-        # with relative_values, OFFSET of each head's value dimensions are [p, 1] (see forward)
-        self.value_dim = head_dim - (OFFSET if self.relative_values else 0)
-        if self.value_dim < 1:
-            raise ValueError(f"d_model: {d_model} / heads={heads} leaves no learned value dimension with relative_values")
-        # with the distance bias, GEOMETRY of each head's query/key dimensions are the fixed
-        # [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1] (see forward) and the learned part is narrower
-        self.key_dim = head_dim - (GEOMETRY if self.distance_bias else 0)
+        self.value_dim = head_dim
+        # GEOMETRY of each head's query/key dimensions are the distance bias's fixed
+        # [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1] (see forward), so the learned part is narrower
+        self.key_dim = head_dim - GEOMETRY
         if self.key_dim < 1:
-            raise ValueError(f"d_model: {d_model} / heads={heads} leaves no learned key dimension with distance_bias")
-        if self.distance_bias:  # softplus^-1 of 1 / (2 * 0.3^2) per head
-            self.distance_scale = nn.Parameter(torch.full((heads,), math.log(math.expm1(1.0 / (2 * 0.3**2)))))
+            raise ValueError(f"d_model: {d_model} / heads={heads} leaves no learned key dimension beside the "
+                             "distance bias")
+        # softplus^-1 of 1 / (2 * 0.3^2) per head: a 0.3 m reach to start with
+        self.distance_scale = nn.Parameter(torch.full((heads,), math.log(math.expm1(1.0 / (2 * 0.3**2)))))
         self.d_model, self.heads, self.n_queries, self.out_dim = d_model, heads, n_queries, out_dim
         self.point_mlp = mlp([3, d_model, d_model])
         self.query_mlp = mlp([3, d_model, d_model])
@@ -163,41 +152,31 @@ class RecalEncoder(nn.Module):
         v = torch.cat([v, sink_v.expand(b, 1, -1)], dim=1)
         qh = self._heads(F.linear(q, self.q_proj.weight, self.q_proj.bias), self.key_dim)
         kh, vh = self._heads(k, self.key_dim), self._heads(v, self.value_dim)
-        if self.relative_values:  # [p, 1] per head; the sink's [0, 0, 0, 0] (masked points get no weight)
-            pa = torch.cat([points, torch.ones_like(points[..., :1])], -1)
-            pa = torch.cat([pa, pa.new_zeros(b, 1, OFFSET)], dim=1)           # (B, N+1, OFFSET)
-            vh = torch.cat([vh, pa.unsqueeze(1).expand(-1, self.heads, -1, -1)], -1)
         attn_mask = None
         if pmask is not None:
             valid = torch.cat([pmask, torch.ones(b, 1, dtype=torch.bool, device=pmask.device)], dim=1)
             attn_mask = valid[:, None, None, :]                           # (B, 1, 1, N+1)
-        scale = None
-        if self.distance_bias:
-            # -s_h |p - x|^2 = [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1]: the last GEOMETRY dimensions
-            # of each head's query and key (the sink's are 0: no bias). Query, key and value
-            # keep one head width, which CPU's fused kernel needs.
-            h = self.heads
-            s_h = F.softplus(self.distance_scale).view(1, h, 1, 1)
-            qa = torch.cat([queries, torch.ones_like(queries[..., :1]), queries.square().sum(-1, keepdim=True)], -1)
-            ka = torch.cat([2.0 * points, -points.square().sum(-1, keepdim=True), -torch.ones_like(points[..., :1])], -1)
-            ka = torch.cat([ka, ka.new_zeros(b, 1, GEOMETRY)], dim=1)      # (B, N+1, GEOMETRY)
-            qh = torch.cat([qh * (1.0 / math.sqrt(self.key_dim)), qa.unsqueeze(1).expand(-1, h, -1, -1)], -1)
-            kh = torch.cat([kh, s_h * ka.unsqueeze(1)], -1)
-            scale = 1.0
+        # -s_h |p - x|^2 = [x, 1, |x|^2] . s_h [2 p, -|p|^2, -1]: the last GEOMETRY dimensions
+        # of each head's query and key (the sink's are 0: no bias). Query, key and value
+        # keep one head width, which CPU's fused kernel needs.
+        h = self.heads
+        s_h = F.softplus(self.distance_scale).view(1, h, 1, 1)
+        qa = torch.cat([queries, torch.ones_like(queries[..., :1]), queries.square().sum(-1, keepdim=True)], -1)
+        ka = torch.cat([2.0 * points, -points.square().sum(-1, keepdim=True), -torch.ones_like(points[..., :1])], -1)
+        ka = torch.cat([ka, ka.new_zeros(b, 1, GEOMETRY)], dim=1)      # (B, N+1, GEOMETRY)
+        qh = torch.cat([qh * (1.0 / math.sqrt(self.key_dim)), qa.unsqueeze(1).expand(-1, h, -1, -1)], -1)
+        kh = torch.cat([kh, s_h * ka.unsqueeze(1)], -1)
+        scale = 1.0  # the learned part is scaled above; the bias is not
 
         weights = None
         if return_attention:
-            scores = qh @ kh.transpose(-2, -1) * (1.0 / math.sqrt(qh.shape[-1]) if scale is None else scale)
+            scores = qh @ kh.transpose(-2, -1) * scale
             if attn_mask is not None:
                 scores = scores.masked_fill(~attn_mask, float("-inf"))
             weights = scores.softmax(dim=-1)                               # (B, H, M, N+1)
             ctx = weights @ vh
         else:
             ctx = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask, scale=scale)
-        if self.relative_values:  # (centroid, w) -> (centroid - w x_i, w): the offset to what each head sees
-            centroid, w = ctx[..., -OFFSET:-1], ctx[..., -1:]
-            offset = centroid - w * queries.unsqueeze(1)
-            ctx = torch.cat([ctx[..., :-OFFSET], offset, w], -1)
         ctx = ctx.transpose(1, 2).reshape(b, m, self.d_model)
         z = q + self.out_proj(ctx)
         z = z + self.ffn(self.norm(z))
@@ -210,25 +189,3 @@ class RecalEncoder(nn.Module):
         _, w = self.forward(points, points_mask, queries, query_mask, return_attention=True)
         return w.mean(dim=1) * query_mask.bool().unsqueeze(-1)
 
-
-def add_relative_values(state: dict[str, torch.Tensor], config: dict, prefix: str = "") -> dict[str, torch.Tensor]:
-    """The weights of an encoder without ``relative_values`` (``state``, its ``config``) for one
-    with them: each head keeps its first learned value dimensions, and the output projection's
-    columns that will read the offsets start at zero, so the new encoder starts as the old one
-    less 4 value dimensions per head and learns from there what the offsets add. prefix: the
-    encoder's key prefix in a policy's state dict (``"encoder."``)."""
-    if config.get("relative_values"):
-        raise ValueError("config: this encoder already has relative_values")
-    heads, d_model = int(config["heads"]), int(config["d_model"])
-    head_dim = d_model // heads
-    key_rows = heads * (head_dim - (GEOMETRY if config.get("distance_bias", False) else 0))
-    keep = torch.ones(d_model, dtype=torch.bool).view(heads, head_dim)
-    keep[:, head_dim - OFFSET:] = False
-    out = dict(state)
-    rows = torch.cat([torch.ones(key_rows, dtype=torch.bool), keep.flatten()])
-    for name in ("kv_proj.weight", "kv_proj.bias"):
-        out[prefix + name] = state[prefix + name][rows].clone()
-    weight = state[prefix + "out_proj.weight"].clone()
-    weight[:, ~keep.flatten()] = 0.0
-    out[prefix + "out_proj.weight"] = weight
-    return out

@@ -1,8 +1,7 @@
 """The deployable student: a ``CommandAdapter`` that runs a distilled ``RecurrentPolicy``.
 
 It reads the ``Observation`` and the upstream ``Command`` only; ``privileged`` is ignored by
-construction (a student must not see the scene). A student built with ``blind_input`` also
-reads the blind pipeline's command, computed here with the blind pipeline's own ``HandIK``
+construction (a student must not see the scene). It also reads the blind pipeline's command, computed here with the blind pipeline's own ``HandIK``
 (the IK of the hand targets the WBC would have run anyway; no geometry). The LSTM state lives in the adapter:
 ``reset`` clears it, so adapters can be swapped between two control steps.
 
@@ -14,7 +13,7 @@ pelvis height, so before any finite output the commanded eta, clipped), and the 
 joints - sets ``info.fallback`` (a :class:`StudentInfo`) and clears the recurrent state (a NaN state would
 poison every later step).
 
-Still base (``still_base=True``, the default): when the upstream command asks the base to
+Still base: when the upstream command asks the base to
 stand still (v = omega = 0: the stationary reaches), the output keeps that base command and
 only the height and arms are adapted. The teacher of those steps is the end-effector filter,
 which never moves the base; a student that drives its own states carries locomotion-style base
@@ -48,7 +47,7 @@ from recal.digit.types import Command, Observation, PrivilegedScene, WBCCommand
 from recal.digit.wbc import ServoWBCConfig
 
 from .checkpoint import load_checkpoint
-from .features import ARM_SLICE, WBC_DIM, hold_vector, step_features, subsample_points
+from .features import ARM_SLICE, WBC_DIM, step_features, subsample_points
 from .onnx_step import OnnxStep
 from .policy import FrozenStep, RecurrentPolicy
 from .recal_encoder import RecalEncoder
@@ -104,8 +103,7 @@ class StudentAdapter:
     return_attention: put the RECAL attention into ``info`` (``attention`` (37, N) head-averaged
     weights over the points and ``sink`` (37,), the weight on the sink); costs an explicit
     softmax instead of the fused kernel (off by default: the control loop's path). kin:
-    kinematics for the blind IK (students with ``blind_input``; a new ``DigitKinematics`` when
-    None). still_base: keep a stand-still base command (see the module docstring). memory: the
+    kinematics for the blind IK (a new ``DigitKinematics`` when None). memory: the
     cloud memory the student was trained with (None: the current cloud only; ``load`` reads it
     from the checkpoint). runtime: how the network runs, one of ``RUNTIMES``: "eager" (the
     default, ``recal eval``'s path), "torchscript" (:class:`recal.learning.policy.FrozenStep`, a
@@ -116,41 +114,36 @@ class StudentAdapter:
     deflection_gain: on a stand-still command (the stationary reaches, whose teacher is the
     end-effector filter), scale the student's deflection from the blind command, blind + g
     (output - blind), before the clip: one g, or one per command component (v_x, v_y, omega,
-    eta, the 8 arm joints); students with ``blind_input`` only; 1: the network's output as it
-    is. A regression student shrinks the teacher's deflections toward their mean; g > 1 undoes
+    eta, the 8 arm joints); 1: the network's output as it is. A regression student shrinks the teacher's deflections toward their mean; g > 1 undoes
     some of that. Stand-still steps only: applied on the walking steps too, it lost Hard
     adaptive-arm (docs/experiments.md). ``load`` takes it from the checkpoint's
-    ``deflection_gain`` (absent: 1). walking_gain: the same on the walking steps (any other
-    command); one per component lets the arms' deflection grow while the base's stays as it is.
-    ``load`` takes it from the checkpoint's ``walking_gain`` (absent: 1).
+    ``deflection_gain`` (absent: 1). The walking steps take the network's output as it is (a
+    checkpoint whose ``walking_gain`` is not 1 is refused by ``load``: the gain was removed).
     points: read at most this many cloud points per step, drawn by the function distillation
     draws with (``recal.learning.features.subsample_points``: valid points first, at random; the
     adapter's torch generator restarts at ``reset``, so an episode replays); None reads the whole cloud. ``load`` takes
     it from the checkpoint's ``deploy_points`` (absent: None).
     """
 
-    def __init__(self, policy: RecurrentPolicy, limits: CommandLimits = CommandLimits(),
-                 return_attention: bool = False, kin: DigitKinematics | None = None, still_base: bool = True,
+    def __init__(self, policy: RecurrentPolicy, return_attention: bool = False, kin: DigitKinematics | None = None,
                  memory: CloudMemoryConfig | None = None, runtime: str = "eager", points: int | None = None,
-                 deflection_gain: float | np.ndarray = 1.0, walking_gain: float | np.ndarray = 1.0):
+                 deflection_gain: float | np.ndarray = 1.0):
         if points is not None and int(points) < 1:
             raise ValueError(f"points: must be at least 1 or None, got {points}")
-        self.deflection_gain, self._deflection_scale = _gain("deflection_gain", deflection_gain, policy.blind_input)
-        self.walking_gain, self._walking_scale = _gain("walking_gain", walking_gain, policy.blind_input)
+        self.deflection_gain, self._deflection_scale = _gain("deflection_gain", deflection_gain)
         self.policy = policy.eval()
         self.points = None if points is None else int(points)
         self._point_rng = torch.Generator().manual_seed(0)
         self.remembered = RememberedCloud(memory) if memory is not None else None
         self._sent: WBCCommand | None = None
-        self.limits = limits
-        self.blind_ik = HandIK(kin) if policy.blind_input else None
+        self.limits = CommandLimits()  # the blind WBC's command ranges and the arm joint limits
+        self.blind_ik = HandIK(kin)
         self.return_attention = bool(return_attention) and isinstance(policy.encoder, RecalEncoder)
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime: expected one of {', '.join(RUNTIMES)}, got {runtime!r}")
         self.runtime = "eager" if self.return_attention else runtime
         compiled = COMPILED_STEPS.get(self.runtime)
         self.runtime_step = compiled(self.policy) if compiled is not None else None
-        self.still_base = bool(still_base)
         self.hidden = None
         self.last_eta: float | None = None
 
@@ -160,14 +153,17 @@ class StudentAdapter:
         checkpoint's cloud memory out (the caller passes remembered observations itself, as
         ``recal collect`` does); ``memory_config(path)`` says which one it is."""
         ckpt = load_checkpoint(path)
-        policy = RecurrentPolicy.from_spec(ckpt["policy_spec"])
+        policy = RecurrentPolicy.from_spec(ckpt["policy_spec"], where=path)
+        walking = ckpt.get("walking_gain", 1.0)
+        if np.any(np.asarray(walking, dtype=float) != 1.0):
+            raise ValueError(f"walking_gain: {path} is deployed with walking_gain={walking!r}, a gain this version "
+                             "no longer applies (only 1: the network's output as it is)")
         try:
             policy.load_state_dict(ckpt["model"])
         except RuntimeError as exc:  # weights of another network than the spec says
             raise ValueError(f"{path}: its weights do not fit its policy_spec ({str(exc).splitlines()[0]})") from exc
         kwargs.setdefault("points", ckpt.get("deploy_points"))
         kwargs.setdefault("deflection_gain", ckpt.get("deflection_gain", 1.0))
-        kwargs.setdefault("walking_gain", ckpt.get("walking_gain", 1.0))
         adapter = cls(policy, memory=memory_config(ckpt) if remember else None, **kwargs)
         adapter.checkpoint_info = {"iteration": ckpt["iteration"], "data_manifest_hash": ckpt["data_manifest_hash"]}
         return adapter
@@ -179,8 +175,7 @@ class StudentAdapter:
         self._point_rng = torch.Generator().manual_seed(0)
         if self.remembered is not None:
             self.remembered.reset()
-        if self.blind_ik is not None:
-            self.blind_ik.reset(None if observation is None else observation.joint_pos)
+        self.blind_ik.reset(None if observation is None else observation.joint_pos)
 
     def warm_up(self, observation: Observation, command: Command) -> None:
         """Build the runtime's graph before a control loop (the first step's trace or export:
@@ -217,12 +212,8 @@ class StudentAdapter:
 
     def _adapt(self, observation: Observation, command: Command) -> tuple[WBCCommand, StudentInfo]:
         info = StudentInfo()
-        blind = None if self.blind_ik is None else self.blind_ik(command).as_vector()
-        previous = None
-        if self.policy.previous_input:
-            previous = (self._sent.as_vector() if self._sent is not None
-                        else hold_vector(observation.joint_pos, command.eta))
-        features = step_features(observation, command, blind, previous)
+        blind = self.blind_ik(command).as_vector()
+        features = step_features(observation, command, blind)
         if self.points is not None and features["points"].shape[1] > self.points:
             features = subsample_points(features, self.points, self._point_rng)
             info.points = features["points"][0].numpy()  # what it read
@@ -245,20 +236,19 @@ class StudentAdapter:
             return self.safe_command(observation, command), info
         self.hidden = hidden
         still = command.omega == 0.0 and not np.any(command.v)
-        scale = self._deflection_scale if still else self._walking_scale
-        if scale is not None:
-            raw = blind + scale * (raw - blind)
+        if still and self._deflection_scale is not None:
+            raw = blind + self._deflection_scale * (raw - blind)
         x = self.limits.clip(raw)
-        if self.still_base and still:
+        if still:
             x[0:3] = 0.0
         self.last_eta = float(x[3])
         return WBCCommand.from_vector(x), info
 
 
-def _gain(name: str, value: float | np.ndarray, blind_input: bool) -> tuple[float | np.ndarray, np.ndarray | None]:
+def _gain(name: str, value: float | np.ndarray) -> tuple[float | np.ndarray, np.ndarray | None]:
     """A deflection gain as given (a float when all components share it) and as the (WBC_DIM,)
     scale to apply (None when it is 1 everywhere); ValueError naming ``name`` when it is not one
-    value or one per component, each finite in (0, 3], or when there is no blind command."""
+    value or one per component, each finite in (0, 3]."""
     try:
         gain = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -267,9 +257,6 @@ def _gain(name: str, value: float | np.ndarray, blind_input: bool) -> tuple[floa
     if gain is None or not (np.all(np.isfinite(gain)) and np.all(gain > 0.0) and np.all(gain <= 3.0)):
         raise ValueError(f"{name}: expected one value or {WBC_DIM} (per command component), "
                          f"each finite in (0, 3], got {value!r}")
-    if np.any(gain != 1.0) and not blind_input:
-        raise ValueError(f"{name}: only a student that reads the blind command (blind_input) "
-                         "has a deflection to scale")
     shared = float(gain[0]) if np.all(gain == gain[0]) else gain
     return shared, (None if np.all(gain == 1.0) else gain)
 

@@ -64,8 +64,8 @@ class AnalyticReachTeacher:
         "measured": the arm plan restarts at the measured joints and the height at the measured
         pelvis height (the executed height command without the privileged pose); "executed":
         at the executed command's arm targets and height, as if this teacher had sent it (the
-        label is then that command plus one safe step, what a ``previous_input`` student reads;
-        an arm lagging it by more than ``resync`` is still re-planned from where it is)."""
+        label is then that command plus one safe step; an arm lagging it by more than ``resync``
+        is still re-planned from where it is)."""
         self.plan = observation.joint_pos.copy()
         if check_plan_from(plan_from) == "executed":
             self.plan[12:] = executed.u

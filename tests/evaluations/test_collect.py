@@ -140,32 +140,6 @@ def test_a_dagger_round_fine_tunes_from_a_student_on_two_data_folders(data, dist
               "--deflection-gain", "0"])
     assert exit_info.value.code == 2 and "deflection_gain" in capsys.readouterr().err
     assert not (tmp_path / "bad.pt").exists()
-    # --walking-gain: one value or one per command component, kept beside the stand-still gain
-    walking = tmp_path / "walking.pt"
-    assert main(["average", "--checkpoints", f"{export},{tuned}", "--export", str(walking), "--deflection-gain",
-                 "1.1", "--walking-gain", ",".join(["1"] * 4 + ["0.8"] * 8)]) == 0
-    loaded = StudentAdapter.load(str(walking))
-    assert loaded.deflection_gain == 1.1 and list(loaded.walking_gain) == [1.0] * 4 + [0.8] * 8
-    assert json.loads(walking.with_suffix(".json").read_text())["walking_gain"] == [1.0] * 4 + [0.8] * 8
-    with pytest.raises(SystemExit) as exit_info:
-        main(["average", "--checkpoints", f"{export},{tuned}", "--export", str(tmp_path / "bad.pt"),
-              "--walking-gain", "1,2"])
-    assert exit_info.value.code == 2 and "walking_gain" in capsys.readouterr().err
-    assert not (tmp_path / "bad.pt").exists()
-
-
-def test_init_with_relative_values_grows_a_plain_student(data, distilled, tmp_path):
-    """--init a plain RECAL student --relative-values: the new student has the offset values
-    and starts from the plain one's weights (its point MLP copied)."""
-    out, _ = data
-    _, export = distilled
-    run, grown = tmp_path / "rel", tmp_path / "rel.pt"
-    assert main(["distill", "--data", str(out), "--init", str(export), "--relative-values", "--out", str(run),
-                 "--iterations", "1", "--batch-size", "2", "--lr", "1e-9", "--lr-min", "1e-9",
-                 "--export", str(grown)]) == 0
-    plain, rel = StudentAdapter.load(str(export)).policy, StudentAdapter.load(str(grown)).policy
-    assert rel.encoder.relative_values and not plain.encoder.relative_values
-    torch.testing.assert_close(rel.encoder.point_mlp[0].weight, plain.encoder.point_mlp[0].weight, atol=1e-6, rtol=0)
 
 
 def test_workers_write_their_own_shards_and_a_resume_with_other_workers_skips_done_episodes(tmp_path):

@@ -9,7 +9,7 @@ import torch
 from recal.digit import WBCCommand
 from recal.digit.adapters import AdapterInfo
 from recal.learning import (ChunkDataset, DAggerCollector, DistillConfig, DistillationTrainer, RecurrentPolicy,
-                            ShardWriter, barrier_loss, barrier_record, teacher_rows, unsafe_steps)
+                            ShardWriter, barrier_record, teacher_rows, unsafe_steps)
 from recal.learning.dataset import INACTIVE_ROW
 from recal.learning.synthetic import synthetic_observation
 from recal.safety import BaseFilterConfig, BaseVelocityFilter, PrimitiveObstacles, ProtectedGeometry
@@ -58,24 +58,6 @@ def test_the_base_filters_command_meets_its_recorded_rows():
     assert slack.min() >= -1e-6 and slack.min() < 1e-4      # it brakes onto its binding row, not past it
     nominal = barrier_record(G, h, cmd(1.0, 0.3), 8)[0]
     assert nominal[:12] @ cmd(1.0, 0.3) > nominal[12]       # the nominal lay outside it
-
-
-def test_barrier_loss_is_zero_inside_and_pushes_a_violating_command_back():
-    rows = torch.tensor(np.array([[row([1.0], 0.3), row([0.0, 1.0], 0.1)]]), dtype=torch.float32)
-    mask = torch.ones(1, dtype=torch.bool)
-    inside = torch.tensor(cmd(0.2), dtype=torch.float32)[None]
-    assert barrier_loss(inside, rows, mask).item() == 0.0
-    assert barrier_loss(inside, rows, mask, margin=0.15).item() > 0.0
-    assert barrier_loss(torch.tensor(cmd(0.5), dtype=torch.float32)[None], rows, ~mask).item() == 0.0  # padding
-    u = torch.tensor(cmd(0.8, 0.4, 0.2), dtype=torch.float32)[None].requires_grad_(True)
-    opt = torch.optim.SGD([u], lr=0.5)
-    for _ in range(200):
-        opt.zero_grad()
-        barrier_loss(u, rows, mask, margin=0.01).backward()
-        opt.step()
-    g_u = (rows[0, :, :12] @ u[0]).detach()
-    assert (g_u <= rows[0, :, 12] + 1e-6).all()
-    assert u[0, 2].item() == pytest.approx(0.2, abs=1e-6)    # a component no row constrains stays
 
 
 def _write(writer, n_steps, make_command, barrier=None, seed=0):
@@ -176,24 +158,6 @@ def _trained_vx_mean(data, **loss_options) -> float:
     with torch.no_grad():
         pred, _ = policy({k: batch[k] for k in policy.feature_keys}, reset=batch["chunk"] == 0)
     return float(pred[..., 0][batch["mask"]].mean())
-
-
-def test_the_barrier_term_trains_the_student_inside_rows_its_labels_cross(tmp_path, make_command):
-    """Labels at v_x = 0.5 against a row v_x <= 0.3: imitation alone learns 0.5; with the
-    barrier term the student's v_x ends near or inside the row."""
-    data = _vx_episodes(tmp_path, make_command, lambda rng: (0.5, None))
-    means = {weight: _trained_vx_mean(data, barrier_weight=weight) for weight in (0.0, 5.0)}
-    assert abs(means[0.0] - 0.5) < 0.05
-    assert means[5.0] < 0.36 and means[5.0] < means[0.0] - 0.12
-
-
-def test_a_barrier_weight_on_data_without_rows_is_refused(tmp_path, make_command):
-    with ShardWriter(str(tmp_path)) as w:
-        _write(w, 5, make_command)
-    data = ChunkDataset(str(tmp_path))
-    policy = RecurrentPolicy("recal", proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=16, heads=2, out_dim=32))
-    with pytest.raises(ValueError, match="barrier_weight"):
-        DistillationTrainer(policy, data, DistillConfig(batch_size=2, progress=False, barrier_weight=1.0))
 
 
 def test_unsafe_steps_are_those_whose_executed_command_leaves_a_row_by_more_than_the_tolerance():

@@ -181,7 +181,7 @@ def test_the_executed_command_is_recorded_and_a_student_is_told_the_teachers(tmp
     dagger.end_episode()
     dagger.writer.close()
     item = ChunkDataset(str(tmp_path))[0]
-    np.testing.assert_allclose(item["previous"][1:12].numpy(), np.array(acts[:11]), rtol=1e-6)
+    np.testing.assert_allclose(item["executed"][:12].numpy(), np.array(acts), rtol=1e-6)
     teacher_steps = [k for k, a in enumerate(acts) if abs(a[0] - 0.4) < 1e-9]
     assert 0 < len(teacher_steps) < 12 and student.told == [0.4] * len(teacher_steps)
 
@@ -215,13 +215,12 @@ class PlanFromTeacher(PlanningTeacher):
         self.synced.append(plan_from)
 
 
-def test_a_previous_input_student_gets_labels_planned_from_what_it_sent(tmp_path, make_command):
-    prev_student = StudentAdapter(RecurrentPolicy("voxel", proj_dim=32, hidden_size=32, previous_input=True,
-                                                  encoder_kwargs=dict(channels=(8, 8, 8))))
+def test_the_teachers_plan_labels_from_the_measured_state_unless_told_otherwise(tmp_path, make_command):
     obs = synthetic_observation(16)
-    for student, expected in ((prev_student, "executed"), (SpyStudent(), "measured")):
+    for expected in ("measured", "executed"):
         teacher = PlanFromTeacher()
-        dagger = DAggerCollector(teacher, ShardWriter(str(tmp_path / expected)), student, beta=0.0)
+        kwargs = {} if expected == "measured" else {"plan_from": expected}
+        dagger = DAggerCollector(teacher, ShardWriter(str(tmp_path / expected)), SpyStudent(), beta=0.0, **kwargs)
         assert dagger.plan_from == expected
         dagger.begin_episode(obs, "ep")
         for _ in range(3):

@@ -146,41 +146,17 @@ def test_several_folders_are_one_data_set_with_their_episodes_in_place(tmp_path,
         ChunkDataset([teacher_dir, teacher_dir])
 
 
-def test_previous_is_the_executed_command_of_the_step_before_with_the_hold_command_first(tmp_path, make_command):
-    """ChunkDataset's ``previous``: recorded executed commands shifted by one step (across
-    chunk boundaries), the hold command (base still, the command's height, the arms where they
-    are) at an episode's first step; labels stand in for them only where the folder's
-    manifest says the teacher acted; NaN where nothing says what was executed."""
-    from recal.learning.features import hold_vector
-
+def test_the_executed_command_of_each_step_is_recorded_unshifted_across_chunks(tmp_path, make_command):
+    """ChunkDataset's ``executed``: the command executed at each step, the chunk's own rows."""
     rng = np.random.default_rng(0)
     writer = ShardWriter(str(tmp_path / "rec"))
     writer.begin_episode("a")
-    obs0 = synthetic_observation(8, rng)
     executed = rng.normal(size=(70, 12)).astype(np.float32)
     for t in range(70):
-        writer.add(obs0 if t == 0 else synthetic_observation(8, rng), make_command(), rng.normal(size=12),
-                   executed=executed[t])
+        writer.add(synthetic_observation(8, rng), make_command(), rng.normal(size=12), executed=executed[t])
     writer.end_episode()
     writer.close()
-    data = ChunkDataset(str(tmp_path / "rec"))
-    first, second = data[0], data[1]
-    np.testing.assert_array_equal(first["previous"][0].numpy(), hold_vector(obs0.joint_pos, make_command().eta))
-    np.testing.assert_array_equal(first["previous"][1:].numpy(), executed[:63])
-    np.testing.assert_array_equal(second["previous"][:6].numpy(), executed[63:69])
-    assert (second["previous"][6:] == 0).all()
-    np.testing.assert_array_equal(first["executed"].numpy(), executed[:64])   # the step's own, unshifted
+    first, second = ChunkDataset(str(tmp_path / "rec"))[0], ChunkDataset(str(tmp_path / "rec"))[1]
+    np.testing.assert_array_equal(first["executed"].numpy(), executed[:64])
     np.testing.assert_array_equal(second["executed"][:6].numpy(), executed[64:])
-
-    labels = {}
-    for name, acting in (("teacher", "teacher"), ("student", "student")):
-        w = ShardWriter(str(tmp_path / name))
-        labels[name] = write_episode(w, f"e-{name}", 5, make_command)
-        w.close()
-        merged = merge_manifests(str(tmp_path / name))
-        (tmp_path / name / "manifest.json").write_text(json.dumps(dict(merged, collection=[{"acting": acting}])))
-    teacher = ChunkDataset(str(tmp_path / "teacher"))[0]["previous"]
-    np.testing.assert_array_equal(teacher[1:5].numpy(), labels["teacher"][:4])
-    assert torch.isnan(ChunkDataset(str(tmp_path / "student"))[0]["previous"]).all()
-    both = ChunkDataset([str(tmp_path / "teacher"), str(tmp_path / "student")])
-    assert torch.isfinite(both[0]["previous"]).all() and torch.isnan(both[1]["previous"]).all()
+    assert "previous" not in first                    # no student reads the step before's any more

@@ -124,49 +124,31 @@ def test_stationary_weighting_scales_the_base_only_where_the_command_stands_stil
     assert stationary_weighting(weight, command, 1.0) is weight
 
 
-def test_the_stationary_base_weight_enters_the_loss_and_old_checkpoints_resume_without_it(data_dir, tmp_path):
+def test_stand_still_steps_weigh_the_base_error_more_and_old_runs_resume_only_at_that_weight(data_dir, tmp_path,
+                                                                                           monkeypatch):
+    import recal.learning.distill as distill
+
     data = ChunkDataset(data_dir)
     batch = {k: torch.stack([data[i][k] for i in range(4)]) for k in data[0]}
     batch["command"][..., 0:3] = 0.0  # every step stands still
     batch["label"][..., 0] += 0.05  # a base label the untrained student misses by ~5 cm/s
-    losses = []
-    for factor in (1.0, 10.0):
-        torch.manual_seed(0)
-        trainer = DistillationTrainer(small_policy(), data, DistillConfig(**{**CONFIG.__dict__,
-                                                                             "stationary_base_weight": factor}))
-        with torch.no_grad():
-            losses.append(float(trainer.loss(batch)[0]))
-    assert losses[1] > 1.5 * losses[0]
+    torch.manual_seed(0)
+    trainer = DistillationTrainer(small_policy(), data, CONFIG)
+    with torch.no_grad():
+        weighted = float(trainer.loss(batch)[0])
+        monkeypatch.setattr(distill, "STATIONARY_BASE_WEIGHT", 1.0)
+        plain = float(trainer.loss(batch)[0])
+    monkeypatch.undo()
+    assert weighted > 1.5 * plain
     ckpt = trainer.checkpoint()
-    del ckpt["config"]["stationary_base_weight"]
+    del ckpt["config"]["version"]                                              # an older run's config
+    ckpt["config"]["stationary_base_weight"] = distill.STATIONARY_BASE_WEIGHT
     torch.save(ckpt, tmp_path / "old.pt")
-    assert DistillationTrainer.resume(str(tmp_path / "old.pt"), data).config.stationary_base_weight == 1.0
-
-
-def test_previous_noise_perturbs_only_the_previous_command_input():
-    from recal.learning.distill import DistillConfig, DistillationTrainer
-
-    class Data:
-        episode_chunks = [[0]]
-        barrier_rows = 0
-
-        def __len__(self):
-            return 1
-
-        def __getitem__(self, k):
-            return {"previous": torch.zeros(4, 12), "proprio": torch.zeros(4, 47), "mask": torch.ones(4, dtype=torch.bool)}
-
-        def manifest_hash(self):
-            return "x"
-
-    from recal.learning import RecurrentPolicy
-
-    policy = RecurrentPolicy("voxel", proj_dim=16, hidden_size=16, encoder_kwargs=dict(channels=(4, 4, 4)))
-    noisy = DistillationTrainer(policy, Data(), DistillConfig(batch_size=2, previous_noise=0.05, progress=False))
-    batch = noisy._next_batch()
-    assert 0.03 < float(batch["previous"].std()) < 0.07 and (batch["proprio"] == 0).all()
-    clean = DistillationTrainer(policy, Data(), DistillConfig(batch_size=2, progress=False))
-    assert (clean._next_batch()["previous"] == 0).all()
+    assert "stationary_base_weight" not in vars(DistillationTrainer.resume(str(tmp_path / "old.pt"), data).config)
+    del ckpt["config"]["stationary_base_weight"]  # a run from before the field: the paper's weighting alone
+    torch.save(ckpt, tmp_path / "older.pt")
+    with pytest.raises(ValueError, match="stationary_base_weight: .*older.pt"):
+        DistillationTrainer.resume(str(tmp_path / "older.pt"), data)
 
 
 def test_averaging_checkpoints_means_the_weights_and_refuses_another_normaliser(data_dir, tmp_path):
@@ -203,7 +185,7 @@ def test_averaging_checkpoints_means_the_weights_and_refuses_another_normaliser(
 
 
 RESUME_CONFIG = DistillConfig(batch_size=4, lr=3e-3, lr_min=3e-4, total_iterations=6, normalizer_chunks=8,
-                              log_every=1, checkpoint_every=3, progress=False, train_points=16, previous_noise=0.01)
+                              log_every=1, checkpoint_every=3, progress=False, train_points=16)
 
 
 def _logged(run) -> list[tuple[str, str, str, str]]:

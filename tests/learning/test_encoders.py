@@ -7,12 +7,10 @@ from recal.learning import PointNetEncoder, RecalEncoder, VoxelEncoder, make_enc
 from recal.learning.recal_encoder import elu
 
 ENCODER_NAMES = ("recal", "pointnet", "voxel")
-#: every encoder, RECAL without its attention distance bias too (the first students) and with
-#: the query-to-point offsets in its values
-VARIANTS = (("recal", {}), ("recal", {"distance_bias": False}), ("recal", {"relative_values": True}),
-            ("pointnet", {}), ("voxel", {}))
+#: every encoder, with its constructor's keyword arguments
+VARIANTS = (("recal", {}), ("pointnet", {}), ("voxel", {}))
 #: the RECAL variants the attention tests run on
-RECAL_KWARGS = ({"distance_bias": False}, {"distance_bias": True}, {"relative_values": True})
+RECAL_KWARGS = ({},)
 
 
 def _args(batch):
@@ -164,7 +162,7 @@ def test_voxel_grid_counts_distinct_cells_per_batch_item():
 def test_distance_bias_pulls_attention_toward_the_nearest_points(make_batch):
     """With the bias (and nothing learned yet) a query attends more to points near it."""
     batch = make_batch(b=1, n=200)
-    enc = RecalEncoder(distance_bias=True).eval()
+    enc = RecalEncoder().eval()
     with torch.no_grad():
         enc.distance_scale.fill_(4.0)  # softplus(4) ~ 4 per m^2
         w = enc.attention(*_args(batch))[0, :, :-1]                 # (37, N)
@@ -175,67 +173,3 @@ def test_distance_bias_pulls_attention_toward_the_nearest_points(make_batch):
         near = valid & (d[i] <= d[i][valid].median())
         far = valid & ~near
         assert w[i][near].sum() > w[i][far].sum()
-
-
-def test_checkpoints_from_before_the_distance_bias_load_without_it():
-    from recal.learning import RecurrentPolicy
-
-    spec = RecurrentPolicy("recal").spec()
-    spec["encoder_kwargs"].pop("distance_bias")       # what an older checkpoint stored
-    assert RecurrentPolicy.from_spec(spec).encoder.distance_bias is False
-    biased = RecurrentPolicy("recal", encoder_kwargs={"distance_bias": True})
-    assert RecurrentPolicy.from_spec(biased.spec()).encoder.distance_bias is True
-
-
-def test_relative_values_hand_each_head_the_offset_to_what_it_attends(make_batch):
-    """relative_values: the last 4 value slots of every head reach the output projection as
-    sum_j a_ij (p_j - x_i) and the weight on real points, with a_ij the attention weights."""
-    enc = RecalEncoder(relative_values=True).eval()
-    batch = make_batch(b=2, n=40, valid=0.7)
-    seen = {}
-    enc.out_proj.register_forward_hook(lambda module, args, out: seen.update(ctx=args[0]))
-    _, weights = enc(*_args(batch), return_attention=True)          # (B, H, 37, N + 1)
-    ctx = seen["ctx"].view(2, 37, enc.heads, -1)                       # (B, 37, H, head_dim)
-    p, x = batch["points"], batch["queries"]
-    a = weights[..., :-1]                                              # over the real points
-    expected = torch.einsum("bhmn,bnc->bmhc", a, p) - a.sum(-1).permute(0, 2, 1).unsqueeze(-1) * x.unsqueeze(2)
-    active = batch["query_mask"]
-    torch.testing.assert_close(ctx[..., -4:-1][active], expected[active], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(ctx[..., -1][active], a.sum(-1).permute(0, 2, 1)[active], rtol=1e-4, atol=1e-5)
-    assert expected[active].abs().max() > 1e-2  # real offsets, not zeros
-
-
-def test_relative_values_need_a_learned_value_dimension_and_old_specs_load_without_them():
-    from recal.learning import RecurrentPolicy
-
-    with pytest.raises(ValueError, match="relative_values"):
-        RecalEncoder(d_model=16, heads=4, relative_values=True)
-    spec = RecurrentPolicy("recal").spec()
-    spec["encoder_kwargs"].pop("relative_values")     # what a checkpoint from before it stored
-    assert RecurrentPolicy.from_spec(spec).encoder.relative_values is False
-    rel = RecurrentPolicy("recal", encoder_kwargs={"relative_values": True})
-    assert RecurrentPolicy.from_spec(rel.spec()).encoder.relative_values is True
-
-
-def test_a_plain_encoder_grown_into_relative_values_keeps_its_keys_and_drops_four_value_dims(make_batch):
-    """add_relative_values: same attention weights as the plain encoder (the keys and queries
-    are copied), and the output of the plain encoder whose last 4 value dimensions per head
-    read nothing."""
-    from recal.learning.recal_encoder import OFFSET, add_relative_values
-
-    torch.manual_seed(0)
-    plain = RecalEncoder().eval()
-    grown = RecalEncoder(relative_values=True).eval()
-    grown.load_state_dict(add_relative_values(plain.state_dict(), plain.config))
-    batch = make_batch(b=2, n=50)
-    _, w_plain = plain(*_args(batch), return_attention=True)
-    out_grown, w_grown = grown(*_args(batch), return_attention=True)
-    torch.testing.assert_close(w_grown, w_plain)
-    cut = RecalEncoder().eval()
-    cut.load_state_dict(plain.state_dict())
-    with torch.no_grad():
-        cut.out_proj.weight.view(cut.d_model, cut.heads, -1)[..., -OFFSET:] = 0.0
-    torch.testing.assert_close(out_grown, cut(*_args(batch)), rtol=1e-5, atol=1e-6)
-    assert not torch.allclose(out_grown, plain(*_args(batch)), atol=1e-4)
-    with pytest.raises(ValueError, match="already"):
-        add_relative_values(grown.state_dict(), grown.config)

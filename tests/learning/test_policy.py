@@ -59,10 +59,10 @@ def test_state_carries_across_steps_and_reset_lanes_start_fresh(make_batch):
 def test_an_untrained_residual_policy_starts_near_the_blind_equivalent(make_batch):
     batch = make_batch(b=4, n=30, t=3)
     out, _ = small_policy()(batch)
-    assert (out - blind_equivalent(batch, blind_input=True)).abs().max() < 0.2
+    assert (out - blind_equivalent(batch)).abs().max() < 0.2
 
 
-def test_the_blind_input_student_adds_its_arm_head_to_the_blind_ik_solution(make_batch):
+def test_the_student_adds_its_arm_head_to_the_blind_ik_solution(make_batch):
     batch = make_batch(b=2, n=30)
     policy = small_policy().eval()
     torch.nn.init.zeros_(policy.head.weight)
@@ -70,51 +70,12 @@ def test_the_blind_input_student_adds_its_arm_head_to_the_blind_ik_solution(make
         out, _ = policy.step(batch)
         torch.testing.assert_close(out[:, 4:], batch["blind"][:, 4:])          # not the current joints
         torch.testing.assert_close(out[:, :4], batch["command"][:, :4])
-        old = RecurrentPolicy.from_spec({k: v for k, v in policy.spec().items() if k != "blind_input"}).eval()
-        assert not old.blind_input                                           # older checkpoints' specs
-        torch.nn.init.zeros_(old.head.weight)
-        torch.testing.assert_close(old.step(batch)[0][:, 4:], batch["proprio"][:, 12:20])
     missing = {k: v for k, v in batch.items() if k != "blind"}
     with pytest.raises(ValueError, match="blind"):
         policy.step(missing)
     nan = dict(batch, blind=torch.full_like(batch["blind"], float("nan")))
     with pytest.raises(ValueError, match="blind"):
         policy.step(nan)
-
-
-def test_the_previous_input_student_adds_its_height_and_arm_head_to_the_previous_command(make_batch):
-    """previous_input: the executed command of the step before is read; previous_base: it is
-    the residual's base for the height and the arms (the base velocity stays on the upstream
-    command); without it the base stays the blind command."""
-    batch = make_batch(b=2, n=30)
-    batch["previous"] = torch.randn(2, 12)
-    small = dict(proj_dim=32, hidden_size=32, encoder_kwargs=dict(d_model=32, heads=4))
-    reader = RecurrentPolicy("recal", previous_input=True, **small).eval()
-    torch.nn.init.zeros_(reader.head.weight)
-    with torch.no_grad():
-        torch.testing.assert_close(reader.step(batch)[0], blind_equivalent(batch, blind_input=True))
-    with pytest.raises(ValueError, match="previous_base"):
-        RecurrentPolicy("recal", previous_base=True, **small)
-    policy = RecurrentPolicy("recal", previous_input=True, previous_base=True, **small).eval()
-    assert policy.feature_keys[-1] == "previous" and policy.normalizer.dim == small_policy().normalizer.dim + 12
-    torch.nn.init.zeros_(policy.head.weight)
-    with torch.no_grad():
-        out, _ = policy.step(batch)
-        torch.testing.assert_close(out[:, 3:], batch["previous"][:, 3:])
-        torch.testing.assert_close(out[:, :3], batch["command"][:, :3])
-        changed = dict(batch, previous=batch["previous"] + 1.0)
-        torch.nn.init.normal_(policy.head.weight, std=0.01)   # it is an input too, not only the base:
-        a, b = policy.step(batch)[0], policy.step(changed)[0]
-        assert not torch.allclose(a[:, :3], b[:, :3], atol=1e-6)
-    assert RecurrentPolicy.from_spec(policy.spec()).previous_base
-    assert not RecurrentPolicy.from_spec(reader.spec()).previous_base
-    first = {k: v for k, v in policy.spec().items() if k != "previous_base"}   # the first previous-input students
-    assert RecurrentPolicy.from_spec(first).previous_base
-    assert not RecurrentPolicy.from_spec({k: v for k, v in first.items() if k != "previous_input"}).previous_input
-    with pytest.raises(ValueError, match="previous"):
-        policy.step({k: v for k, v in batch.items() if k != "previous"})
-    with pytest.raises(ValueError, match="previous"):
-        policy.step(dict(batch, previous=torch.full_like(batch["previous"], float("nan"))))
 
 
 def test_command_vector_layout():

@@ -92,7 +92,7 @@ def test_recal_student_reports_its_attention(make_command):
     assert small_adapter().adapt(obs, make_command())[1].attention is None  # off by default: the fused kernel
 
 
-def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
+def test_the_student_reads_the_blind_pipelines_ik(make_command):
     adapter = small_adapter()
     torch.nn.init.zeros_(adapter.policy.head.weight)
     obs = synthetic_observation(50)
@@ -108,20 +108,17 @@ def test_a_blind_input_student_reads_the_blind_pipelines_ik(make_command):
 
 
 def test_a_stand_still_command_keeps_the_base_still_and_a_walking_one_is_adapted(make_command):
-    for still_base in (True, False):
-        adapter = small_adapter(still_base=still_base)
-        with torch.no_grad():
-            adapter.policy.head.bias[0:3] = torch.tensor([0.3, -0.2, 0.1])  # a student that deflects the base
-        obs = synthetic_observation(50)
-        adapter.reset(obs)
-        still = dataclasses.replace(make_command(vx=0.0), omega=0.0)
-        out = adapter.adapt(obs, still)[0].as_vector()
-        if still_base:
-            np.testing.assert_array_equal(out[0:3], 0.0)
-        else:
-            assert np.abs(out[0:3]).min() > 0.05
-        walking = adapter.adapt(obs, make_command(vx=0.4))[0].as_vector()
-        assert abs(walking[1]) > 0.05  # a walking command's base is the student's
+    adapter = small_adapter()
+    with torch.no_grad():
+        adapter.policy.head.bias[0:3] = torch.tensor([0.3, -0.2, 0.1])  # a student that deflects the base
+    obs = synthetic_observation(50)
+    adapter.reset(obs)
+    still = dataclasses.replace(make_command(vx=0.0), omega=0.0)
+    out, info = adapter.adapt(obs, still)
+    np.testing.assert_array_equal(out.as_vector()[0:3], 0.0)
+    assert np.abs(info.raw[0:3]).min() > 0.05                       # the network did deflect it
+    walking = adapter.adapt(obs, make_command(vx=0.4))[0].as_vector()
+    assert abs(walking[1]) > 0.05  # a walking command's base is the student's
 
 
 def test_a_memory_student_sees_a_point_out_of_view_carried_by_the_command_the_wbc_received(make_command):
@@ -290,37 +287,11 @@ def test_the_shipped_student_loads_with_the_dagger_chain_that_made_it(make_comma
         assert np.all(np.isfinite(out.as_vector())) and not info.fallback
 
 
-def test_a_previous_input_student_reads_the_hold_command_first_then_what_was_executed(make_command, monkeypatch):
-    from recal.learning import student as student_module
-    from recal.learning.features import hold_vector
-
-    adapter = StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, previous_input=True,
-                                             encoder_kwargs=dict(d_model=32, heads=4)))
-    seen = []
-    real = student_module.step_features
-    monkeypatch.setattr(student_module, "step_features",
-                        lambda *a: seen.append(a[3]) or real(*a))
-    obs = synthetic_observation(20)
-    adapter.reset(obs)
-    first, _ = adapter.adapt(obs, make_command())
-    np.testing.assert_array_equal(seen[0], hold_vector(obs.joint_pos, make_command().eta))
-    adapter.adapt(obs, make_command())
-    np.testing.assert_allclose(seen[1], first.as_vector())
-    shielded = WBCCommand((0.0, 0.0), 0.0, 0.9, obs.joint_pos[12:20])
-    adapter.executed(shielded)                        # a filter changed the command
-    adapter.adapt(obs, make_command())
-    np.testing.assert_allclose(seen[2], shielded.as_vector())
-    adapter.reset(obs)
-    adapter.adapt(obs, make_command())
-    np.testing.assert_array_equal(seen[3], seen[0])
-
-
-@pytest.mark.parametrize("name", ["deflection_gain", "walking_gain"])
-def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(name, make_command, tmp_path):
-    """deflection_gain g on a stand-still command, walking_gain on a walking one: blind + g
-    (network - blind), one g or one per component; the other kind of command is left as the
-    network gave it; from the checkpoint's field of that name; refused, naming it, where there is
-    no blind command or g is not one value or 12, each in (0, 3]."""
+def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(make_command, tmp_path):
+    """deflection_gain g on a stand-still command: blind + g (network - blind), one g or one per
+    component; a walking command is left as the network gave it; from the checkpoint's field of
+    that name; refused, naming it, where g is not one value or 12, each in (0, 3]."""
+    name = "deflection_gain"
     from recal.digit import Command, HandIK
     from recal.learning.checkpoint import CHECKPOINT_FORMAT
 
@@ -331,7 +302,7 @@ def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(
     scaled.policy.load_state_dict(plain.policy.state_dict())
     standing = Command((0.0, 0.0), 0.0, 0.95, (0.3, -0.25, 0.0), (0.3, 0.25, 0.0), False)
     walking = make_command(vx=0.3)
-    cases = ((standing, True), (walking, False)) if name == "deflection_gain" else ((walking, True), (standing, False))
+    cases = ((standing, True), (walking, False))
     for cmd, scaled_here in cases:
         ik = HandIK()
         ik.reset(obs.joint_pos)
@@ -347,21 +318,14 @@ def test_a_deflection_gain_scales_the_students_step_away_from_the_blind_command(
         np.testing.assert_allclose(out.as_vector(), expected, atol=1e-5)
         moved = np.max(np.abs(out.as_vector()[3:] - CommandLimits().clip(raw)[3:]))
         assert (moved > 1e-4) == scaled_here                                  # height and arms scaled
-        if scaled_here and cmd is walking:                                    # the base's gain is 1
-            np.testing.assert_allclose(out.as_vector()[:3], CommandLimits().clip(raw)[:3], atol=1e-5)
     ckpt = {"format": CHECKPOINT_FORMAT, "model": plain.policy.state_dict(), "policy_spec": plain.policy.spec(),
             "iteration": 0, "data_manifest_hash": "x", name: 1.1}
     torch.save(ckpt, tmp_path / "s.pt")
-    loaded = StudentAdapter.load(str(tmp_path / "s.pt"))
-    other = "walking_gain" if name == "deflection_gain" else "deflection_gain"
-    assert getattr(loaded, name) == 1.1 and getattr(loaded, other) == 1.0
+    assert StudentAdapter.load(str(tmp_path / "s.pt")).deflection_gain == 1.1
     assert getattr(StudentAdapter.load(str(tmp_path / "s.pt"), **{name: 1.0}), name) == 1.0
     for bad in (0.0, -1.0, float("nan"), float("inf"), 3.5, [1.0, 2.0], np.ones(5), "high", None):
         with pytest.raises(ValueError, match=name):
             small_adapter(**{name: bad})
-    with pytest.raises(ValueError, match="blind"):
-        StudentAdapter(RecurrentPolicy("recal", proj_dim=32, hidden_size=32, blind_input=False,
-                                       encoder_kwargs=dict(d_model=32, heads=4)), **{name: 1.2})
 
 
 @pytest.mark.parametrize("runtime", ("torchscript", "onnx"))
