@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -40,6 +41,13 @@ from .row_kernel import vertex_rows
 
 #: active pairs kept per robot (the count says how many there were)
 MAX_ACTIVE_PAIRS = 32
+#: the QP solvers of the batch (see BatchedBaseFilter)
+BATCH_SOLVERS = ("dense", "osqp")
+#: [m] a stacked (OSQP) answer violating a row or bound of its robot by more is not used
+ROW_TOLERANCE = 1e-6
+#: OSQP's stopping tolerances: ADMM residuals of 1e-7 keep the polished or unpolished answers'
+#: violations of the batch's rows (norms about dt = 0.02) well below ROW_TOLERANCE
+OSQP_EPS = 1e-7
 _BASE_MAP = np.zeros((0, MAX_VERTICES, 3, 3))  # vertex_rows: the base velocity map
 _SAFEST_EPS, _SAFEST_RHO = 1e-4, 1e4  # as qp.safest_command: the slack first, the command breaks ties
 
@@ -69,12 +77,13 @@ def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag):
 
 
 @nb.njit(cache=True)
-def _filter_one(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, use_mask, primitive_mask,
+def _robot_rows(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, use_mask, primitive_mask,
                 parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t,
                 local_vertices, vertex_mask, radii, half_extents, is_box,
-                dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap,
-                phi, phi_lin, v_b, w_max, active_geometry, active_point):
-    """One robot: (command (3,), feasible, slack, min barrier, rows, ignored points, active pairs)."""
+                dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, cell, cluster, cap,
+                phi, phi_lin, v_b, w_max):
+    """One robot's QP: rows, bounds, the clipped nominal and whether it passes, and what
+    :func:`_robot_finish` needs (pairs and their cloud rows)."""
     # geometry at q (ProtectedGeometry.update)
     T_all = joint_poses(q, parent, placement, kind, axis, q_index, scaling, offset)
     T = np.empty((joints_used.shape[0], 4, 4))
@@ -122,7 +131,6 @@ def _filter_one(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, us
     offsets = tau if (cluster and n_pairs > 0) else np.zeros(1)
     Gm, hm, pair, row_points, vflat = vertex_rows(V, vertex_mask, g, obstacle, dist, normal, core, offsets, margin,
                                                   d_min, gamma, E, smax, _BASE_MAP, dt)
-    m = hm.shape[0]
     # bounds: the velocity box, the acceleration limits inside it (base_filter._within_box)
     lb, ub = -vmax, vmax.copy()
     lb_a, ub_a = lb.copy(), ub.copy()
@@ -132,44 +140,54 @@ def _filter_one(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, us
             lo, hi = max(lb[i], u_prev[i] - a_step[i]), min(ub[i], u_prev[i] + a_step[i])
             lo, hi = min(lo, ub[i]), max(hi, lb[i])
             lb_a[i], ub_a[i] = min(lo, hi), max(lo, hi)
-    u = np.empty(3)
+    u_clip = np.empty(3)
     for i in range(3):
-        u[i] = min(max(u_nom[i], lb_a[i]), ub_a[i])
-    feasible, slack = True, 0.0
-    if not _holds(Gm, hm, row_points, vflat, E, u, dt):
-        x, status = dense_qp(weights, -weights * u_nom, Gm, hm, lb_a, ub_a)
-        if status != 1 and accel:
-            x, status = dense_qp(weights, -weights * u_nom, Gm, hm, lb, ub)
-        if status == 1:
-            u = x
-        else:  # the safest command (qp.safest_command)
-            feasible = False
-            d4 = np.empty(4)
-            d4[:3] = _SAFEST_EPS * weights
-            d4[3] = _SAFEST_RHO
-            A4 = np.empty((m, 4))
-            A4[:, :3] = Gm
-            A4[:, 3] = -1.0
-            lb4, ub4 = np.empty(4), np.empty(4)
-            lb4[:3], ub4[:3] = lb, ub
-            lb4[3], ub4[3] = 0.0, 1e3
-            x4, status = dense_qp(d4, np.zeros(4), A4, hm, lb4, ub4)
-            if status == 1:
-                u, slack = x4[:3].copy(), x4[3]
-            else:
-                u = np.zeros(3)
-                slack = 0.0
-                for j in range(m):
-                    slack = max(slack, -hm[j])
+        u_clip[i] = min(max(u_nom[i], lb_a[i]), ub_a[i])
+    passes = _holds(Gm, hm, row_points, vflat, E, u_clip, dt)
+    return Gm, hm, pair, lb, ub, lb_a, ub_a, accel, u_clip, passes, g, dist, source[order[pos]], n_ignored
+
+
+@nb.njit(cache=True)
+def _robot_solve(weights, u_nom, Gm, hm, lb, ub, lb_a, ub_a, accel):
+    """(command, feasible, slack) of one robot's QP, retreating as BaseVelocityFilter.filter
+    does: without the acceleration limits, then the safest command (qp.safest_command)."""
+    x, status = dense_qp(weights, -weights * u_nom, Gm, hm, lb_a, ub_a)
+    if status != 1 and accel:
+        x, status = dense_qp(weights, -weights * u_nom, Gm, hm, lb, ub)
+    if status == 1:
+        return x, True, 0.0
+    m = hm.shape[0]
+    d4 = np.empty(4)
+    d4[:3] = _SAFEST_EPS * weights
+    d4[3] = _SAFEST_RHO
+    A4 = np.empty((m, 4))
+    A4[:, :3] = Gm
+    A4[:, 3] = -1.0
+    lb4, ub4 = np.empty(4), np.empty(4)
+    lb4[:3], ub4[:3] = lb, ub
+    lb4[3], ub4[3] = 0.0, 1e3
+    x4, status = dense_qp(d4, np.zeros(4), A4, hm, lb4, ub4)
+    if status == 1:
+        return x4[:3].copy(), False, x4[3]
+    slack = 0.0
+    for j in range(m):
+        slack = max(slack, -hm[j])
+    return np.zeros(3), False, slack
+
+
+@nb.njit(cache=True)
+def _robot_finish(u, slack, Gm, hm, pair, g, dist, point_row, d_min, active_geometry, active_point):
+    """The command made finite, the smallest barrier, and the binding (primitive, cloud row)
+    pairs at u (barriers.binding_pairs), each once; returns (u, min barrier, active count)."""
     for i in range(3):
         if not np.isfinite(u[i]):
             u[i] = 0.0
+    n_pairs = g.shape[0]
     low = np.inf
     for p in range(n_pairs):
         low = min(low, dist[p])
-    # the pairs whose rows bind at u (barriers.binding_pairs), each (primitive, point) once
     binding = np.zeros(n_pairs, dtype=np.bool_)
-    for j in range(m):
+    for j in range(hm.shape[0]):
         Gu = Gm[j, 0] * u[0] + Gm[j, 1] * u[1] + Gm[j, 2] * u[2]
         if Gu >= hm[j] + slack - 1e-7 * (1.0 + abs(hm[j])):
             binding[pair[j]] = True
@@ -177,18 +195,17 @@ def _filter_one(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, us
     for p in range(n_pairs):
         if not binding[p]:
             continue
-        src = source[order[pos[p]]]
         seen = False
         for a in range(min(n_active, MAX_ACTIVE_PAIRS)):
-            if active_geometry[a] == g[p] and active_point[a] == src:
+            if active_geometry[a] == g[p] and active_point[a] == point_row[p]:
                 seen = True
                 break
         if seen:
             continue
         if n_active < MAX_ACTIVE_PAIRS:
-            active_geometry[n_active], active_point[n_active] = g[p], src
+            active_geometry[n_active], active_point[n_active] = g[p], point_row[p]
         n_active += 1
-    return u, feasible, slack, low - d_min, m, n_ignored, n_active
+    return u, low - d_min, n_active
 
 
 @nb.njit(cache=True)
@@ -225,19 +242,122 @@ def _batch(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_ma
     (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b,
      w_max) = config
     for r in nb.prange(q.shape[0]):
-        u, feasible, slack, barrier, rows, ignored, active = _filter_one(
+        Gm, hm, pair, lb, ub, lb_a, ub_a, accel, u, passes, g, dist, point_row, ignored = _robot_rows(
             q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
             primitive_mask[r], parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R,
             place_t, local_vertices, vertex_mask, radii, half_extents, is_box, dt, gamma, d_min, detection_range, vmax,
-            a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b, w_max, active_geometry[r],
-            active_point[r])
+            a_step, has_accel, lag, cell, cluster, cap, phi, phi_lin, v_b, w_max)
+        feasible, slack = True, 0.0
+        if not passes:
+            u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
+        u, barrier, active = _robot_finish(u, slack, Gm, hm, pair, g, dist, point_row, d_min, active_geometry[r],
+                                           active_point[r])
         out_u[r] = u
         out_feasible[r], out_slack[r], out_barrier[r] = feasible, slack, barrier
-        out_rows[r], out_ignored[r], out_active[r] = rows, ignored, active
+        out_rows[r], out_ignored[r], out_active[r] = hm.shape[0], ignored, active
 
 
 _batch_serial = nb.njit(cache=True)(_batch)
 _batch_parallel = nb.njit(cache=True, parallel=True)(_batch)
+
+
+class StackedAnswer(NamedTuple):
+    """OSQP's answer to a stack of robot QPs: one command per QP (None where not usable)."""
+
+    commands: list  # (3,) arrays or None
+    reasons: list  # "" where used, else why not
+    status: str
+    iterations: int
+    solve_ms: float  # setup and solve
+
+
+def solve_stacked(problems, weights: np.ndarray, u_nominal: np.ndarray, max_solves: int = 4) -> StackedAnswer:
+    """Robot QPs ``min 1/2 (u - u_nom)^T W (u - u_nom)`` s.t. ``G u <= h``, ``lb <= u <= ub``
+    (``problems``: (G, h, lb, ub) per robot; ``u_nominal`` (k, 3)) as one block-diagonal sparse
+    QP for OSQP: P = diag(W, ..., W), A = [blockdiag(G_1, ..., G_k); I]. Its sparsity changes
+    with the rows every step, so OSQP is set up (and factorises) per call.
+
+    One infeasible robot makes the whole stack infeasible; OSQP's certificate of primal
+    infeasibility is nonzero only on rows of infeasible blocks, so those robots are taken out
+    (reason kept) and the rest solved again, at most ``max_solves`` times. A robot's answer is
+    kept only if it meets its rows and bounds to ``ROW_TOLERANCE``."""
+    import osqp
+    import scipy.sparse as sparse
+
+    k = len(problems)
+    commands, reasons = [None] * k, ["osqp: not solved"] * k
+    t0 = time.perf_counter()
+    left, status, iterations = list(range(k)), "", 0
+    for _ in range(max_solves):
+        if not left:
+            break
+        probs = [problems[i] for i in left]
+        n_rows = [len(p[1]) for p in probs]
+        P = sparse.diags(np.tile(weights, len(left))).tocsc()
+        q = -(np.asarray(u_nominal, float)[left] * weights).reshape(-1)
+        A = sparse.vstack([sparse.block_diag([p[0] for p in probs], format="csc"), sparse.eye(3 * len(left))]).tocsc()
+        lower = np.concatenate([np.full(sum(n_rows), -1e30)] + [p[2] for p in probs])
+        upper = np.concatenate([p[1] for p in probs] + [p[3] for p in probs])
+        solver = osqp.OSQP()
+        solver.setup(P=P, q=q, A=A, l=lower, u=upper, eps_abs=OSQP_EPS, eps_rel=OSQP_EPS, max_iter=4000,
+                     polishing=True, verbose=False)
+        result = solver.solve(raise_error=False)
+        status, iterations = str(result.info.status), iterations + int(result.info.iter)
+        if status == "primal infeasible":
+            cert = np.abs(np.asarray(result.prim_inf_cert, float))
+            block = np.concatenate([np.repeat(np.arange(len(left)), n_rows), np.repeat(np.arange(len(left)), 3)])
+            bad = np.unique(block[cert > 1e-9 * max(cert.max(), 1e-300)])
+            for b in bad.tolist():
+                reasons[left[b]] = "osqp: primal infeasible (its block carries the certificate)"
+            left = [i for j, i in enumerate(left) if j not in set(bad.tolist())]
+            continue
+        if status != "solved":
+            for i in left:
+                reasons[i] = f"osqp: {status}"
+            break
+        for i, u in zip(left, np.asarray(result.x, float).reshape(-1, 3)):
+            G, h, lb, ub = problems[i]
+            worst = max(float(np.max(G @ u - h, initial=0.0)), float(np.max(lb - u)), float(np.max(u - ub)))
+            if worst <= ROW_TOLERANCE:
+                commands[i], reasons[i] = u.copy(), ""
+            else:
+                reasons[i] = f"osqp: a row violated by {worst:.1e} m"
+        break
+    return StackedAnswer(commands, reasons, status, iterations, (time.perf_counter() - t0) * 1e3)
+
+
+def _batch_stacked(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables,
+                   config, out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                   active_geometry, active_point):
+    """:func:`_batch` with the QPs stacked for OSQP: the compiled pieces robot by robot (a
+    Python loop: this path is for comparing solvers, the compiled loop is the fast one)."""
+    (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b,
+     w_max) = config
+    rows = []
+    for r in range(q.shape[0]):
+        rows.append(_robot_rows(
+            q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
+            primitive_mask[r], *tables, dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, cell, cluster,
+            cap, phi, phi_lin, v_b, w_max))
+    need = [r for r in range(q.shape[0]) if not rows[r][9]]
+    answer = solve_stacked([(rows[r][0], rows[r][1], rows[r][5], rows[r][6]) for r in need], weights, u_nom[need]) \
+        if need else None
+    fallbacks = []
+    stacked = {} if answer is None else dict(zip(need, zip(answer.commands, answer.reasons)))
+    for r in range(q.shape[0]):
+        Gm, hm, pair, lb, ub, lb_a, ub_a, accel, u, passes, g, dist, point_row, ignored = rows[r]
+        feasible, slack = True, 0.0
+        if not passes:
+            u, reason = stacked[r]
+            if u is None:
+                fallbacks.append((r, reason))
+                u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
+        u, barrier, active = _robot_finish(u, slack, Gm, hm, pair, g, dist, point_row, d_min, active_geometry[r],
+                                           active_point[r])
+        out_u[r] = u
+        out_feasible[r], out_slack[r], out_barrier[r] = feasible, slack, barrier
+        out_rows[r], out_ignored[r], out_active[r] = hm.shape[0], ignored, active
+    return (0.0 if answer is None else answer.solve_ms), tuple(fallbacks)
 
 
 @dataclass(frozen=True)
@@ -261,6 +381,8 @@ class BatchedFilterResult:
     active_point: np.ndarray  # (N, MAX_ACTIVE_PAIRS)
     names: tuple  # the primitives' names
     total_ms: float
+    qp_ms: float = 0.0  # the stacked solve (solver "osqp"); 0 for "dense" (inside the loop)
+    qp_fallbacks: tuple = ()  # (robot, reason) whose stacked answer was not used
 
     def __len__(self) -> int:
         return len(self.feasible)
@@ -292,15 +414,25 @@ class BatchedBaseFilter:
             attached; ``primitive_mask`` says which each robot has). Its model must be a tree
             of revolute and prismatic joints (:class:`~recal.safety.chain_kernel.JointChain`).
         config: :class:`~recal.safety.base_filter.BaseFilterConfig` (its ``solver`` is not
-            used: the batch solves its QPs with :func:`~recal.safety.dense_qp.dense_qp`).
+            used: see ``solver``).
+        solver: ``"dense"`` (default): each robot's QP by :func:`~recal.safety.dense_qp.dense_qp`
+            inside the compiled loop; ``"osqp"``: the QPs of every robot whose nominal does not
+            pass stacked into one block-diagonal sparse QP for OSQP (:func:`solve_stacked`),
+            each robot's answer used only if it violates none of its rows or bounds by more
+            than ``ROW_TOLERANCE``, else (and for every robot when OSQP does not solve the stack)
+            solved densely, the reason kept in ``qp_fallbacks``.
     """
 
-    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None) -> None:
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None,
+                 solver: str = "dense") -> None:
+        if solver not in BATCH_SOLVERS:
+            raise ValueError(f"solver: expected one of {BATCH_SOLVERS}, got {solver!r}")
         if geometry.chain is None:
             raise ValueError("geometry: the batched filter needs a model of revolute and prismatic joints "
                              "(JointChain.from_model returned None for this one)")
         self.geometry = geometry
         self.config = config or BaseFilterConfig()
+        self.solver = solver
         self._tables_revision = None
 
     def _tables(self) -> tuple:
@@ -398,7 +530,10 @@ class BatchedBaseFilter:
         args = (qs, u_nom, u_prev, has_prev, v_cur, pts, n_rows, point_mask, use_mask, prims, self._tables(),
                 self._config_tuple(), out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
                 active_geometry, active_point)
-        if threads <= 1:
+        qp_ms, fallbacks = 0.0, ()
+        if self.solver == "osqp":
+            qp_ms, fallbacks = _batch_stacked(*args)
+        elif threads <= 1:
             _batch_serial(*args)
         else:
             before = nb.get_num_threads()
@@ -413,4 +548,5 @@ class BatchedBaseFilter:
 
             command = torch.as_tensor(out_u, dtype=nominal.dtype, device=nominal.device)
         return BatchedFilterResult(command, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
-                                   active_geometry, active_point, tuple(geo.names), (time.perf_counter() - t0) * 1e3)
+                                   active_geometry, active_point, tuple(geo.names), (time.perf_counter() - t0) * 1e3,
+                                   qp_ms, fallbacks)

@@ -18,6 +18,20 @@ Measured on whatever machine runs it (single-threaded numpy is assumed; set
   ``example-robot-data``;
 * ``dense_1e5_*`` / ``dense_1e6_*``: the base filter with a cloud of 1e5 / 1e6 points, fresh
   per call, reused (a map), and reduced once to 1 cm voxel balls (see :func:`dense_cloud_costs`);
+* ``batched_base``: :class:`~recal.safety.batched_base_filter.BatchedBaseFilter` throughput
+  (filtered commands per second) at N = 1, 16, 256, 4096 robots, each with its own arm
+  configuration, command, previous command and 4096-point cloud, on 1 and 2 compiled threads,
+  against N sequential ``BaseVelocityFilter.filter`` calls (one thread) in the same run;
+  ``batch_speedup_256``: batched over sequential throughput at N = 256 on one thread;
+  ``batched_base_512_points`` and ``batch_speedup_256_512_points``: the same with 512 points
+  per robot (a subsampled cloud, as policies in training see), where per-call overhead weighs more;
+* ``batched_qp_backends``: the QPs of one batched call at N = 256 (robots whose nominal does
+  not pass), solved by each backend: ``dense`` (:func:`~recal.safety.dense_qp.dense_qp`, one
+  robot after another in a compiled loop: the batch's default), ``daqp`` (one Python call per
+  robot) and ``osqp`` (one stacked block-diagonal QP, set up per call as its sparsity changes):
+  ``ms`` per batch (median), ``max_violation`` [m] of a row or bound, ``max_command_difference``
+  against the exact dense answers, ``iterations``, ``used`` (robots whose answer passed the 1e-6
+  check);
 * ``braking_min_margin_m`` / ``mink_braking_min_margin_m``: a sphere commanded at 1 m/s toward
   a wall at dt = 20 ms; smallest distance above d_min reached (negative: crossed).
 
@@ -30,10 +44,13 @@ from __future__ import annotations
 import time
 
 import coal
+import numba as nb
 import numpy as np
 import pinocchio as pin
 
 from .base_filter import BaseFilterConfig, BaseVelocityFilter
+from .batched_base_filter import BatchedBaseFilter
+from .dense_qp import dense_qp
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
 from .geometry import KIND_NAMES, ProtectedGeometry
 from .obstacles import PointCloudObstacles, PrimitiveObstacles
@@ -482,6 +499,138 @@ def run_benchmark(
         out["mink_braking_min_margin_m"] = None
     out.update(_g1_side_by_side(iterations))
     out.update(dense_cloud_costs())
+    for points, key in ((None, ""), (512, "_512_points")):
+        table = batched_throughput(geo, q, [c.valid_points for c in clouds], points=points, seed=seed)
+        out["batched_base" + key] = table
+        out["batch_speedup_256" + key] = table["1"]["256"]["speedup"]
+    out["batched_qp_backends"] = batched_qp_backends(geo, q, [c.valid_points for c in clouds], seed=seed)
+    return out
+
+
+@nb.njit(cache=True)
+def _dense_all(weights, nominal, G, h, start, lb, ub):
+    """dense_qp over problems k with rows ``start[k]:start[k + 1]`` of G, h."""
+    k = nominal.shape[0]
+    out = np.empty((k, 3))
+    for i in range(k):
+        a, b = start[i], start[i + 1]
+        x, status = dense_qp(weights, -weights * nominal[i], G[a:b], h[a:b], lb[i], ub[i])
+        out[i] = x
+        if status != 1:
+            out[i] = np.nan
+    return out
+
+
+def batched_qp_backends(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[np.ndarray], n: int = 256,
+                        seed: int = 0, repeats: int = 5) -> dict:
+    """The QPs of one batched base-filter call solved by each backend (see the module
+    docstring, ``batched_qp_backends``)."""
+    from .batched_base_filter import _robot_rows, solve_stacked
+    from .qp import solve_qp
+
+    rng = np.random.default_rng(seed)
+    cfg = BaseFilterConfig(dt=0.02, detection_range=0.5)
+    flt = BatchedBaseFilter(geometry, cfg)
+    moving = np.array([geometry.model.joints[j].nq == 1 for j in range(1, geometry.model.njoints)])
+    weights = np.asarray(cfg.weights, float)
+    problems, nominals = [], []
+    tables, config = flt._tables(), flt._config_tuple()
+    (dt, gamma, d_min, rng_, vmax, a_step, has_accel, _w, lag, cell, cluster, cap, phi, phi_lin, v_b, w_max) = config
+    for k in range(n):
+        qk = q.copy()
+        qk[:len(moving)] += rng.uniform(-0.2, 0.2, len(moving)) * moving
+        u_nom = rng.uniform(-1.0, 1.0, 3) * [1.0, 0.5, 1.0]
+        u_prev = np.clip(u_nom + rng.normal(scale=0.02, size=3), -0.5, 0.5)
+        pts = clouds[k % len(clouds)]
+        # no previous command: the velocity box only, so every QP is feasible (the bench cloud is
+        # 10 cm clear of the robot) and each backend answers the same problems
+        rows = _robot_rows(qk, u_nom, u_prev, False, u_prev, pts, len(pts), np.ones(1, dtype=bool), False,
+                           np.ones(geometry.size, dtype=bool), *tables, dt, gamma, d_min, rng_, vmax, a_step, has_accel,
+                           lag, cell, cluster, cap, phi, phi_lin, v_b, w_max)
+        if not rows[9]:
+            problems.append((rows[0], rows[1], rows[5], rows[6]))
+            nominals.append(u_nom)
+    nominal = np.array(nominals).reshape(-1, 3)
+    G = np.ascontiguousarray(np.vstack([p[0] for p in problems])) if problems else np.zeros((0, 3))
+    h = np.concatenate([p[1] for p in problems]) if problems else np.zeros(0)
+    start = np.concatenate([[0], np.cumsum([len(p[1]) for p in problems])]).astype(np.int64)
+    lbs = np.array([p[2] for p in problems]).reshape(-1, 3)
+    ubs = np.array([p[3] for p in problems]).reshape(-1, 3)
+
+    def timed(fn):
+        walls = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            answer = fn()
+            walls.append((time.perf_counter() - t0) * 1e3)
+        return answer, float(np.median(walls))
+
+    solved, dense_ms = timed(lambda: _dense_all(weights, nominal, G, h, start, lbs, ubs))
+    exact = [u if np.isfinite(u).all() else None for u in solved]
+    daqp, daqp_ms = timed(lambda: [solve_qp(np.diag(weights), -weights * u, p[0], p[1], p[2], p[3]).x
+                                   for p, u in zip(problems, nominal)])
+    stacked, osqp_ms = timed(lambda: solve_stacked(problems, weights, nominal))
+
+    def summary(answers, ms, iterations=None) -> dict:
+        worst, diff, used = 0.0, 0.0, 0
+        for (Gk, hk, lb, ub), u, ref in zip(problems, answers, exact):
+            if u is None or ref is None:
+                continue
+            used += 1
+            worst = max(worst, float(np.max(Gk @ u - hk, initial=0.0)), float(np.max(lb - u)), float(np.max(u - ub)))
+            diff = max(diff, float(np.abs(u - ref).max()))
+        return {"ms": ms, "max_violation": worst, "max_command_difference": diff, "iterations": iterations,
+                "used": used}
+
+    return {"robots": n, "qps": len(problems), "rows": int(len(h)),
+            "dense": summary(exact, dense_ms), "daqp": summary(daqp, daqp_ms),
+            "osqp": summary(stacked.commands, osqp_ms, stacked.iterations)}
+
+
+def batched_throughput(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[np.ndarray],
+                       sizes: tuple[int, ...] = (1, 16, 256, 4096), threads: tuple[int, ...] = (1, 2),
+                       points: int | None = None, seed: int = 0, budget_s: float = 1.0) -> dict:
+    """Commands per second of the batched base filter against sequential single calls.
+
+    Robot k: the arm joints of ``q`` moved by up to 0.2 rad, a command and a previous command
+    drawn at random, cloud ``clouds[k % len(clouds)]`` (its first ``points`` rows with
+    ``points``). Each figure is the median of repeats filling about ``budget_s`` [s] (at least
+    3). Returns ``{threads: {N: {"batched_per_s", "sequential_per_s", "speedup"}}}`` (string
+    keys, for JSON); sequential is always one thread."""
+    rng = np.random.default_rng(seed)
+    cfg = BaseFilterConfig(dt=0.02, detection_range=0.5)
+    single, batched = BaseVelocityFilter(geometry, cfg), BatchedBaseFilter(geometry, cfg)
+    n_max = max(sizes)
+    qs = np.tile(q, (n_max, 1))
+    moving = np.array([geometry.model.joints[j].nq == 1 for j in range(1, geometry.model.njoints)])
+    qs[:, :len(moving)] += rng.uniform(-0.2, 0.2, (n_max, len(moving))) * moving
+    nominal = rng.uniform(-1.0, 1.0, (n_max, 3)) * [1.0, 0.5, 1.0]
+    previous = np.clip(nominal + rng.normal(scale=0.02, size=nominal.shape), -0.5, 0.5)
+    cloud = np.stack([clouds[k % len(clouds)][:points] for k in range(n_max)])
+
+    def repeat(fn) -> float:
+        walls, start = [], time.perf_counter()
+        while len(walls) < 3 or time.perf_counter() - start < budget_s:
+            t0 = time.perf_counter()
+            fn()
+            walls.append(time.perf_counter() - t0)
+        return float(np.median(walls))
+
+    batched.filter(qs[:2], nominal[:2], cloud[:2], previous_command=previous[:2], threads=max(threads))  # compile
+    out: dict = {}
+    sequential = {}
+    for n in sizes:
+        def one_by_one(n=n):
+            for k in range(n):
+                single.filter(qs[k], nominal[k], PointCloudObstacles(cloud[k]), previous[k])
+        sequential[n] = n / repeat(one_by_one)
+    for t in threads:
+        out[str(t)] = {}
+        for n in sizes:
+            rate = n / repeat(lambda: batched.filter(qs[:n], nominal[:n], cloud[:n], previous_command=previous[:n],
+                                                     threads=t))
+            out[str(t)][str(n)] = {"batched_per_s": rate, "sequential_per_s": sequential[n],
+                                   "speedup": rate / sequential[n]}
     return out
 
 

@@ -212,3 +212,28 @@ def test_batched_inputs_are_checked_by_name_and_torch_comes_back_as_torch():
     np.testing.assert_allclose(out.command.numpy(), ref.command, atol=1e-7)
     counted = flt.filter(q, np.zeros((2, 3)), cloud, counts=[0, 50])
     assert counted.n_rows[0] == 0 and np.isinf(counted.min_barrier[0])
+
+
+def test_the_stacked_osqp_path_agrees_with_the_dense_one_or_falls_back_with_a_reason():
+    """solver="osqp": the QPs of a batch as one sparse QP; each robot's answer within the row
+    tolerance of its rows, and within OSQP's tolerance of the exact (dense) answer."""
+    rng = np.random.default_rng(11)
+    model, geo = _humanoid(held_box=False)
+    qs, nominal, previous, clouds, _ = _robot_inputs(rng, model, geo, 40)
+    keep = [i for i, c in enumerate(clouds) if len(c)]
+    dense = BatchedBaseFilter(geo, BaseFilterConfig()).filter(qs, nominal, clouds, previous_command=previous)
+    stacked = BatchedBaseFilter(geo, BaseFilterConfig(), solver="osqp").filter(qs, nominal, clouds,
+                                                                               previous_command=previous)
+    assert keep and stacked.qp_ms > 0.0
+    np.testing.assert_array_equal(stacked.feasible, dense.feasible)
+    np.testing.assert_allclose(stacked.command, dense.command, atol=1e-3)
+    fell_back = {r for r, _ in stacked.qp_fallbacks}
+    assert all(reason.startswith("osqp: ") for _, reason in stacked.qp_fallbacks)
+    # an infeasible robot (penetrated, or boxed in by its acceleration limits) is named by
+    # OSQP's certificate and solved densely; the others keep OSQP's answers
+    assert {r for r in range(40) if not dense.feasible[r]} <= fell_back
+    kept = np.array([r not in fell_back and stacked.n_rows[r] > 0 for r in range(40)])
+    assert kept.sum() >= 10
+    np.testing.assert_allclose(stacked.command[kept], dense.command[kept], atol=1e-4)
+    with pytest.raises(ValueError, match="solver"):
+        BatchedBaseFilter(geo, BaseFilterConfig(), solver="daqp")
