@@ -126,6 +126,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     from recal.digit.sensors import SensorConfig
     from recal.digit.threads import use_threads
     from recal.learning import DAggerCollector, ShardWriter, StudentAdapter
+    from recal.safety.coal_state import forget_first_box_query
     from recal.teachers.blind import Blind
 
     from .methods import EvalConfig, make_adapter, make_teacher
@@ -149,6 +150,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
     blind = Blind(kin)
     try:
         for task, level, seed in jobs:
+            forget_first_box_query()  # as in a process of its own: Coal's one carried state (issue 42)
             spec = get_task(task)
             name = reach_teacher if spec.kind == "reach" else loco_teacher
             teacher = (make_teacher(spec, kin, label_margin) if name == "teacher"

@@ -22,6 +22,7 @@ from recal.digit import (CollisionAwareWBC, CommandAdapter, ControlStep, DigitKi
                          run_control_loop)
 from recal.digit.collision import WorldObstacles, protected_geometry
 from recal.digit.threads import use_threads
+from recal.safety.coal_state import forget_first_box_query
 from recal.safety.distances import compute_distances
 
 from .backends import Backend
@@ -86,7 +87,9 @@ def run_episode(task: str, level: str, seed: int, method: str, kin: DigitKinemat
     control step (a trace, a figure). ``fault``: a :class:`recal.evaluations.faults.Fault`
     injected into the episode (``recal stress``); the record then names it and counts the
     upstream commands the loop refused (``command_faults``) and the steps a filter found no
-    command meeting its rows (``infeasible_steps``)."""
+    command meeting its rows (``infeasible_steps``). The episode plays as in a process of its
+    own, whatever the process played before (``recal.safety.coal_state``)."""
+    forget_first_box_query()
     kin = kin or DigitKinematics()
     episode = make_episode(task, level, seed, kin)
     spec = episode.spec
