@@ -19,6 +19,7 @@ from recal.safety import BaseFilterConfig, BaseVelocityFilter, EndEffectorFilter
 from recal.safety.self_collision import SelfCollisionPairs
 
 from .collision import ALL_GEOMETRY, protected_geometry
+from .gait import GaitMotionBound
 from .kinematics import DigitKinematics, standing_configuration
 from .spec import ARM_JOINT_NAMES
 
@@ -30,10 +31,13 @@ SELF_CLEARANCE = 0.01
 
 
 def base_velocity_filter(kin: DigitKinematics, held: np.ndarray | None, config: BaseFilterConfig,
-                         protected: tuple[str, ...] = ALL_GEOMETRY, held_inflation: float = 0.0) -> BaseVelocityFilter:
-    """The base-velocity CBF filter on Digit's ``protected`` primitives and the held boxes."""
+                         protected: tuple[str, ...] = ALL_GEOMETRY, held_inflation: float = 0.0,
+                         gait: bool = True) -> BaseVelocityFilter:
+    """The base-velocity CBF filter on Digit's ``protected`` primitives and the held boxes;
+    with ``gait``, its legs move relative to the pelvis as the servo WBC's gait moves them
+    (:class:`~recal.digit.gait.GaitMotionBound`: the swing foot runs ahead of the base)."""
     geometry = protected_geometry(held, protected, (kin.model, kin.geometry), held_inflation)
-    return BaseVelocityFilter(geometry, config)
+    return BaseVelocityFilter(geometry, config, relative_motion=GaitMotionBound(geometry) if gait else None)
 
 
 def end_effector_filter(kin: DigitKinematics, held: np.ndarray | None, config: EndEffectorFilterConfig,

@@ -132,3 +132,72 @@ class GaitGenerator:
             out[base + 0] = self._standing[base + 0] - dy / LEG_LENGTH
             out[base + 1] = self._standing[base + 1] - dyaw
         return out
+
+
+class GaitMotionBound:
+    """How far the gait moves the legs relative to the pelvis within one control period: the
+    :class:`recal.safety.base_filter.RelativeMotion` bound of the servo WBC's legs.
+
+    From the gait's own profile (:meth:`GaitGenerator.step`), at the gait's speed
+    ``|v|`` and turn rate ``|omega|`` (the measured base velocity, which the servo changes by
+    at most ``accel dt`` and ``yaw_accel dt`` per period, added here):
+
+    * the foot's offset along the stride is ``s stride``, ``stride = v / (2 cadence)``
+      (clipped to ``max_stride``), and ``s`` runs back at ``-2 cadence`` in stance and forward
+      at ``(pi / 2) sin(pi p) 2 cadence`` in swing: relative to the pelvis the foot moves at
+      ``-v`` (planted) to ``(pi / 2) v``;
+    * the hip yaw turns it by ``s omega / (2 cadence)``: at most ``(pi / 2) |omega| r``, r the
+      horizontal distance of a leg point from its hip (standing, plus half the longest stride);
+    * the lift ``lift * activity * sin(pi p)`` rises and falls at most ``2 pi lift activity
+      cadence``.
+
+    ``D_h = (pi / 2) (|v| + |omega| r) dt`` and ``D_v = 2 pi lift activity cadence dt`` bound
+    the foot centre. The box's corners also pitch and the joint servo lags and overshoots: over
+    the test walks (forward, backward, sideways, turning, 0.3 to 1.2 m/s) the simulated leg
+    points moved at most 1.08 D_h and 0.93 D_v in one period (a backward walk's foot), so the
+    bound is taken ``margin`` = 1.25 times (tests/digit/test_gait.py checks it).
+
+    Args:
+        geometry: the protected primitives (a leg primitive is one below a ``*_hip_roll``
+            joint of its model).
+        gait: the gait's configuration.
+        accel, yaw_accel: the servo's acceleration limits [m/s^2], [rad/s^2].
+        margin: factor on the profile's bound (see above).
+    """
+
+    def __init__(self, geometry, gait: GaitConfig = GaitConfig(), accel: float = 1.5, yaw_accel: float = 3.0,
+                 margin: float = 1.25):
+        model = geometry.model
+        hips = [j for j in range(1, model.njoints) if model.names[j].endswith("hip_roll")]
+        leg_of = {}
+        for j in range(1, model.njoints):
+            a = j
+            while a > 0 and a not in hips:
+                a = model.parents[a]
+            if a in hips:
+                leg_of[j] = a
+        self.legs = np.array([int(j) in leg_of for j in geometry.parent_joints])
+        # each leg point's horizontal distance from its hip yaw axis at the standing pose
+        kin = DigitKinematics()
+        q = kin.to_pinocchio(standing_configuration())
+        data = model.createData()
+        pin.forwardKinematics(model, data, q)
+        V = geometry.poses_at(q, data)[2]
+        self.turn_radius = np.zeros(geometry.size)
+        for g in np.flatnonzero(self.legs):
+            hip_yaw = next(j for j in range(1, model.njoints) if model.parents[j] == leg_of[int(geometry.parent_joints[g])])
+            axis = data.oMi[hip_yaw].translation
+            pts = V[g][geometry.vertex_mask[g]]
+            self.turn_radius[g] = np.hypot(pts[:, 0] - axis[0], pts[:, 1] - axis[1]).max() + np.sqrt(2) * gait.max_stride / 2
+        self.gait, self.accel, self.yaw_accel, self.margin = gait, float(accel), float(yaw_accel), float(margin)
+
+    def displacement(self, current_velocity: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(D_h, D_v) [m] per primitive over the next ``dt`` [s] (class docstring)."""
+        c = self.gait
+        speed = float(np.hypot(current_velocity[0], current_velocity[1])) + self.accel * dt
+        omega = abs(float(current_velocity[2])) + self.yaw_accel * dt
+        cadence = c.base_cadence + c.cadence_gain * min(speed, 1.0)
+        activity = min(1.0, max(speed, 0.3 * omega) / c.lift_full_speed)
+        D_h = np.where(self.legs, self.margin * 0.5 * np.pi * (speed + omega * self.turn_radius) * dt, 0.0)
+        D_v = np.where(self.legs, self.margin * 2.0 * np.pi * c.lift * activity * cadence * dt, 0.0)
+        return D_h, D_v

@@ -69,17 +69,24 @@ def discrete_gamma(alpha: float, dt: float) -> float:
     return float(1.0 - np.exp(-alpha * dt))
 
 
-def lag_margin(approach_speed: np.ndarray, tau: float) -> np.ndarray:
-    """Extra clearance [m] for a controller that tracks velocity with a first-order lag tau [s].
+def lag_margin(approach_speed: np.ndarray, tau: float, accel: float | None = None) -> np.ndarray:
+    """Extra clearance [m] for a controller that tracks velocity with a first-order lag tau [s],
+    and with ``accel``, at most that deceleration [m/s^2].
 
     If the executed velocity v_e lags the command, ``dv_e/dt = (v_c - v_e) / tau``, then after
     the command drops to a safe value v_c the part still travels ``tau (v_e - v_c)`` further
     than the command implies (the integral of the exponentially decaying error). Reserving
-    ``tau * max(0, approach speed)`` along each pair's normal covers the worst case v_c = 0
-    (full stop). Acceleration limits of the controller only slow the convergence further; add
-    ``v^2 / (2 a_max)`` by choosing tau >= v_max / (2 a_max) if they dominate.
+    ``tau * max(0, s)`` along each pair's normal (s the approach speed) covers the worst case
+    v_c = 0 (full stop). A controller that also limits its deceleration to a (``dv_e/dt =
+    clip((v_c - v_e) / tau, -a, a)``) brakes at a down to the knee speed ``a tau`` and
+    exponentially below it, so from s > a tau it travels ``(s^2 - (a tau)^2) / (2 a) + a tau^2``
+    (0.53 m from 1.2 m/s with tau = 0.25 s and a = 1.5 m/s^2, against tau s = 0.30 m).
     """
-    return tau * np.maximum(approach_speed, 0.0)
+    s = np.maximum(approach_speed, 0.0)
+    if accel is None:
+        return tau * s
+    knee = accel * tau
+    return np.where(s <= knee, tau * s, (s * s - knee * knee) / (2.0 * accel) + accel * tau * tau)
 
 
 class BarrierRows(NamedTuple):

@@ -23,6 +23,12 @@ barrier gradients, away from the obstacles), and among those the slowest (brake)
 The QP is assembled from row and bound sources (:mod:`recal.safety.rows`): the barrier rows
 (:class:`BaseBarrierRows`), the velocity box (:class:`VelocityBox`), the acceleration limits
 (:class:`AccelerationLimit`, the first to give way) and any ``sources`` the user adds.
+
+Parts that move relative to the base within the period (a walking gait's legs: the swing foot
+runs ahead of the pelvis) are covered by a :class:`RelativeMotion` bound: per primitive the most
+any of its points moves beyond the base's own motion, horizontally D_h and vertically D_v [m],
+given the executed base velocity. A pair with normal n then moves by at most
+``|n_xy| D_h + |n_z| D_v`` more toward the obstacle, which its rows subtract in full (as E).
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import NamedTuple
+from dataclasses import replace
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -59,6 +66,9 @@ class BaseFilterConfig:
     # Velocity tracking lag of the controller underneath [s] (first-order time constant); 0 for
     # exact kinematics. 0.15 to 0.4 s for a legged WBC (see barriers.lag_margin).
     tracking_lag: float = 0.0
+    # The controller's deceleration limit [m/s^2] (None: none): with tracking_lag, the lag
+    # margin is the stopping distance of a lag with that limit (barriers.lag_margin)
+    tracking_accel: float | None = None
     # point-cloud reduction (rigorous, see distances): one row set per (primitive, cell of this
     # side [m]) cluster; None keeps every point in the relevance band. 0.1 m cut the rows 3x on
     # the Digit benchmark (a wall 10 cm away) and the filter time by a third
@@ -78,6 +88,17 @@ class BaseStep(NamedTuple):
     pairs: PairDistances  # the pairs in range this step
     previous_command: np.ndarray | None  # last filtered (v_x, v_y, omega), None on the first step
     current_velocity: np.ndarray  # executed base velocity (3,) (the lag margin's)
+
+
+class RelativeMotion(Protocol):
+    """Primitives that move relative to the base within one control period, beyond the base's
+    own rigid motion (the legs of a walking gait)."""
+
+    def displacement(self, current_velocity: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(horizontal, vertical) [m] per primitive (G,): the most any point of it moves relative
+        to the base over the next period of ``dt`` [s] when the executed base velocity is
+        ``current_velocity`` (v_x, v_y, omega); zeros for the primitives that do not move."""
+        ...
 
 
 def _phi(t: float) -> float:
@@ -107,10 +128,14 @@ class BaseBarrierRows:
     Args:
         geometry: the protected primitives (updated by the filter at each step's q).
         config: :class:`BaseFilterConfig` (its dt, gamma, d_min, v_max, tracking_lag).
+        relative_motion: a :class:`RelativeMotion` bound of parts moving relative to the base
+            (None: the geometry moves rigidly with the base).
     """
 
-    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig) -> None:
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig,
+                 relative_motion: RelativeMotion | None = None) -> None:
         self.geometry, self.config = geometry, config
+        self.relative_motion = relative_motion
         vmax = np.asarray(config.v_max, float)
         phi, phi_lin = _se2_phi(vmax[2] * config.dt)
         # (phi, phi / theta, |v|_max, omega_max) of the remainder bound E over the velocity box
@@ -133,7 +158,7 @@ class BaseBarrierRows:
         smax = c.dt * (v_b + w_max * rxy) + E
         reach = smax + E
         if c.tracking_lag > 0.0:  # lag margins differ between points by at most this
-            reach = reach + c.tracking_lag * (v_b + w_max * rxy)
+            reach = reach + lag_margin(v_b + w_max * rxy, c.tracking_lag, c.tracking_accel)
         reach = np.where(self.geometry.vertex_mask, reach, 0.0)
         self._vertices, self._bounds = V, (E, smax, reach.max(axis=1) + 1e-6)
         return self._bounds
@@ -143,11 +168,29 @@ class BaseBarrierRows:
         c, pairs = self.config, step.pairs
         margin = 0.0
         if c.tracking_lag > 0.0 and len(pairs):
-            A = self._point_map(pairs.geometry, pairs.core_point)
-            vel = np.einsum("pij,j->pi", A, step.current_velocity) / c.dt
-            margin = lag_margin(-np.einsum("pi,pi->p", pairs.normal, vel), c.tracking_lag)
+            # the executed velocity of each core witness, v + omega z x p, against its normal
+            v, p, n = step.current_velocity, pairs.core_point, pairs.normal
+            approach = -(n[:, 0] * (v[0] - v[2] * p[:, 1]) + n[:, 1] * (v[1] + v[2] * p[:, 0]))
+            margin = lag_margin(approach, c.tracking_lag, c.tracking_accel)
         E, smax, _ = self.vertex_bounds()
+        if self.relative_motion is not None and len(pairs):
+            # each pair's extra approach: the relative motion along its normal, subtracted in full
+            D_h, D_v = self.relative_motion.displacement(step.current_velocity, c.dt)
+            n = pairs.normal
+            extra = np.hypot(n[:, 0], n[:, 1]) * D_h.take(pairs.geometry) + np.abs(n[:, 2]) * D_v.take(pairs.geometry)
+            if extra.any():
+                pairs = replace(pairs, offset=pairs.offsets + extra)
         return barrier_rows(self.geometry, pairs, self._point_map, c.gamma, c.d_min, margin, E, smax)
+
+    def relevance_band(self, current_velocity: np.ndarray | None = None) -> np.ndarray:
+        """Per primitive [m]: cloud points farther than this beyond its nearest point can never
+        bind a row (the reach of :meth:`vertex_bounds`, plus the relative motion's)."""
+        band = self.vertex_bounds()[2]
+        if self.relative_motion is None:
+            return band
+        v = np.zeros(3) if current_velocity is None else current_velocity
+        D_h, D_v = self.relative_motion.displacement(v, self.config.dt)
+        return band + np.hypot(D_h, D_v)
 
     def hold_at(self, rows: BarrierRows, u: np.ndarray) -> bool:
         """Whether the command u meets every row with the remainder bound of u itself.
@@ -211,10 +254,14 @@ class BaseVelocityFilter:
         config: :class:`BaseFilterConfig`.
         sources: extra row / bound sources (:mod:`recal.safety.rows`), read with a
             :class:`BaseStep`: their rows join the barrier rows, their bounds the velocity box.
+        relative_motion: a :class:`RelativeMotion` bound of parts that move relative to the
+            base (a gait's legs, e.g. :class:`recal.digit.gait.GaitMotionBound`); None: rigid.
     """
 
-    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None, sources=()) -> None:
+    def __init__(self, geometry: ProtectedGeometry, config: BaseFilterConfig | None = None, sources=(),
+                 relative_motion: RelativeMotion | None = None) -> None:
         self.geometry = geometry
+        self.relative_motion = relative_motion
         self.config = config or BaseFilterConfig()
         self._extra_rows, self._extra_bounds = split_sources(sources)
         cloud_kernel.warm_up()  # the kernels compile (or load) here, not in the first control step
@@ -228,22 +275,23 @@ class BaseVelocityFilter:
     def config(self, config: BaseFilterConfig) -> None:
         """A new configuration rebuilds the sources that depend on it."""
         self._config = config
-        self.barrier = BaseBarrierRows(self.geometry, config)
+        self.barrier = BaseBarrierRows(self.geometry, config, self.relative_motion)
         self.velocity_box = VelocityBox(config.v_max)
         self.acceleration = AccelerationLimit(config.a_max, config.dt)
         self._weights = np.diag(np.asarray(config.weights, float))
 
     # ------------------------------------------------------------------ pieces
-    def relevance_band(self) -> np.ndarray:
+    def relevance_band(self, current_velocity: np.ndarray | None = None) -> np.ndarray:
         """Per primitive [m]: cloud points farther than this beyond its nearest point can
         never bind a row (see barriers: the row's right side then exceeds any displacement)."""
-        return self.barrier.vertex_bounds()[2]
+        return self.barrier.relevance_band(current_velocity)
 
-    def distances(self, q: np.ndarray, obstacles) -> tuple[PairDistances, PrimitiveObstacles | None, PointCloudObstacles | None]:
+    def distances(self, q: np.ndarray, obstacles, current_velocity: np.ndarray | None = None
+                  ) -> tuple[PairDistances, PrimitiveObstacles | None, PointCloudObstacles | None]:
         prims, cloud = split_obstacles(obstacles)
         self.geometry.update(q, jacobians=False)
         c = self.config
-        band = self.relevance_band() if cloud is not None else None
+        band = self.relevance_band(current_velocity) if cloud is not None else None
         pairs = compute_distances(
             self.geometry, prims, cloud, c.detection_range, c.cluster_size, c.max_points_per_geometry,
             band=band,
@@ -280,7 +328,7 @@ class BaseVelocityFilter:
         v_cur = u_prev if current_velocity is None else checked_vector(current_velocity, "current_velocity", 3)
         if v_cur is None:
             v_cur = np.zeros(3)
-        pairs, prims, cloud = self.distances(q, obstacles)
+        pairs, prims, cloud = self.distances(q, obstacles, v_cur)
         t_dist = time.perf_counter()
         step = BaseStep(q, pairs, u_prev, v_cur)
         barrier = self.barrier.compute_qp_inequalities(step)

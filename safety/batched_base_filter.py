@@ -14,7 +14,9 @@ DAQP sits behind a Python call, so each robot's QP is solved by the exact dual a
 primal tolerance).
 
 Held objects per robot: attach every box any robot may hold to the one geometry, and give each
-robot the primitives it has (``primitive_mask``). Obstacles are point clouds (the perceiving
+robot the primitives it has (``primitive_mask``). The geometry moves rigidly with the base: a
+single filter's ``relative_motion`` (a gait's legs) has no batched counterpart yet. Obstacles are
+point clouds (the perceiving
 robot's, or points sampled on a simulator's shapes); primitive obstacles go through Coal, one
 Python call per pair, and stay with the single filter.
 """
@@ -53,7 +55,17 @@ _SAFEST_EPS, _SAFEST_RHO = 1e-4, 1e4  # as qp.safest_command: the slack first, t
 
 
 @nb.njit(cache=True)
-def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag):
+def _lag_margin(s, lag, decel):
+    """barriers.lag_margin of one approach speed (decel <= 0: no deceleration limit)."""
+    s = max(s, 0.0)
+    if decel <= 0.0:
+        return lag * s
+    knee = decel * lag
+    return lag * s if s <= knee else (s * s - knee * knee) / (2.0 * decel) + decel * lag * lag
+
+
+@nb.njit(cache=True)
+def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag, decel):
     """E, smax (G, 8) and the relevance band (G,) of BaseBarrierRows.vertex_bounds."""
     G = V.shape[0]
     E = np.empty((G, MAX_VERTICES))
@@ -68,7 +80,7 @@ def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag):
             E[i, k], smax[i, k] = e, s
             reach = s + e
             if lag > 0.0:
-                reach = reach + lag * (v_b + w_max * rxy)
+                reach = reach + _lag_margin(v_b + w_max * rxy, lag, decel)
             if not vertex_mask[i, k]:
                 reach = 0.0
             top = max(top, reach)
@@ -80,7 +92,7 @@ def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag):
 def _robot_rows(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, use_mask, primitive_mask,
                 parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t,
                 local_vertices, vertex_mask, radii, half_extents, is_box,
-                dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, cell, cluster, cap,
+                dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, decel, cell, cluster, cap,
                 phi, phi_lin, v_b, w_max):
     """One robot's QP: rows, bounds, the clipped nominal and whether it passes, and what
     :func:`_robot_finish` needs (pairs and their cloud rows)."""
@@ -90,7 +102,7 @@ def _robot_rows(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, us
     for j in range(joints_used.shape[0]):
         T[j] = T_all[joints_used[j]]
     R, t, V = place_primitives(T, slot, place_R, place_t, local_vertices)
-    E, smax, band = _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag)
+    E, smax, band = _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag, decel)
     # the cloud's valid points (PointCloudObstacles): masked-out rows dropped, bad ones counted
     valid = np.empty((count, 3))
     source = np.empty(count, dtype=np.int64)
@@ -122,11 +134,10 @@ def _robot_rows(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, us
     margin = np.zeros(1)
     if lag > 0.0 and n_pairs > 0:
         margin = np.empty(n_pairs)
-        for p in range(n_pairs):
-            a0 = dt * v_cur[0] + 0.0 * v_cur[1] + (-dt * core[p, 1]) * v_cur[2]
-            a1 = 0.0 * v_cur[0] + dt * v_cur[1] + (dt * core[p, 0]) * v_cur[2]
-            approach = -(normal[p, 0] * (a0 / dt) + normal[p, 1] * (a1 / dt) + normal[p, 2] * 0.0)
-            margin[p] = lag * max(approach, 0.0)
+        for p in range(n_pairs):  # as BaseBarrierRows: v + omega z x p against the normal
+            approach = -(normal[p, 0] * (v_cur[0] - v_cur[2] * core[p, 1])
+                         + normal[p, 1] * (v_cur[1] + v_cur[2] * core[p, 0]))
+            margin[p] = _lag_margin(approach, lag, decel)
     obstacle = np.full(n_pairs, -1, dtype=np.int64)
     offsets = tau if (cluster and n_pairs > 0) else np.zeros(1)
     Gm, hm, pair, row_points, vflat = vertex_rows(V, vertex_mask, g, obstacle, dist, normal, core, offsets, margin,
@@ -239,14 +250,14 @@ def _batch(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_ma
            active_point):
     (parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t, local_vertices,
      vertex_mask, radii, half_extents, is_box) = tables
-    (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b,
-     w_max) = config
+    (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, decel, cell, cluster, cap, phi, phi_lin,
+     v_b, w_max) = config
     for r in nb.prange(q.shape[0]):
         Gm, hm, pair, lb, ub, lb_a, ub_a, accel, u, passes, g, dist, point_row, ignored = _robot_rows(
             q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
             primitive_mask[r], parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R,
             place_t, local_vertices, vertex_mask, radii, half_extents, is_box, dt, gamma, d_min, detection_range, vmax,
-            a_step, has_accel, lag, cell, cluster, cap, phi, phi_lin, v_b, w_max)
+            a_step, has_accel, lag, decel, cell, cluster, cap, phi, phi_lin, v_b, w_max)
         feasible, slack = True, 0.0
         if not passes:
             u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
@@ -331,14 +342,14 @@ def _batch_stacked(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask
                    active_geometry, active_point):
     """:func:`_batch` with the QPs stacked for OSQP: the compiled pieces robot by robot (a
     Python loop: this path is for comparing solvers, the compiled loop is the fast one)."""
-    (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, cell, cluster, cap, phi, phi_lin, v_b,
-     w_max) = config
+    (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, decel, cell, cluster, cap, phi, phi_lin,
+     v_b, w_max) = config
     rows = []
     for r in range(q.shape[0]):
         rows.append(_robot_rows(
             q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
-            primitive_mask[r], *tables, dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, cell, cluster,
-            cap, phi, phi_lin, v_b, w_max))
+            primitive_mask[r], *tables, dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, decel, cell,
+            cluster, cap, phi, phi_lin, v_b, w_max))
     need = [r for r in range(q.shape[0]) if not rows[r][9]]
     answer = solve_stacked([(rows[r][0], rows[r][1], rows[r][5], rows[r][6]) for r in need], weights, u_nom[need]) \
         if need else None
@@ -456,6 +467,7 @@ class BatchedBaseFilter:
         a_step = np.zeros(3) if c.a_max is None else np.asarray(c.a_max, float) * c.dt
         return (float(c.dt), float(discrete_gamma(c.alpha, c.dt)), float(c.d_min), float(c.detection_range), vmax,
                 a_step, c.a_max is not None, np.asarray(c.weights, float), float(c.tracking_lag),
+                -1.0 if c.tracking_accel is None else float(c.tracking_accel),
                 float(c.cluster_size or CULL_CELL), c.cluster_size is not None, int(c.max_points_per_geometry or 0),
                 phi, phi_lin, float(np.hypot(vmax[0], vmax[1])), float(vmax[2]))
 

@@ -38,7 +38,7 @@ class LocomotionTeacherConfig:
 
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
         dt=0.02, alpha=8.0, d_min=0.06, detection_range=0.6, v_max=(1.2, 0.5, 0.8),
-        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 2.0), tracking_lag=0.25))
+        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 2.0), tracking_lag=0.25, tracking_accel=1.5))
     arms: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
         dt=0.02, alpha=5.0, d_min=0.05, detection_range=0.4))
     push_distance: float = 0.30

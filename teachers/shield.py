@@ -145,7 +145,7 @@ class ShieldConfig:
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
         dt=0.02, alpha=8.0, d_min=0.06, detection_range=0.6,
         v_max=(_WBC.max_forward, _WBC.max_lateral, _WBC.max_turn), a_max=None, weights=(1.0, 1.0, 2.0),
-        tracking_lag=_WBC.tau))
+        tracking_lag=_WBC.tau, tracking_accel=_WBC.accel))
     arms: EndEffectorFilterConfig | None = None
     memory: CloudMemoryConfig | None = field(default_factory=lambda: CloudMemoryConfig(horizon=12.0))
     wbc: ServoWBCConfig = ServoWBCConfig()

@@ -40,7 +40,8 @@ def _random_config(rng) -> BaseFilterConfig:
         cluster_size=[None, 0.1, 0.05][int(rng.integers(3))],
         max_points_per_geometry=[None, 4][int(rng.integers(2))],
         a_max=[None, (2.0, 2.0, 4.0)][int(rng.integers(2))],
-        tracking_lag=float(rng.choice([0.0, 0.2])), solver="quadprog")
+        tracking_lag=float(rng.choice([0.0, 0.2])), tracking_accel=[None, 1.5][int(rng.integers(2))],
+        solver="quadprog")
 
 
 def _robot_inputs(rng, model, geo, n):

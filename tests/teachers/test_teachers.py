@@ -114,3 +114,46 @@ def test_the_reach_teacher_with_a_label_margin_reaches_less_close_to_the_shelf(k
         assert r["cf"] == 1
         clearance[margin] = r["min_distance"]
     assert clearance[0.03] > clearance[0.0] + 0.02
+
+
+@pytest.mark.parametrize("speed", [1.0, 1.2])
+@pytest.mark.parametrize("make", [lambda kin: LocomotionTeacher(kin, frozen_arms=False),
+                                  lambda kin: PredictiveLocomotionTeacher(kin, frozen_arms=False, config=UNTIMED)],
+                         ids=["one-step", "predictive"])
+def test_teachers_keep_their_clearance_approaching_a_wall_fast(kin, make, speed):
+    """An operator walking into a wall at 1.0 and 1.2 m/s with swaying arms: no contact, and
+    the legs (the swing foot runs ahead of the pelvis) and the torso keep the base filter's
+    d_min on the simulator's own geometry at every control period (the servo brakes at
+    1.5 m/s^2 at most: the lag margin covers it)."""
+    import mujoco
+
+    from recal.evaluations.tasks import arms_at_targets
+
+    rng = np.random.default_rng(int(speed * 10))
+    for episode in range(2):
+        wall_x = 2.0 + rng.uniform(0.0, 0.3)
+        scene = Scene()
+        scene.add_wall("wall", (wall_x, -1.5), (wall_x, 1.5), height=2.0, thickness=0.2)
+        sim = DigitSimulator(scene)
+        sim.reset((0.0, rng.uniform(-0.2, 0.2), 1.0, rng.uniform(-0.1, 0.1)),
+                  arms_at_targets(kin, NOMINAL_LEFT, NOMINAL_RIGHT))
+        m, d = sim.model, sim.data
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(m.ngeom)]
+        walls = [i for i, n in enumerate(names) if n.startswith("wall")]
+        body = [names.index(n) for n in ("torso", "pelvis") + tuple(f"{s}_{p}" for s in ("left", "right")
+                                                                   for p in ("thigh", "shin", "tarsus", "foot"))]
+        teacher = make(kin)
+        d_min = teacher.config.base.d_min if hasattr(teacher, "config") else 0.06
+        obs, result = sim.observation(), sim.contacts()
+        teacher.reset(obs)
+        phase, closest, fromto = rng.uniform(0.0, 1.0), np.inf, np.zeros(6)
+        for k in range(250):
+            sway = 0.1 * np.sin(2 * np.pi * (k * 0.02 + phase))
+            command = Command((speed, 0.0), 0.0, 1.0, NOMINAL_RIGHT - [sway, 0.0, 0.0], NOMINAL_LEFT + [sway, 0.0, 0.0])
+            wbc, _ = teacher.adapt(obs, command, sim.privileged(result))
+            result = sim.step(wbc)
+            obs = sim.observation()
+            assert not result.collisions, (episode, k, result.collisions)
+            closest = min(closest, min(mujoco.mj_geomDistance(m, d, g, w, 0.5, fromto) for g in body for w in walls))
+        assert closest >= d_min - 2e-3, (episode, closest)
+        assert sim.state().base_pose[0] > wall_x - 1.2  # it did walk up to the wall

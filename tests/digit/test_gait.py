@@ -1,0 +1,67 @@
+"""The gait's motion bound covers the legs as the servo WBC moves them, and the lag margin
+with a deceleration limit covers the servo's braking."""
+
+import numpy as np
+import pytest
+
+from recal.digit import DigitKinematics, DigitSimulator, Scene
+from recal.digit.collision import protected_geometry
+from recal.digit.gait import GaitMotionBound
+from recal.digit.wbc import ServoWBC, ServoWBCConfig, WBCCommand
+from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
+from recal.evaluations.tasks import arms_at_targets
+from recal.safety import lag_margin
+
+WALKS = [(0.3, 0.0, 0.0), (1.2, 0.0, 0.0), (0.8, 0.3, 0.0), (1.0, 0.2, -0.5), (-0.5, 0.0, 0.0), (0.0, 0.5, 0.0),
+         (0.0, 0.0, 0.8)]
+
+
+@pytest.mark.parametrize("walk", WALKS, ids=[f"{v}_{vy}_{w}" for v, vy, w in WALKS])
+def test_the_gait_bound_covers_every_leg_point_in_every_control_period(walk):
+    """Each leg primitive's core vertices, in the base frame, move from one control step to
+    the next by at most the bound at the executed velocity: horizontally and vertically."""
+    kin = DigitKinematics()
+    geometry = protected_geometry()
+    bound = GaitMotionBound(geometry)
+    sim = DigitSimulator(Scene())
+    sim.reset((0.0, 0.0, 1.0, 0.0), arms_at_targets(kin, NOMINAL_LEFT, NOMINAL_RIGHT))
+    obs, result = sim.observation(), sim.contacts()
+    arms = obs.joint_pos[12:].copy()
+    legs = np.flatnonzero(bound.legs)
+    worst = np.zeros(2)
+    for _ in range(150):
+        velocity = sim.privileged(result).base_velocity_in_base()
+        geometry.update(kin.to_pinocchio(obs.joint_pos), jacobians=False)
+        before = geometry.vertices.copy()
+        result = sim.step(WBCCommand(np.array(walk[:2]), walk[2], 1.0, arms))
+        obs = sim.observation()
+        geometry.update(kin.to_pinocchio(obs.joint_pos), jacobians=False)
+        moved = geometry.vertices - before  # base-frame coordinates: the motion relative to the base
+        D_h, D_v = bound.displacement(velocity, 0.02)
+        for g in legs:
+            m = geometry.vertex_mask[g]
+            worst = np.maximum(worst, [np.hypot(moved[g, m, 0], moved[g, m, 1]).max() / D_h[g],
+                                       np.abs(moved[g, m, 2]).max() / D_v[g]])
+    assert worst.max() <= 1.0, worst
+    assert worst[0] >= 0.4 * 1.25 / bound.margin  # the legs did move: the bound is not vacuous
+    assert not bound.legs[[geometry.index(n) for n in ("torso", "pelvis", "left_hand", "right_forearm")]].any()
+
+
+@pytest.mark.parametrize("speed", [0.2, 0.6, 1.0, 1.2])
+def test_the_lag_margin_covers_the_servo_braking_to_a_stop(speed):
+    """From speed v, a stop command: the servo travels at most lag_margin(v, tau, accel)
+    beyond the commanded zero, and the first-order margin tau v alone falls short above
+    the knee speed accel tau."""
+    config = ServoWBCConfig()
+    wbc = ServoWBC(config)
+    wbc.v_ref = np.array([speed, 0.0])
+    travelled, dt = 0.0, config.control_dt
+    for _ in range(500):
+        dv = np.clip(dt / config.tau * (0.0 - wbc.v_ref), -config.accel * dt, config.accel * dt)
+        travelled += dt * wbc.v_ref[0]
+        wbc.v_ref = wbc.v_ref + dv
+    margin = float(lag_margin(np.array([speed]), config.tau, config.accel)[0])
+    assert travelled <= margin + dt * speed  # one period of discretisation
+    assert margin <= 1.1 * travelled + 1e-3
+    if speed > config.accel * config.tau:
+        assert config.tau * speed < travelled
