@@ -535,7 +535,8 @@ def batched_qp_backends(geometry: ProtectedGeometry, q: np.ndarray, clouds: list
     weights = np.asarray(cfg.weights, float)
     problems, nominals = [], []
     tables, config = flt._tables(), flt._config_tuple()
-    (dt, gamma, d_min, rng_, vmax, a_step, has_accel, _w, lag, cell, cluster, cap, phi, phi_lin, v_b, w_max) = config
+    (dt, gamma, d_min, rng_, vmax, a_step, has_accel, _w, lag, decel, cell, cluster, cap, phi, phi_lin, v_b,
+     w_max) = config
     for k in range(n):
         qk = q.copy()
         qk[:len(moving)] += rng.uniform(-0.2, 0.2, len(moving)) * moving
@@ -546,7 +547,7 @@ def batched_qp_backends(geometry: ProtectedGeometry, q: np.ndarray, clouds: list
         # 10 cm clear of the robot) and each backend answers the same problems
         rows = _robot_rows(qk, u_nom, u_prev, False, u_prev, pts, len(pts), np.ones(1, dtype=bool), False,
                            np.ones(geometry.size, dtype=bool), *tables, dt, gamma, d_min, rng_, vmax, a_step, has_accel,
-                           lag, cell, cluster, cap, phi, phi_lin, v_b, w_max)
+                           lag, decel, cell, cluster, cap, phi, phi_lin, v_b, w_max)
         if not rows[9]:
             problems.append((rows[0], rows[1], rows[5], rows[6]))
             nominals.append(u_nom)
