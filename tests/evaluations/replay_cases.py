@@ -115,10 +115,10 @@ def _replay_case(case: tuple[str, str, str]) -> tuple[str, dict]:
 def replay_all(workers: int = 2) -> dict[str, dict]:
     """Every case with the current code, each in a fresh process forked from a clean server.
 
-    A process is not yet a clean slate between episodes (issue 42: an episode's distance
-    queries change a later episode's last digits, which the dynamics can grow into
-    millimetres), so an episode replayed after others could differ from the same episode
-    alone: each case runs alone, as the reference was recorded."""
+    Each case runs alone, as the reference was recorded. Episodes no longer carry state
+    within a process (the one Coal kept is reset before each, ``recal.safety.coal_state``;
+    tests/evaluations/test_collect_isolation.py checks it bit for bit); the fresh processes
+    keep this test independent of that."""
     import multiprocessing as mp
 
     context = mp.get_context("forkserver")
