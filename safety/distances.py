@@ -297,27 +297,43 @@ def primitive_distances(
     shapes, tfs = geometry.shapes, geometry.transforms
     oshapes, otfs = obstacles.shapes, obstacles.transforms
     res = coal.DistanceResult()
-    kept, d, w = [], [], []  # per pair in range: index, distance, (robot point, obstacle point, Coal's normal)
-    for k, (g, o) in enumerate(zip(gi.tolist(), oi.tolist())):
+    d, w = [], []  # per candidate pair: distance; per pair in range: robot point, obstacle point, Coal's normal
+    for g, o in zip(gi.tolist(), oi.tolist()):
         res.clear()
         dk = coal.distance(shapes[g], tfs[g], oshapes[o], otfs[o], _REQUEST, res)
         if type(oshapes[o]) is coal.Cylinder:  # Coal's GJK / EPA answer is not exact here
             dk, p1, p2, n = certified_distance(geometry, g, oshapes[o], otfs[o], res)
             if dk <= detection_range:
-                kept.append(k)
-                d.append(dk)
-                w.append((p1, p2, -n))  # as Coal's: normal robot -> obstacle
-            continue
-        if dk <= detection_range:
-            kept.append(k)
-            d.append(dk)
-            w.append((res.getNearestPoint1(), res.getNearestPoint2(), res.normal.copy()))  # normal: a view of res
-    if not kept:
+                w += (p1, p2, -n)  # as Coal's: normal robot -> obstacle
+        elif dk <= detection_range:
+            w += (res.getNearestPoint1(), res.getNearestPoint2(), res.normal.copy())  # normal: a view of res
+        d.append(dk)
+    if not w:
         return _empty()
-    g, o = gi.take(kept).astype(np.int64, copy=False), oi.take(kept).astype(np.int64, copy=False)
-    d = np.array(d)
-    p1, p2, n, core = coal_witnesses(np.array(w), d, geometry.radii.take(g))
-    return PairDistances(g, o, np.full(len(g), -1, dtype=np.int64), d, p1, p2, n, core)
+    m = len(w) // 3
+    # the fields are filled in one compiled pass (numba boxes a returned array in ~0.3 us, 4x an np.empty)
+    out = PairDistances(np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64), np.full(m, -1, dtype=np.int64),
+                        np.empty(m), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)))
+    coal_pairs(gi, oi, np.array(d), float(detection_range), np.array(w), geometry.radii, out.geometry, out.obstacle,
+               out.distance, out.robot_point, out.obstacle_point, out.normal, out.core_point)
+    return out
+
+
+@nb.njit(cache=True)
+def coal_pairs(gi, oi, d, detection_range, w, radii, g_out, o_out, d_out, p1_out, p2_out, n_out, core_out):
+    """The fields of :class:`PairDistances` (geometry, obstacle, distance, then
+    :func:`coal_witnesses`' robot point, obstacle point, normal, core point, written to the
+    ``*_out`` arrays) of the candidate pairs ``(gi, oi)`` whose distance ``d`` is at most
+    ``detection_range``, from Coal's (nearest point 1, nearest point 2, normal) of those pairs
+    in order (3 K, 3)."""
+    kept = np.flatnonzero(d <= detection_range)
+    radii_kept = np.empty(kept.shape[0])
+    for k in range(kept.shape[0]):
+        radii_kept[k] = radii[gi[kept[k]]]
+    d_kept = d[kept]
+    p1, p2, n, core = coal_witnesses(w.reshape(-1, 3, 3), d_kept, radii_kept)
+    g_out[:], o_out[:], d_out[:] = gi[kept], oi[kept], d_kept
+    p1_out[:], p2_out[:], n_out[:], core_out[:] = p1, p2, n, core
 
 
 @nb.njit(cache=True)

@@ -37,6 +37,7 @@ Legs are not protected by this filter (by default only arm links, hands and held
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -48,7 +49,7 @@ import pinocchio as pin
 from .barriers import BarrierRows, PointMap, barrier_rows, binding_pairs, discrete_gamma, reference_barrier
 from . import cloud_kernel, row_kernel
 from .distances import CLOUD, PairDistances, certified_distance, compute_distances
-from .geometry import ProtectedGeometry, all_finite
+from .geometry import MAX_VERTICES, ProtectedGeometry, all_finite
 from .obstacles import split_obstacles
 from .qp import safest_command, solve_qp, solve_qp_lazy
 from .result import EndEffectorResult
@@ -94,6 +95,10 @@ class EndEffectorFilterConfig:
         return discrete_gamma(self.alpha, self.dt)
 
 
+_NO_STEP = np.zeros(0)  # no last step for the compiled step terms
+_ZERO = np.zeros(1)  # vertex_rows: one offset / margin 0 for every pair
+
+
 class ArmStep(NamedTuple):
     """What the end-effector filter's row and bound sources read at one step (base frame, SI).
     The bounds are asked for before the distances (they size the band of points kept), so
@@ -102,6 +107,7 @@ class ArmStep(NamedTuple):
     q: np.ndarray  # configuration of the geometry's model (nq,); the geometry is updated at it
     height: float  # current base height z [m] (the height joint's, or the virtual one)
     pairs: PairDistances | None = None  # the pairs in range this step
+    # (valid during the step: the filter rewrites these arrays at the next one)
     vertex_maps: np.ndarray | None = None  # A(v) of every core vertex (G, 8, 3, nx), see barriers
     max_displacement: np.ndarray | float = np.inf  # (G, 8) [m]: the most a vertex moves over any step
 
@@ -122,11 +128,19 @@ class ArmBarrierRows:
 
     def __init__(self, geometry: ProtectedGeometry, config: EndEffectorFilterConfig, point_map: PointMap) -> None:
         self.geometry, self.config, self.point_map = geometry, config, point_map
+        self._no_remainder = np.zeros((geometry.size, MAX_VERTICES))  # E = 0: the filter checks the remainder itself
+        self._gamma = float(config.gamma)  # the config is frozen
 
     def compute_qp_inequalities(self, step: ArmStep) -> BarrierRows:
-        c, A = self.config, step.vertex_maps
-        return barrier_rows(self.geometry, step.pairs, None if A is not None else self.point_map, c.gamma, c.d_min, 0.0,
-                            None, step.max_displacement, vertex_maps=A)
+        c, A, pairs, geo = self.config, step.vertex_maps, step.pairs, self.geometry
+        if A is None or not len(pairs):
+            return barrier_rows(geo, pairs, None if A is not None else self.point_map, c.gamma, c.d_min, 0.0, None,
+                                step.max_displacement, vertex_maps=A)
+        # barrier_rows' compiled pass, called directly: its argument checks cost more than the rows here
+        return BarrierRows(*row_kernel.vertex_rows(
+            geo.vertices, geo.vertex_mask, pairs.geometry, pairs.obstacle, pairs.distance, pairs.normal,
+            pairs.core_point, _ZERO if pairs.offset is None else pairs.offset, _ZERO, float(c.d_min), self._gamma,
+            self._no_remainder, step.max_displacement, A, 0.0))
 
 
 class JointVelocityLimits:
@@ -184,6 +198,9 @@ class FilterConstants:
     barrier: ArmBarrierRows
     hessian: np.ndarray  # (nx, nx) the cost's constant part: damping, posture and height weights
     hands: HandConstants
+    # the step terms' arrays (lb, ub, umax, A, smax, band, H, g, e_rows: see _step_terms), rewritten
+    # every step: no result field points into them
+    scratch: tuple
     self_rows: SelfCollisionRows | None = None  # the self-collision barriers, if the filter has them
 
 
@@ -354,6 +371,9 @@ class EndEffectorFilter:
             position_limits=JointPositionLimits(self.arm_q, q_lo, q_hi, self.use_height),
             barrier=ArmBarrierRows(g, c, self.point_map()),
             hessian=H0, hands=self._hand_constants(),
+            scratch=(np.empty(self.nx), np.empty(self.nx), np.empty(self.nx), np.empty((g.size, MAX_VERTICES, 3, self.nx)),
+                     np.empty((g.size, MAX_VERTICES)), np.empty(g.size), np.empty((self.nx, self.nx)), np.empty(self.nx),
+                     np.empty(g.size)),
             self_rows=None if self.self_collision is None else SelfCollisionRows(
                 g, self.self_collision, protected & (moves.any(axis=1) | g.held), c.gamma, c.detection_range,
                 self.point_map()),
@@ -373,6 +393,39 @@ class EndEffectorFilter:
         return HandConstants(tuple(per_hand), compiled)
 
     # ------------------------------------------------------------------ maths
+    def _step_terms(self, k: FilterConstants, step: ArmStep, targets, z_nom, with_maps: bool, grow: bool):
+        """(lb, ub, umax) of the step box (:meth:`_bounds`); the vertex maps A, their motion
+        bounds smax and the band ``max smax + 1e-6`` per primitive with ``with_maps`` (else
+        None, inf, None); the cost (H, g) (:meth:`_cost`); with ``grow``, the remainder bound
+        of the grown last step capped by umax per primitive (else None). One compiled pass
+        (:func:`row_kernel.arm_step_terms`) where the vertex maps and hands are compiled."""
+        c, geo = self.config, self.geometry
+        if k.column_support is None or k.hands.compiled is None or geo.joint_poses is None:
+            lb, ub, umax = self._bounds(k, step)
+            A, smax, band = None, np.inf, None
+            if with_maps:
+                A, smax = self._vertex_maps(k, umax, self._remainder(umax))
+                band = smax.max(axis=1) + 1e-6
+            H, g = self._cost(k, step.q, step.height, targets, z_nom)
+            e_rows = self._remainder(self._last_step, c.remainder_growth, 1e-3, umax) if grow else None
+            return lb, ub, umax, A, smax, band, H, g, e_rows
+        v = k.velocity_limits.compute_qp_bounds(step)
+        lo, hi = intersected_bounds(v.lower, v.upper, self._extra_bounds, step)
+        p = k.position_limits
+        joints, local, support = k.hands.compiled
+        out = k.scratch
+        row_kernel.arm_step_terms(
+            out, lo, hi, p.lower, p.upper, step.q, self.arm_q, float(step.height), self.use_height, k.moves, k.lever,
+            k.no_cap, with_maps, geo.vertices, k.protected_index, k.column_support, geo.world_jacobian(),
+            self._columns, self.use_height and self.height_v is None, geo.joint_poses, joints, local, support,
+            targets, float(c.hand_weight), k.hessian, self.posture, float(c.posture_weight),
+            float(c.height_weight * (step.height - z_nom) if self.use_height else 0.0),
+            self._last_step if grow else _NO_STEP, float(c.remainder_growth) if grow else 0.0, 1e-3)
+        lb, ub, umax, A, smax, band, H, g, e_rows = out
+        if not with_maps:
+            A, smax, band = None, np.inf, None
+        return lb, ub, umax, A, smax, band, H, g, e_rows if grow else None
+
     def point_map(self):
         """A(p) = [J_p[:, arm], height column] for the current geometry state."""
         geo = self.geometry
@@ -514,7 +567,7 @@ class EndEffectorFilter:
         if not all_finite(targets):
             raise ValueError("hand_targets: contains NaN or infinite values")
         z = float(q[self.height_q]) if self.height_q is not None else float(current_height)
-        if not np.isfinite(z):  # only current_height can be: q was checked above
+        if not math.isfinite(z):  # only current_height can be: q was checked above
             raise ValueError(f"current_height: must be finite, got {current_height}")
         if height is not None and not np.isfinite(height):
             raise ValueError("height: must be finite")
@@ -523,23 +576,15 @@ class EndEffectorFilter:
         k = self.constants()
 
         geo = self.geometry
-        geo.update(q, jacobians=True)
-        step = ArmStep(q, z)
-        lb, ub, umax = self._bounds(k, step)
+        geo.update_checked(q, jacobians=True)
         idx = k.protected_index
         has_cloud = cloud is not None and len(cloud) > 0
         have_obstacles = (prims is not None and len(prims) > 0) or has_cloud
-        e_max = self._remainder(umax)
-        if have_obstacles or k.self_rows is not None:
-            A, smax = self._vertex_maps(k, umax, e_max)
-            band = smax.max(axis=1) + 1e-6
-        else:
-            A, smax, band = None, np.inf, None
-        H, g = self._cost(k, q, z, targets, z_nom)
-        e_rows = None  # per primitive, the remainder bound the rows are tightened by
-        if (have_obstacles and c.remainder_growth is not None and self._remainder_bound_valid
-                and self._last_step is not None and self._last_step.shape == umax.shape):
-            e_rows = self._remainder(self._last_step, c.remainder_growth, 1e-3, umax)
+        # the rows are tightened by the remainder bound of the grown last step (e_rows, per primitive)
+        grow = (have_obstacles and c.remainder_growth is not None and self._remainder_bound_valid
+                and self._last_step is not None and self._last_step.shape == (self.nx,))
+        lb, ub, umax, A, smax, band, H, g, e_rows = self._step_terms(
+            k, ArmStep(q, z), targets, z_nom, have_obstacles or k.self_rows is not None, grow)
         thin = band
         if (band is not None and c.lazy_band is not None and has_cloud
                 and self._remainder_bound_valid and self._last_moved is not None
@@ -574,7 +619,7 @@ class EndEffectorFilter:
             command=x,
             feasible=bool(feasible),
             name_active_pairs=partial(binding_pairs, tuple(geo.names), pairs, solved, x.copy(), prims, cloud, slack),
-            min_barrier=min(float(pairs.distance.min() - c.d_min) if len(pairs) else float("inf"),
+            min_barrier=min(min(pairs.distance.tolist()) - c.d_min if len(pairs) else float("inf"),
                             k.self_rows.min_barrier() if self_rows is not None else float("inf")),
             slack=float(slack),
             n_ignored_points=pairs.n_ignored_points,
@@ -621,14 +666,14 @@ class EndEffectorFilter:
         qp_ms = sol.solve_ms
         feasible, slack = sol.success, 0.0
         # the rows the returned x was solved against (the safest command uses the untightened ones)
-        solved = rows._replace(h=h) if sol.success and h is not rows.h else rows
+        solved = BarrierRows(rows.G, h, rows.pair, rows.point, rows.vertex) if sol.success and h is not rows.h else rows
         if sol.success:
-            x = sol.x
+            x = sol.x  # finite (solve_qp checks)
         else:
             x, slack, ms = safest_command(qp_rows, np.eye(self.nx), lb, ub, c.solver)
             qp_ms += ms
-        if not all_finite(x):
-            x = np.where(np.isfinite(x), x, 0.0)
+            if not all_finite(x):
+                x = np.where(np.isfinite(x), x, 0.0)
         return pairs, rows, qp_rows, solved, x, feasible, slack, qp_ms, t_dist
 
     def _self_safe_step(self, q, x, pairs, prims, rows, self_rows: SelfCollisionRows) -> np.ndarray:
@@ -674,9 +719,9 @@ class EndEffectorFilter:
             return False
         if rows.inactive:
             return True  # every row was dropped with E_max included
-        c = np.ascontiguousarray
-        return bool(row_kernel.rows_hold_with_slack(c(rows.G), c(rows.h), c(x), c(rows.pair), c(pairs.geometry),
-                                                    self._remainder(x)))
+        k, c = self._constants, np.ascontiguousarray
+        return row_kernel.rows_hold_with_remainder(c(rows.G), c(rows.h), c(x), c(rows.pair), c(pairs.geometry), k.moves,
+                                                   k.lever)
 
     def _lower_bounds_at(self, q_next, dz_virtual, pairs: PairDistances, prims) -> np.ndarray:
         """Lower bound on the exact h_next + d_min of every pair (supporting planes at the exact

@@ -36,7 +36,7 @@ import numba as nb
 import numpy as np
 import pinocchio as pin
 
-from .chain_kernel import JointChain
+from .chain_kernel import JointChain, joint_poses
 
 SPHERE, CAPSULE, BOX = 0, 1, 2
 KIND_NAMES = ("sphere", "capsule", "box")
@@ -282,15 +282,21 @@ class ProtectedGeometry:
             raise ValueError(f"q: expected shape ({self.model.nq},), got {q.shape}")
         if not all_finite(q):
             raise ValueError("q: contains NaN or infinite values")
+        self.update_checked(q, jacobians, z_offset)
+
+    def update_checked(self, q: np.ndarray, jacobians: bool = True, z_offset: float = 0.0) -> None:
+        """:meth:`update` for a ``q`` the caller has checked already: C-contiguous float64 (nq,),
+        finite (a filter validates its inputs once per step)."""
         self._q = q.copy()
         model, data = self.model, self.data
         if jacobians and model.nv > 0:
-            pin.computeJointJacobians(model, data, q)
+            J = pin.computeJointJacobians(model, data, q)  # data.J (reading it back costs another conversion)
+            self._J_world = _velocity_jacobian(J, model.nv, self._jcols)
         else:
             pin.forwardKinematics(model, data, q)
+            self._J_world = None
         self._has_jacobians = bool(jacobians)
         self._joint_jacobians = None
-        self._J_world = _velocity_jacobian(data.J, model.nv, self._jcols) if (jacobians and model.nv > 0) else None
         R, t, V = self._poses(q, data, z_offset)
         self.rotations, self.positions, self.vertices = R, t, V
         self._transforms_stale = True  # set on first use: clouds alone never need them
@@ -317,9 +323,19 @@ class ProtectedGeometry:
         return place_primitives(T, self.geometry_joint_slot, self._place_R, self._place_t, self.local_vertices)
 
     def _poses(self, q, data, z_offset: float):
-        # every joint's pose, kept for frame points (unlifted)
-        self.joint_poses = self.chain.poses(q) if self.chain is not None else None
-        T = self._joint_transforms(q, data, self.joints_used, z_offset, data_at_q=True, poses=self.joint_poses)
+        chain = self.chain
+        if chain is not None:  # one compiled pass: every joint's pose (kept for frame points, unlifted) to the vertices
+            g, nj = self.size, len(self.joints_used)
+            # written by the kernel: numba boxes a returned array in ~0.3 us, 4x an np.empty
+            out = (np.empty((len(chain.parent), 4, 4)), np.empty((nj, 3)), np.empty((g, 3, 3)), np.empty((g, 3)),
+                   np.empty((g, MAX_VERTICES, 3)))
+            chain_placed_primitives(q, chain.parent, chain.placement, chain.kind, chain.axis, chain.q_index,
+                                    chain.scaling, chain.offset, self.joints_used, float(z_offset),
+                                    self.geometry_joint_slot, self._place_R, self._place_t, self.local_vertices, out)
+            self.joint_poses, self.joint_origins, R, t, V = out
+            return R, t, V
+        self.joint_poses = None
+        T = self._joint_transforms(q, data, self.joints_used, z_offset, data_at_q=True)
         self.joint_origins = np.ascontiguousarray(T[:, :3, 3])
         return self._placed(T)
 
@@ -541,3 +557,23 @@ def place_primitives(T, slot, place_R, place_t, local_vertices):
                               + R[i, a, 2] * local_vertices[i, k, 2])
     return R, t, V
 
+
+@nb.njit(cache=True)
+def chain_placed_primitives(q, parent, placement, kind, axis, q_index, scaling, offset, joints, z_offset, slot, place_R,
+                            place_t, local_vertices, out):
+    """:meth:`ProtectedGeometry.update`'s poses in one pass, written to ``out``: every joint's
+    pose (:func:`recal.safety.chain_kernel.joint_poses`, unlifted), the origins of ``joints``
+    lifted by ``z_offset`` (J, 3), and the primitives placed in them (rotations, positions,
+    core vertices: :func:`place_primitives`)."""
+    T_all = joint_poses(q, parent, placement, kind, axis, q_index, scaling, offset)
+    T = np.empty((joints.shape[0], 4, 4))
+    for k in range(joints.shape[0]):
+        T[k] = T_all[joints[k]]
+        if z_offset:
+            T[k, 2, 3] += z_offset
+    origins = np.empty((joints.shape[0], 3))
+    for k in range(joints.shape[0]):
+        for a in range(3):
+            origins[k, a] = T[k, a, 3]
+    R, t, V = place_primitives(T, slot, place_R, place_t, local_vertices)
+    out[0][:], out[1][:], out[2][:], out[3][:], out[4][:] = T_all, origins, R, t, V

@@ -50,11 +50,11 @@ def solve_qp(
     ub = np.full(n, _INF) if ub is None else np.asarray(ub, float)
     t0 = time.perf_counter()
     if solver == "daqp":
-        bupper, blower, ordered = _daqp_bounds(np.ascontiguousarray(lb), np.ascontiguousarray(ub),
-                                               np.ascontiguousarray(b, dtype=float))
-        if not ordered:
-            return QPSolution(None, False, "infeasible bounds", 0.0)
         m = len(b)
+        bupper, blower = np.empty(n + m), np.empty(n + m)  # filled by the kernel (cheaper than returned)
+        if not _daqp_bounds(np.ascontiguousarray(lb), np.ascontiguousarray(ub), np.ascontiguousarray(b, dtype=float),
+                            bupper, blower):
+            return QPSolution(None, False, "infeasible bounds", 0.0)
         try:
             x, _, exitflag, _ = daqp.solve(
                 np.ascontiguousarray(H, float),
@@ -70,7 +70,8 @@ def solve_qp(
         x = np.asarray(x, float)
         if ok and not all_finite(x):
             ok = False
-        return QPSolution(x if ok else None, ok, _DAQP_STATUS.get(exitflag, f"exitflag {exitflag}"), _ms(t0))
+        status = _DAQP_STATUS[exitflag] if exitflag in _DAQP_STATUS else f"exitflag {exitflag}"
+        return QPSolution(x if ok else None, ok, status, _ms(t0))
     if (lb > ub).any():
         return QPSolution(None, False, "infeasible bounds", 0.0)
     import qpsolvers
@@ -155,11 +156,10 @@ def _violated_by_clipped_minimiser(H, g, A, b, lo, hi):
 
 
 @nb.njit(cache=True)
-def _daqp_bounds(lb, ub, b):
-    """DAQP's upper (ub, then b) and lower (lb, then none: -1e30) bounds, and whether
-    lb <= ub everywhere."""
+def _daqp_bounds(lb, ub, b, upper, lower):
+    """DAQP's upper (ub, then b) and lower (lb, then none: -1e30) bounds, written to ``upper``
+    and ``lower``; whether lb <= ub everywhere."""
     n, m = lb.shape[0], b.shape[0]
-    upper, lower = np.empty(n + m), np.empty(n + m)
     ordered = True
     for i in range(n):
         upper[i], lower[i] = ub[i], lb[i]
@@ -167,7 +167,7 @@ def _daqp_bounds(lb, ub, b):
             ordered = False
     for i in range(m):
         upper[n + i], lower[n + i] = b[i], -_INF
-    return upper, lower, ordered
+    return ordered
 
 
 def _ms(t0: float) -> float:
@@ -177,7 +177,7 @@ def _ms(t0: float) -> float:
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) the kernels above for the filters' types."""
     f1, f11 = np.zeros(1), np.eye(1)
-    _daqp_bounds(f1, f1, f1)
+    _daqp_bounds(f1, f1, f1, np.zeros(2), np.zeros(2))
     _violated_by_clipped_minimiser(f11, f1, f11, f1, f1, f1)
 
 

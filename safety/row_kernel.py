@@ -10,7 +10,10 @@ over the step box in one pass. :func:`pairs_meeting_planes` is the end-effector 
 check: every row vertex at the candidate configuration against its pair's supporting plane;
 :func:`vertex_motion` the largest linear motion of each primitive's vertices over a step;
 :func:`frame_point_maps` the hand positions and their maps; :func:`rows_hold_with_slack` the
-test that a linear step is exact.
+test that a linear step is exact (:func:`rows_hold_with_remainder` with the step's own
+remainder bound); :func:`arm_step_terms` the end-effector filter's step box, vertex maps, cost
+and remainder bounds in one call (a call from Python costs more than these kernels' arithmetic,
+and every array a kernel returns costs numba ~0.3 us to box: the filter passes arrays to write).
 They compile on first use and are cached on disk, like :mod:`recal.safety.cloud_kernel`;
 :func:`warm_up` loads them (and :func:`recal.safety.geometry.place_primitives`) ahead of the
 control loop.
@@ -22,8 +25,8 @@ import numba as nb
 import numpy as np
 
 from .chain_kernel import frame_points
-from .geometry import MAX_VERTICES, all_finite, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
-from .distances import coal_witnesses
+from .geometry import MAX_VERTICES, all_finite, chain_placed_primitives, place_primitives  # MAX_VERTICES: core-vertex slots per primitive
+from .distances import coal_pairs, coal_witnesses
 from .obstacles import near_oriented_boxes, oriented_box_distances
 from . import qp
 
@@ -286,6 +289,65 @@ def rows_hold_with_slack(G, h, x, pair, pair_geometry, slack):
     return True
 
 
+@nb.njit(cache=True)
+def arm_step_terms(out, velocity_lower, velocity_upper, position_lower, position_upper, q, arm_q, height,
+                   use_height, moves, lever, no_cap, with_maps, vertices, primitives, support, world_jacobian, columns,
+                   virtual_height, joint_poses, hand_joints, hand_points, hand_support, targets, hand_weight, H0,
+                   posture, posture_weight, height_gradient, last_step, growth, pad):
+    """Everything the end-effector filter derives from its state before the distances, in one
+    pass of the kernels above (the same values as calling them one by one):
+
+    * the step box (lb, ub, umax) of the velocity bounds and the position bounds ``q_min - q
+      <= x <= q_max - q`` (the height, last, when ``use_height``) (:func:`step_box`);
+    * with ``with_maps``, the vertex maps A and motion bounds smax (:func:`joint_vertex_maps`,
+      with E_max = the remainder bound over the box, :func:`remainder_bounds`) and the band
+      ``max_k smax + 1e-6`` per primitive;
+    * the tracking cost (H, g) of the hands (:func:`frame_point_maps`, :func:`tracking_cost`)
+      with the posture offset ``q[arm_q] - posture``;
+    * with ``last_step`` (nx,) (else empty), the remainder bound of the grown step ``growth
+      |last_step| + pad`` capped by umax, per primitive.
+
+    ``world_jacobian`` (6, nv) is the geometry's; ``columns`` the decision columns in it. The
+    results are written to ``out`` = (lb, ub, umax (nx,), A (G, 8, 3, nx), smax (G, 8), band
+    (G,), H (nx, nx), g (nx,), e_rows (G,)), left as they were where not computed (a returned
+    array costs numba ~0.3 us to box, more than all this arithmetic).
+    """
+    n, nx = arm_q.shape[0], velocity_lower.shape[0]
+    pos = np.empty(nx)
+    for i in range(n):
+        pos[i] = q[arm_q[i]]
+    if use_height:
+        pos[n] = height
+    lb, ub, umax = step_box(velocity_lower, velocity_upper, position_lower - pos, position_upper - pos)
+    out[0][:], out[1][:], out[2][:] = lb, ub, umax
+    jacobian = np.empty((6, columns.shape[0]))
+    for r in range(6):
+        for j in range(columns.shape[0]):
+            jacobian[r, j] = world_jacobian[r, columns[j]]
+    if with_maps:
+        e_max = remainder_bounds(moves, lever, umax, 1.0, 0.0, no_cap)
+        A, smax = joint_vertex_maps(vertices, primitives, support, jacobian, nx, virtual_height, umax, e_max)
+        out[3][:], out[4][:] = A, smax
+        for gi in range(smax.shape[0]):
+            out[5][gi] = smax[gi].max() + 1e-6
+    hand_pos, J = frame_point_maps(joint_poses, hand_joints, hand_points, hand_support, jacobian, nx)
+    offset = np.empty(n)
+    for i in range(n):
+        offset[i] = q[arm_q[i]] - posture[i]
+    H, g = tracking_cost(J, hand_pos, targets, hand_weight, H0, offset, posture_weight, height_gradient)
+    out[6][:], out[7][:] = H, g
+    if last_step.shape[0]:
+        out[8][:] = remainder_bounds(moves, lever, last_step, growth, pad, umax)
+
+
+@nb.njit(cache=True)
+def rows_hold_with_remainder(G, h, x, pair, pair_geometry, moves, lever):
+    """:func:`rows_hold_with_slack` with each primitive's slack the remainder bound of the step
+    x itself (:func:`remainder_bounds` with growth 1, no pad, no cap)."""
+    cap = np.full(x.shape[0], np.inf)
+    return rows_hold_with_slack(G, h, x, pair, pair_geometry, remainder_bounds(moves, lever, x, 1.0, 0.0, cap))
+
+
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) the kernels for the argument types the
     filters pass."""
@@ -300,13 +362,18 @@ def warm_up() -> None:
     joint_vertex_maps(V, i1, np.ones((1, 1)), np.zeros((6, 1)), 2, True, np.ones(2), f1)
     barrier_levels(i1, i1, f1, 1)
     place_primitives(np.eye(4)[None], i1, np.eye(3)[None], f3, V)
+    chain_placed_primitives(f1, i1, np.eye(4)[None], i1, f3, i1, f1, f1, i1, 0.0, i1, np.eye(3)[None], f3, V,
+                            (np.eye(4)[None], f3.copy(), np.eye(3)[None], f3.copy(), V.copy()))
     pairs_meeting_planes(f3, i1, i1, f3, f3, f1)
     vertex_motion(np.zeros((1, MAX_VERTICES, 3, 2)), i1, np.zeros(2))
     frame_point_maps(np.eye(4)[None], i1, f3, np.ones((1, 1)), np.zeros((6, 1)), 2)
     rows_hold_with_slack(np.zeros((1, 2)), f1, np.zeros(2), i1, i1, f1)
+    rows_hold_with_remainder(np.zeros((1, 2)), f1, np.zeros(2), i1, i1, np.ones((1, 2)), f1)
     oriented_box_distances(f3, f3, np.eye(3)[None], f3, f1)
     near_oriented_boxes(f3, f1, np.ones(1, dtype=np.bool_), f3, np.eye(3)[None], f3, f1)
     coal_witnesses(np.zeros((1, 3, 3)), f1, f1)
+    coal_pairs(i1, i1, f1, 0.3, np.zeros((3, 3)), f1, i1.copy(), i1.copy(), f1.copy(), f3.copy(), f3.copy(), f3.copy(),
+               f3.copy())
     qp.warm_up()
     remainder_bounds(np.ones((1, 1)), f1, f1, 1.0, 0.0, f1)
     step_box(f1, f1, f1, f1)
@@ -314,3 +381,12 @@ def warm_up() -> None:
     all_finite(f3)
     tightened(f1, f1, i1, i1)
     tracking_cost(np.zeros((1, 3, 2)), f3, f3, 1.0, np.eye(2), f1, 1.0, 0.0)
+    f2 = np.zeros(2)
+    # data.J is column-major; a Jacobian with the mimic joints' columns dropped is row-major
+    for height, jac in ((True, np.asfortranarray(np.zeros((6, 2)))), (False, np.asfortranarray(np.zeros((6, 2)))),
+                        (True, np.zeros((6, 2))), (False, np.zeros((6, 2)))):
+        out = (f2, f2.copy(), f2.copy(), np.zeros((1, MAX_VERTICES, 3, 2)), per_vertex.copy(), f1.copy(), np.eye(2),
+               f2.copy(), f1.copy())
+        arm_step_terms(out, f2, f2, f2, f2, f1, i1, 0.0, height, np.ones((1, 1)), f1, f2, True, V, i1, np.ones((1, 1)), jac,
+                       i1, height, np.eye(4)[None], i1, f3, np.ones((1, 1)), f3, 1.0, np.eye(2), f1, 1.0, 0.0, f2, 1.25,
+                       1e-3)
