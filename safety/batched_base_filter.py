@@ -245,6 +245,17 @@ def _holds(Gm, hm, row_points, vflat, E, u, dt):
     return True
 
 
+@nb.njit(cache=True)
+def _store(r, u, feasible, slack, Gm, hm, pair, g, dist, point_row, ignored, d_min, out_u, out_feasible, out_slack,
+           out_barrier, out_rows, out_ignored, out_active, active_geometry, active_point):
+    """Robot r's outputs: its command finished by :func:`_robot_finish` and its counts."""
+    u, barrier, active = _robot_finish(u, slack, Gm, hm, pair, g, dist, point_row, d_min, active_geometry[r],
+                                       active_point[r])
+    out_u[r] = u
+    out_feasible[r], out_slack[r], out_barrier[r] = feasible, slack, barrier
+    out_rows[r], out_ignored[r], out_active[r] = hm.shape[0], ignored, active
+
+
 def _batch(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables, config,
            out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active, active_geometry,
            active_point):
@@ -261,11 +272,8 @@ def _batch(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_ma
         feasible, slack = True, 0.0
         if not passes:
             u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
-        u, barrier, active = _robot_finish(u, slack, Gm, hm, pair, g, dist, point_row, d_min, active_geometry[r],
-                                           active_point[r])
-        out_u[r] = u
-        out_feasible[r], out_slack[r], out_barrier[r] = feasible, slack, barrier
-        out_rows[r], out_ignored[r], out_active[r] = hm.shape[0], ignored, active
+        _store(r, u, feasible, slack, Gm, hm, pair, g, dist, point_row, ignored, d_min, out_u, out_feasible, out_slack,
+               out_barrier, out_rows, out_ignored, out_active, active_geometry, active_point)
 
 
 _batch_serial = nb.njit(cache=True)(_batch)
@@ -363,11 +371,8 @@ def _batch_stacked(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask
             if u is None:
                 fallbacks.append((r, reason))
                 u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
-        u, barrier, active = _robot_finish(u, slack, Gm, hm, pair, g, dist, point_row, d_min, active_geometry[r],
-                                           active_point[r])
-        out_u[r] = u
-        out_feasible[r], out_slack[r], out_barrier[r] = feasible, slack, barrier
-        out_rows[r], out_ignored[r], out_active[r] = hm.shape[0], ignored, active
+        _store(r, u, feasible, slack, Gm, hm, pair, g, dist, point_row, ignored, d_min, out_u, out_feasible, out_slack,
+               out_barrier, out_rows, out_ignored, out_active, active_geometry, active_point)
     return (0.0 if answer is None else answer.solve_ms), tuple(fallbacks)
 
 
