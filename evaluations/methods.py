@@ -149,21 +149,22 @@ def _blind(task, kin, config, checkpoint):
     return Blind(kin)
 
 
-def make_teacher(task: Task | str, kin: DigitKinematics, margin: float = 0.0):
-    """The task's analytic teacher (``teacher``), keeping ``margin`` [m] more clearance than its
-    default config (``recal collect --label-margin``)."""
+def make_teacher(task: Task | str, kin: DigitKinematics, margin: float = 0.0, wbc: str = "servo"):
+    """The task's analytic teacher (``teacher``) for the ``wbc`` underneath, keeping ``margin``
+    [m] more clearance than its default config (``recal collect --label-margin``)."""
     task = get_task(task) if isinstance(task, str) else task
     if task.kind == "locomotion":
         from recal.teachers.locomotion import LocomotionTeacher, LocomotionTeacherConfig
 
-        return LocomotionTeacher(kin, frozen_arms=task.frozen_arms, config=LocomotionTeacherConfig().with_margin(margin))
+        config = LocomotionTeacherConfig().for_wbc(wbc).with_margin(margin)
+        return LocomotionTeacher(kin, frozen_arms=task.frozen_arms, config=config)
     from recal.teachers.reach import AnalyticReachTeacher, ReachTeacherConfig
 
     return AnalyticReachTeacher(kin, ReachTeacherConfig().with_margin(margin))
 
 
 def _teacher(task, kin, config, checkpoint):
-    return make_teacher(task, kin)
+    return make_teacher(task, kin, wbc=config.wbc)
 
 
 def _teacher_mpc(task, kin, config, checkpoint):
@@ -173,7 +174,9 @@ def _teacher_mpc(task, kin, config, checkpoint):
         return AnalyticReachTeacher(kin)
     from recal.teachers.predictive import PredictiveLocomotionTeacher, PredictiveTeacherConfig
 
-    teacher_config = PredictiveTeacherConfig()
+    from recal.teachers.locomotion import LocomotionTeacherConfig
+
+    teacher_config = PredictiveTeacherConfig(teacher=LocomotionTeacherConfig().for_wbc(config.wbc))
     if not config.realtime:  # its work bounded by its configuration, not by the clock
         teacher_config = replace(teacher_config, planner=replace(teacher_config.planner_config(), budget_ms=None))
     return PredictiveLocomotionTeacher(kin, frozen_arms=task.frozen_arms, config=teacher_config)
@@ -215,8 +218,9 @@ def _student(task, kin, config, checkpoint):
     return _compiled_student(str(checkpoint), checkpoint.stat().st_mtime_ns, config.student_runtime)
 
 
-def shielded(inner: CommandAdapter, task: Task, kin: DigitKinematics):
-    """``inner`` behind the shield as ``recal eval`` runs it (``*+shield`` methods)."""
+def shielded(inner: CommandAdapter, task: Task, kin: DigitKinematics, wbc: str = "servo"):
+    """``inner`` behind the shield as ``recal eval`` runs it (``*+shield`` methods), for the
+    ``wbc`` underneath."""
     from recal.safety import EndEffectorFilterConfig
     from recal.teachers.shield import ShieldConfig, ShieldedAdapter
 
@@ -224,11 +228,11 @@ def shielded(inner: CommandAdapter, task: Task, kin: DigitKinematics):
     # Locomotion: base only (with the arm filter as well, hands and forearms were held against
     # bars the cloud missed as often as failures were removed).
     arms = EndEffectorFilterConfig() if task.kind == "reach" else None
-    return ShieldedAdapter(inner, ShieldConfig(arms=arms), kin=kin)
+    return ShieldedAdapter(inner, ShieldConfig(arms=arms).for_wbc(wbc), kin=kin)
 
 
 def _shielded(build):
-    return lambda task, kin, config, checkpoint: shielded(build(task, kin, config, checkpoint), task, kin)
+    return lambda task, kin, config, checkpoint: shielded(build(task, kin, config, checkpoint), task, kin, config.wbc)
 
 
 METHODS: dict[str, MethodSpec] = {m.name: m for m in (

@@ -48,8 +48,20 @@ class LocomotionTeacherConfig:
     base_push_max: float = 0.4
     base_turn_gain: float = 3.0
     base_turn_max: float = 0.6
+    # the base filter moves the legs as the servo WBC's gait does (digit.gait.GaitMotionBound)
+    leg_motion: bool = True
     held_inflation: float = 0.03
     resync: float = 0.35  # [rad]
+
+    def for_wbc(self, wbc: str) -> LocomotionTeacherConfig:
+        """The teacher for the WBC underneath: the servo stand-in's gait bound and braking
+        limit describe that WBC only. The learned legged policy swings its feet faster (its
+        legs moved 1.6 x the servo gait's bound horizontally and 2.8 x vertically in a period,
+        measured) and brakes otherwise, so under ``"legged"`` the base filter keeps the rigid
+        rows and the plain first-order lag margin it was measured with."""
+        if wbc == "legged":
+            return replace(self, base=replace(self.base, tracking_accel=None), leg_motion=False)
+        return self
 
     def with_margin(self, margin: float) -> LocomotionTeacherConfig:
         """The same teacher keeping ``margin`` [m] more clearance: every d_min, detection range
@@ -78,7 +90,7 @@ class LocomotionTeacher:
 
     def _build(self, held: np.ndarray) -> None:
         self.base_filter = base_velocity_filter(self.kin, held, self.config.base,
-                                                held_inflation=self.config.held_inflation)
+                                                held_inflation=self.config.held_inflation, gait=self.config.leg_motion)
         self.base_geometry = self.base_filter.geometry
         self.arm_filter = end_effector_filter(self.kin, held, self.config.arms, use_height=False)
         self.cache.reset(held)

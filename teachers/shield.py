@@ -154,6 +154,15 @@ class ShieldConfig:
     start_height: float = STANDING_HEIGHT  # [m]: the pelvis height estimate at reset
     held_inflation: float = 0.02  # [m]
     columns: FloorColumns | None = field(default_factory=FloorColumns)
+    # the base filter moves the legs as the servo WBC's gait does (digit.gait.GaitMotionBound)
+    leg_motion: bool = True
+
+    def for_wbc(self, wbc: str) -> "ShieldConfig":
+        """The shield for the WBC underneath (see ``LocomotionTeacherConfig.for_wbc``: under
+        ``"legged"``, rigid rows and the plain first-order lag margin)."""
+        if wbc == "legged":
+            return replace(self, base=replace(self.base, tracking_accel=None), leg_motion=False)
+        return self
 
 
 @dataclass
@@ -214,7 +223,7 @@ class ShieldedAdapter:
         base = c.base
         if c.arms is not None:  # one clearance for both filters (see ShieldConfig.arms)
             base = replace(base, d_min=min(base.d_min, c.arms.d_min))
-        self.base_filter = base_velocity_filter(self.kin, held, base, c.protected, c.held_inflation)
+        self.base_filter = base_velocity_filter(self.kin, held, base, c.protected, c.held_inflation, gait=c.leg_motion)
         self.arm_filter = None
         if c.arms is not None:
             w = c.wbc

@@ -157,3 +157,19 @@ def test_teachers_keep_their_clearance_approaching_a_wall_fast(kin, make, speed)
             closest = min(closest, min(mujoco.mj_geomDistance(m, d, g, w, 0.5, fromto) for g in body for w in walls))
         assert closest >= d_min - 2e-3, (episode, closest)
         assert sim.state().base_pose[0] > wall_x - 1.2  # it did walk up to the wall
+
+
+def test_the_servo_gait_and_braking_limit_reach_only_the_servo_wbc_teachers(kin):
+    """The gait bound and the deceleration limit describe the servo stand-in: under the legged
+    WBC (whose feet outrun that bound) the teachers keep rigid rows and the first-order lag."""
+    from recal.digit.types import HELD_OBJECT_DIM
+    from recal.evaluations.methods import make_teacher
+    from recal.teachers.shield import ShieldConfig
+
+    for wbc, moving in (("servo", True), ("legged", False)):
+        teacher = make_teacher("frozen-arm", kin, wbc=wbc)
+        teacher._build(np.zeros((3, HELD_OBJECT_DIM)))  # nothing held (the teachers build at reset)
+        assert (teacher.base_filter.relative_motion is not None) == moving
+        assert (teacher.config.base.tracking_accel is not None) == moving
+        shield = ShieldConfig().for_wbc(wbc)
+        assert shield.leg_motion == moving and (shield.base.tracking_accel is not None) == moving
