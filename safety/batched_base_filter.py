@@ -256,28 +256,51 @@ def _store(r, u, feasible, slack, Gm, hm, pair, g, dist, point_row, ignored, d_m
     out_rows[r], out_ignored[r], out_active[r] = hm.shape[0], ignored, active
 
 
-def _batch(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables, config,
-           out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active, active_geometry,
-           active_point):
-    (parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t, local_vertices,
-     vertex_mask, radii, half_extents, is_box) = tables
+@nb.njit(cache=True)
+def _filter_robot(r, q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables,
+                  config, out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                  active_geometry, active_point):
+    """Robot r of the batch, start to end: rows, QP (with its retreats), outputs."""
     (dt, gamma, d_min, detection_range, vmax, a_step, has_accel, weights, lag, decel, cell, cluster, cap, phi, phi_lin,
      v_b, w_max) = config
+    Gm, hm, pair, lb, ub, lb_a, ub_a, accel, u, passes, g, dist, point_row, ignored = _robot_rows(
+        q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
+        primitive_mask[r], *tables, dt, gamma, d_min, detection_range, vmax, a_step, has_accel, lag, decel, cell,
+        cluster, cap, phi, phi_lin, v_b, w_max)
+    feasible, slack = True, 0.0
+    if not passes:
+        u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
+    _store(r, u, feasible, slack, Gm, hm, pair, g, dist, point_row, ignored, d_min, out_u, out_feasible, out_slack,
+           out_barrier, out_rows, out_ignored, out_active, active_geometry, active_point)
+
+
+# Two functions, not one compiled twice: numba's on-disk cache is keyed by the function, so a
+# serial and a parallel compilation of the same function would load each other's machine code.
+@nb.njit(cache=True)
+def _batch_serial(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables,
+                  config, out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                  active_geometry, active_point):
+    """Every robot of the batch on this thread."""
+    for r in range(q.shape[0]):
+        _filter_robot(r, q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables,
+                      config, out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                      active_geometry, active_point)
+
+
+@nb.njit(cache=True, parallel=True)
+def _batch_parallel(q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask, tables,
+                    config, out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active,
+                    active_geometry, active_point):
+    """Every robot of the batch, spread over numba's threads (a parallel region takes arrays
+    and scalars, not tuples of them: the tables and the configuration are unpacked here)."""
+    t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10, t11, t12, t13, t14, t15 = tables
+    c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13, c14, c15, c16 = config
     for r in nb.prange(q.shape[0]):
-        Gm, hm, pair, lb, ub, lb_a, ub_a, accel, u, passes, g, dist, point_row, ignored = _robot_rows(
-            q[r], u_nom[r], u_prev[r], has_prev[r], v_cur[r], points[r], counts[r], point_mask[r], use_mask,
-            primitive_mask[r], parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R,
-            place_t, local_vertices, vertex_mask, radii, half_extents, is_box, dt, gamma, d_min, detection_range, vmax,
-            a_step, has_accel, lag, decel, cell, cluster, cap, phi, phi_lin, v_b, w_max)
-        feasible, slack = True, 0.0
-        if not passes:
-            u, feasible, slack = _robot_solve(weights, u_nom[r], Gm, hm, lb, ub, lb_a, ub_a, accel)
-        _store(r, u, feasible, slack, Gm, hm, pair, g, dist, point_row, ignored, d_min, out_u, out_feasible, out_slack,
-               out_barrier, out_rows, out_ignored, out_active, active_geometry, active_point)
-
-
-_batch_serial = nb.njit(cache=True)(_batch)
-_batch_parallel = nb.njit(cache=True, parallel=True)(_batch)
+        _filter_robot(r, q, u_nom, u_prev, has_prev, v_cur, points, counts, point_mask, use_mask, primitive_mask,
+                      (t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10, t11, t12, t13, t14, t15),
+                      (c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13, c14, c15, c16),
+                      out_u, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_active, active_geometry,
+                      active_point)
 
 
 class StackedAnswer(NamedTuple):

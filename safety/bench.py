@@ -531,7 +531,7 @@ def batched_qp_backends(geometry: ProtectedGeometry, q: np.ndarray, clouds: list
     rng = np.random.default_rng(seed)
     cfg = BaseFilterConfig(dt=0.02, detection_range=0.5)
     flt = BatchedBaseFilter(geometry, cfg)
-    moving = np.array([geometry.model.joints[j].nq == 1 for j in range(1, geometry.model.njoints)])
+    moving = _one_dof_coordinates(geometry.model)
     weights = np.asarray(cfg.weights, float)
     problems, nominals = [], []
     tables, config = flt._tables(), flt._config_tuple()
@@ -539,7 +539,7 @@ def batched_qp_backends(geometry: ProtectedGeometry, q: np.ndarray, clouds: list
      w_max) = config
     for k in range(n):
         qk = q.copy()
-        qk[:len(moving)] += rng.uniform(-0.2, 0.2, len(moving)) * moving
+        qk += rng.uniform(-0.2, 0.2, len(qk)) * moving
         u_nom = rng.uniform(-1.0, 1.0, 3) * [1.0, 0.5, 1.0]
         u_prev = np.clip(u_nom + rng.normal(scale=0.02, size=3), -0.5, 0.5)
         pts = clouds[k % len(clouds)]
@@ -588,6 +588,17 @@ def batched_qp_backends(geometry: ProtectedGeometry, q: np.ndarray, clouds: list
             "osqp": summary(stacked.commands, osqp_ms, stacked.iterations)}
 
 
+def _one_dof_coordinates(model: pin.Model) -> np.ndarray:
+    """(nq,) bool: the coordinates of the model's own 1-dof joints (not mimics), which the
+    batched benchmarks move by up to 0.2 rad (or m) per robot."""
+    out = np.zeros(model.nq, dtype=bool)
+    for j in range(1, model.njoints):
+        joint = model.joints[j]
+        if joint.nq == 1 and "Mimic" not in joint.shortname():
+            out[joint.idx_q] = True
+    return out
+
+
 def batched_throughput(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[np.ndarray],
                        sizes: tuple[int, ...] = (1, 16, 256, 4096), threads: tuple[int, ...] = (1, 2),
                        points: int | None = None, seed: int = 0, budget_s: float = 1.0) -> dict:
@@ -603,8 +614,7 @@ def batched_throughput(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[
     single, batched = BaseVelocityFilter(geometry, cfg), BatchedBaseFilter(geometry, cfg)
     n_max = max(sizes)
     qs = np.tile(q, (n_max, 1))
-    moving = np.array([geometry.model.joints[j].nq == 1 for j in range(1, geometry.model.njoints)])
-    qs[:, :len(moving)] += rng.uniform(-0.2, 0.2, (n_max, len(moving))) * moving
+    qs += rng.uniform(-0.2, 0.2, qs.shape) * _one_dof_coordinates(geometry.model)
     nominal = rng.uniform(-1.0, 1.0, (n_max, 3)) * [1.0, 0.5, 1.0]
     previous = np.clip(nominal + rng.normal(scale=0.02, size=nominal.shape), -0.5, 0.5)
     cloud = np.stack([clouds[k % len(clouds)][:points] for k in range(n_max)])

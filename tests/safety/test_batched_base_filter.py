@@ -238,3 +238,15 @@ def test_the_stacked_osqp_path_agrees_with_the_dense_one_or_falls_back_with_a_re
     np.testing.assert_allclose(stacked.command[kept], dense.command[kept], atol=1e-4)
     with pytest.raises(ValueError, match="solver"):
         BatchedBaseFilter(geo, BaseFilterConfig(), solver="daqp")
+
+
+def test_two_threads_give_every_robot_the_one_thread_result():
+    """The compiled threads only split the robots: the same outputs bit for bit."""
+    rng = np.random.default_rng(5)
+    model, geo = _humanoid(held_box=False)
+    qs, nominal, previous, clouds, _ = _robot_inputs(rng, model, geo, 24)
+    flt = BatchedBaseFilter(geo, BaseFilterConfig(tracking_lag=0.2, tracking_accel=1.5))
+    one = flt.filter(qs, nominal, clouds, previous_command=previous, threads=1)
+    two = flt.filter(qs, nominal, clouds, previous_command=previous, threads=2)
+    for field in ("command", "feasible", "slack", "min_barrier", "n_rows", "n_active", "active_geometry", "active_point"):
+        np.testing.assert_array_equal(getattr(one, field), getattr(two, field), err_msg=field)
