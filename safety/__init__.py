@@ -15,7 +15,7 @@ one-step filter as its first-step check and fallback.
 """
 
 from .barriers import BarrierRows, barrier_gradient, barrier_rows, base_velocity_map, discrete_gamma, lag_margin
-from .base_filter import BaseFilterConfig, BaseVelocityFilter
+from .base_filter import BaseFilterConfig, BaseVelocityFilter, RelativeMotion
 from .batched_base_filter import BatchedBaseFilter, BatchedFilterResult
 from .distances import CLOUD, PairDistances, compute_distances
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
@@ -50,6 +50,7 @@ __all__ = [
     "PrimitiveObstacles",
     "ProtectedGeometry",
     "QPSolution",
+    "RelativeMotion",
     "RowSource",
     "barrier_gradient",
     "barrier_history",
