@@ -34,9 +34,8 @@ given the executed base velocity. A pair with normal n then moves by at most
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
-from dataclasses import replace
 from typing import NamedTuple, Protocol
 
 import numpy as np

@@ -39,6 +39,7 @@ from .dense_qp import dense_qp
 from .distances import CULL_CELL, _CULL_SLACK
 from .geometry import BOX, MAX_VERTICES, ProtectedGeometry, place_primitives
 from .obstacles import FAR_COORDINATE
+from .qp import SAFEST_EPS, SAFEST_RHO
 from .row_kernel import vertex_rows
 
 #: active pairs kept per robot (the count says how many there were)
@@ -51,7 +52,6 @@ ROW_TOLERANCE = 1e-6
 #: violations of the batch's rows (norms about dt = 0.02) well below ROW_TOLERANCE
 OSQP_EPS = 1e-7
 _BASE_MAP = np.zeros((0, MAX_VERTICES, 3, 3))  # vertex_rows: the base velocity map
-_SAFEST_EPS, _SAFEST_RHO = 1e-4, 1e4  # as qp.safest_command: the slack first, the command breaks ties
 
 
 @nb.njit(cache=True)
@@ -169,8 +169,8 @@ def _robot_solve(weights, u_nom, Gm, hm, lb, ub, lb_a, ub_a, accel):
         return x, True, 0.0
     m = hm.shape[0]
     d4 = np.empty(4)
-    d4[:3] = _SAFEST_EPS * weights
-    d4[3] = _SAFEST_RHO
+    d4[:3] = SAFEST_EPS * weights
+    d4[3] = SAFEST_RHO
     A4 = np.empty((m, 4))
     A4[:, :3] = Gm
     A4[:, 3] = -1.0

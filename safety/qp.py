@@ -20,6 +20,8 @@ import numpy as np
 from .geometry import all_finite
 
 _INF = 1e30
+#: safest_command's weights: the slack t first (metres), the command term only breaks ties
+SAFEST_EPS, SAFEST_RHO = 1e-4, 1e4
 
 
 _DAQP_STATUS = {1: "optimal", 2: "optimal (soft)", -1: "infeasible", -2: "cycling", -3: "unbounded",
@@ -192,7 +194,7 @@ def safest_command(rows, W: np.ndarray, lb: np.ndarray, ub: np.ndarray, solver: 
     x is zero (full brake / no motion) if even this QP fails.
     """
     n = W.shape[0]
-    eps, rho = 1e-4, 1e4  # slack first: t is in metres, the command term only breaks ties
+    eps, rho = SAFEST_EPS, SAFEST_RHO
     H = np.zeros((n + 1, n + 1))
     H[:n, :n] = eps * W
     H[n, n] = rho
