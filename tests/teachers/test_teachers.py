@@ -143,7 +143,7 @@ def test_teachers_keep_their_clearance_approaching_a_wall_fast(kin, make, speed)
         body = [names.index(n) for n in ("torso", "pelvis") + tuple(f"{s}_{p}" for s in ("left", "right")
                                                                    for p in ("thigh", "shin", "tarsus", "foot"))]
         teacher = make(kin)
-        d_min = teacher.config.base.d_min if hasattr(teacher, "config") else 0.06
+        d_min = teacher.config.base.d_min
         obs, result = sim.observation(), sim.contacts()
         teacher.reset(obs)
         phase, closest, fromto = rng.uniform(0.0, 1.0), np.inf, np.zeros(6)
