@@ -155,7 +155,7 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
             name = reach_teacher if spec.kind == "reach" else loco_teacher
             teacher = (make_teacher(spec, kin, label_margin) if name == "teacher"
                        else make_adapter(name, spec, kin, config))
-            writer.teacher = type(teacher).__name__ + (f"+{label_margin:g}m" if label_margin else "")
+            writer.teacher = type(teacher).__name__ + (f"+{label_margin:g}m" if label_margin and name == "teacher" else "")
             collector = DAggerCollector(teacher, writer, student_adapter, beta=beta,
                                         blind=blind,
                                         rng=np.random.default_rng([seed, 17]),

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import multiprocessing as mp
 import os
 import subprocess
@@ -49,7 +50,10 @@ TEST_SEED = 0
 # ---------------------------------------------------------------------------- the recipe
 @dataclass(frozen=True)
 class CollectRecipe:
-    """The teacher-acted collection: ``recal collect``'s grid and recording options."""
+    """The teacher-acted collection: ``recal collect``'s grid and recording options, and who
+    labels (``loco_teacher``: "teacher", the one-step filter, or "teacher-mpc", the predictive
+    one; ``label_margin`` [m]: the analytic teachers' extra clearance). The DAgger rounds'
+    collections use the same labellers and sensors."""
 
     tasks: str = "all"
     levels: str = "all"
@@ -57,6 +61,8 @@ class CollectRecipe:
     seed: int = 2
     memory: bool = True
     chest_pitch: float | None = 30.0
+    loco_teacher: str = "teacher"
+    label_margin: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -75,7 +81,9 @@ class DistillRecipe:
 class DaggerRecipe:
     """The DAgger rounds: ``rounds`` collections with the previous student acting (probability
     ``beta[r]`` per step), each followed by a fine-tune on all the data so far; ``average_last``:
-    average the weights of that many last rounds (0 or 1: no average)."""
+    average the weights of that many last rounds (0 or 1: no average); ``unsafe_step_weight``:
+    the fine-tunes' weight on the steps where the acting student left one of the teacher's
+    barrier rows (``DistillConfig.unsafe_step_weight``; 1: none)."""
 
     rounds: int = 2
     beta: tuple[float, ...] = (0.3, 0.3)
@@ -86,6 +94,7 @@ class DaggerRecipe:
     lr: float = 5e-5
     lr_min: float = 1e-5
     average_last: int = 0
+    unsafe_step_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -129,6 +138,12 @@ class StudentRecipe:
         if len(self.dagger.beta) != self.dagger.rounds:
             raise ValueError(f"dagger.beta: one probability per round ({self.dagger.rounds}), got "
                              f"{list(self.dagger.beta)}")
+        if self.collect.loco_teacher not in ("teacher", "teacher-mpc"):
+            raise ValueError(f"collect.loco_teacher: expected 'teacher' or 'teacher-mpc', got "
+                             f"{self.collect.loco_teacher!r}")
+        w = self.dagger.unsafe_step_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 1:
+            raise ValueError(f"dagger.unsafe_step_weight: must be a finite number of at least 1, got {w!r}")
         if not all(0.0 <= b <= 1.0 for b in self.dagger.beta):
             raise ValueError(f"dagger.beta: probabilities in [0, 1], got {list(self.dagger.beta)}")
         if self.dagger.average_last > self.dagger.rounds + 1:
@@ -242,14 +257,16 @@ def plan(recipe: StudentRecipe) -> list[Stage]:
     stages = [Stage("collect-0", "collect", dict(tasks=c.tasks, levels=c.levels, episodes=c.episodes, seed=c.seed,
                                                   student=None, beta=0.0), ("data/round-0",)),
               Stage("distill-0", "distill", dict(data=["data/round-0"], init=None, iterations=d.iterations, lr=d.lr,
-                                                  lr_min=d.lr_min, export=cand(0)), (cand(0),))]
+                                                  lr_min=d.lr_min, unsafe_step_weight=1.0, export=cand(0)),
+                    (cand(0),))]
     for r in range(1, g.rounds + 1):
         stages.append(Stage(f"collect-{r}", "collect", dict(tasks=g.tasks, levels=g.levels, episodes=g.episodes,
                                                              seed=c.seed + r, student=cand(r - 1), beta=g.beta[r - 1]),
                             (f"data/round-{r}",)))
         stages.append(Stage(f"distill-{r}", "distill", dict(data=[f"data/round-{k}" for k in range(r + 1)],
                                                              init=cand(r - 1), iterations=g.iterations, lr=g.lr,
-                                                             lr_min=g.lr_min, export=cand(r)), (cand(r),)))
+                                                             lr_min=g.lr_min, unsafe_step_weight=g.unsafe_step_weight,
+                                                             export=cand(r)), (cand(r),)))
     candidates = [cand(r) for r in range(g.rounds + 1)]
     if g.average_last >= 2:
         average = f"candidates/average/{enc}.pt"
@@ -276,7 +293,7 @@ def _run_stage(stage: Stage, recipe: StudentRecipe, out: Path, config, progress:
         manifest = run_collect(a["tasks"], a["levels"], a["episodes"], a["seed"], recipe.workers,
                                out / stage.outputs[0], student=None if a["student"] is None else str(out / a["student"]),
                                beta=a["beta"], progress=progress, memory=c.memory, chest_pitch=c.chest_pitch,
-                               config=config, argv=argv)
+                               loco_teacher=c.loco_teacher, label_margin=c.label_margin, config=config, argv=argv)
         if manifest["failed"]:
             raise ValueError(f"{stage.name}: episodes failed: {', '.join(manifest['failed'])}")
         return {"episodes": len(manifest["episodes"])}
@@ -289,7 +306,7 @@ def _run_stage(stage: Stage, recipe: StudentRecipe, out: Path, config, progress:
                              threads=config.threads, checkpoint_every=d.checkpoint_every, export=str(out / a["export"]),
                              progress=progress, argv=argv,
                              train_points=d.train_points, init=None if a["init"] is None else str(out / a["init"]),
-                             device=recipe.device)
+                             unsafe_step_weight=a["unsafe_step_weight"], device=recipe.device)
         return {"iterations": record["iterations"], "final_loss": record["final_loss"], "device": record["device"],
                 "resumed_from_iteration": record["resumed_from_iteration"]}
     if stage.kind == "average":

@@ -41,6 +41,13 @@ def test_the_stages_follow_the_recipe():
     assert by["distill-2"].args["init"] == "candidates/round-1/recal.pt"
     assert by["average"].args["checkpoints"] == ["candidates/round-1/recal.pt", "candidates/round-2/recal.pt"]
     assert by["select"].args["candidates"][-1] == "candidates/average/recal.pt"
+    assert by["distill-0"].args["unsafe_step_weight"] == 1.0                    # teacher data: no student acted
+    assert by["distill-2"].args["unsafe_step_weight"] == recipe.dagger.unsafe_step_weight
+
+
+def test_the_fine_tunes_weigh_unsafe_steps_as_the_recipe_says():
+    recipe = StudentRecipe.from_dict({"dagger": {"rounds": 1, "beta": [0.3], "unsafe_step_weight": 4.0}})
+    assert plan(recipe)[3].args["unsafe_step_weight"] == 4.0
 
 
 @pytest.mark.parametrize("data, field", [
@@ -50,6 +57,8 @@ def test_the_stages_follow_the_recipe():
     ({"encoder": "resnet"}, "encoder"),
     ({"learning_rate": 1.0}, "learning_rate: not a recipe field"),
     ({"dagger": {"rounds": 1, "beta": [0.3], "average_last": 3}}, "dagger.average_last"),
+    ({"dagger": {"unsafe_step_weight": 0.5}}, "dagger.unsafe_step_weight"),
+    ({"dagger": {"unsafe_step_weight": float("nan")}}, "dagger.unsafe_step_weight"),
 ])
 def test_a_bad_recipe_is_refused_naming_its_field(data, field):
     with pytest.raises(ValueError, match=field):
@@ -64,6 +73,7 @@ def test_the_committed_recipes_are_valid():
     assert [r.encoder for r in full] == ["recal", "pointnet", "voxel"]
     strip = lambda r: {k: v for k, v in r.to_dict().items() if k != "encoder"}  # noqa: E731
     assert strip(full[0]) == strip(full[1]) == strip(full[2])  # the same pipeline, data and rounds for the three
+    assert "families" in full[0].collect.levels and "families" in full[0].dagger.levels  # the cases users meet
 
 
 def test_the_cli_refuses_a_bad_config_in_one_line(tmp_path, capsys):
