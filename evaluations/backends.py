@@ -18,7 +18,10 @@ filesystem). See docs/cluster.md.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import sys
 from dataclasses import dataclass
+from functools import partial
 from typing import Callable, Iterable, Iterator
 
 BACKENDS = ("local", "ray")
@@ -65,8 +68,31 @@ def _ray_running() -> bool:
 
 
 def _pool_map(fn, jobs, workers, initializer) -> Iterator:
-    with mp.get_context("fork").Pool(workers, initializer=initializer) as pool:
+    with mp.get_context("fork").Pool(workers, initializer=partial(_local_worker, os.getpid(), initializer)) as pool:
         yield from pool.imap_unordered(fn, jobs, chunksize=1)
+
+
+def _local_worker(parent: int, initializer: Callable | None) -> None:
+    die_with(parent)
+    if initializer is not None:
+        initializer()
+
+
+def die_with(parent: int) -> None:
+    """End this process when ``parent`` (the process that started it) ends, even by SIGKILL
+    (Linux ``PR_SET_PDEATHSIG``), so a killed run leaves no worker writing into its folder or
+    spending the machine; elsewhere a no-op. Every local worker and pipeline stage calls it."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it ended before the request took effect
+        os._exit(1)
 
 
 def connect_ray(workers: int, address: str | None):

@@ -171,10 +171,13 @@ def _collect_jobs(index: int, jobs: list, out: str, student: str | None, beta: f
 
 
 def _process_main(index, jobs, out, student, beta, q, reach_teacher, loco_teacher="teacher", memory=None,
-                  sensors=None, label_margin=0.0, barrier_rows=0, config=None) -> None:
+                  sensors=None, label_margin=0.0, barrier_rows=0, config=None, parent=None) -> None:
+    from .backends import die_with
     from .runner import ignore_interrupts
 
     ignore_interrupts()  # the parent answers Ctrl-C and terminates the workers
+    if parent is not None:
+        die_with(parent)  # and a killed parent (SIGKILL) takes them with it: no orphan writes its shards
     try:
         _collect_jobs(index, jobs, out, student, beta, q.put, reach_teacher, loco_teacher, memory, sensors,
                       label_margin, barrier_rows, config)
@@ -364,7 +367,8 @@ def run_collect(tasks: str = "all", levels: str = "all", episodes: int = 2, seed
             q = mp.get_context("fork").Queue()
             procs = [mp.get_context("fork").Process(target=_process_main,
                                                     args=(i, share, str(out), student, beta, q, reach_teacher, loco_teacher,
-                                                          memory_dict, sensors_dict, label_margin, barrier_rows, config))
+                                                          memory_dict, sensors_dict, label_margin, barrier_rows, config,
+                                                          os.getpid()))
                      for i, share in enumerate(shares)]
             for p in procs:
                 p.start()

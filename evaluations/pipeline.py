@@ -358,29 +358,15 @@ def _export(recipe: StudentRecipe, out: Path) -> dict:
     return {"selected": selection["selected"]}
 
 
-def _die_with(parent: int) -> None:
-    """End this process when ``parent`` ends, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``), so a
-    killed run leaves no stage running on its folder; elsewhere a no-op."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
-
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:  # it ended before the request took effect
-        os._exit(1)
-
-
 def _stage_main(stage: Stage, recipe: StudentRecipe, out: str, config, progress: bool, result: str,
                 parent: int) -> None:
     """A stage's process: its report, or its error on one line, to ``result`` (json)."""
     import signal
 
+    from .backends import die_with
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent answers Ctrl-C and stops this process
-    _die_with(parent)
+    die_with(parent)
     try:
         report = {"ok": True, "info": _run_stage(stage, recipe, Path(out), config, progress)}
     except (ValueError, OSError) as exc:
