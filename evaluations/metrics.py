@@ -16,8 +16,9 @@ Definitions (also in the README):
   ends (1.0 = reached the end); a filter that stalls in front of an obstacle scores low.
 - **Success** (the task done, not only no contact): locomotion - collision-free and the path
   completed (progress at least ``STALL_PROGRESS``), or, in a scene where nothing can pass
-  (``passable`` False: no collision-free track exists), stopped short without contact (a
-  *correct stop*); a stall on a passable path is a failure. Reach - collision-free and every
+  (``passable`` False: no collision-free track exists for the body at its start pose),
+  stopped short without contact (a *correct stop*) or, arms tucked in, through without
+  contact after all; a stall on a passable path is a failure. Reach - collision-free and every
   hand within the goal tolerance of its goal at the end (``final_hand_error_m``: the larger
   of the two hands' distances to their goals). The tolerance is ``REACH_GOAL_TOLERANCE``
   (5 cm), or, where the goal is tight (the analytic reach teacher, keeping its clearance,
@@ -132,10 +133,12 @@ def correct_stop(record: dict) -> bool:
 
 
 def locomotion_success(record: dict) -> bool:
-    """Collision-free and the path completed, or a correct stop in front of an impassable scene."""
+    """Collision-free and the path completed, or, in front of an impassable scene, a correct
+    stop (or the path completed without contact after all: the label judges the body at its
+    start pose, and arms that tuck in can make a gap passable)."""
     if not record["cf"]:
         return False
-    return not stalled(record) if record.get("passable", True) else correct_stop(record)
+    return not stalled(record) if record.get("passable", True) else True
 
 
 def recorded_success(record: dict) -> int | None:

@@ -10,7 +10,9 @@ locomotion tasks:
   (wider than the body's depth plus 2 d_min and, where the body is wider than deep, narrower
   than its width plus 2 d_min, so walking straight in does not pass: frozen arms 0.75 and 0.93
   m), half are not (narrower than the depth plus 2 d_min); widths are drawn at least 4 cm away
-  from the bound, so the label never hangs on rounding.
+  from the bound, so the label never hangs on rounding. The operator waits ``PATIENCE`` (10 s)
+  longer than the path takes: a turn square to the wall in front of it, a slow crossing and a
+  turn back.
 - ``bar``: a bar across the path at chest (1.05 to 1.30 m) or hip (0.70 to 0.90 m) height:
   impassable (the WBC neither ducks under a chest bar nor steps over a hip bar).
 - ``dead-end``: a corridor 1.2 m wide that ends in a wall: impassable.
@@ -43,6 +45,11 @@ FAMILIES = ("gap", "bar", "dead-end", "centreline", "oblique", "fast")
 #: the operator's speed [m/s] per family (uniform); the levels' is (0.5, 0.8)
 SPEEDS = {"fast": (1.0, 1.2)}
 DEFAULT_SPEED = (0.5, 0.8)
+#: [s] the operator waits longer than the path's own time (length / speed + 4 s) in these
+#: families: a gap passable only turned sideways needs the body turned square to the wall in
+#: front of it, centred within centimetres, walked through at a slow pace and turned back
+#: (the predictive teacher took 4 to 9 s more than the path on the validation split)
+PATIENCE = {"gap": 10.0}
 #: how far [m] a drawn gap width stays from the passable / impassable bounds
 GAP_BAND = 0.04
 

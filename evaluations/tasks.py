@@ -42,7 +42,7 @@ from .locomotion_scenes import LEVELS, generate_locomotion_scene
 from .metrics import (REACH_GOAL_TOLERANCE, SAFE_CLEARANCE, final_hand_error, locomotion_deviation, locomotion_success,
                       reach_deviation, reach_success)
 from .reach_scenes import generate_reach_scene
-from .scene_families import FAMILIES, BodyExtent, generate_family_scene
+from .scene_families import FAMILIES, PATIENCE, BodyExtent, generate_family_scene
 
 #: Half-extents of the carried box [m]; its width (y) is set by the hands.
 CARRY_BOX = (0.14, None, 0.12)
@@ -184,7 +184,7 @@ class LocomotionTask(Task):
         frozen = self.frozen_arms
         d = loco.path[1] - loco.path[0]
         start = np.array([loco.path[0, 0], loco.path[0, 1], 1.0, np.arctan2(d[1], d[0])])
-        duration = min(30.0, follower.length / follower.speed + 4.0)
+        duration = min(30.0, follower.length / follower.speed + 4.0 + PATIENCE.get(level, 0.0))
         return Episode(self.name, level, seed, loco.scene, held, start, q0, duration,
                        lambda t, pose: locomotion_command(follower, hands, pose, t, frozen),
                        lambda: follower.done, self, lambda: follower.progress / follower.length,

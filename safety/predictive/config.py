@@ -49,11 +49,30 @@ class PredictiveFilterConfig:
     route_margin: float = 0.005  # [m] above d_min for a reference pose to count as clear
     lateral_offsets: tuple[float, ...] = (0.15, 0.3, 0.5, 0.75, 1.0, 1.3, 1.6)  # [m], both sides
     heading_offsets: tuple[float, ...] = (np.pi / 2,)  # [rad] from the motion direction, both signs
+    # a passage (an opening only a turned body fits): [rad] from the motion, both signs, sideways
+    # and up to 30 degrees either way of it
+    passage_headings: tuple[float, ...] = tuple(np.deg2rad((90.0, 80.0, 100.0, 70.0, 110.0, 60.0, 120.0)))
+    # (and routes square to the box obstacles in reach, routes.RouteSearch._aligned: the motion
+    # along a box's normal where that is within aligned_range [rad] of the command's)
+    aligned_range: float = float(np.deg2rad(35.0))
     heading_lateral_offsets: tuple[float, ...] = (0.03, 0.06, 0.1, 0.15, 0.3)  # [m], with a heading
     heading_hold: float = 0.15  # [rad]: a turned route holds its progress until turned this close
+    passage_hold: float = 0.035  # [rad]: a passage, which fits within a few degrees
+    route_speed: float = 0.5  # [m/s]: a passage's reference moves no faster along its motion
     heading_cost: float = 0.35  # [m per rad] of turning, against metres of lateral offset
-    route_hysteresis: float = 0.3  # [m]
+    route_hysteresis: float = 0.3  # [m]: routes turned to the current route's side are this much cheaper
+    route_lookahead: float = 1.0  # [m]: a route must be clear this far on from the first blocked node
+    route_lookahead_step: float = 0.05  # [m]
+    passage_tolerance: float = 0.04  # [m] below d_min: a turned route chosen is kept while its poses keep this much
+    passage_memory: int = 100  # control steps a passage is remembered after the command's line cleared
+    aligned_bonus: float = 0.02  # [m] of room: a route square to a wall is preferred to one as roomy
+    route_room: float = 0.1  # [m] above d_min: a turned route is chosen by its least clearance up to this much
+    route_room_cost: float = 0.05  # [m of clearance per m of route cost]: the tie-break between roomy routes
+    centring_step: float = 0.01  # [m]: a turned route is centred in its clear stretch on this grid
+    centring_span: float = 0.1  # [m] either way of the route chosen
+    route_keep: float = 0.15  # [m]: the current route itself is this much cheaper again (no dither between neighbours)
     route_retry: int = 4  # control steps to keep a blocked route before searching again
+    side_commit: int = 50  # control steps a turned route keeps its side while nothing is clear on it
 
     @property
     def gamma(self) -> float:

@@ -174,7 +174,7 @@ class PredictiveBaseFilter:
         blocked = node_min < c.d_min + c.route_margin
         if c.route and np.hypot(u_nom[0], u_nom[1]) > 0.05 and np.any(blocked):
             self._check_time(t0, "route")
-            route, ref = routes.update(bounds, ref, tangents, blocked)
+            route, ref, tangents, v_ref = routes.update(bounds, ref, tangents, v_ref, blocked)
         else:
             routes.drop()
         turned = (routes.current is None) != (previous_route is None) or (

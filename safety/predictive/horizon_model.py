@@ -142,6 +142,43 @@ def first_clear(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.n
     least ``clearance`` [m] (scalar or (C,)) from every obstacle (None if none does). One
     vectorised cull for all candidates; each candidate tries its likeliest pairs first and
     stops at the first one that is too close."""
+    clear = _clear(geometry, bounds, poses, clearance, first=True)
+    return int(clear[0]) if len(clear) else None
+
+
+def clear_mask(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.ndarray, clearance) -> np.ndarray:
+    """(C,) whether each candidate's poses ``poses[c]`` (C, S, 3) all keep ``clearance``
+    (as :func:`first_clear`, every candidate checked)."""
+    mask = np.zeros(poses.shape[0], dtype=bool)
+    mask[_clear(geometry, bounds, poses, clearance, first=False)] = True
+    return mask
+
+
+def worst_clearance(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.ndarray, cap: float) -> np.ndarray:
+    """(C,) the least distance [m] of any primitive to any obstacle over each candidate's
+    poses ``poses[c]`` (C, S, 3), at most ``cap`` (pairs are tried nearest bound first and
+    stop once no later one can be closer)."""
+    C, S = poses.shape[:2]
+    k, g, o, lb, Rk, centres = _candidates(geometry, bounds, poses.reshape(-1, 3), cap)
+    cand = k // S
+    order = np.lexsort((lb, cand))
+    starts = np.searchsorted(cand[order], np.arange(C + 1))
+    shapes, oshapes, otfs = geometry.shapes, bounds.shapes, bounds.transforms
+    res = coal.DistanceResult()
+    worst = np.full(C, float(cap))
+    for c in range(C):
+        w = float(cap)
+        for i in order[starts[c]:starts[c + 1]].tolist():
+            if lb[i] >= w:
+                break
+            res.clear()
+            tf = coal.Transform3s(Rk[k[i]] @ geometry.rotations[g[i]], centres[k[i], g[i]])
+            w = min(w, coal.distance(shapes[g[i]], tf, oshapes[o[i]], otfs[o[i]], _REQUEST, res))
+        worst[c] = w
+    return worst
+
+
+def _clear(geometry, bounds, poses, clearance, first: bool) -> list[int]:
     C, S = poses.shape[:2]
     clearance = np.broadcast_to(np.asarray(clearance, float), (C,))
     k, g, o, lb, Rk, centres = _candidates(geometry, bounds, poses.reshape(-1, 3), float(clearance.max()))
@@ -150,6 +187,7 @@ def first_clear(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.n
     starts = np.searchsorted(cand[order], np.arange(C + 1))
     shapes, oshapes, otfs = geometry.shapes, bounds.shapes, bounds.transforms
     res = coal.DistanceResult()
+    out = []
     for c in range(C):
         clear, limit = True, float(clearance[c])
         for i in order[starts[c]:starts[c + 1]].tolist():
@@ -161,9 +199,10 @@ def first_clear(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.n
                 clear = False
                 break
         if clear:
-            return c
-    return None
-
+            out.append(c)
+            if first:
+                break
+    return out
 
 
 class HorizonModel:

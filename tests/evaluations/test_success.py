@@ -30,6 +30,8 @@ def test_locomotion_success_counts_stalls_against_and_correct_stops_for():
     assert locomotion_success(done) and not locomotion_success(stall)
     assert locomotion_success(stop) and correct_stop(stop) and not correct_stop(stall)
     assert not locomotion_success(through) and not locomotion_success({"cf": 0, "progress": 1.0})
+    tucked = {"cf": 1, "progress": 1.0, "passable": False}  # judged at the start pose; arms tucked in, it passed
+    assert locomotion_success(tucked) and not correct_stop(tucked)
 
 
 class FrozenArms:

@@ -40,12 +40,15 @@ def _extent(kin):
     return float(np.max(V[:, 1] + r) - np.min(V[:, 1] - r)), float(np.max(V[:, 0] + r) - np.min(V[:, 0] - r))
 
 
-def _doorway(gap: float) -> Scene:
+def _doorway(gap: float, tilt: float = 0.0) -> Scene:
     """A 2 m high wall across the path at DOOR_X, 12 cm thick, 2 m to each side of an opening
-    of ``gap`` [m]: far too long to walk around within the horizon."""
+    of ``gap`` [m]: far too long to walk around within the horizon; ``tilt`` [rad]: the wall
+    turned about the opening's centre (its normal that far from the path)."""
     scene = Scene()
+    along = np.array([-np.sin(tilt), np.cos(tilt)])
     for side, name in ((1.0, "left"), (-1.0, "right")):
-        scene.add_box(f"jamb_{name}", (0.06, 1.0, 1.0), (DOOR_X, side * (gap / 2 + 1.0), 1.0))
+        x, y = np.array([DOOR_X, 0.0]) + side * (gap / 2 + 1.0) * along
+        scene.add_box(f"jamb_{name}", (0.06, 1.0, 1.0), (x, y, 1.0), yaw=tilt)
     return scene
 
 
@@ -93,6 +96,23 @@ def test_predictive_teacher_turns_through_a_doorway_narrower_than_the_shoulders(
     assert turned > 1.2  # sideways in the opening
 
 
+@pytest.mark.parametrize("tilt_deg", [15.0, -15.0])
+def test_predictive_teacher_crosses_a_tilted_doorway_square_to_its_wall(kin, tilt_deg):
+    """A wall 15 degrees off square to the path with an opening that fits the body turned
+    square to the wall, not turned square to the motion: the route turns the body and its
+    motion to the wall's frame."""
+    width, depth = _extent(kin)
+    d_min = LocomotionTeacher(kin).config.base.d_min
+    tilt = np.deg2rad(tilt_deg)
+    gap = depth + 2 * d_min + 0.05
+    assert gap < depth * np.cos(tilt) + width * abs(np.sin(tilt)) + 2 * d_min  # turned square to the motion: no room
+    pose, collided, turned = _walk(_doorway(gap, tilt), PredictiveLocomotionTeacher(kin, frozen_arms=True, config=UNTIMED),
+                                   steps=1500)
+    assert not collided
+    assert np.linalg.norm(pose[:2] - GOAL) < 0.15  # through, to the goal
+    assert turned > 1.2
+
+
 def test_predictive_teacher_goes_around_a_wide_wall(kin):
     width, _ = _extent(kin)
     scene = _wall(2.0 * width)
@@ -138,3 +158,19 @@ def test_teacher_mpc_labels_distillation_data(tmp_path):
                            loco_teacher="teacher-mpc")
     assert manifest["failed"] == [] and manifest["counts"]["episodes"] == 1
     assert manifest["episodes"][0]["teacher"] == "PredictiveLocomotionTeacher"
+
+
+#: validation-split gap scenes (recal eval --levels gap --seed 1): frozen arms, two openings the
+#: body fits turned sideways (walls 11 and 9 degrees off square) and one it does not
+GAPS = [("frozen-arm", 10001, True), ("frozen-arm", 10020, True), ("frozen-arm", 10000, False)]
+
+
+@pytest.mark.parametrize("task, seed, passable", GAPS)
+def test_predictive_teacher_passes_the_gaps_a_sideways_body_fits_and_stops_at_the_others(task, seed, passable):
+    from recal.evaluations.runner import run_episode
+
+    record = run_episode(task, "gap", seed, "teacher-mpc")
+    assert record["passable"] is passable
+    assert record["cf"] == 1
+    assert record["success"] == 1  # through (progress >= 0.95), or a correct stop in front
+    assert (record["progress"] >= 0.95) is passable
