@@ -49,7 +49,12 @@ class PredictiveFilterConfig:
     route_margin: float = 0.005  # [m] above d_min for a reference pose to count as clear
     lateral_offsets: tuple[float, ...] = (0.15, 0.3, 0.5, 0.75, 1.0, 1.3, 1.6)  # [m], both sides
     heading_offsets: tuple[float, ...] = (np.pi / 2,)  # [rad] from the motion direction, both signs
-    # a passage (an opening only a turned body fits): [rad] from the motion, both signs, sideways
+    # passages (routes.RouteSearch._passage): where no lateral way stays clear, a route through an
+    # opening only a turned body fits. Off by default: on the test split they pass 26 of 30
+    # passable gaps against 20, and cost Hard clutter 2 and 4 of 20 frozen-arm and carrying
+    # episodes (stalls, no contact) where they slow the body for clutter that is no doorway
+    passages: bool = False
+    # a passage's headings: [rad] from the motion, both signs, sideways
     # and up to 30 degrees either way of it
     passage_headings: tuple[float, ...] = tuple(np.deg2rad((90.0, 80.0, 100.0, 70.0, 110.0, 60.0, 120.0)))
     # (and routes square to the box obstacles in reach, routes.RouteSearch._aligned: the motion
@@ -70,7 +75,7 @@ class PredictiveFilterConfig:
     route_room_cost: float = 0.05  # [m of clearance per m of route cost]: the tie-break between roomy routes
     centring_step: float = 0.01  # [m]: a turned route is centred in its clear stretch on this grid
     centring_span: float = 0.1  # [m] either way of the route chosen
-    route_keep: float = 0.15  # [m]: the current route itself is this much cheaper again (no dither between neighbours)
+    route_keep: float = 0.15  # [m], with passages: the current route this much cheaper again (no dither between neighbours)
     route_retry: int = 4  # control steps to keep a blocked route before searching again
     side_commit: int = 50  # control steps a turned route keeps its side while nothing is clear on it
 

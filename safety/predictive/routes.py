@@ -3,30 +3,29 @@
 A local plan cannot tell that sliding sideways along a wide wall, or turning sideways in a
 doorway, leads anywhere: tracking the blocked reference is a local minimum (a stall). When the
 reference poses themselves are blocked (closer than ``d_min + route_margin``), the filter looks
-for a shifted reference that is clear at the blocked nodes and for ``route_lookahead`` beyond
-the first of them (clear at the nodes alone, a body can still wedge itself one step further
-into an opening: the nodes end where the horizon does, not where the obstacle does). The
-candidates: lateral offsets across the motion; the body turned by ``heading_offsets`` from the
-motion, with small offsets; and routes square to the box obstacles in reach, the motion turned
-onto a box's normal and the body along its sides (an opening in a wall that is not square to
-the path fits a body crossing it square to within a few degrees, not one turned square to the
-motion).
-
-Choice: the cheapest clear route (metres of offset + ``heading_cost`` per radian of turning),
-with hysteresis (routes turned to the current route's side ``route_hysteresis`` cheaper, the
-current route ``route_keep`` more and clear at ``d_min - route_margin``; a turned body keeps
-its side for ``side_commit`` steps in which nothing on that side is clear; when nothing is
-clear the previous route is kept). A turned route is a passage through an opening, chosen
-among the turned routes by its room (least clearance, square-to-a-wall routes preferred),
-centred in its clear stretch, and kept in the frame of the obstacle nearest to it while it
-keeps ``d_min - passage_tolerance``: the same passage at the next steps, wherever the robot
-has got to.
-
+for a shifted reference that is clear at the blocked nodes: lateral offsets across the motion,
+and the body turned by ``heading_offsets`` from the motion with small offsets. Choice: the
+cheapest clear route (metres of offset + ``heading_cost`` per radian of turning), with
+hysteresis (routes turned to the current route's side ``route_hysteresis`` cheaper; the current
+route clear at ``d_min - route_margin``; when nothing is clear the previous route is kept).
 Following it: a route's offset and heading are ramped in up to the first blocked node; its
-progress along the motion is held at the last clear node (go around first, then go on), for a
-turned route further back by the room its corners need to swing through the turn still to
-make, until the body is within ``heading_hold`` of the route's heading; a turned route's
-reference moves at most ``route_speed``. This only shapes the cost: the barriers are the same.
+progress along the motion is held at the last clear node (go around first, then go on) until a
+turned body is within ``heading_hold`` of the route's heading. This only shapes the cost: the
+barriers are the same.
+
+Passages (``passages``, opt-in): where no lateral route stays clear for ``route_lookahead``
+beyond the first blocked node (clear at the nodes alone, a body can still wedge itself one step
+into an opening: the nodes end where the horizon does, not where the obstacle does), the route
+is a passage through an opening only a turned body fits. The candidates: turned by
+``passage_headings``, and square to the box obstacles in reach (the motion along a box's normal,
+the body along its sides: an opening in a wall that is not square to the path fits a body
+crossing it square to within a few degrees, not one turned square to the motion). The roomiest
+(least clearance) is chosen, centred in its clear stretch and kept in the frame of the obstacle
+nearest to it while it keeps ``d_min - passage_tolerance`` (the same passage at the next steps,
+wherever the robot has got to), its side for ``side_commit`` steps of nothing clear on it, and
+for ``passage_memory`` steps after the command's line clears; it holds back by the room the
+body's corners need to swing through the turn still to make, lets go within ``passage_hold``,
+and moves at most ``route_speed``.
 """
 
 from __future__ import annotations
@@ -161,6 +160,8 @@ class RouteSearch:
         order = np.argsort(cost, kind="stable")
         best = first_clear(self.geometry, bounds, poses[order], clearance[order])
         route = None if best is None else routes[int(order[best])]
+        if not c.passages:
+            return route
         lateral = np.array([r.heading is None for r in routes])
         through = self._poses(routes, ref, tangents, nodes, True)[0]
         if route is not None and route.heading is None and first_clear(
@@ -193,7 +194,8 @@ class RouteSearch:
         if current in routes:
             keep = routes.index(current)
             clearance[keep] = c.d_min - c.route_margin
-            cost[keep] -= c.route_keep
+            if c.passages:
+                cost[keep] -= c.route_keep
         return clearance
 
     def _passage(self, bounds, ref, tangents, nodes) -> Route | None:
@@ -352,6 +354,7 @@ class RouteSearch:
                 along = np.einsum("ki,ki->k", tangents, out[:, :2])
                 out[:, :2] -= ((1.0 - slow) * along)[:, None] * tangents
                 v_ref[:, :2] *= slow
+        line = out.copy()  # the progress along the motion is read off the reference before the offset
         ramp = np.minimum(1.0, (np.arange(N) + 1.0) / (first + 1.0))
         normals = np.column_stack([-tangents[:, 1], tangents[:, 0]])
         out[:, :2] += (ramp * r.lateral)[:, None] * normals
@@ -362,10 +365,10 @@ class RouteSearch:
             left = abs(float(wrap_angle(out[first, 2])))  # the turn still to make
             hold = left > (self.config.passage_hold if r.passage else self.config.heading_hold)
         if hold:
-            limit = float(tangents[first] @ out[first - 1, :2]) if first > 0 else 0.0
+            limit = float(tangents[first] @ line[first - 1, :2]) if first > 0 else 0.0
             if r.passage:  # room to swing the corners through the turn left
                 limit -= self._turn_room(tangents[first]) * min(1.0, left / (np.pi / 2))
-            excess = np.maximum(np.einsum("ki,ki->k", tangents[first:], out[first:, :2]) - limit, 0.0)
+            excess = np.maximum(np.einsum("ki,ki->k", tangents[first:], line[first:, :2]) - limit, 0.0)
             out[first:, :2] -= excess[:, None] * tangents[first:]
         return out, tangents, v_ref
 

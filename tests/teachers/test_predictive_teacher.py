@@ -19,6 +19,8 @@ from recal.teachers import (AnalyticReachTeacher, LocomotionTeacher, PredictiveL
 #: late plan falls back to the one-step step, so on a loaded machine the path would depend on
 #: timing); the budget is tested below and by ``recal bench safety``
 UNTIMED = PredictiveTeacherConfig(planner=replace(PredictiveTeacherConfig().planner_config(), budget_ms=1e6))
+#: with passages through openings only a turned body fits (PredictiveFilterConfig.passages)
+PASSAGES = PredictiveTeacherConfig(planner=replace(UNTIMED.planner, passages=True))
 DOOR_X = 2.0  # [m] the doorway's plane (the robot starts at the origin, facing +x)
 GOAL = np.array([4.0, 0.0])
 #: frozen hands at the widest spread of the frozen-arm task (elbows out: 0.82 m across)
@@ -100,13 +102,13 @@ def test_predictive_teacher_turns_through_a_doorway_narrower_than_the_shoulders(
 def test_predictive_teacher_crosses_a_tilted_doorway_square_to_its_wall(kin, tilt_deg):
     """A wall 15 degrees off square to the path with an opening that fits the body turned
     square to the wall, not turned square to the motion: the route turns the body and its
-    motion to the wall's frame."""
+    motion to the wall's frame (with passages)."""
     width, depth = _extent(kin)
     d_min = LocomotionTeacher(kin).config.base.d_min
     tilt = np.deg2rad(tilt_deg)
     gap = depth + 2 * d_min + 0.05
     assert gap < depth * np.cos(tilt) + width * abs(np.sin(tilt)) + 2 * d_min  # turned square to the motion: no room
-    pose, collided, turned = _walk(_doorway(gap, tilt), PredictiveLocomotionTeacher(kin, frozen_arms=True, config=UNTIMED),
+    pose, collided, turned = _walk(_doorway(gap, tilt), PredictiveLocomotionTeacher(kin, frozen_arms=True, config=PASSAGES),
                                    steps=1500)
     assert not collided
     assert np.linalg.norm(pose[:2] - GOAL) < 0.15  # through, to the goal
@@ -166,11 +168,16 @@ GAPS = [("frozen-arm", 10001, True), ("frozen-arm", 10020, True), ("frozen-arm",
 
 
 @pytest.mark.parametrize("task, seed, passable", GAPS)
-def test_predictive_teacher_passes_the_gaps_a_sideways_body_fits_and_stops_at_the_others(task, seed, passable):
-    from recal.evaluations.runner import run_episode
+def test_predictive_teacher_passes_the_gaps_a_sideways_body_fits_and_stops_at_the_others(task, seed, passable, kin):
+    """With passages, on the gap family's own episodes (the operator's path and patience)."""
+    from recal.evaluations.runner import make_simulator, play
+    from recal.evaluations.tasks import make_episode
 
-    record = run_episode(task, "gap", seed, "teacher-mpc")
-    assert record["passable"] is passable
-    assert record["cf"] == 1
-    assert record["success"] == 1  # through (progress >= 0.95), or a correct stop in front
-    assert (record["progress"] >= 0.95) is passable
+    episode = make_episode(task, "gap", seed, kin)
+    assert episode.passable is passable
+    sim = make_simulator(episode, "teacher-mpc", seed)
+    collided = False
+    for step in play(episode, sim, PredictiveLocomotionTeacher(kin, frozen_arms=True, config=PASSAGES)):
+        collided |= bool(step.result.collisions)
+    assert not collided
+    assert (episode.progress() >= 0.95) is passable  # through, or stopped in front without contact
