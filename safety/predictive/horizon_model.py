@@ -142,67 +142,48 @@ def first_clear(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.n
     least ``clearance`` [m] (scalar or (C,)) from every obstacle (None if none does). One
     vectorised cull for all candidates; each candidate tries its likeliest pairs first and
     stops at the first one that is too close."""
-    clear = _clear(geometry, bounds, poses, clearance, first=True)
-    return int(clear[0]) if len(clear) else None
+    limits = np.broadcast_to(np.asarray(clearance, float), (poses.shape[0],))
+    return next((c for c, least in _least_distances(geometry, bounds, poses, limits, True) if least >= limits[c]),
+                None)
 
 
 def clear_mask(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.ndarray, clearance) -> np.ndarray:
     """(C,) whether each candidate's poses ``poses[c]`` (C, S, 3) all keep ``clearance``
     (as :func:`first_clear`, every candidate checked)."""
-    mask = np.zeros(poses.shape[0], dtype=bool)
-    mask[_clear(geometry, bounds, poses, clearance, first=False)] = True
-    return mask
+    limits = np.broadcast_to(np.asarray(clearance, float), (poses.shape[0],))
+    return np.array([least >= limits[c] for c, least in _least_distances(geometry, bounds, poses, limits, True)],
+                    dtype=bool)
 
 
 def worst_clearance(geometry: ProtectedGeometry, bounds: ObstacleBounds, poses: np.ndarray, cap: float) -> np.ndarray:
     """(C,) the least distance [m] of any primitive to any obstacle over each candidate's
-    poses ``poses[c]`` (C, S, 3), at most ``cap`` (pairs are tried nearest bound first and
-    stop once no later one can be closer)."""
+    poses ``poses[c]`` (C, S, 3), at most ``cap``."""
+    limits = np.full(poses.shape[0], float(cap))
+    return np.array([least for _, least in _least_distances(geometry, bounds, poses, limits, False)])
+
+
+def _least_distances(geometry, bounds, poses, limits: np.ndarray, stop_below: bool):
+    """Yields (c, the least distance of candidate c's pairs, at most ``limits[c]``), candidate
+    by candidate (a caller may stop early). Pairs are tried nearest bound first and stop once
+    no later one can be closer, or, with ``stop_below``, at the first closer than the limit."""
     C, S = poses.shape[:2]
-    k, g, o, lb, Rk, centres = _candidates(geometry, bounds, poses.reshape(-1, 3), cap)
+    k, g, o, lb, Rk, centres = _candidates(geometry, bounds, poses.reshape(-1, 3), float(limits.max(initial=0.0)))
     cand = k // S
     order = np.lexsort((lb, cand))
     starts = np.searchsorted(cand[order], np.arange(C + 1))
     shapes, oshapes, otfs = geometry.shapes, bounds.shapes, bounds.transforms
     res = coal.DistanceResult()
-    worst = np.full(C, float(cap))
     for c in range(C):
-        w = float(cap)
+        least = float(limits[c])
         for i in order[starts[c]:starts[c + 1]].tolist():
-            if lb[i] >= w:
-                break
-            res.clear()
-            tf = coal.Transform3s(Rk[k[i]] @ geometry.rotations[g[i]], centres[k[i], g[i]])
-            w = min(w, coal.distance(shapes[g[i]], tf, oshapes[o[i]], otfs[o[i]], _REQUEST, res))
-        worst[c] = w
-    return worst
-
-
-def _clear(geometry, bounds, poses, clearance, first: bool) -> list[int]:
-    C, S = poses.shape[:2]
-    clearance = np.broadcast_to(np.asarray(clearance, float), (C,))
-    k, g, o, lb, Rk, centres = _candidates(geometry, bounds, poses.reshape(-1, 3), float(clearance.max()))
-    cand = k // S
-    order = np.lexsort((lb, cand))
-    starts = np.searchsorted(cand[order], np.arange(C + 1))
-    shapes, oshapes, otfs = geometry.shapes, bounds.shapes, bounds.transforms
-    res = coal.DistanceResult()
-    out = []
-    for c in range(C):
-        clear, limit = True, float(clearance[c])
-        for i in order[starts[c]:starts[c + 1]].tolist():
-            if lb[i] >= limit:
+            if lb[i] >= least:
                 break  # sorted: no later pair can be closer
             res.clear()
             tf = coal.Transform3s(Rk[k[i]] @ geometry.rotations[g[i]], centres[k[i], g[i]])
-            if coal.distance(shapes[g[i]], tf, oshapes[o[i]], otfs[o[i]], _REQUEST, res) < limit:
-                clear = False
+            least = min(least, coal.distance(shapes[g[i]], tf, oshapes[o[i]], otfs[o[i]], _REQUEST, res))
+            if stop_below and least < limits[c]:
                 break
-        if clear:
-            out.append(c)
-            if first:
-                break
-    return out
+        yield c, least
 
 
 class HorizonModel:
