@@ -49,15 +49,33 @@ TEST_SEED = 0
 
 # ---------------------------------------------------------------------------- the recipe
 @dataclass(frozen=True)
+class Grid:
+    """One collection grid, ``recal collect``'s: every task x level, ``episodes`` scenes each. A
+    round may collect several (``grids``), so that short reaches are not outweighed by long walks."""
+
+    tasks: str
+    levels: str
+    episodes: int
+
+
+#: a collection seed s plays scenes 10000000 + s * 10000 + k (recal collect), disjoint from the
+#: validation and test splits' s * 10000 + k only below this
+MAX_COLLECT_SEED = 1000
+#: grid k of a round collects with seed collect.seed + round + GRID_SEED_STEP * k
+GRID_SEED_STEP = 100
+
+
+@dataclass(frozen=True)
 class CollectRecipe:
-    """The teacher-acted collection: ``recal collect``'s grid and recording options, and who
-    labels (``loco_teacher``: "teacher", the one-step filter, or "teacher-mpc", the predictive
-    one; ``label_margin`` [m]: the analytic teachers' extra clearance). The DAgger rounds'
-    collections use the same labellers and sensors."""
+    """The teacher-acted collection: ``recal collect``'s grid (``tasks``, ``levels``, ``episodes``,
+    or a list of ``grids``) and recording options, and who labels (``loco_teacher``: "teacher",
+    the one-step filter, or "teacher-mpc", the predictive one; ``label_margin`` [m]: the analytic
+    teachers' extra clearance). The DAgger rounds' collections use the same labellers and sensors."""
 
     tasks: str = "all"
     levels: str = "all"
     episodes: int = 40
+    grids: tuple[Grid, ...] = ()
     seed: int = 2
     memory: bool = True
     chest_pitch: float | None = 30.0
@@ -83,13 +101,15 @@ class DaggerRecipe:
     ``beta[r]`` per step), each followed by a fine-tune on all the data so far; ``average_last``:
     average the weights of that many last rounds (0 or 1: no average); ``unsafe_step_weight``:
     the fine-tunes' weight on the steps where the acting student left one of the teacher's
-    barrier rows (``DistillConfig.unsafe_step_weight``; 1: none)."""
+    barrier rows (``DistillConfig.unsafe_step_weight``; 1: none). Each round collects the grid
+    ``tasks`` x ``levels`` x ``episodes``, or each of ``grids``."""
 
     rounds: int = 2
     beta: tuple[float, ...] = (0.3, 0.3)
     tasks: str = "all"
     levels: str = "all"
     episodes: int = 40
+    grids: tuple[Grid, ...] = ()
     iterations: int = 800
     lr: float = 5e-5
     lr_min: float = 1e-5
@@ -99,7 +119,9 @@ class DaggerRecipe:
 
 @dataclass(frozen=True)
 class ValidationRecipe:
-    """Where the candidates are compared: ``recal eval`` on the validation split."""
+    """Where the candidates are compared: ``recal eval`` on the validation split. The best
+    candidate has the highest collision-free rate in its worst cell (task x level), then overall,
+    then the highest success: a mean over cells would hide a task the student has lost."""
 
     seed: int = 1
     tasks: str = "all"
@@ -127,9 +149,13 @@ class StudentRecipe:
             raise ValueError(f"encoder: expected one of {sorted(ENCODERS)}, got {self.encoder!r}")
         for name, value, least in (("seed", self.seed, 0), ("workers", self.workers, 1),
                                    ("collect.episodes", self.collect.episodes, 1),
+                                   *((f"collect.grids[{k}].episodes", g.episodes, 1)
+                                     for k, g in enumerate(self.collect.grids)),
                                    ("distill.iterations", self.distill.iterations, 1),
                                    ("dagger.rounds", self.dagger.rounds, 0),
                                    ("dagger.episodes", self.dagger.episodes, 1),
+                                   *((f"dagger.grids[{k}].episodes", g.episodes, 1)
+                                     for k, g in enumerate(self.dagger.grids)),
                                    ("dagger.iterations", self.dagger.iterations, 1),
                                    ("dagger.average_last", self.dagger.average_last, 0),
                                    ("validation.episodes", self.validation.episodes, 1)):
@@ -138,6 +164,11 @@ class StudentRecipe:
         if len(self.dagger.beta) != self.dagger.rounds:
             raise ValueError(f"dagger.beta: one probability per round ({self.dagger.rounds}), got "
                              f"{list(self.dagger.beta)}")
+        grids = max(len(collect_grids(self.collect)), len(collect_grids(self.dagger)))
+        last = self.collect.seed + self.dagger.rounds + GRID_SEED_STEP * (grids - 1)
+        if not isinstance(self.collect.seed, int) or self.collect.seed < 0 or last >= MAX_COLLECT_SEED:
+            raise ValueError(f"collect.seed: the rounds' grids collect with seeds {self.collect.seed} to {last}; they "
+                             f"must stay below {MAX_COLLECT_SEED} (above it scenes repeat the evaluation splits')")
         if self.collect.loco_teacher not in ("teacher", "teacher-mpc"):
             raise ValueError(f"collect.loco_teacher: expected 'teacher' or 'teacher-mpc', got "
                              f"{self.collect.loco_teacher!r}")
@@ -174,6 +205,8 @@ class StudentRecipe:
                         raise ValueError(f"{key}.{sub}: not a field of [{key}] (expected {', '.join(sorted(known))})")
                 if "beta" in value:
                     value = dict(value, beta=tuple(value["beta"]))
+                if "grids" in value:
+                    value = dict(value, grids=_grids(value, key))
                 kwargs[key] = parts[key](**value)
             else:
                 kwargs[key] = value
@@ -191,6 +224,29 @@ class StudentRecipe:
     def to_dict(self) -> dict:
         """The recipe as the manifest stores it (JSON types: lists, not tuples)."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def _grids(table: dict, where: str) -> tuple[Grid, ...]:
+    """``[where].grids`` as Grids: a list of tables with exactly tasks, levels and episodes,
+    given instead of the table's own tasks / levels / episodes."""
+    given = [k for k in ("tasks", "levels", "episodes") if k in table]
+    if given:
+        raise ValueError(f"{where}.grids: given with {where}.{given[0]}; give either grids or tasks, levels and "
+                         "episodes")
+    grids = table["grids"]
+    if not isinstance(grids, list) or not grids:
+        raise ValueError(f"{where}.grids: expected a non-empty list of tables, got {grids!r}")
+    out = []
+    for k, grid in enumerate(grids):
+        if not isinstance(grid, dict) or set(grid) != {"tasks", "levels", "episodes"}:
+            raise ValueError(f"{where}.grids[{k}]: expected a table of tasks, levels and episodes, got {grid!r}")
+        out.append(Grid(**grid))
+    return tuple(out)
+
+
+def collect_grids(part: "CollectRecipe | DaggerRecipe") -> tuple[Grid, ...]:
+    """The grids a collection plays: its ``grids``, else its one tasks x levels x episodes grid."""
+    return part.grids or (Grid(part.tasks, part.levels, part.episodes),)
 
 
 # ---------------------------------------------------------------------------- hashing
@@ -254,19 +310,26 @@ def plan(recipe: StudentRecipe) -> list[Stage]:
     """The stages of ``recipe``, in order."""
     enc, c, d, g = recipe.encoder, recipe.collect, recipe.distill, recipe.dagger
     cand = lambda r: f"candidates/round-{r}/{enc}.pt"  # noqa: E731 - a path rule, read at each use
-    stages = [Stage("collect-0", "collect", dict(tasks=c.tasks, levels=c.levels, episodes=c.episodes, seed=c.seed,
-                                                  student=None, beta=0.0), ("data/round-0",)),
-              Stage("distill-0", "distill", dict(data=["data/round-0"], init=None, iterations=d.iterations, lr=d.lr,
-                                                  lr_min=d.lr_min, unsafe_step_weight=1.0, export=cand(0)),
-                    (cand(0),))]
+
+    def collect(r: int, part, student: str | None, beta: float) -> Stage:
+        grids = collect_grids(part)
+        folders = [f"data/round-{r}"] if len(grids) == 1 else [f"data/round-{r}/grid-{k}" for k in range(len(grids))]
+        args = [dict(tasks=x.tasks, levels=x.levels, episodes=x.episodes, seed=c.seed + r + GRID_SEED_STEP * k,
+                     out=folder) for k, (x, folder) in enumerate(zip(grids, folders))]
+        return Stage(f"collect-{r}", "collect", dict(grids=args, student=student, beta=beta), tuple(folders))
+
+    stages = [collect(0, c, None, 0.0)]
+    stages.append(Stage("distill-0", "distill", dict(data=list(stages[0].outputs), init=None, iterations=d.iterations,
+                                                      lr=d.lr, lr_min=d.lr_min, unsafe_step_weight=1.0, export=cand(0)),
+                        (cand(0),)))
+    data = list(stages[0].outputs)
     for r in range(1, g.rounds + 1):
-        stages.append(Stage(f"collect-{r}", "collect", dict(tasks=g.tasks, levels=g.levels, episodes=g.episodes,
-                                                             seed=c.seed + r, student=cand(r - 1), beta=g.beta[r - 1]),
-                            (f"data/round-{r}",)))
-        stages.append(Stage(f"distill-{r}", "distill", dict(data=[f"data/round-{k}" for k in range(r + 1)],
-                                                             init=cand(r - 1), iterations=g.iterations, lr=g.lr,
-                                                             lr_min=g.lr_min, unsafe_step_weight=g.unsafe_step_weight,
-                                                             export=cand(r)), (cand(r),)))
+        stages.append(collect(r, g, cand(r - 1), g.beta[r - 1]))
+        data += stages[-1].outputs
+        stages.append(Stage(f"distill-{r}", "distill", dict(data=list(data), init=cand(r - 1), iterations=g.iterations,
+                                                             lr=g.lr, lr_min=g.lr_min,
+                                                             unsafe_step_weight=g.unsafe_step_weight, export=cand(r)),
+                            (cand(r),)))
     candidates = [cand(r) for r in range(g.rounds + 1)]
     if g.average_last >= 2:
         average = f"candidates/average/{enc}.pt"
@@ -289,14 +352,16 @@ def _run_stage(stage: Stage, recipe: StudentRecipe, out: Path, config, progress:
     if stage.kind == "collect":
         from .collect import run_collect
 
-        c = recipe.collect
-        manifest = run_collect(a["tasks"], a["levels"], a["episodes"], a["seed"], recipe.workers,
-                               out / stage.outputs[0], student=None if a["student"] is None else str(out / a["student"]),
-                               beta=a["beta"], progress=progress, memory=c.memory, chest_pitch=c.chest_pitch,
-                               loco_teacher=c.loco_teacher, label_margin=c.label_margin, config=config, argv=argv)
-        if manifest["failed"]:
-            raise ValueError(f"{stage.name}: episodes failed: {', '.join(manifest['failed'])}")
-        return {"episodes": len(manifest["episodes"])}
+        c, episodes = recipe.collect, 0
+        for grid in a["grids"]:  # one after the other: a resumed stage finds the grids done so far done
+            manifest = run_collect(grid["tasks"], grid["levels"], grid["episodes"], grid["seed"], recipe.workers,
+                                   out / grid["out"], student=None if a["student"] is None else str(out / a["student"]),
+                                   beta=a["beta"], progress=progress, memory=c.memory, chest_pitch=c.chest_pitch,
+                                   loco_teacher=c.loco_teacher, label_margin=c.label_margin, config=config, argv=argv)
+            if manifest["failed"]:
+                raise ValueError(f"{stage.name}: episodes failed: {', '.join(manifest['failed'])}")
+            episodes += len(manifest["episodes"])
+        return {"episodes": episodes}
     if stage.kind == "distill":
         from .distill import run_distill
 
@@ -331,14 +396,21 @@ def _select(candidates: list[str], recipe: StudentRecipe, out: Path, config) -> 
         name = Path(path).parent.name
         records = run_eval(recipe.encoder, v.tasks, v.levels, v.episodes, v.seed, recipe.workers,
                            out / "validation" / name, dataclasses.replace(config, checkpoint_dir=out / Path(path).parent))
-        scores[name] = {"cf": sum(r["cf"] for r in records) / len(records),
+        cells: dict[str, list[int]] = {}
+        for r in records:
+            cells.setdefault(f"{r['task']}/{r['level']}", []).append(r["cf"])
+        worst = min(cells, key=lambda cell: (sum(cells[cell]) / len(cells[cell]), cell))
+        scores[name] = {"worst_cell_cf": sum(cells[worst]) / len(cells[worst]), "worst_cell": worst,
+                        "cf": sum(r["cf"] for r in records) / len(records),
                         "success": sum(r["success"] for r in records) / len(records), "episodes": len(records),
                         "checkpoint": path}
-    ranked = sorted(enumerate(scores), key=lambda kv: (scores[kv[1]]["cf"], scores[kv[1]]["success"], kv[0]))
+    rank = lambda kv: (scores[kv[1]]["worst_cell_cf"], scores[kv[1]]["cf"], scores[kv[1]]["success"], kv[0])  # noqa: E731
+    ranked = sorted(enumerate(scores), key=rank)
     selected = ranked[-1][1]
     report = {"selected": selected, "scores": scores, "split": f"validation (recal eval --seed {v.seed})"}
     (out / "selection.json").write_text(json.dumps(report, indent=1) + "\n")
-    return {"selected": selected, "scores": {k: {"cf": s["cf"], "success": s["success"]} for k, s in scores.items()}}
+    return {"selected": selected, "scores": {k: {key: s[key] for key in ("worst_cell_cf", "worst_cell", "cf", "success")}
+                                             for k, s in scores.items()}}
 
 
 def _export(recipe: StudentRecipe, out: Path) -> dict:

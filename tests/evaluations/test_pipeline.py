@@ -36,13 +36,27 @@ def test_the_stages_follow_the_recipe():
                                         "average", "select", "export"]
     by = {s.name: s for s in stages}
     assert by["collect-2"].args["student"] == "candidates/round-1/recal.pt" and by["collect-2"].args["beta"] == 0.5
-    assert by["collect-2"].args["seed"] == recipe.collect.seed + 2                 # a new training split per round
+    assert by["collect-2"].args["grids"][0]["seed"] == recipe.collect.seed + 2     # a new training split per round
     assert by["distill-2"].args["data"] == ["data/round-0", "data/round-1", "data/round-2"]
     assert by["distill-2"].args["init"] == "candidates/round-1/recal.pt"
     assert by["average"].args["checkpoints"] == ["candidates/round-1/recal.pt", "candidates/round-2/recal.pt"]
     assert by["select"].args["candidates"][-1] == "candidates/average/recal.pt"
     assert by["distill-0"].args["unsafe_step_weight"] == 1.0                    # teacher data: no student acted
     assert by["distill-2"].args["unsafe_step_weight"] == recipe.dagger.unsafe_step_weight
+
+
+def test_a_round_of_several_grids_collects_each_into_its_own_folder_with_its_own_seeds():
+    grids = [{"tasks": "reach,reach-held", "levels": "all", "episodes": 40},
+             {"tasks": "adaptive-arm", "levels": "families", "episodes": 5}]
+    recipe = StudentRecipe.from_dict({"collect": {"seed": 2, "grids": grids},
+                                      "dagger": {"rounds": 2, "beta": [0.3, 0.3], "grids": grids}})
+    by = {s.name: s for s in plan(recipe)}
+    assert by["collect-0"].outputs == ("data/round-0/grid-0", "data/round-0/grid-1")
+    assert [(g["tasks"], g["episodes"], g["seed"]) for g in by["collect-1"].args["grids"]] == [
+        ("reach,reach-held", 40, 3), ("adaptive-arm", 5, 103)]
+    assert by["distill-2"].args["data"] == [f"data/round-{r}/grid-{k}" for r in range(3) for k in range(2)]
+    seeds = [g["seed"] for s in by.values() if s.kind == "collect" for g in s.args["grids"]]
+    assert len(set(seeds)) == len(seeds)                                           # no scene played twice
 
 
 def test_the_fine_tunes_weigh_unsafe_steps_as_the_recipe_says():
@@ -59,6 +73,12 @@ def test_the_fine_tunes_weigh_unsafe_steps_as_the_recipe_says():
     ({"dagger": {"rounds": 1, "beta": [0.3], "average_last": 3}}, "dagger.average_last"),
     ({"dagger": {"unsafe_step_weight": 0.5}}, "dagger.unsafe_step_weight"),
     ({"dagger": {"unsafe_step_weight": float("nan")}}, "dagger.unsafe_step_weight"),
+    ({"collect": {"tasks": "reach", "grids": [{"tasks": "reach", "levels": "all", "episodes": 1}]}},
+     "collect.grids: given with collect.tasks"),
+    ({"dagger": {"grids": [{"tasks": "reach", "levels": "all"}]}}, r"dagger.grids\[0\]"),
+    ({"dagger": {"grids": [{"tasks": "reach", "levels": "all", "episodes": 0}]}}, r"dagger.grids\[0\].episodes"),
+    ({"dagger": {"grids": []}}, "dagger.grids"),
+    ({"collect": {"seed": 999}}, "collect.seed"),                                  # past it scenes repeat the splits'
 ])
 def test_a_bad_recipe_is_refused_naming_its_field(data, field):
     with pytest.raises(ValueError, match=field):
@@ -73,7 +93,11 @@ def test_the_committed_recipes_are_valid():
     assert [r.encoder for r in full] == ["recal", "pointnet", "voxel"]
     strip = lambda r: {k: v for k, v in r.to_dict().items() if k != "encoder"}  # noqa: E731
     assert strip(full[0]) == strip(full[1]) == strip(full[2])  # the same pipeline, data and rounds for the three
-    assert "families" in full[0].collect.levels and "families" in full[0].dagger.levels  # the cases users meet
+    from recal.evaluations.pipeline import collect_grids
+
+    for part in (full[0].collect, full[0].dagger):  # the cases users meet, and the reaches not outweighed by walks
+        assert any("families" in g.levels for g in collect_grids(part))
+        assert any("reach" in g.tasks for g in collect_grids(part))
 
 
 def test_the_cli_refuses_a_bad_config_in_one_line(tmp_path, capsys):
@@ -90,6 +114,8 @@ def test_the_run_selects_on_validation_and_exports_with_its_recipe(uninterrupted
     assert [s["name"] for s in manifest["stages"]] == [s.name for s in plan(StudentRecipe.from_toml(TINY))]
     selection = json.loads((out / "selection.json").read_text())
     assert set(selection["scores"]) == {"round-0", "round-1", "average"}
+    chosen = selection["scores"][selection["selected"]]
+    assert all((s["worst_cell_cf"], s["cf"]) <= (chosen["worst_cell_cf"], chosen["cf"]) for s in selection["scores"].values())
     assert "--seed 1" in selection["split"]
     played = json.loads((out / "validation" / "round-0" / "results.json").read_text())
     assert {r["seed"] // 10000 for r in played} == {1}                              # validation seeds, never 0
