@@ -169,6 +169,18 @@ class StudentRecipe:
         if not isinstance(self.collect.seed, int) or self.collect.seed < 0 or last >= MAX_COLLECT_SEED:
             raise ValueError(f"collect.seed: the rounds' grids collect with seeds {self.collect.seed} to {last}; they "
                              f"must stay below {MAX_COLLECT_SEED} (above it scenes repeat the evaluation splits')")
+        from .scene_families import HELD_OUT
+        from .tasks import expand_levels
+
+        named = [(f"collect.grids[{k}].levels" if self.collect.grids else "collect.levels", g.levels)
+                 for k, g in enumerate(collect_grids(self.collect))]
+        named += [(f"dagger.grids[{k}].levels" if self.dagger.grids else "dagger.levels", g.levels)
+                  for k, g in enumerate(collect_grids(self.dagger))]
+        for name, levels in [*named, ("validation.levels", self.validation.levels)]:
+            held = [lv for lv in expand_levels(levels) if lv in HELD_OUT]
+            if held:
+                raise ValueError(f"{name}: {held[0]!r} is a held-out scene family (scene_families.HELD_OUT): no "
+                                 "recipe collects or selects on it")
         if self.collect.loco_teacher not in ("teacher", "teacher-mpc"):
             raise ValueError(f"collect.loco_teacher: expected 'teacher' or 'teacher-mpc', got "
                              f"{self.collect.loco_teacher!r}")

@@ -22,6 +22,18 @@ locomotion tasks:
 - ``fast``: the Hard level's scenes with the operator walking at 1.0 to 1.2 m/s (the levels:
   0.5 to 0.8).
 
+Held out (``HELD_OUT``, ``--levels held-out``): families no recipe may collect or select on
+(``recal train student`` refuses them), the students' acceptance on scenes they have never met:
+
+- ``slalom``: three pillars (or crates) alternately left and right of a 7 m path, their edges
+  0.10 to 0.25 m from its line and 2.0 to 2.4 m apart: the body weaves.
+- ``corridor-turn``: a corridor 1.3 to 1.6 m wide that turns 90 degrees left or right, the
+  operator cutting the corner (the path turns 0.8 to 1.0 m before it, across the inner corner).
+- ``table``: walking or carrying past a counter (top 0.95 to 1.05 m up, the hands' height, on
+  four legs) whose edge is 0.15 to 0.35 m from the path's line, then one on the other side.
+- ``overhang``: a shelf board 1.0 to 1.4 m up standing into the path's side from a wall, nothing
+  under it but its two brackets: the arms and a held box meet it, the legs do not.
+
 ``passable`` is the feasibility check's answer (``locomotion_scenes._feasible_offsets``) for the
 families it can judge; for ``gap`` it is the sideways rule above (the check's footprint is
 round and cannot turn); ``bar`` and ``dead-end`` are impassable by construction. A stop without
@@ -42,6 +54,8 @@ from .locomotion_scenes import FEASIBILITY_MARGIN, FOOTPRINTS, LocomotionScene, 
     generate_locomotion_scene, resample
 
 FAMILIES = ("gap", "bar", "dead-end", "centreline", "oblique", "fast")
+#: families no recipe collects or selects on (module docstring)
+HELD_OUT = ("slalom", "corridor-turn", "table", "overhang")
 #: the operator's speed [m/s] per family (uniform); the levels' is (0.5, 0.8)
 SPEEDS = {"fast": (1.0, 1.2)}
 DEFAULT_SPEED = (0.5, 0.8)
@@ -142,16 +156,71 @@ def _oblique(rng) -> tuple[np.ndarray, list[Obstacle]]:
     return path, [_wall("oblique_wall", centre - 1.5 * direction, centre + 1.5 * direction)]
 
 
+SLALOM_LENGTH = 7.0  # [m]: three obstacles 2 m apart, each with room to swing round it
+
+
+def _slalom(rng) -> list[Obstacle]:
+    out, x, side = [], rng.uniform(1.3, 1.7), rng.choice([-1.0, 1.0])
+    while x < SLALOM_LENGTH - 1.2:
+        gap = rng.uniform(0.10, 0.25)  # the obstacle's edge from the path line [m]: the body weaves
+        if rng.random() < 0.5:
+            r = rng.uniform(0.1, 0.2)
+            out.append(Obstacle(f"slalom_pillar_{len(out)}", "cylinder", (r, 1.0), (x, side * (r + gap), 1.0)))
+        else:
+            half = (rng.uniform(0.15, 0.25), rng.uniform(0.15, 0.25), 0.5 * rng.uniform(0.6, 1.3))
+            out.append(Obstacle(f"slalom_crate_{len(out)}", "box", half, (x, side * (half[1] + gap), half[2])))
+        x, side = x + rng.uniform(2.0, 2.4), -side
+    return out
+
+
+def _corridor_turn(rng) -> tuple[np.ndarray, list[Obstacle]]:
+    half, turn = 0.5 * rng.uniform(1.3, 1.6), rng.choice([-1.0, 1.0])
+    corner = np.array([2.5, 0.0])
+    cut = rng.uniform(0.8, 1.0)  # the operator cuts the corner: the path turns this far [m] before it
+    path = np.array([[0.0, 0.0], corner - (cut, 0.0), corner + (0.0, cut * turn), corner + (0.0, 2.5 * turn)])
+    inner, outer = turn * half, -turn * half  # the walls' sides (y of the first leg)
+    far = inner + 2.5 * turn
+    return path, [_wall("corridor_inner_a", np.array([0.5, inner]), np.array([corner[0] - half, inner])),
+                  _wall("corridor_inner_b", np.array([corner[0] - half, inner]), np.array([corner[0] - half, far])),
+                  _wall("corridor_outer_a", np.array([0.5, outer]), np.array([corner[0] + half, outer])),
+                  _wall("corridor_outer_b", np.array([corner[0] + half, outer]), np.array([corner[0] + half, far]))]
+
+
+def _table(rng) -> list[Obstacle]:
+    out, side = [], rng.choice([-1.0, 1.0])
+    for k, x in enumerate((rng.uniform(1.6, 2.0), rng.uniform(3.6, 4.0))):
+        top = rng.uniform(0.95, 1.05)  # at the hands' height (1.0 m), below the elbows
+        hx, hy = 0.5 * rng.uniform(0.6, 0.9), 0.5 * rng.uniform(0.6, 0.8)
+        cy = side * (hy + rng.uniform(0.15, 0.35))  # the edge 0.15 to 0.35 m from the path line
+        out.append(Obstacle(f"table_{k}_top", "box", (hx, hy, 0.02), (x, cy, top - 0.02)))
+        out += [Obstacle(f"table_{k}_leg_{j}", "box", (0.025, 0.025, 0.5 * (top - 0.04)),
+                         (x + sx * (hx - 0.04), cy + sy * (hy - 0.04), 0.5 * (top - 0.04)))
+                for j, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1)))]
+        side = -side
+    return out
+
+
+def _overhang(rng) -> list[Obstacle]:
+    side, x = rng.choice([-1.0, 1.0]), rng.uniform(2.0, 3.0)
+    height, length, reach = rng.uniform(1.0, 1.4), rng.uniform(0.8, 1.4), rng.uniform(0.45, 0.6)
+    wall_y = side * 0.85
+    board_y = wall_y - side * 0.5 * reach  # the board stands reach m out of the wall toward the path
+    return [_wall("overhang_wall", np.array([x - 1.5, wall_y + side * 0.05]), np.array([x + 1.5, wall_y + side * 0.05])),
+            Obstacle("overhang_board", "box", (0.5 * length, 0.5 * reach, 0.02), (x, board_y, height)),
+            *(Obstacle(f"overhang_bracket_{j}", "box", (0.02, 0.5 * reach, 0.06), (x + dx, board_y, height - 0.08))
+              for j, dx in enumerate((-0.4 * length, 0.4 * length)))]
+
+
 def generate_family_scene(family: str, seed: int, task: str, body: BodyExtent,
                           max_tries: int = 50) -> tuple[LocomotionScene, tuple[float, float]]:
     """The scene of ``family`` and ``seed`` for ``task`` (deterministic), and the operator's
     speed range [m/s]."""
-    if family not in FAMILIES:
-        raise ValueError(f"level: unknown scene family {family!r} (expected one of {', '.join(FAMILIES)})")
+    if family not in FAMILIES + HELD_OUT:
+        raise ValueError(f"level: unknown scene family {family!r} (expected one of {', '.join(FAMILIES + HELD_OUT)})")
     speed = SPEEDS.get(family, DEFAULT_SPEED)
     if family == "fast":
         return generate_locomotion_scene("hard", seed, task), speed
-    rng = np.random.default_rng([seed, FAMILIES.index(family), 11])
+    rng = np.random.default_rng([seed, (FAMILIES + HELD_OUT).index(family), 11])
     footprint = FOOTPRINTS.get(task, FOOTPRINTS["adaptive-arm"])
     for _ in range(max_tries):
         path, passable, judged = _straight(), None, True
@@ -164,8 +233,16 @@ def generate_family_scene(family: str, seed: int, task: str, body: BodyExtent,
             obstacles, passable, judged = _dead_end(rng), False, False
         elif family == "centreline":
             obstacles = _centreline(rng)
-        else:
+        elif family == "oblique":
             path, obstacles = _oblique(rng)
+        elif family == "slalom":
+            path, obstacles = _straight(SLALOM_LENGTH), _slalom(rng)
+        elif family == "corridor-turn":
+            path, obstacles = _corridor_turn(rng)
+        elif family == "table":
+            obstacles = _table(rng)
+        else:
+            obstacles = _overhang(rng)
         points, tangents, _ = resample(path, 0.1)
         offsets = _feasible_offsets(points, tangents, obstacles, footprint)
         if judged and offsets is None:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from recal.digit import DigitKinematics
-from recal.evaluations.scene_families import FAMILIES, GAP_BAND, gap_bounds
+from recal.evaluations.scene_families import FAMILIES, GAP_BAND, HELD_OUT, gap_bounds
 from recal.evaluations.tasks import LOCOMOTION_TASKS, body_extent, expand_levels, make_episode, plays
 
 KIN = DigitKinematics()
@@ -67,7 +67,7 @@ def test_fast_operators_walk_at_1_to_1_2_m_s_and_the_levels_keep_theirs():
 
 
 def test_families_are_deterministic_and_locomotion_only():
-    for family in FAMILIES:
+    for family in FAMILIES + HELD_OUT:
         a, b = make_episode("frozen-arm", family, 3, KIN), make_episode("frozen-arm", family, 3, KIN)
         assert [(o.name, o.position.tolist()) for o in a.scene.obstacles] == \
             [(o.name, o.position.tolist()) for o in b.scene.obstacles]
@@ -81,5 +81,30 @@ def test_levels_flag_expands_all_and_families():
     assert expand_levels("families") == list(FAMILIES)
     assert expand_levels("hard,gap") == ["hard", "gap"]
     assert expand_levels("all,families") == ["easy", "medium", "hard", *FAMILIES]  # a recipe's every scene
+    assert expand_levels("held-out") == list(HELD_OUT) and not set(HELD_OUT) & set(expand_levels("all,families"))
     with pytest.raises(ValueError, match="levels: unknown 'narrow'"):
         expand_levels("narrow")
+
+
+@pytest.mark.parametrize("task", ["adaptive-arm", "frozen-arm", "carrying"])
+def test_held_out_families_stand_into_the_path_and_stay_passable(task):
+    from recal.evaluations.scene_families import BodyExtent, generate_family_scene
+
+    body = BodyExtent(0.6, 0.9)
+    for seed in range(12):
+        slalom, _ = generate_family_scene("slalom", seed, task, body)
+        ys = [o.position[1] for o in slalom.scene.obstacles]
+        assert len(ys) >= 2 and all(a * b < 0 for a, b in zip(ys, ys[1:]))                # alternate sides
+        edges = [abs(o.position[1]) - o.size[0 if o.kind == "cylinder" else 1] for o in slalom.scene.obstacles]
+        assert all(0.1 - 1e-9 <= e <= 0.25 + 1e-9 for e in edges)                          # nearer than the body's 0.4 m
+        turn, _ = generate_family_scene("corridor-turn", seed, task, body)
+        assert turn.path.shape == (4, 2) and abs(abs(turn.path[-1, 1]) - 2.5) < 1e-9        # a 90 degree turn
+        table, _ = generate_family_scene("table", seed, task, body)
+        tops = [o for o in table.scene.obstacles if o.name.endswith("_top")]
+        assert len(tops) == 2 and all(0.94 <= o.position[2] + o.size[2] <= 1.05 for o in tops)
+        assert all(0.15 - 1e-9 <= abs(o.position[1]) - o.size[1] <= 0.35 + 1e-9 for o in tops)  # the edge in reach
+        shelf, _ = generate_family_scene("overhang", seed, task, body)
+        board = next(o for o in shelf.scene.obstacles if o.name == "overhang_board")
+        assert 0.98 <= board.position[2] <= 1.4 and abs(board.position[1]) - board.size[1] < 0.41
+        for scene in (slalom, turn, table, shelf):
+            assert scene.passable and scene.offsets is not None                             # a way exists
