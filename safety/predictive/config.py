@@ -68,6 +68,9 @@ class PredictiveFilterConfig:
     route_hysteresis: float = 0.3  # [m]: routes turned to the current route's side are this much cheaper
     route_lookahead: float = 1.0  # [m]: a route must be clear this far on from the first blocked node
     route_lookahead_step: float = 0.05  # [m]
+    # [m]: an obstacle is a side of an opening (routes.RouteSearch._narrowest_opening) when it
+    # stands wholly on one side of the reference's line, within this of it
+    opening_span: float = 1.5
     passage_tolerance: float = 0.04  # [m] below d_min: a turned route chosen is kept while its poses keep this much
     passage_memory: int = 100  # control steps a passage is remembered after the command's line cleared
     aligned_bonus: float = 0.02  # [m] of room: a route square to a wall is preferred to one as roomy
@@ -75,7 +78,7 @@ class PredictiveFilterConfig:
     route_room_cost: float = 0.05  # [m of clearance per m of route cost]: the tie-break between roomy routes
     centring_step: float = 0.01  # [m]: a turned route is centred in its clear stretch on this grid
     centring_span: float = 0.1  # [m] either way of the route chosen
-    route_keep: float = 0.15  # [m], with passages: the current route this much cheaper again (no dither between neighbours)
+    route_keep: float = 0.15  # [m]: a current passage this much cheaper again (no dither between neighbours)
     route_retry: int = 4  # control steps to keep a blocked route before searching again
     side_commit: int = 50  # control steps a turned route keeps its side while nothing is clear on it
 

@@ -15,17 +15,20 @@ barriers are the same.
 
 Passages (``passages``, opt-in): where no lateral route stays clear for ``route_lookahead``
 beyond the first blocked node (clear at the nodes alone, a body can still wedge itself one step
-into an opening: the nodes end where the horizon does, not where the obstacle does), the route
-is a passage through an opening only a turned body fits. The candidates: turned by
-``passage_headings``, and square to the box obstacles in reach (the motion along a box's normal,
-the body along its sides: an opening in a wall that is not square to the path fits a body
-crossing it square to within a few degrees, not one turned square to the motion). The roomiest
+into an opening: the nodes end where the horizon does, not where the obstacle does) and the
+reference walks into an opening narrower than the unturned body plus 2 d_min (two obstacles on
+either side of its line closer than that: clutter beside the path is no doorway, and there the
+turned routes above do), the route is a passage through an opening only a turned body fits.
+The candidates: turned by ``passage_headings``, and square to the box obstacles in reach (the
+motion along a box's normal, the body along its sides: an opening in a wall that is not square
+to the path fits a body crossing it square to within a few degrees, not one turned square to
+the motion). The roomiest
 (least clearance) is chosen, centred in its clear stretch and kept in the frame of the obstacle
 nearest to it while it keeps ``d_min - passage_tolerance`` (the same passage at the next steps,
 wherever the robot has got to), its side for ``side_commit`` steps of nothing clear on it, and
 for ``passage_memory`` steps after the command's line clears; it holds back by the room the
 body's corners need to swing through the turn still to make, lets go within ``passage_hold``,
-and moves at most ``route_speed``.
+and moves at most ``route_speed``; ``route_keep`` makes it cheaper than its neighbours.
 """
 
 from __future__ import annotations
@@ -168,8 +171,10 @@ class RouteSearch:
                 self.geometry, bounds, through[int(order[best])][None], clearance[int(order[best])]) is not None:
             self._anchor = None
             return route
-        # no lateral way that stays clear beyond the blocked nodes: an opening a turned body fits?
-        if not clear_mask(self.geometry, bounds, through[lateral], clearance[lateral]).any():
+        # no lateral way that stays clear beyond the blocked nodes, and an opening across the
+        # way narrower than the unturned body: one only a turned body fits?
+        if (not clear_mask(self.geometry, bounds, through[lateral], clearance[lateral]).any()
+                and self._narrowest_opening(bounds, ref, tangents, nodes) < self._unturned_width() + 2 * c.d_min):
             passage = self._passage(bounds, ref, tangents, nodes)
             if passage is not None:
                 return passage
@@ -194,7 +199,7 @@ class RouteSearch:
         if current in routes:
             keep = routes.index(current)
             clearance[keep] = c.d_min - c.route_margin
-            if c.passages:
+            if current.passage:
                 cost[keep] -= c.route_keep
         return clearance
 
@@ -225,6 +230,42 @@ class RouteSearch:
         route = self._centred(routes[best], bounds, ref, tangents, nodes, float(clearance[best]))
         self._anchor = self._anchor_of(route, bounds, ref, tangents, nodes)
         return route
+
+    def _unturned_width(self) -> float:
+        """The body's extent [m] across its heading (base-frame y) as it stands now, held
+        objects included: its primitives' core vertices plus their radii."""
+        geo = self.geometry
+        y = np.where(geo.vertex_mask, geo.vertices[:, :, 1], np.nan)
+        r = geo.radii[:, None]
+        return float(np.nanmax(y + r) + np.nanmax(r - y))
+
+    def _narrowest_opening(self, bounds, ref, tangents, nodes) -> float:
+        """The narrowest opening [m] the reference walks into within ``route_lookahead`` of the
+        first blocked node: the least floor-plan distance between two obstacles on either side
+        of its line (each wholly on its side, within ``opening_span`` of the line, and reaching
+        that stretch of it); inf where no obstacle stands on both sides. Two jambs give their
+        doorway's width whatever the wall's angle; an obstacle on one side only, or on the line,
+        is one to go round."""
+        c = self.config
+        first = int(nodes[0])
+        t = tangents[first]
+        n = np.array([-t[1], t[0]])
+        R, centre = bounds.rotations[:, :2, :2], bounds.centres[:, :2]
+        half = bounds.half[:, :2]
+        corners = centre[:, None] + np.einsum("oij,okj->oki", R, half[:, None] * _CORNERS)  # (O, 4, 2)
+        rel = corners - ref[first, :2]
+        along, across = rel @ t, rel @ n
+        reach = bounds.radius[:, None]
+        near = (along.max(axis=1) + reach[:, 0] >= 0.0) & (along.min(axis=1) - reach[:, 0] <= c.route_lookahead)
+        lo, hi = across.min(axis=1) - reach[:, 0], across.max(axis=1) + reach[:, 0]
+        left = np.flatnonzero(near & (lo > 0.0) & (lo <= c.opening_span))  # wholly on one side, within reach
+        right = np.flatnonzero(near & (hi < 0.0) & (hi >= -c.opening_span))
+        if not len(left) or not len(right):
+            return float("inf")
+        gaps = _rectangle_gaps(R[left], centre[left], half[left], corners[left], R[right], centre[right], half[right],
+                               corners[right])
+        gaps -= bounds.radius[left][:, None] + bounds.radius[right][None, :]
+        return float(gaps.min())
 
     def _turn_room(self, tangent) -> float:
         """How much further back [m] than an unturned body a body must stop to turn in place:
@@ -371,6 +412,22 @@ class RouteSearch:
             excess = np.maximum(np.einsum("ki,ki->k", tangents[first:], line[first:, :2]) - limit, 0.0)
             out[first:, :2] -= excess[:, None] * tangents[first:]
         return out, tangents, v_ref
+
+
+_CORNERS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+
+
+def _point_rectangle(points, R, centre, half) -> np.ndarray:
+    """(A, B, 4) distances of every corner of A rectangles (points: (A, 4, 2)) to B rectangles."""
+    local = np.einsum("bji,akbj->abki", R, points[:, None] - centre[None, :, None])  # (A, B, 4, 2)
+    return np.linalg.norm(np.maximum(np.abs(local) - half[None, :, None], 0.0), axis=-1)
+
+
+def _rectangle_gaps(Ra, ca, ha, corners_a, Rb, cb, hb, corners_b) -> np.ndarray:
+    """(A, B) floor-plan distances between rectangles (0 where they overlap): two disjoint convex
+    polygons are nearest at a corner of one of them."""
+    return np.minimum(_point_rectangle(corners_a, Rb, cb, hb).min(axis=2),
+                      _point_rectangle(corners_b, Ra, ca, ha).min(axis=2).T)
 
 
 def wrap_angle(a):

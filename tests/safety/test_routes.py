@@ -34,7 +34,9 @@ def _in_base(obstacles: PrimitiveObstacles, base_xy, base_yaw) -> PrimitiveObsta
 
 @pytest.fixture(scope="module")
 def search():
-    return RouteSearch(protected_geometry(None), PredictiveFilterConfig())
+    geometry = protected_geometry(None)
+    geometry.update(pin.neutral(geometry.model))
+    return RouteSearch(geometry, PredictiveFilterConfig())
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 12.0, -20.0])
@@ -88,3 +90,41 @@ def test_route_names_say_each_part():
     assert Route(0.5, None).name == "lateral+0.50"
     assert Route(0.0, np.pi / 2).name == "heading+90"
     assert Route(-0.03, -np.pi / 2, np.deg2rad(8.0), True).name == "heading-90,lateral-0.03,through+8"
+
+
+def _doorway(width: float, tilt: float = 0.0, x: float = 1.5, offset: float = 0.0) -> PrimitiveObstacles:
+    """A wall across +x at ``x`` with one opening ``width`` [m] wide centred ``offset`` off the x axis,
+    turned ``tilt`` [rad] from square: two 3 m jambs, 10 cm thick."""
+    along = np.array([-np.sin(tilt), np.cos(tilt)])
+    centre = np.array([x, offset])
+    placements = [pin.SE3(_yaw(tilt), np.array([*(centre + s * (0.5 * width + 1.5) * along), 1.0])) for s in (1.0, -1.0)]
+    return PrimitiveObstacles([coal.Box(0.1, 3.0, 2.0), coal.Box(0.1, 3.0, 2.0)], placements)
+
+
+def _straight_reference(n: int = 30, step: float = 0.05):
+    ref = np.zeros((n, 3))
+    ref[:, 0] = step * np.arange(1, n + 1)
+    return ref, np.tile([1.0, 0.0], (n, 1))
+
+
+@pytest.mark.parametrize("width, tilt_deg, offset", [(0.8, 0.0, 0.0), (0.82, 15.0, 0.08), (0.6, -20.0, -0.1)])
+def test_the_narrowest_opening_is_the_doorway_the_reference_walks_into(search, width, tilt_deg, offset):
+    ref, tangents = _straight_reference()
+    bounds = ObstacleBounds(_doorway(width, np.deg2rad(tilt_deg), offset=offset))
+    opening = search._narrowest_opening(bounds, ref, tangents, np.array([20]))  # first blocked node at x = 1.05 m
+    assert opening == pytest.approx(width, abs=1e-9)  # the jambs' distance, whatever the wall's angle
+    far = search._narrowest_opening(bounds, ref, tangents, np.array([0]))  # the doorway beyond the lookahead
+    assert far == np.inf
+
+
+def test_no_opening_where_obstacles_stand_on_one_side_or_on_the_line(search):
+    ref, tangents = _straight_reference()
+    one_side = PrimitiveObstacles([coal.Box(0.4, 0.4, 1.0)], [pin.SE3(np.eye(3), np.array([1.4, 0.5, 0.5]))])
+    on_line = PrimitiveObstacles([coal.Cylinder(0.15, 2.0)], [pin.SE3(np.eye(3), np.array([1.4, 0.0, 1.0]))])
+    for obstacles in (one_side, on_line):
+        assert search._narrowest_opening(ObstacleBounds(obstacles), ref, tangents, np.array([20])) == np.inf
+    # a corridor wider than the body is an opening, but no narrower one: lateral routes take it
+    corridor = PrimitiveObstacles([coal.Box(3.0, 0.1, 2.0)] * 2, [pin.SE3(np.eye(3), np.array([2.0, s * 0.65, 1.0]))
+                                                                    for s in (1.0, -1.0)])
+    assert search._narrowest_opening(ObstacleBounds(corridor), ref, tangents, np.array([20])) == pytest.approx(1.2)
+    assert search._unturned_width() + 2 * search.config.d_min < 1.2
