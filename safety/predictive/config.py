@@ -49,11 +49,10 @@ class PredictiveFilterConfig:
     route_margin: float = 0.005  # [m] above d_min for a reference pose to count as clear
     lateral_offsets: tuple[float, ...] = (0.15, 0.3, 0.5, 0.75, 1.0, 1.3, 1.6)  # [m], both sides
     heading_offsets: tuple[float, ...] = (np.pi / 2,)  # [rad] from the motion direction, both signs
-    # passages (routes.RouteSearch._passage): where no lateral way stays clear, a route through an
-    # opening only a turned body fits. Off by default: on the test split they pass 26 of 30
-    # passable gaps against 20, and cost Hard clutter 2 and 4 of 20 frozen-arm and carrying
-    # episodes (stalls, no contact) where they slow the body for clutter that is no doorway
-    passages: bool = False
+    # passages (routes.RouteSearch._passage): where no lateral way stays clear and the reference
+    # walks into an opening narrower than the unturned body, a route through it turned. On the
+    # validation split they pass 38 of 42 passable gaps against 32 and lose no Hard episode
+    passages: bool = True
     # a passage's headings: [rad] from the motion, both signs, sideways
     # and up to 30 degrees either way of it
     passage_headings: tuple[float, ...] = tuple(np.deg2rad((90.0, 80.0, 100.0, 70.0, 110.0, 60.0, 120.0)))

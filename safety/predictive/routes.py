@@ -13,7 +13,7 @@ progress along the motion is held at the last clear node (go around first, then 
 turned body is within ``heading_hold`` of the route's heading. This only shapes the cost: the
 barriers are the same.
 
-Passages (``passages``, opt-in): where no lateral route stays clear for ``route_lookahead``
+Passages (``passages``, on by default): where no lateral route stays clear for ``route_lookahead``
 beyond the first blocked node (clear at the nodes alone, a body can still wedge itself one step
 into an opening: the nodes end where the horizon does, not where the obstacle does) and the
 reference walks into an opening narrower than the unturned body plus 2 d_min (two obstacles on
