@@ -14,8 +14,8 @@ tasks it applies to, and which student checkpoint it loads. The registry :data:`
 - ``recal``, ``pointnet``, ``voxel``: distilled students (``learning.StudentAdapter``) with
   that encoder, from ``<checkpoint dir>/<encoder>.pt``.
 - ``recal+shield``: the RECAL student behind ``teachers.ShieldedAdapter``: the base CBF filter
-  on the perceived point cloud, and on the reach tasks (base still, arms moving) also the
-  end-effector filter on the arm targets.
+  on the perceived point cloud, and on the reach tasks (base still, arms moving) and walking
+  with swaying arms (the adapter's to move) also the end-effector filter on the arm targets.
 - ``blind+shield``: the blind command behind the same shield, no learning anywhere: the runtime
   fallback alone, on the perceived cloud.
 - ``<student>@<s>`` (e.g. ``recal@1``, ``recal+shield@1``): the student of training seed s, from
@@ -225,10 +225,17 @@ def shielded(inner: CommandAdapter, task: Task, kin: DigitKinematics, wbc: str =
     from recal.teachers.shield import ShieldConfig, ShieldedAdapter
 
     # Reach: the base stands still and the arms are what moves, so the arm filter is on.
-    # Locomotion: base only (with the arm filter as well, hands and forearms were held against
-    # bars the cloud missed as often as failures were removed).
-    arms = EndEffectorFilterConfig() if task.kind == "reach" else None
-    return ShieldedAdapter(inner, ShieldConfig(arms=arms).for_wbc(wbc), kin=kin)
+    # Walking with the arms the adapter's to move (swaying hands): the arm filter too, at the
+    # base filter's clearance (at its own 3 cm the base came that close and the arms grazed
+    # walls; validation split: docs/experiments.md). Frozen arms and a held box: base only (with
+    # the arm filter as well, hands and forearms were held against bars the cloud missed as often
+    # as failures were removed).
+    config = ShieldConfig()
+    if task.kind == "reach":
+        config = replace(config, arms=EndEffectorFilterConfig())
+    elif getattr(task, "hands", None) == "swaying":
+        config = replace(config, arms=EndEffectorFilterConfig(d_min=config.base.d_min))
+    return ShieldedAdapter(inner, config.for_wbc(wbc), kin=kin)
 
 
 def _shielded(build):

@@ -25,6 +25,11 @@ five Hard teacher cases (teacher: adaptive-arm, frozen-arm, carrying; teacher-mp
 carrying) moved by up to 0.8 mm of min_distance and 18 control steps, with the code of the
 previous recording (d365dcd) as with the current one; CF and success unchanged, every other
 case equal to 1e-9. The README's test command installs those versions.
+
+Re-recorded on 2026-12-24 for a change of behaviour: the shield filters the arms too while
+walking with swaying arms (``methods.shielded``), which moves the recal+shield and
+blind+shield adaptive-arm cases (the lines :func:`rerecord` printed are in that commit's
+message); passages on by default moved no case.
 """
 
 from __future__ import annotations
