@@ -163,13 +163,16 @@ def test_students_run_in_the_evaluation_with_the_point_cloud(distilled):
     assert methods.needs_perception("recal+shield") and not methods.needs_perception("teacher")
     record = run_episode("reach", "easy", 0, "recal+shield", config=config)
     assert record["method"] == "recal+shield" and record["steps"] > 100
-    # the shield filters the arms on the reaches only
+    # the shield filters the arms on the reaches and walking with swaying arms (the adapter's to
+    # move), there at the base filter's clearance; frozen arms and a held box: the base only
     from recal.digit import DigitKinematics
 
     kin = DigitKinematics()
-    arms = {task: methods.make_adapter("recal+shield", task, kin, config).config.arms is not None
-            for task in ("reach", "reach-held", "adaptive-arm", "frozen-arm", "carrying")}
-    assert arms == {"reach": True, "reach-held": True, "adaptive-arm": False, "frozen-arm": False, "carrying": False}
+    shields = {task: methods.make_adapter("recal+shield", task, kin, config).config
+               for task in ("reach", "reach-held", "adaptive-arm", "frozen-arm", "carrying")}
+    assert {task: c.arms is not None for task, c in shields.items()} == {
+        "reach": True, "reach-held": True, "adaptive-arm": True, "frozen-arm": False, "carrying": False}
+    assert shields["adaptive-arm"].arms.d_min == shields["adaptive-arm"].base.d_min > shields["reach"].arms.d_min
     with pytest.raises(ValueError, match="checkpoint-dir"):
         methods.make_adapter("pointnet", "reach", kin, config)
 
