@@ -255,16 +255,16 @@ class RouteSearch:
         corners = centre[:, None] + np.einsum("oij,okj->oki", R, half[:, None] * _CORNERS)  # (O, 4, 2)
         rel = corners - ref[first, :2]
         along, across = rel @ t, rel @ n
-        reach = bounds.radius[:, None]
-        near = (along.max(axis=1) + reach[:, 0] >= 0.0) & (along.min(axis=1) - reach[:, 0] <= c.route_lookahead)
-        lo, hi = across.min(axis=1) - reach[:, 0], across.max(axis=1) + reach[:, 0]
+        r = bounds.radius
+        near = (along.max(axis=1) + r >= 0.0) & (along.min(axis=1) - r <= c.route_lookahead)
+        lo, hi = across.min(axis=1) - r, across.max(axis=1) + r
         left = np.flatnonzero(near & (lo > 0.0) & (lo <= c.opening_span))  # wholly on one side, within reach
         right = np.flatnonzero(near & (hi < 0.0) & (hi >= -c.opening_span))
         if not len(left) or not len(right):
             return float("inf")
         gaps = _rectangle_gaps(R[left], centre[left], half[left], corners[left], R[right], centre[right], half[right],
                                corners[right])
-        gaps -= bounds.radius[left][:, None] + bounds.radius[right][None, :]
+        gaps -= r[left][:, None] + r[right][None, :]
         return float(gaps.min())
 
     def _turn_room(self, tangent) -> float:
