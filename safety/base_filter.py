@@ -135,6 +135,7 @@ class BaseBarrierRows:
                  relative_motion: RelativeMotion | None = None) -> None:
         self.geometry, self.config = geometry, config
         self.relative_motion = relative_motion
+        self._displaced: tuple | None = None  # ((bound, velocity), (D_h, D_v)) of the last call
         vmax = np.asarray(config.v_max, float)
         phi, phi_lin = _se2_phi(vmax[2] * config.dt)
         # (phi, phi / theta, |v|_max, omega_max) of the remainder bound E over the velocity box
@@ -174,7 +175,7 @@ class BaseBarrierRows:
         E, smax, _ = self.vertex_bounds()
         if self.relative_motion is not None and len(pairs):
             # each pair's extra approach: the relative motion along its normal, subtracted in full
-            D_h, D_v = self.relative_motion.displacement(step.current_velocity, c.dt)
+            D_h, D_v = self._displacement(step.current_velocity)
             n = pairs.normal
             extra = np.hypot(n[:, 0], n[:, 1]) * D_h.take(pairs.geometry) + np.abs(n[:, 2]) * D_v.take(pairs.geometry)
             if extra.any():
@@ -187,9 +188,16 @@ class BaseBarrierRows:
         band = self.vertex_bounds()[2]
         if self.relative_motion is None:
             return band
-        v = np.zeros(3) if current_velocity is None else current_velocity
-        D_h, D_v = self.relative_motion.displacement(v, self.config.dt)
+        D_h, D_v = self._displacement(np.zeros(3) if current_velocity is None else current_velocity)
         return band + np.hypot(D_h, D_v)
+
+    def _displacement(self, current_velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The relative motion's (D_h, D_v) at this velocity, computed once per filter call
+        (the cloud's band and the rows both read it)."""
+        key = (id(self.relative_motion), np.asarray(current_velocity, dtype=float).tobytes())
+        if self._displaced is None or self._displaced[0] != key:
+            self._displaced = (key, self.relative_motion.displacement(current_velocity, self.config.dt))
+        return self._displaced[1]
 
     def hold_at(self, rows: BarrierRows, u: np.ndarray) -> bool:
         """Whether the command u meets every row with the remainder bound of u itself.
