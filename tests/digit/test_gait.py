@@ -65,3 +65,28 @@ def test_the_lag_margin_covers_the_servo_braking_to_a_stop(speed):
     assert margin <= 1.1 * travelled + 1e-3
     if speed > config.accel * config.tau:
         assert config.tau * speed < travelled
+
+
+def test_the_base_filter_reads_the_gait_bound_once_per_call_and_as_before():
+    """The cloud's band and the rows both need the legs' displacement bound: one evaluation per
+    call, at the call's velocity, and the same command as a filter that evaluates it each time."""
+    from recal.digit.filters import base_velocity_filter
+    from recal.safety import BaseFilterConfig, PointCloudObstacles
+
+    kin = DigitKinematics()
+    rng = np.random.default_rng(3)
+    wall = np.column_stack([np.full(400, 0.45), rng.uniform(-0.6, 0.6, 400), rng.uniform(0.0, 1.6, 400)])
+    cloud = PointCloudObstacles(wall - [0.0, 0.0, 1.0])  # base frame: the pelvis 1 m up
+    q = kin.to_pinocchio(arms_at_targets(kin, NOMINAL_LEFT, NOMINAL_RIGHT))
+    cached, fresh = (base_velocity_filter(kin, None, BaseFilterConfig()) for _ in range(2))
+    calls = []
+    evaluate = cached.relative_motion.displacement
+    cached.relative_motion.displacement = lambda v, dt: calls.append(np.array(v)) or evaluate(v, dt)
+    for v in ([0.6, 0.0, 0.0], [0.3, 0.1, 0.2], [0.6, 0.0, 0.0]):
+        n = len(calls)
+        a = cached.filter(q, np.array([0.8, 0.0, 0.0]), cloud, current_velocity=np.array(v))
+        fresh.barrier._displaced = None                                    # no memory: evaluated every time
+        b = fresh.filter(q, np.array([0.8, 0.0, 0.0]), cloud, current_velocity=np.array(v))
+        assert len(calls) - n == 1 and np.array_equal(calls[-1], v)        # once, at this call's velocity
+        np.testing.assert_array_equal(a.command, b.command)
+        assert a.active_pairs                                              # the wall is in range: rows were made
