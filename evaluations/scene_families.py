@@ -56,6 +56,8 @@ from .locomotion_scenes import FEASIBILITY_MARGIN, FOOTPRINTS, LocomotionScene, 
 FAMILIES = ("gap", "bar", "dead-end", "centreline", "oblique", "fast")
 #: families no recipe collects or selects on (module docstring)
 HELD_OUT = ("slalom", "corridor-turn", "table", "overhang")
+#: every family a scene can be made of (the order is part of the seeds' draws)
+SCENE_FAMILIES = FAMILIES + HELD_OUT
 #: the operator's speed [m/s] per family (uniform); the levels' is (0.5, 0.8)
 SPEEDS = {"fast": (1.0, 1.2)}
 DEFAULT_SPEED = (0.5, 0.8)
@@ -215,12 +217,12 @@ def generate_family_scene(family: str, seed: int, task: str, body: BodyExtent,
                           max_tries: int = 50) -> tuple[LocomotionScene, tuple[float, float]]:
     """The scene of ``family`` and ``seed`` for ``task`` (deterministic), and the operator's
     speed range [m/s]."""
-    if family not in FAMILIES + HELD_OUT:
-        raise ValueError(f"level: unknown scene family {family!r} (expected one of {', '.join(FAMILIES + HELD_OUT)})")
+    if family not in SCENE_FAMILIES:
+        raise ValueError(f"level: unknown scene family {family!r} (expected one of {', '.join(SCENE_FAMILIES)})")
     speed = SPEEDS.get(family, DEFAULT_SPEED)
     if family == "fast":
         return generate_locomotion_scene("hard", seed, task), speed
-    rng = np.random.default_rng([seed, (FAMILIES + HELD_OUT).index(family), 11])
+    rng = np.random.default_rng([seed, SCENE_FAMILIES.index(family), 11])
     footprint = FOOTPRINTS.get(task, FOOTPRINTS["adaptive-arm"])
     for _ in range(max_tries):
         path, passable, judged = _straight(), None, True

@@ -28,9 +28,7 @@ from .backends import Backend
 from .faults import FAULTS, Fault, get_fault
 from .methods import METHOD_NAMES, EvalConfig, applies, needs_perception, parse_method
 from .runner import _expand, check_grid, check_methods, output_folder, play_jobs, record_key, run_episode
-from .locomotion_scenes import LEVELS
-from .scene_families import FAMILIES, HELD_OUT
-from .tasks import TASK_NAMES, plays
+from .tasks import PLAYABLE_LEVELS, TASK_NAMES, plays
 
 #: the methods of the stress table: the teachers, the student, and the shield behind each
 STRESS_METHODS = "teacher,teacher-mpc,recal,recal+shield,blind+shield"
@@ -81,8 +79,8 @@ def run_stress(methods: str = STRESS_METHODS, faults: str = "all", tasks: str = 
     if "none" not in fault_list:
         fault_list.insert(0, "none")  # the reference every fault is compared with
     task_list = _expand(tasks, TASK_NAMES, "tasks")
-    if level not in LEVELS + FAMILIES + HELD_OUT:
-        raise ValueError(f"level: unknown {level!r} (expected one of {', '.join(LEVELS + FAMILIES + HELD_OUT)})")
+    if level not in PLAYABLE_LEVELS:
+        raise ValueError(f"level: unknown {level!r} (expected one of {', '.join(PLAYABLE_LEVELS)})")
     check_methods(method_list, config)
     jobs = stress_jobs(method_list, fault_list, task_list, level, episodes, seed, config)
     if not jobs:

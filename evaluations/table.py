@@ -18,9 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .tasks import TASKS
-from .locomotion_scenes import LEVELS
-from .scene_families import FAMILIES, HELD_OUT
+from .tasks import PLAYABLE_LEVELS, TASKS
 from .metrics import STALL_PROGRESS, recorded_success, stalled
 
 TASK_TITLES = {"adaptive-arm": "Adaptive-arm loco.", "frozen-arm": "Frozen-arm loco.", "carrying": "Object carrying",
@@ -202,7 +200,7 @@ def _stall_note(cell: dict) -> str:
 def format_table(records: list[dict], command: str | None = None) -> str:
     stats = cell_statistics(records)
     tasks = [t for t in TASKS if any(k[0] == t for k in stats)]
-    levels = [l for l in LEVELS + FAMILIES + HELD_OUT if any(k[1] == l for k in stats)]
+    levels = [l for l in PLAYABLE_LEVELS if any(k[1] == l for k in stats)]
     methods = list(dict.fromkeys(r["method"] for r in records))
     rows = method_rows(methods)
 

@@ -42,8 +42,10 @@ from .locomotion_scenes import LEVELS, generate_locomotion_scene
 from .metrics import (REACH_GOAL_TOLERANCE, SAFE_CLEARANCE, final_hand_error, locomotion_deviation, locomotion_success,
                       reach_deviation, reach_success)
 from .reach_scenes import generate_reach_scene
-from .scene_families import FAMILIES, HELD_OUT, PATIENCE, BodyExtent, generate_family_scene
+from .scene_families import FAMILIES, HELD_OUT, PATIENCE, SCENE_FAMILIES, BodyExtent, generate_family_scene
 
+#: every level an episode can be played at: the generator's three and the scene families
+PLAYABLE_LEVELS = LEVELS + SCENE_FAMILIES
 #: Half-extents of the carried box [m]; its width (y) is set by the hands.
 CARRY_BOX = (0.14, None, 0.12)
 #: Query rows of the two hands (``recal.digit.QUERY_NAMES``): left, right.
@@ -74,7 +76,7 @@ class Episode:
 
 def level_index(level: str) -> int:
     """A level's or scene family's place in the seeds of its episodes' draws."""
-    return LEVELS.index(level) if level in LEVELS else 10 + (FAMILIES + HELD_OUT).index(level)
+    return LEVELS.index(level) if level in LEVELS else 10 + SCENE_FAMILIES.index(level)
 
 
 def body_extent(kin: DigitKinematics, q: np.ndarray, held: HeldObjects) -> BodyExtent:
@@ -264,8 +266,8 @@ def expand_levels(levels: str) -> list[str]:
     for n in (n.strip() for n in levels.split(",")):
         if not n:
             continue
-        if n not in LEVELS + FAMILIES + HELD_OUT and n not in groups:
-            raise ValueError(f"levels: unknown {n!r} (expected one of {', '.join(LEVELS + FAMILIES + HELD_OUT)}, all, "
+        if n not in PLAYABLE_LEVELS and n not in groups:
+            raise ValueError(f"levels: unknown {n!r} (expected one of {', '.join(PLAYABLE_LEVELS)}, all, "
                              "families or held-out)")
         out += [m for m in groups.get(n, (n,)) if m not in out]
     return out
@@ -280,8 +282,8 @@ def make_episode(task: str, level: str, seed: int, kin: DigitKinematics | None =
     """The episode of ``task`` at ``level`` (or a locomotion scene family,
     :mod:`.scene_families`) and scene ``seed``: a deterministic function of the three."""
     spec = get_task(task)
-    if level not in LEVELS + FAMILIES + HELD_OUT:
-        raise ValueError(f"level: expected one of {LEVELS + FAMILIES + HELD_OUT}, got {level!r}")
+    if level not in PLAYABLE_LEVELS:
+        raise ValueError(f"level: expected one of {PLAYABLE_LEVELS}, got {level!r}")
     if not spec.plays(level):
         raise ValueError(f"level: {level!r} is a locomotion scene family; {task} is a reach task")
     return spec.episode(level, seed, kin or DigitKinematics())
