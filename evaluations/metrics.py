@@ -136,9 +136,7 @@ def locomotion_success(record: dict) -> bool:
     """Collision-free and the path completed, or, in front of an impassable scene, a correct
     stop (or the path completed without contact after all: the label judges the body at its
     start pose, and arms that tuck in can make a gap passable)."""
-    if not record["cf"]:
-        return False
-    return not stalled(record) if record.get("passable", True) else True
+    return bool(record["cf"]) and (not record.get("passable", True) or not stalled(record))
 
 
 def recorded_success(record: dict) -> int | None:
