@@ -164,9 +164,12 @@ class StudentRecipe:
         if len(self.dagger.beta) != self.dagger.rounds:
             raise ValueError(f"dagger.beta: one probability per round ({self.dagger.rounds}), got "
                              f"{list(self.dagger.beta)}")
+        seed = self.collect.seed
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"collect.seed: must be a non-negative integer, got {seed!r}")
         grids = max(len(collect_grids(self.collect)), len(collect_grids(self.dagger)))
-        last = self.collect.seed + self.dagger.rounds + GRID_SEED_STEP * (grids - 1)
-        if not isinstance(self.collect.seed, int) or self.collect.seed < 0 or last >= MAX_COLLECT_SEED:
+        last = seed + self.dagger.rounds + GRID_SEED_STEP * (grids - 1)
+        if last >= MAX_COLLECT_SEED:
             raise ValueError(f"collect.seed: the rounds' grids collect with seeds {self.collect.seed} to {last}; they "
                              f"must stay below {MAX_COLLECT_SEED} (above it scenes repeat the evaluation splits')")
         from .scene_families import HELD_OUT

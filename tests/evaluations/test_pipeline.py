@@ -79,6 +79,7 @@ def test_the_fine_tunes_weigh_unsafe_steps_as_the_recipe_says():
     ({"dagger": {"grids": [{"tasks": "reach", "levels": "all", "episodes": 0}]}}, r"dagger.grids\[0\].episodes"),
     ({"dagger": {"grids": []}}, "dagger.grids"),
     ({"collect": {"seed": 999}}, "collect.seed"),                                  # past it scenes repeat the splits'
+    ({"collect": {"seed": "2"}}, "collect.seed: must be a non-negative integer"),
     ({"validation": {"levels": "hard,slalom"}}, "validation.levels: 'slalom' is a held-out"),
     ({"dagger": {"grids": [{"tasks": "all", "levels": "held-out", "episodes": 1}]}}, r"dagger.grids\[0\].levels"),
     ({"collect": {"levels": "all,bogus"}}, "levels: unknown 'bogus'"),
