@@ -85,9 +85,7 @@ def body_extent(kin: DigitKinematics, q: np.ndarray, held: HeldObjects) -> BodyE
 
     geometry = protected_geometry(held, model_and_geometry=(kin.model, kin.geometry))
     geometry.update(kin.to_pinocchio(q), jacobians=False)
-    vertices = geometry.vertices[geometry.vertex_mask]
-    radii = np.repeat(geometry.radii, geometry.vertex_mask.sum(axis=1))
-    lo, hi = (vertices[:, :2] - radii[:, None]).min(axis=0), (vertices[:, :2] + radii[:, None]).max(axis=0)
+    lo, hi = geometry.extent()
     return BodyExtent(depth=float(hi[0] - lo[0]), width=float(hi[1] - lo[1]))
 
 

@@ -78,8 +78,8 @@ def bench_cloud(rng: np.random.Generator, n: int = 4096, geometry: ProtectedGeom
     if geometry is not None:
         V = geometry.vertices[geometry.vertex_mask]
         r = np.repeat(geometry.radii, geometry.vertex_mask.sum(axis=1))
-        front_x = float(np.max(V[:, 0] + r)) + clearance
-        side_y = float(np.max(V[:, 1] + r)) + clearance
+        upper = geometry.extent()[1]
+        front_x, side_y = float(upper[0]) + clearance, float(upper[1]) + clearance
         arm = V[:, 0] > np.percentile(V[:, 0], 60)  # the forward-most parts: hands, forearms, box
         table_z = float(np.min(V[arm, 2] - r[arm])) - clearance
         below = V[:, 2] - r < table_z  # legs: keep the table clear of them

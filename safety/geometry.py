@@ -267,6 +267,14 @@ class ProtectedGeometry:
     def index(self, name: str) -> int:
         return self.names.index(name)
 
+    def extent(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) (3,) corners [m] of the base-frame box around every protected
+        primitive as it stands after :meth:`update` (core vertices plus radii, held objects
+        included): the body's depth, width and height."""
+        V = self.vertices[self.vertex_mask]
+        r = np.repeat(self.radii, self.vertex_mask.sum(axis=1))[:, None]
+        return (V - r).min(axis=0), (V + r).max(axis=0)
+
     def update(self, q: np.ndarray, jacobians: bool = True, z_offset: float = 0.0) -> None:
         """Forward kinematics at ``q`` (nq,): base-frame poses of every primitive.
 

@@ -22,13 +22,13 @@ turned routes above do), the route is a passage through an opening only a turned
 The candidates: turned by ``passage_headings``, and square to the box obstacles in reach (the
 motion along a box's normal, the body along its sides: an opening in a wall that is not square
 to the path fits a body crossing it square to within a few degrees, not one turned square to
-the motion). The roomiest
-(least clearance) is chosen, centred in its clear stretch and kept in the frame of the obstacle
-nearest to it while it keeps ``d_min - passage_tolerance`` (the same passage at the next steps,
-wherever the robot has got to), its side for ``side_commit`` steps of nothing clear on it, and
-for ``passage_memory`` steps after the command's line clears; it holds back by the room the
-body's corners need to swing through the turn still to make, lets go within ``passage_hold``,
-and moves at most ``route_speed``; ``route_keep`` makes it cheaper than its neighbours.
+the motion). The roomiest (least clearance) is chosen, centred in its clear stretch and kept in
+the frame of the obstacle nearest to it while it keeps ``d_min - passage_tolerance`` (the same
+passage at the next steps, wherever the robot has got to), its side for ``side_commit`` steps of
+nothing clear on it, and for ``passage_memory`` steps after the command's line clears; it holds
+back by the room the body's corners need to swing through the turn still to make, lets go
+within ``passage_hold``, and moves at most ``route_speed``; ``route_keep`` makes it cheaper
+than its neighbours.
 """
 
 from __future__ import annotations
@@ -75,6 +75,8 @@ class RouteSearch:
 
     def __init__(self, geometry: ProtectedGeometry, config: PredictiveFilterConfig) -> None:
         self.geometry, self.config = geometry, config
+        # a turned route's offsets: a turned body fits a gap only near its centre
+        self.turned_offsets = [0.0] + [s * a for a in config.heading_lateral_offsets for s in (1.0, -1.0)]
         self.candidates = self._candidates()
         self.reset()
 
@@ -126,9 +128,8 @@ class RouteSearch:
         (a turned body fits a gap only near its centre)."""
         c = self.config
         out = [Route(s * a, None) for a in c.lateral_offsets for s in (1.0, -1.0)]
-        small = [0.0] + [s * a for a in c.heading_lateral_offsets for s in (1.0, -1.0)]
         for h in c.heading_offsets:
-            out += [Route(s, sign * h) for sign in (1.0, -1.0) for s in small]
+            out += [Route(s, sign * h) for sign in (1.0, -1.0) for s in self.turned_offsets]
         return out
 
     def _choose(self, bounds, ref, tangents, blocked: np.ndarray) -> Route | None:
@@ -211,8 +212,8 @@ class RouteSearch:
         one grazes a side and loses its clearance as the body gets there), centred in its
         clear stretch and anchored to the nearest obstacle."""
         c = self.config
-        small = [0.0] + [s * a for a in c.heading_lateral_offsets for s in (1.0, -1.0)]
-        routes = [Route(s, sign * h, 0.0, True) for h in c.passage_headings for sign in (1.0, -1.0) for s in small]
+        routes = [Route(s, sign * h, 0.0, True) for h in c.passage_headings for sign in (1.0, -1.0)
+                  for s in self.turned_offsets]
         routes += self._aligned(bounds, tangents[nodes[0]])
         poses, turns = self._poses(routes, ref, tangents, nodes, True)
         cost = np.abs([r.lateral for r in routes]) + c.heading_cost * (np.mean(np.abs(turns), axis=1)
@@ -234,10 +235,8 @@ class RouteSearch:
     def _unturned_width(self) -> float:
         """The body's extent [m] across its heading (base-frame y) as it stands now, held
         objects included: its primitives' core vertices plus their radii."""
-        geo = self.geometry
-        y = np.where(geo.vertex_mask, geo.vertices[:, :, 1], np.nan)
-        r = geo.radii[:, None]
-        return float(np.nanmax(y + r) + np.nanmax(r - y))
+        lower, upper = self.geometry.extent()
+        return float(upper[1] - lower[1])
 
     def _narrowest_opening(self, bounds, ref, tangents, nodes) -> float:
         """The narrowest opening [m] the reference walks into within ``route_lookahead`` of the
@@ -326,8 +325,8 @@ class RouteSearch:
         along = np.arctan2(R[boxes, 1, side], R[boxes, 0, side])
         through = wrap_angle(along[:, None] + np.array([0.5, -0.5])[None, :] * np.pi - motion).ravel()
         through = np.unique(np.round(through[np.abs(through) <= c.aligned_range], 3))
-        small = [0.0] + [s * a for a in c.heading_lateral_offsets for s in (1.0, -1.0)]
-        return [Route(s, sign * np.pi / 2, float(d), True) for d in through for sign in (1.0, -1.0) for s in small]
+        return [Route(s, sign * np.pi / 2, float(d), True) for d in through for sign in (1.0, -1.0)
+                for s in self.turned_offsets]
 
     def _centred(self, route: Route, bounds, ref, tangents, nodes, clearance: float) -> Route:
         """``route`` moved across its motion to the middle of the clear stretch around it
