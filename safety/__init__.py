@@ -17,6 +17,7 @@ one-step filter as its first-step check and fallback.
 from .barriers import BarrierRows, barrier_gradient, barrier_rows, base_velocity_map, discrete_gamma, lag_margin
 from .base_filter import BaseFilterConfig, BaseVelocityFilter, RelativeMotion
 from .batched_base_filter import BatchedBaseFilter, BatchedFilterResult
+from .batched_ee_filter import BatchedArmResult, BatchedEndEffectorFilter
 from .distances import CLOUD, PairDistances, compute_distances
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
 from .geometry import ProtectedGeometry
@@ -32,7 +33,9 @@ __all__ = [
     "BarrierRows",
     "BaseFilterConfig",
     "BaseVelocityFilter",
+    "BatchedArmResult",
     "BatchedBaseFilter",
+    "BatchedEndEffectorFilter",
     "BatchedFilterResult",
     "BoundSource",
     "Bounds",

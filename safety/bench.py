@@ -32,6 +32,12 @@ Measured on whatever machine runs it (single-threaded numpy is assumed; set
   ``ms`` per batch (median), ``max_violation`` [m] of a row or bound, ``max_command_difference``
   against the exact dense answers, ``iterations``, ``used`` (robots whose answer passed the 1e-6
   check);
+* ``batched_arm``: :class:`~recal.safety.batched_ee_filter.BatchedEndEffectorFilter`
+  throughput (steps per second) at N = 1, 16, 256, 4096 robots, each its own arm configuration,
+  hand targets and 4096-point cloud, on 1 and 2 compiled threads, against N sequential
+  ``EndEffectorFilter.filter`` calls with their defaults (DAQP, thin band first);
+  ``batch_arm_speedup_256`` as ``batch_speedup_256``. No mink column: mink avoids MuJoCo geoms,
+  not point clouds;
 * ``braking_min_margin_m`` / ``mink_braking_min_margin_m``: a sphere commanded at 1 m/s toward
   a wall at dt = 20 ms; smallest distance above d_min reached (negative: crossed).
 
@@ -504,6 +510,10 @@ def run_benchmark(
         out["batched_base" + key] = table
         out["batch_speedup_256" + key] = table["1"]["256"]["speedup"]
     out["batched_qp_backends"] = batched_qp_backends(geo, q, [c.valid_points for c in clouds], seed=seed)
+    arm = batched_arm_throughput(geo, q, [c.valid_points for c in clouds], list(arm_joint_names), list(hand_frames),
+                                 height_joint, seed=seed)
+    out["batched_arm"] = arm
+    out["batch_arm_speedup_256"] = arm["1"]["256"]["speedup"]
     return out
 
 
@@ -620,12 +630,7 @@ def batched_throughput(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[
     cloud = np.stack([clouds[k % len(clouds)][:points] for k in range(n_max)])
 
     def repeat(fn) -> float:
-        walls, start = [], time.perf_counter()
-        while len(walls) < 3 or time.perf_counter() - start < budget_s:
-            t0 = time.perf_counter()
-            fn()
-            walls.append(time.perf_counter() - t0)
-        return float(np.median(walls))
+        return _median_wall(fn, budget_s)
 
     batched.filter(qs[:2], nominal[:2], cloud[:2], previous_command=previous[:2], threads=max(threads))  # compile
     out: dict = {}
@@ -640,6 +645,56 @@ def batched_throughput(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[
         for n in sizes:
             rate = n / repeat(lambda: batched.filter(qs[:n], nominal[:n], cloud[:n], previous_command=previous[:n],
                                                      threads=t))
+            out[str(t)][str(n)] = {"batched_per_s": rate, "sequential_per_s": sequential[n],
+                                   "speedup": rate / sequential[n]}
+    return out
+
+
+def _median_wall(fn, budget_s: float) -> float:
+    """Median wall time [s] of repeated ``fn()`` calls filling about ``budget_s`` (at least 3)."""
+    walls, start = [], time.perf_counter()
+    while len(walls) < 3 or time.perf_counter() - start < budget_s:
+        t0 = time.perf_counter()
+        fn()
+        walls.append(time.perf_counter() - t0)
+    return float(np.median(walls))
+
+
+def batched_arm_throughput(geometry: ProtectedGeometry, q: np.ndarray, clouds: list[np.ndarray],
+                           arm_joint_names: list[str], hand_frames: list[str], height_joint: str | None,
+                           sizes: tuple[int, ...] = (1, 16, 256, 4096), threads: tuple[int, ...] = (1, 2),
+                           seed: int = 0, budget_s: float = 1.0) -> dict:
+    """Steps per second of the batched end-effector filter against sequential single calls
+    (``EndEffectorFilter`` with its defaults: DAQP and the thin band first, as a user runs it).
+
+    Robot k: the arm joints of ``q`` moved by up to 0.2 rad, both hand targets 0.1 m from
+    where the hands are (a full-speed step), cloud ``clouds[k % len(clouds)]``, no previous
+    step. Same layout as :func:`batched_throughput`."""
+    from .batched_ee_filter import BatchedEndEffectorFilter
+
+    rng = np.random.default_rng(seed)
+    cfg = EndEffectorFilterConfig(dt=0.02, detection_range=0.4)
+    single = EndEffectorFilter(geometry, arm_joint_names, list(hand_frames), height_joint, cfg)
+    batched = BatchedEndEffectorFilter(geometry, arm_joint_names, list(hand_frames), height_joint, cfg)
+    n_max = max(sizes)
+    qs = np.tile(q, (n_max, 1))
+    qs[:, single.arm_q] += rng.uniform(-0.2, 0.2, (n_max, len(single.arm_q)))
+    targets = np.stack([single._hand_positions(qk) for qk in qs]) + rng.normal(scale=0.1 / np.sqrt(3),
+                                                                                size=(n_max, len(hand_frames), 3))
+    cloud = np.stack([clouds[k % len(clouds)] for k in range(n_max)])
+    batched.filter(qs[:2], targets[:2], cloud[:2], threads=max(threads))  # compile
+    sequential = {}
+    for n in sizes:
+        def one_by_one(n=n):
+            for k in range(n):
+                single._last_step = single._last_moved = None  # each robot's first step
+                single.filter(qs[k], None, targets[k], PointCloudObstacles(cloud[k]))
+        sequential[n] = n / _median_wall(one_by_one, budget_s)
+    out: dict = {}
+    for t in threads:
+        out[str(t)] = {}
+        for n in sizes:
+            rate = n / _median_wall(lambda: batched.filter(qs[:n], targets[:n], cloud[:n], threads=t), budget_s)
             out[str(t)][str(n)] = {"batched_per_s": rate, "sequential_per_s": sequential[n],
                                    "speedup": rate / sequential[n]}
     return out

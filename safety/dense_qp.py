@@ -1,12 +1,14 @@
 """A compiled (numba) exact QP solver for the batched filters' small dense problems.
 
-    minimise   1/2 x^T diag(d) x + g^T x
-    subject to A x <= b,   lb <= x <= ub          (x of 3 or 4 entries, rows by the hundred)
+    minimise   1/2 x^T diag(d) x + g^T x    (dense_qp; x of 3 or 4 entries, rows by the hundred)
+    minimise   1/2 x^T H x + g^T x          (dense_qp_full; H positive definite, x of ~10 entries)
+    subject to A x <= b,   lb <= x <= ub
 
 The batched filters solve one such problem per robot inside one compiled loop, where
 DAQP (a C library behind a Python call) cannot be reached. The method is Goldfarb and
 Idnani's dual active set: with ``y = sqrt(d) x + g / sqrt(d)`` the problem is the projection of
-the origin onto the polyhedron ``{y : c_j^T y <= e_j}`` (rows scaled to unit ``c_j``); starting
+the origin onto the polyhedron ``{y : c_j^T y <= e_j}`` (rows scaled to unit ``c_j``; with a full
+H = L L^T, ``y = L^T x + L^-1 g``); starting
 from the unconstrained minimiser, the most violated row enters the active set, active rows
 whose multiplier would turn negative leave it, and the iterate stays the minimiser over the
 rows made active so far. It ends in at most a few dozen steps at the exact minimiser (the QP is
@@ -35,7 +37,7 @@ _DEPENDENT = 1e-20
 @nb.njit(cache=True)
 def _solve_small(M, r, k):
     """Solve the k x k symmetric positive definite system ``M z = r`` (Cholesky, in place on
-    copies); k <= 5."""
+    copies); k is at most the number of variables plus one."""
     L = np.zeros((k, k))
     for i in range(k):
         for j in range(i + 1):
@@ -69,9 +71,8 @@ def dense_qp(d, g, A, b, lb, ub, max_iterations=200):
     sd = np.sqrt(d)
     shift = g / sd  # y = sd x + shift
     # rows c^T y <= e: the linear rows, then finite upper and lower bounds
-    rows = m + 2 * n
-    C = np.empty((rows, n))
-    e = np.empty(rows)
+    C = np.empty((m + 2 * n, n))
+    e = np.empty(m + 2 * n)
     k = 0
     for j in range(m):
         norm2, ax = 0.0, 0.0
@@ -99,7 +100,97 @@ def dense_qp(d, g, A, b, lb, ub, max_iterations=200):
             C[k, i] = -1.0
             e[k] = -(sd[i] * lb[i] + shift[i])
             k += 1
-    rows = k
+    y, status = _project(C, e, k, max_iterations)
+    return (y - shift) / sd, status
+
+
+@nb.njit(cache=True)
+def dense_qp_full(H, g, A, b, lb, ub, max_iterations=200):
+    """Minimiser of ``1/2 x^T H x + g^T x`` s.t. ``A x <= b``, ``lb <= x <= ub`` (H symmetric
+    positive definite; a bound beyond ``NO_BOUND`` is none): :func:`dense_qp` for a full
+    Hessian, through ``y = L^T x + L^-1 g`` with ``H = L L^T``. Returns ``(x, status)`` as
+    :func:`dense_qp`; status -5 where the Cholesky factorisation fails (H not positive definite)."""
+    n, m = g.shape[0], A.shape[0]
+    L = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = H[i, j]
+            for t in range(j):
+                s -= L[i, t] * L[j, t]
+            if i == j:
+                if not s > 0.0:
+                    return np.zeros(n), -5
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    shift = _forward(L, g)  # L^-1 g
+    # a row a^T x <= b is (L^-1 a)^T y <= b + (L^-1 a)^T shift; a bound is the row of e_i
+    C = np.empty((m + 2 * n, n))
+    e = np.empty(m + 2 * n)
+    k = 0
+    for j in range(m + 2 * n):
+        if j < m:
+            rhs = b[j]
+            for i in range(n):  # forward substitution into the row of C
+                s = A[j, i]
+                for t in range(i):
+                    s -= L[i, t] * C[k, t]
+                C[k, i] = s / L[i, i]
+        else:
+            i0, upper = (j - m) // 2, (j - m) % 2 == 0
+            rhs = ub[i0] if upper else -lb[i0]
+            if rhs >= NO_BOUND:
+                continue
+            for i in range(n):  # L^-1 (+-e_i0): zero above i0
+                if i < i0:
+                    C[k, i] = 0.0
+                    continue
+                s = (1.0 if upper else -1.0) if i == i0 else 0.0
+                for t in range(i0, i):
+                    s -= L[i, t] * C[k, t]
+                C[k, i] = s / L[i, i]
+        norm2, ax = 0.0, 0.0
+        for i in range(n):
+            norm2 += C[k, i] * C[k, i]
+            ax += C[k, i] * shift[i]
+        norm = np.sqrt(norm2)
+        if norm > 0.0:
+            for i in range(n):
+                C[k, i] /= norm
+            e[k] = (rhs + ax) / norm
+            k += 1
+        elif rhs < 0.0:
+            return np.zeros(n), -1
+    y, status = _project(C, e, k, max_iterations)
+    # x = L^-T (y - shift)
+    x = y - shift
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for t in range(i + 1, n):
+            s -= L[t, i] * x[t]
+        x[i] = s / L[i, i]
+    return x, status
+
+
+@nb.njit(cache=True)
+def _forward(L, v):
+    """``L^-1 v`` for lower-triangular L."""
+    n = v.shape[0]
+    z = np.empty(n)
+    for i in range(n):
+        s = v[i]
+        for t in range(i):
+            s -= L[i, t] * z[t]
+        z[i] = s / L[i, i]
+    return z
+
+
+@nb.njit(cache=True)
+def _project(C, e, rows, max_iterations):
+    """The point of ``{y : C[:rows] y <= e[:rows]}`` (unit rows) nearest the origin, by the
+    dual active set (module docstring): ``(y, status)``, status 1 optimal, -1 infeasible (y the
+    last iterate), -4 iteration limit."""
+    n = C.shape[1]
     y = np.zeros(n)
     active = np.empty(n + 1, dtype=np.int64)
     lam = np.zeros(n + 1)
@@ -156,7 +247,7 @@ def dense_qp(d, g, A, b, lb, ub, max_iterations=200):
                 viol += C[p, i] * y[i]
             t2 = viol / z2 if z2 > _DEPENDENT else np.inf
             if t1 == np.inf and t2 == np.inf:
-                return (y - shift) / sd, -1  # no active combination meets row p
+                return y, -1  # no active combination meets row p
             t = min(t1, t2)
             if t2 < np.inf:
                 for i in range(n):
@@ -177,9 +268,11 @@ def dense_qp(d, g, A, b, lb, ub, max_iterations=200):
             n_active -= 1
         if not entered:
             break
-    return (y - shift) / sd, status
+    return y, status
 
 
 def warm_up() -> None:
-    """Compile (or load from the on-disk cache) :func:`dense_qp` for float64 arrays."""
+    """Compile (or load from the on-disk cache) :func:`dense_qp` and :func:`dense_qp_full` for
+    float64 arrays."""
     dense_qp(np.ones(1), np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.full(1, -1.0), np.ones(1))
+    dense_qp_full(np.eye(1), np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.full(1, -1.0), np.ones(1))
