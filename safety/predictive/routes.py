@@ -173,9 +173,11 @@ class RouteSearch:
             self._anchor = None
             return route
         # no lateral way that stays clear beyond the blocked nodes, and an opening across the
-        # way narrower than the unturned body: one only a turned body fits?
+        # way narrower than the unturned body with the clearance a lateral route must keep
+        # (d_min + route_margin a side): one only a turned body fits?
         if (not clear_mask(self.geometry, bounds, through[lateral], clearance[lateral]).any()
-                and self._narrowest_opening(bounds, ref, tangents, nodes) < self._unturned_width() + 2 * c.d_min):
+                and self._narrowest_opening(bounds, ref, tangents, nodes)
+                < self._unturned_width() + 2 * (c.d_min + c.route_margin)):
             passage = self._passage(bounds, ref, tangents, nodes)
             if passage is not None:
                 return passage
