@@ -143,6 +143,57 @@ def measure_tracking(v=(0.5, 0.0), omega: float = 0.0, arm_pose: str | np.ndarra
     }
 
 
+def leg_motion(sim, command, steps: int = 200, stop_steps: int = 0, arms: np.ndarray | None = None) -> dict:
+    """How far a WBC moves the legs relative to the pelvis, per control period: walk ``steps``
+    periods under ``command`` (v_x, v_y, omega) from rest, then ``stop_steps`` under a zero
+    command, and for each period record the executed base velocity at its start and the
+    largest motion of any leg primitive's core vertex in the base frame (legs as in
+    :func:`recal.digit.gait.leg_primitives`). The servo WBC's gait bound is checked against
+    it (tests/digit/test_gait.py); on the legged policy it gave the measured figures of
+    docs/experiments.md (fifth section).
+
+    Returns ``legs`` (L,) the leg primitives' indices, ``velocity`` (T, 3), per period and leg
+    primitive ``horizontal``, ``vertical``, ``x``, ``y`` (T, L) [m] (its core vertices' largest
+    motion horizontally, vertically, along the base x and y), and ``envelope`` (3,) [m], the
+    legs' largest offset from where they stood at the start (x, y, z).
+    """
+    from .collision import protected_geometry
+    from .gait import leg_primitives
+    from .kinematics import DigitKinematics
+    from .types import WBCCommand
+
+    kin, geometry = DigitKinematics(), protected_geometry()
+    legs = np.flatnonzero(leg_primitives(geometry)[0])
+    obs, result = sim.observation(), sim.contacts()
+    arm_targets = obs.joint_pos[12:].copy() if arms is None else np.asarray(arms, float)
+
+    mask = geometry.vertex_mask[legs]  # (L, 8)
+
+    def leg_vertices(q):
+        geometry.update(kin.to_pinocchio(q), jacobians=False)
+        return geometry.vertices[legs].copy()  # (L, 8, 3)
+
+    start = before = leg_vertices(obs.joint_pos)
+    out = {k: [] for k in ("velocity", "horizontal", "vertical", "x", "y")}
+    envelope = np.zeros(3)
+    for k in range(steps + stop_steps):
+        c = command if k < steps else (0.0, 0.0, 0.0)
+        out["velocity"].append(sim.privileged(result).base_velocity_in_base())
+        result = sim.step(WBCCommand(np.array(c[:2], float), float(c[2]), 1.0, arm_targets))
+        after = leg_vertices(sim.observation().joint_pos)
+        moved = np.where(mask[..., None], after - before, 0.0)
+        out["horizontal"].append(np.hypot(moved[..., 0], moved[..., 1]).max(axis=1))
+        out["vertical"].append(np.abs(moved[..., 2]).max(axis=1))
+        out["x"].append(np.abs(moved[..., 0]).max(axis=1))
+        out["y"].append(np.abs(moved[..., 1]).max(axis=1))
+        offset = np.where(mask[..., None], after - start, 0.0)
+        envelope = np.maximum(envelope, np.abs(offset).max(axis=(0, 1)))
+        before = after
+    summary = {k: np.asarray(v) for k, v in out.items()}
+    summary["legs"], summary["envelope"] = legs, envelope
+    return summary
+
+
 def bench_legged(n_steps: int = 250, assets=None, seed: int = 0) -> dict:
     """Time the legged control step (WBC inference + 40 physics substeps with the actuation model).
 

@@ -134,6 +134,21 @@ class GaitGenerator:
         return out
 
 
+def leg_primitives(geometry) -> tuple[np.ndarray, dict[int, int]]:
+    """(G,) mask of the primitives that move with a leg (those below a ``*_hip_roll`` joint of
+    the geometry's model) and, per joint below a hip, that hip's joint index."""
+    model = geometry.model
+    hips = [j for j in range(1, model.njoints) if model.names[j].endswith("hip_roll")]
+    leg_of = {}
+    for j in range(1, model.njoints):
+        a = j
+        while a > 0 and a not in hips:
+            a = model.parents[a]
+        if a in hips:
+            leg_of[j] = a
+    return np.array([int(j) in leg_of for j in geometry.parent_joints]), leg_of
+
+
 class GaitMotionBound:
     """How far the gait moves the legs relative to the pelvis within one control period: the
     :class:`recal.safety.base_filter.RelativeMotion` bound of the servo WBC's legs.
@@ -168,15 +183,7 @@ class GaitMotionBound:
     def __init__(self, geometry, gait: GaitConfig = GaitConfig(), accel: float = 1.5, yaw_accel: float = 3.0,
                  margin: float = 1.25):
         model = geometry.model
-        hips = [j for j in range(1, model.njoints) if model.names[j].endswith("hip_roll")]
-        leg_of = {}
-        for j in range(1, model.njoints):
-            a = j
-            while a > 0 and a not in hips:
-                a = model.parents[a]
-            if a in hips:
-                leg_of[j] = a
-        self.legs = np.array([int(j) in leg_of for j in geometry.parent_joints])
+        self.legs, leg_of = leg_primitives(geometry)
         # each leg point's horizontal distance from its hip yaw axis at the standing pose
         kin = DigitKinematics()
         q = kin.to_pinocchio(standing_configuration())

@@ -6,8 +6,9 @@ import pytest
 
 from recal.digit import DigitKinematics, DigitSimulator, Scene
 from recal.digit.collision import protected_geometry
+from recal.digit.bench import leg_motion
 from recal.digit.gait import GaitMotionBound
-from recal.digit.wbc import ServoWBC, ServoWBCConfig, WBCCommand
+from recal.digit.wbc import ServoWBC, ServoWBCConfig
 from recal.evaluations.commands import NOMINAL_LEFT, NOMINAL_RIGHT
 from recal.evaluations.tasks import arms_at_targets
 from recal.safety import lag_margin
@@ -25,23 +26,13 @@ def test_the_gait_bound_covers_every_leg_point_in_every_control_period(walk):
     bound = GaitMotionBound(geometry)
     sim = DigitSimulator(Scene())
     sim.reset((0.0, 0.0, 1.0, 0.0), arms_at_targets(kin, NOMINAL_LEFT, NOMINAL_RIGHT))
-    obs, result = sim.observation(), sim.contacts()
-    arms = obs.joint_pos[12:].copy()
-    legs = np.flatnonzero(bound.legs)
+    motion = leg_motion(sim, walk, steps=150)
+    legs = motion["legs"]
+    assert (legs == np.flatnonzero(bound.legs)).all()
     worst = np.zeros(2)
-    for _ in range(150):
-        velocity = sim.privileged(result).base_velocity_in_base()
-        geometry.update(kin.to_pinocchio(obs.joint_pos), jacobians=False)
-        before = geometry.vertices.copy()
-        result = sim.step(WBCCommand(np.array(walk[:2]), walk[2], 1.0, arms))
-        obs = sim.observation()
-        geometry.update(kin.to_pinocchio(obs.joint_pos), jacobians=False)
-        moved = geometry.vertices - before  # base-frame coordinates: the motion relative to the base
+    for velocity, h, v in zip(motion["velocity"], motion["horizontal"], motion["vertical"]):
         D_h, D_v = bound.displacement(velocity, 0.02)
-        for g in legs:
-            m = geometry.vertex_mask[g]
-            worst = np.maximum(worst, [np.hypot(moved[g, m, 0], moved[g, m, 1]).max() / D_h[g],
-                                       np.abs(moved[g, m, 2]).max() / D_v[g]])
+        worst = np.maximum(worst, [(h / D_h[legs]).max(), (v / D_v[legs]).max()])
     assert worst.max() <= 1.0, worst
     assert worst[0] >= 0.4 * 1.25 / bound.margin  # the legs did move: the bound is not vacuous
     assert not bound.legs[[geometry.index(n) for n in ("torso", "pelvis", "left_hand", "right_forearm")]].any()
