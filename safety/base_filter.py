@@ -74,6 +74,12 @@ class BaseFilterConfig:
     cluster_size: float | None = 0.1
     max_points_per_geometry: int | None = None  # cap on clusters per primitive (merges the rest)
     solver: str = "daqp"
+    # Where no command meets every row, the safest command turns at most this much [rad/s]
+    # faster than the base turns now (None: any turn in the velocity box). A lagging WBC keeps
+    # turning, and a turn swings the body's far corners, which the first-order rows underrate:
+    # wedged in an opening, the unlimited safest command turned at the full rate and the lag
+    # carried a corner 2 cm inside d_min (docs/experiments.md)
+    safest_turn: float | None = None
 
     @property
     def gamma(self) -> float:
@@ -361,7 +367,7 @@ class BaseVelocityFilter:
                 u = sol.x
             else:
                 feasible = False
-                u, slack, ms = safest_command(rows, W, lb, ub, c.solver)
+                u, slack, ms = safest_command(rows, W, *self._safest_box(lb, ub, v_cur), c.solver)
                 qp_ms += ms
         u = np.where(np.isfinite(u), u, 0.0)
         return FilterResult(
@@ -378,6 +384,20 @@ class BaseVelocityFilter:
             n_rows=len(rows.h),
             rows=barrier,
         )
+
+    def _safest_box(self, lb: np.ndarray, ub: np.ndarray, v_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity box of the safest command: with ``safest_turn``, the turn rate within
+        ``|omega_now| + safest_turn`` (the box itself where that leaves nothing)."""
+        limit = self.config.safest_turn
+        if limit is None:
+            return lb, ub
+        turn = abs(float(v_cur[2])) + float(limit)
+        lo, hi = max(lb[2], -turn), min(ub[2], turn)
+        if lo > hi:
+            return lb, ub
+        lb, ub = lb.copy(), ub.copy()
+        lb[2], ub[2] = lo, hi
+        return lb, ub
 
     def _passes(self, barrier: BarrierRows, rows, u: np.ndarray) -> bool:
         """Whether u meets the extra sources' rows exactly and the barrier rows with the

@@ -471,6 +471,9 @@ class BatchedBaseFilter:
                              "(JointChain.from_model returned None for this one)")
         self.geometry = geometry
         self.config = config or BaseFilterConfig()
+        if self.config.safest_turn is not None:
+            raise ValueError("config.safest_turn: the batched filter's safest command takes the whole velocity box "
+                             "(None)")
         self.solver = solver
         self._tables_revision = None
 

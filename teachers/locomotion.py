@@ -38,7 +38,7 @@ class LocomotionTeacherConfig:
 
     base: BaseFilterConfig = field(default_factory=lambda: BaseFilterConfig(
         dt=0.02, alpha=8.0, d_min=0.06, detection_range=0.6, v_max=(1.2, 0.5, 0.8),
-        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 2.0), tracking_lag=0.25, tracking_accel=1.5))
+        a_max=(3.0, 3.0, 6.0), weights=(1.0, 1.0, 2.0), tracking_lag=0.25, tracking_accel=1.5, safest_turn=0.0))
     arms: EndEffectorFilterConfig = field(default_factory=lambda: EndEffectorFilterConfig(
         dt=0.02, alpha=5.0, d_min=0.05, detection_range=0.4))
     push_distance: float = 0.30
@@ -58,9 +58,10 @@ class LocomotionTeacherConfig:
         limit describe that WBC only. The learned legged policy swings its feet faster (its
         legs moved 1.6 x the servo gait's bound horizontally and 2.8 x vertically in a period,
         measured) and brakes otherwise, so under ``"legged"`` the base filter keeps the rigid
-        rows and the plain first-order lag margin it was measured with."""
+        rows, the plain first-order lag margin and the unlimited safest command it was
+        measured with."""
         if wbc == "legged":
-            return replace(self, base=replace(self.base, tracking_accel=None), leg_motion=False)
+            return replace(self, base=replace(self.base, tracking_accel=None, safest_turn=None), leg_motion=False)
         return self
 
     def with_margin(self, margin: float) -> LocomotionTeacherConfig:

@@ -245,3 +245,35 @@ def test_remainder_tightened_rows_spare_the_exact_check_and_keep_the_barrier():
         checks[growth], worst[growth] = len(calls), h_min
     assert checks[None] > 120 and checks[1.25] < checks[None] / 2, checks
     assert min(worst.values()) >= -1e-9, worst
+
+
+@pytest.mark.parametrize("limit,turn", [(None, 0.3), (0.0, 0.3), (0.1, -0.3), (0.1, 0.0)])
+def test_the_safest_command_turns_at_most_the_limit_faster_than_the_base_turns(monkeypatch, limit, turn):
+    """Where no command meets every row (points inside d_min at both ends of a box), the safest
+    command's turn rate is bounded by |omega_now| + safest_turn (the whole box without it)."""
+    from dataclasses import replace
+
+    import recal.safety.base_filter as base_filter
+    from recal.safety import BatchedBaseFilter
+
+    model, gmodel = single_primitive("box", (0.5, 0.15, 0.3))
+    geo = ProtectedGeometry(model, gmodel)
+    geo.update(np.zeros(0), jacobians=False)
+    lo, hi = geo.extent()
+    wedge = PointCloudObstacles(np.array([[hi[0] + 0.02, hi[1] - 0.01, 0.0], [lo[0] - 0.02, lo[1] + 0.01, 0.0]]))
+    cfg = BaseFilterConfig(dt=0.02, d_min=0.06, v_max=(1.0, 0.5, 0.8), tracking_lag=0.25, safest_turn=limit)
+    boxes = []
+    real = base_filter.safest_command
+    monkeypatch.setattr(base_filter, "safest_command", lambda rows, W, lb, ub, solver: (
+        boxes.append((lb.copy(), ub.copy())), real(rows, W, lb, ub, solver))[1])
+    res = BaseVelocityFilter(geo, cfg).filter(np.zeros(0), [0.3, 0.0, 0.0], wedge, None,
+                                              current_velocity=np.array([0.0, 0.0, turn]))
+    assert not res.feasible and len(boxes) == 1
+    lb, ub = boxes[0]
+    bound = 0.8 if limit is None else abs(turn) + limit
+    assert lb[2] == pytest.approx(-bound) and ub[2] == pytest.approx(bound)
+    assert abs(res.command[2]) <= bound + 1e-9
+    np.testing.assert_allclose([lb[:2], ub[:2]], [[-1.0, -0.5], [1.0, 0.5]])  # the translation box as it was
+    if limit is not None:
+        with pytest.raises(ValueError, match="config.safest_turn"):
+            BatchedBaseFilter(geo, cfg)
