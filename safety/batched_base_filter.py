@@ -89,6 +89,27 @@ def _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag, decel):
 
 
 @nb.njit(cache=True)
+def valid_cloud_points(points, count, point_mask, use_mask):
+    """A robot's usable cloud rows, as PointCloudObstacles keeps them: (valid points (count, 3),
+    their rows in ``points``, how many are valid, how many were dropped for NaN, inf or a
+    coordinate beyond ``FAR_COORDINATE``); rows masked out by ``point_mask`` are neither."""
+    valid = np.empty((count, 3))
+    source = np.empty(count, dtype=np.int64)
+    n_valid, n_ignored = 0, 0
+    for j in range(count):
+        if use_mask and not point_mask[j]:
+            continue
+        if abs(points[j, 0]) <= FAR_COORDINATE and abs(points[j, 1]) <= FAR_COORDINATE \
+                and abs(points[j, 2]) <= FAR_COORDINATE:
+            valid[n_valid] = points[j]
+            source[n_valid] = j
+            n_valid += 1
+        else:
+            n_ignored += 1
+    return valid, source, n_valid, n_ignored
+
+
+@nb.njit(cache=True)
 def _robot_rows(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, use_mask, primitive_mask,
                 parent, placement, kind, axis, q_index, scaling, offset, joints_used, slot, place_R, place_t,
                 local_vertices, vertex_mask, radii, half_extents, is_box,
@@ -103,20 +124,7 @@ def _robot_rows(q, u_nom, u_prev, has_prev, v_cur, points, count, point_mask, us
         T[j] = T_all[joints_used[j]]
     R, t, V = place_primitives(T, slot, place_R, place_t, local_vertices)
     E, smax, band = _vertex_bounds(V, vertex_mask, dt, phi, phi_lin, v_b, w_max, lag, decel)
-    # the cloud's valid points (PointCloudObstacles): masked-out rows dropped, bad ones counted
-    valid = np.empty((count, 3))
-    source = np.empty(count, dtype=np.int64)
-    n_valid, n_ignored = 0, 0
-    for j in range(count):
-        if use_mask and not point_mask[j]:
-            continue
-        if abs(points[j, 0]) <= FAR_COORDINATE and abs(points[j, 1]) <= FAR_COORDINATE \
-                and abs(points[j, 2]) <= FAR_COORDINATE:
-            valid[n_valid] = points[j]
-            source[n_valid] = j
-            n_valid += 1
-        else:
-            n_ignored += 1
+    valid, source, n_valid, n_ignored = valid_cloud_points(points, count, point_mask, use_mask)
     # pairs in range (distances.cloud_distances)
     primitives = np.flatnonzero(primitive_mask)
     if n_valid > 0:
@@ -445,6 +453,60 @@ def _array(x, name: str, shape: tuple, dtype=float) -> np.ndarray:
     return a
 
 
+def batch_clouds(points, counts, mask, n: int):
+    """The batch's clouds as the compiled loops take them: (points (N, P, 3) padded with zeros,
+    real rows per robot (N,), the point mask (N, P) or a (N, 1) stand-in, whether it is used).
+    ``points`` is (N, P, 3) or a list of N (P_i, 3) arrays; ``counts`` and ``mask`` as in
+    :meth:`BatchedBaseFilter.filter`."""
+    if isinstance(points, (list, tuple)):
+        clouds = [_array(p, f"points[{i}]", (None, 3)) for i, p in enumerate(points)]
+        if len(clouds) != n:
+            raise ValueError(f"points: expected {n} clouds (one per robot), got {len(clouds)}")
+        size = max((len(p) for p in clouds), default=0)
+        pts = np.zeros((n, size, 3))
+        for i, p in enumerate(clouds):
+            pts[i, :len(p)] = p
+        n_rows = np.array([len(p) for p in clouds], dtype=np.int64)
+    else:
+        pts = _array(points, "points", (n, None, 3))
+        n_rows = np.full(n, pts.shape[1], dtype=np.int64)
+    if counts is not None:
+        given = _array(counts, "counts", (n,), dtype=np.int64)
+        if ((given < 0) | (given > n_rows)).any():
+            raise ValueError(f"counts: each must lie in [0, {pts.shape[1]}] (the rows of points)")
+        n_rows = given
+    use_mask = mask is not None
+    point_mask = _array(mask, "mask", (n, pts.shape[1]), dtype=bool) if use_mask else np.ones((n, 1), dtype=bool)
+    return pts, n_rows, point_mask, use_mask
+
+
+def optional_rows(x, name: str, n: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-robot rows that a robot may not have yet (a previous command or step): (values (n,
+    width), zero where absent; whether each robot has its row). None: no robot has one; a row
+    of NaN: that robot has none. ValueError names ``name`` for a row partly NaN or infinite."""
+    if x is None:
+        return np.zeros((n, width)), np.zeros(n, dtype=bool)
+    values = _array(x, name, (n, width))
+    has = np.isfinite(values).all(axis=1)
+    if (np.isnan(values).any(axis=1) & ~np.isnan(values).all(axis=1)).any() or np.isinf(values).any():
+        raise ValueError(f"{name}: a row is finite or all NaN (none for that robot)")
+    return np.where(has[:, None], values, 0.0), has
+
+
+def run_batch(serial, parallel, args: tuple, threads: int) -> None:
+    """``serial(*args)`` on this thread, or ``parallel(*args)`` on ``threads`` of numba's pool
+    (its thread count restored afterwards)."""
+    if threads <= 1:
+        serial(*args)
+        return
+    before = nb.get_num_threads()
+    nb.set_num_threads(min(int(threads), nb.config.NUMBA_NUM_THREADS))
+    try:
+        parallel(*args)
+    finally:
+        nb.set_num_threads(before)
+
+
 class BatchedBaseFilter:
     """:class:`~recal.safety.base_filter.BaseVelocityFilter` for N robots of one model per call.
 
@@ -527,33 +589,8 @@ class BatchedBaseFilter:
         u_nom = _array(nominal, "nominal", (None, 3))
         n = len(u_nom)
         qs = _array(q, "q", (n, geo.model.nq))
-        if isinstance(points, (list, tuple)):
-            clouds = [_array(p, f"points[{i}]", (None, 3)) for i, p in enumerate(points)]
-            if len(clouds) != n:
-                raise ValueError(f"points: expected {n} clouds (one per robot), got {len(clouds)}")
-            size = max((len(p) for p in clouds), default=0)
-            pts = np.zeros((n, size, 3))
-            for i, p in enumerate(clouds):
-                pts[i, :len(p)] = p
-            n_rows = np.array([len(p) for p in clouds], dtype=np.int64)
-        else:
-            pts = _array(points, "points", (n, None, 3))
-            n_rows = np.full(n, pts.shape[1], dtype=np.int64)
-        if counts is not None:
-            given = _array(counts, "counts", (n,), dtype=np.int64)
-            if ((given < 0) | (given > n_rows)).any():
-                raise ValueError(f"counts: each must lie in [0, {pts.shape[1]}] (the rows of points)")
-            n_rows = given
-        use_mask = mask is not None
-        point_mask = _array(mask, "mask", (n, pts.shape[1]), dtype=bool) if use_mask else np.ones((n, 1), dtype=bool)
-        if previous_command is None:
-            u_prev, has_prev = np.zeros((n, 3)), np.zeros(n, dtype=bool)
-        else:
-            u_prev = _array(previous_command, "previous_command", (n, 3))
-            has_prev = np.isfinite(u_prev).all(axis=1)
-            if (np.isnan(u_prev).any(axis=1) & ~np.isnan(u_prev).all(axis=1)).any() or np.isinf(u_prev).any():
-                raise ValueError("previous_command: a row is finite or all NaN (none for that robot)")
-            u_prev = np.where(has_prev[:, None], u_prev, 0.0)
+        pts, n_rows, point_mask, use_mask = batch_clouds(points, counts, mask, n)
+        u_prev, has_prev = optional_rows(previous_command, "previous_command", n, 3)
         if current_velocity is None:
             v_cur = u_prev.copy()
         else:
@@ -576,15 +613,8 @@ class BatchedBaseFilter:
         qp_ms, fallbacks = 0.0, ()
         if self.solver == "osqp":
             qp_ms, fallbacks = _batch_stacked(*args)
-        elif threads <= 1:
-            _batch_serial(*args)
         else:
-            before = nb.get_num_threads()
-            nb.set_num_threads(min(int(threads), nb.config.NUMBA_NUM_THREADS))
-            try:
-                _batch_parallel(*args)
-            finally:
-                nb.set_num_threads(before)
+            run_batch(_batch_serial, _batch_parallel, args, threads)
         command = out_u
         if is_torch:
             import torch

@@ -33,14 +33,13 @@ import numba as nb
 import numpy as np
 
 from .barriers import discrete_gamma
-from .batched_base_filter import _array
+from .batched_base_filter import _array, batch_clouds, optional_rows, run_batch, valid_cloud_points
 from .chain_kernel import REVOLUTE, ROOT, joint_poses
 from .cloud_kernel import cloud_pairs, sort_cells
 from .dense_qp import dense_qp, dense_qp_full
 from .distances import CULL_CELL, _CULL_SLACK
 from .ee_filter import EndEffectorFilter, EndEffectorFilterConfig
 from .geometry import BOX, MAX_VERTICES, ProtectedGeometry, place_primitives
-from .obstacles import FAR_COORDINATE
 from .qp import SAFEST_EPS, SAFEST_RHO
 from .row_kernel import arm_step_terms, barrier_levels, pairs_meeting_planes, rows_hold_with_remainder, tightened, \
     vertex_rows
@@ -97,18 +96,7 @@ def _arm_robot(r, q, z, z_nom, targets, last, has_last, points, count, point_mas
     n_geo = slot.shape[0]
     T_all, R, t, V = _placed(q, chain, joints_used, slot, place_R, place_t, local_vertices, 0.0)
     W = world_jacobian(T_all, chain[2], chain[3], v_index, nv)
-    # the cloud's valid points (PointCloudObstacles): masked-out rows dropped, bad ones counted
-    valid = np.empty((count, 3))
-    n_valid, n_ignored = 0, 0
-    for j in range(count):
-        if use_mask and not point_mask[j]:
-            continue
-        if abs(points[j, 0]) <= FAR_COORDINATE and abs(points[j, 1]) <= FAR_COORDINATE \
-                and abs(points[j, 2]) <= FAR_COORDINATE:
-            valid[n_valid] = points[j]
-            n_valid += 1
-        else:
-            n_ignored += 1
+    valid, _, n_valid, n_ignored = valid_cloud_points(points, count, point_mask, use_mask)
     has_cloud = n_valid > 0
     grow = has_cloud and grow_on and remainder_valid and has_last
     # step box, vertex maps, band, cost and the grown step's remainder (EndEffectorFilter._step_terms)
@@ -369,25 +357,7 @@ class BatchedEndEffectorFilter:
         targets = _array(hand_targets, "hand_targets", (None, len(flt.hand_frames), 3))
         n, nx = len(targets), flt.nx
         qs = _array(q, "q", (n, geo.model.nq))
-        if isinstance(points, (list, tuple)):
-            clouds = [_array(p, f"points[{i}]", (None, 3)) for i, p in enumerate(points)]
-            if len(clouds) != n:
-                raise ValueError(f"points: expected {n} clouds (one per robot), got {len(clouds)}")
-            size = max((len(p) for p in clouds), default=0)
-            pts = np.zeros((n, size, 3))
-            for i, p in enumerate(clouds):
-                pts[i, :len(p)] = p
-            n_rows = np.array([len(p) for p in clouds], dtype=np.int64)
-        else:
-            pts = _array(points, "points", (n, None, 3))
-            n_rows = np.full(n, pts.shape[1], dtype=np.int64)
-        if counts is not None:
-            given = _array(counts, "counts", (n,), dtype=np.int64)
-            if ((given < 0) | (given > n_rows)).any():
-                raise ValueError(f"counts: each must lie in [0, {pts.shape[1]}] (the rows of points)")
-            n_rows = given
-        use_mask = mask is not None
-        point_mask = _array(mask, "mask", (n, pts.shape[1]), dtype=bool) if use_mask else np.ones((n, 1), dtype=bool)
+        pts, n_rows, point_mask, use_mask = batch_clouds(points, counts, mask, n)
         if flt.height_q is not None:
             z = qs[:, flt.height_q].copy()
         elif current_height is None:
@@ -395,14 +365,7 @@ class BatchedEndEffectorFilter:
         else:
             z = _array(current_height, "current_height", (n,))
         z_nom = z.copy() if height is None else _array(height, "height", (n,))
-        if previous_step is None:
-            last, has_last = np.zeros((n, nx)), np.zeros(n, dtype=bool)
-        else:
-            last = _array(previous_step, "previous_step", (n, nx))
-            has_last = np.isfinite(last).all(axis=1)
-            if (np.isnan(last).any(axis=1) & ~has_last & ~np.isnan(last).all(axis=1)).any() or np.isinf(last).any():
-                raise ValueError("previous_step: a row is finite or all NaN (none for that robot)")
-            last = np.where(has_last[:, None], last, 0.0)
+        last, has_last = optional_rows(previous_step, "previous_step", n, nx)
         for name, v in (("q", qs), ("hand_targets", targets.reshape(n, -1)), ("current_height", z[:, None]),
                         ("height", z_nom[:, None])):
             bad = ~np.isfinite(v).all(axis=1)
@@ -412,24 +375,15 @@ class BatchedEndEffectorFilter:
             _array(primitive_mask, "primitive_mask", (n, geo.size), dtype=bool)
         keep = have & protected_mask[None, :]
         n_protected = keep.sum(axis=1).astype(np.int64)
-        protected = np.zeros((n, geo.size), dtype=np.int64)
-        for r in range(n):  # each robot's protected primitives, in order, padded
-            protected[r, :n_protected[r]] = np.flatnonzero(keep[r])
+        # each robot's protected primitives in order, first in its row (the kernel reads n_protected of them)
+        protected = np.ascontiguousarray(np.argsort(~keep, axis=1, kind="stable"), dtype=np.int64)
         out_x = np.empty((n, nx))
         out_feasible = np.empty(n, dtype=bool)
         out_slack, out_barrier = np.empty(n), np.empty(n)
         out_rows, out_ignored, out_halvings = (np.empty(n, dtype=np.int64) for _ in range(3))
         args = (qs, z, z_nom, targets, last, has_last, pts, n_rows, point_mask, use_mask, protected, n_protected,
                 geometry, chain, arm, out_x, out_feasible, out_slack, out_barrier, out_rows, out_ignored, out_halvings)
-        if threads <= 1:
-            _batch_serial(*args)
-        else:
-            before = nb.get_num_threads()
-            nb.set_num_threads(min(int(threads), nb.config.NUMBA_NUM_THREADS))
-            try:
-                _batch_parallel(*args)
-            finally:
-                nb.set_num_threads(before)
+        run_batch(_batch_serial, _batch_parallel, args, threads)
         arms = qs[:, flt.arm_q] + out_x[:, :flt.n_arm]
         height_target = z + out_x[:, flt.n_arm] if flt.use_height else None
         command = out_x

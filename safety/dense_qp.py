@@ -35,31 +35,43 @@ _DEPENDENT = 1e-20
 
 
 @nb.njit(cache=True)
-def _solve_small(M, r, k):
-    """Solve the k x k symmetric positive definite system ``M z = r`` (Cholesky, in place on
-    copies); k is at most the number of variables plus one."""
+def _cholesky(M, k):
+    """(L, ok): the lower-triangular L with ``L L^T = M`` of the leading k x k block of a
+    symmetric M; ok is False where a pivot is not positive (it is then clamped to 1e-300)."""
     L = np.zeros((k, k))
+    ok = True
     for i in range(k):
         for j in range(i + 1):
             s = M[i, j]
             for t in range(j):
                 s -= L[i, t] * L[j, t]
             if i == j:
+                ok = ok and s > 0.0
                 L[i, i] = np.sqrt(max(s, 1e-300))
             else:
                 L[i, j] = s / L[j, j]
-    z = np.empty(k)
-    for i in range(k):
-        s = r[i]
-        for t in range(i):
-            s -= L[i, t] * z[t]
-        z[i] = s / L[i, i]
+    return L, ok
+
+
+@nb.njit(cache=True)
+def _backward(L, z):
+    """``L^-T z`` for lower-triangular L."""
+    k = z.shape[0]
+    x = z.copy()
     for i in range(k - 1, -1, -1):
-        s = z[i]
+        s = x[i]
         for t in range(i + 1, k):
-            s -= L[t, i] * z[t]
-        z[i] = s / L[i, i]
-    return z
+            s -= L[t, i] * x[t]
+        x[i] = s / L[i, i]
+    return x
+
+
+@nb.njit(cache=True)
+def _solve_small(M, r, k):
+    """Solve the k x k symmetric positive definite system ``M z = r`` (Cholesky); k is at most
+    the number of variables plus one."""
+    L = _cholesky(M, k)[0]
+    return _backward(L, _forward(L, r))
 
 
 @nb.njit(cache=True)
@@ -111,18 +123,9 @@ def dense_qp_full(H, g, A, b, lb, ub, max_iterations=200):
     Hessian, through ``y = L^T x + L^-1 g`` with ``H = L L^T``. Returns ``(x, status)`` as
     :func:`dense_qp`; status -5 where the Cholesky factorisation fails (H not positive definite)."""
     n, m = g.shape[0], A.shape[0]
-    L = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            s = H[i, j]
-            for t in range(j):
-                s -= L[i, t] * L[j, t]
-            if i == j:
-                if not s > 0.0:
-                    return np.zeros(n), -5
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
+    L, ok = _cholesky(H, n)
+    if not ok:
+        return np.zeros(n), -5
     shift = _forward(L, g)  # L^-1 g
     # a row a^T x <= b is (L^-1 a)^T y <= b + (L^-1 a)^T shift; a bound is the row of e_i
     C = np.empty((m + 2 * n, n))
@@ -162,14 +165,7 @@ def dense_qp_full(H, g, A, b, lb, ub, max_iterations=200):
         elif rhs < 0.0:
             return np.zeros(n), -1
     y, status = _project(C, e, k, max_iterations)
-    # x = L^-T (y - shift)
-    x = y - shift
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for t in range(i + 1, n):
-            s -= L[t, i] * x[t]
-        x[i] = s / L[i, i]
-    return x, status
+    return _backward(L, y - shift), status
 
 
 @nb.njit(cache=True)

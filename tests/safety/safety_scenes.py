@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import coal
 import numpy as np
+import pinocchio as pin
 
-
-from recal.safety import PrimitiveObstacles
+from recal.safety import PrimitiveObstacles, ProtectedGeometry
+from recal.safety.toy_models import toy_humanoid
 
 
 def se2_step(pose: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
@@ -105,3 +106,13 @@ def points_to_base(points_world, pose):
     c, s = np.cos(pose[2]), np.sin(pose[2])
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return (points_world - np.array([pose[0], pose[1], 0.0])) @ R
+
+
+def humanoid_geometry(held_box: bool):
+    """The toy humanoid with a height joint (model, geometry), with a box held in the left hand
+    (named "box") if ``held_box``: the batched filters' test robots."""
+    model, gmodel = toy_humanoid(height_joint=True)
+    geo = ProtectedGeometry(model, gmodel)
+    if held_box:
+        geo.attach_box("box", "left_hand", (0.15, 0.2, 0.1), pin.SE3(np.eye(3), np.array([0.1, -0.15, 0.0])))
+    return model, geo

@@ -18,20 +18,12 @@ from recal.safety import (
     ProtectedGeometry,
     compute_distances,
 )
-from recal.safety.toy_models import neutral_arms, single_primitive, toy_humanoid
+from recal.safety.toy_models import neutral_arms, single_primitive
 
-from safety_scenes import cloud_scene, points_to_base, random_rotation, se2_step
+from safety_scenes import cloud_scene, humanoid_geometry, points_to_base, random_rotation, se2_step
 
 SETTINGS = settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 ROBOTS = 10
-
-
-def _humanoid(held_box: bool):
-    model, gmodel = toy_humanoid(height_joint=True)
-    geo = ProtectedGeometry(model, gmodel)
-    if held_box:
-        geo.attach_box("box", "left_hand", (0.15, 0.2, 0.1), pin.SE3(np.eye(3), np.array([0.1, -0.15, 0.0])))
-    return model, geo
 
 
 def _random_config(rng) -> BaseFilterConfig:
@@ -73,8 +65,8 @@ def _robot_inputs(rng, model, geo, n):
 def test_every_robot_of_a_batch_gets_its_single_filter_result(seed):
     rng = np.random.default_rng(seed)
     cfg = _random_config(rng)
-    model, geo = _humanoid(held_box=True)
-    _, geo_empty_hands = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=True)
+    _, geo_empty_hands = humanoid_geometry(held_box=False)
     qs, nominal, previous, clouds, held = _robot_inputs(rng, model, geo, ROBOTS)
     masks = [None if rng.random() < 0.5 else rng.random(len(c)) < 0.8 for c in clouds]
     size = max(len(c) for c in clouds)
@@ -116,7 +108,7 @@ def test_a_batch_covers_infeasible_and_empty_members():
     """The property test's generator does reach the cases it claims: penetrating clouds
     (feasible False), empty clouds and NaN rows."""
     rng = np.random.default_rng(3)
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     qs, nominal, previous, clouds, _ = _robot_inputs(rng, model, geo, 60)
     res = BatchedBaseFilter(geo, BaseFilterConfig()).filter(qs, nominal, clouds, previous_command=previous)
     assert (~res.feasible).sum() >= 3 and res.feasible.sum() >= 20
@@ -192,7 +184,7 @@ def test_the_batched_path_brakes_before_a_wall(dt):
 
 
 def test_batched_inputs_are_checked_by_name_and_torch_comes_back_as_torch():
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     flt = BatchedBaseFilter(geo, BaseFilterConfig())
     q = np.tile(neutral_arms(model), (2, 1))
     cloud = np.random.default_rng(0).uniform(-1.0, 1.0, (2, 50, 3))
@@ -219,7 +211,7 @@ def test_the_stacked_osqp_path_agrees_with_the_dense_one_or_falls_back_with_a_re
     """solver="osqp": the QPs of a batch as one sparse QP; each robot's answer within the row
     tolerance of its rows, and within OSQP's tolerance of the exact (dense) answer."""
     rng = np.random.default_rng(11)
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     qs, nominal, previous, clouds, _ = _robot_inputs(rng, model, geo, 40)
     keep = [i for i, c in enumerate(clouds) if len(c)]
     dense = BatchedBaseFilter(geo, BaseFilterConfig()).filter(qs, nominal, clouds, previous_command=previous)
@@ -243,7 +235,7 @@ def test_the_stacked_osqp_path_agrees_with_the_dense_one_or_falls_back_with_a_re
 def test_two_threads_give_every_robot_the_one_thread_result():
     """The compiled threads only split the robots: the same outputs bit for bit."""
     rng = np.random.default_rng(5)
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     qs, nominal, previous, clouds, _ = _robot_inputs(rng, model, geo, 24)
     flt = BatchedBaseFilter(geo, BaseFilterConfig(tracking_lag=0.2, tracking_accel=1.5))
     one = flt.filter(qs, nominal, clouds, previous_command=previous, threads=1)

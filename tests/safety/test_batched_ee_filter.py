@@ -5,29 +5,20 @@ loop in which each keeps its own previous step, and the batch keeps every point 
 from __future__ import annotations
 
 import numpy as np
-import pinocchio as pin
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from recal.safety import EndEffectorFilter, EndEffectorFilterConfig, PointCloudObstacles, ProtectedGeometry
+from recal.safety import EndEffectorFilter, EndEffectorFilterConfig, PointCloudObstacles
 from recal.safety.batched_ee_filter import BatchedEndEffectorFilter, world_jacobian
-from recal.safety.toy_models import neutral_arms, toy_humanoid, toy_humanoid_arm_joints
+from recal.safety.toy_models import neutral_arms, toy_humanoid_arm_joints
 
-from safety_scenes import cloud_scene
+from safety_scenes import cloud_scene, humanoid_geometry
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 ROBOTS = 8
 HANDS = ["left_hand", "right_hand"]
-
-
-def _humanoid(held_box: bool):
-    model, gmodel = toy_humanoid(height_joint=True)
-    geo = ProtectedGeometry(model, gmodel)
-    if held_box:
-        geo.attach_box("box", "left_hand", (0.15, 0.2, 0.1), pin.SE3(np.eye(3), np.array([0.1, -0.15, 0.0])))
-    return model, geo
 
 
 def _config(rng) -> EndEffectorFilterConfig:
@@ -74,7 +65,7 @@ def _compare(batch, i, one, atol=1e-9):
 
 
 def test_the_compiled_world_jacobian_is_pinocchios():
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     rng = np.random.default_rng(0)
     for _ in range(5):
         q = neutral_arms(model) + rng.normal(scale=0.5, size=model.nq)
@@ -90,8 +81,8 @@ def test_the_compiled_world_jacobian_is_pinocchios():
 def test_every_robot_of_a_batch_gets_its_single_filter_result(seed):
     rng = np.random.default_rng(seed)
     cfg = _config(rng)
-    model, geo = _humanoid(held_box=True)
-    _, geo_empty = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=True)
+    _, geo_empty = humanoid_geometry(held_box=False)
     height_joint = "base_height" if rng.random() < 0.5 else None
     qs, targets, clouds, height = _inputs(rng, model, ROBOTS)
     held = rng.random(ROBOTS) < 0.5
@@ -115,7 +106,7 @@ def test_a_closed_loop_batch_follows_each_robots_single_filter_and_stays_beyond_
     itself), and every robot's protected primitives stay beyond d_min of every point (the
     smallest barrier is exact per primitive) while the rows bind."""
     rng = np.random.default_rng(7)
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     cfg = EndEffectorFilterConfig(dt=dt, d_min=0.03, remainder_growth=growth, lazy_band=None, solver="quadprog")
     n = 6
     singles = [_filters(geo, cfg, "base_height")[0] for _ in range(n)]
@@ -148,7 +139,7 @@ def test_a_batch_covers_infeasible_empty_and_halved_members():
     """The property test's generator does reach the cases it claims: clouds inside the robot
     (feasible False), empty clouds, and steps the exact check halves."""
     rng = np.random.default_rng(3)
-    model, geo = _humanoid(held_box=True)
+    model, geo = humanoid_geometry(held_box=True)
     qs, targets, clouds, _ = _inputs(rng, model, 60)
     res = _filters(geo, _config(rng), None)[1].filter(qs, targets, clouds)
     assert (~res.feasible).sum() >= 3 and res.feasible.sum() >= 20
@@ -158,7 +149,7 @@ def test_a_batch_covers_infeasible_empty_and_halved_members():
 
 
 def test_torch_targets_come_back_as_tensors_and_bad_input_names_its_field():
-    model, geo = _humanoid(held_box=False)
+    model, geo = humanoid_geometry(held_box=False)
     batched = _filters(geo, EndEffectorFilterConfig(), None)[1]
     q = np.tile(neutral_arms(model), (2, 1))
     targets = torch.tensor([[[0.4, 0.2, 0.1], [0.4, -0.2, 0.1]]] * 2, dtype=torch.float32)
@@ -177,6 +168,6 @@ def test_torch_targets_come_back_as_tensors_and_bad_input_names_its_field():
 
 def test_an_arm_with_a_prismatic_joint_is_refused_by_name():
     """No remainder bound for a prismatic arm joint: the batched path refuses it."""
-    _, geo = _humanoid(held_box=False)
+    _, geo = humanoid_geometry(held_box=False)
     with pytest.raises(ValueError, match="arm_joint_names"):
         BatchedEndEffectorFilter(geo, ["base_height"] + toy_humanoid_arm_joints(), HANDS)
